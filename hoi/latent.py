@@ -1,0 +1,258 @@
+"""The HO-offset latent space γ (spec §3), fitted, stored and used in anchor space.
+
+StackFLOW runs PCA on the 3·m·n-dimensional offset vectors ``x = D y`` (135,168 numbers at 704 × 64).
+Every offset vector lies in the range of ``D``, so the PCA is solved exactly in the 3(m + n)-dim
+anchor space (2,304 numbers), whitened by ``G^{1/2}`` (:mod:`hoi.offsets`):
+
+* ``Z = G^{1/2} (Y − ȳ)`` has the same Gram matrix as the centred offsets, so its eigenvectors ``w_k``
+  and eigenvalues are those of the offset PCA;
+* the offset-space component is ``c_k = D a_k`` with ``a_k = G^{+1/2} w_k``, stored in anchor space
+  (``aᵀ G a = 1``: the ``c_k`` are orthonormal);
+* encode ``γ_k = c_kᵀ (x − μ) = a_kᵀ G (y − ȳ)``; decode ``x̂ = D ŷ`` with ``ŷ = ȳ + Σ γ_k a_k``.
+
+Decoding returns anchors ``ŷ`` whose offsets are the decoded offsets; the 3·m·n offsets are never built.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from hoi.offsets import difference_adjoint, gram_apply, gram_power, materialise_offsets, stack_anchors
+
+__all__ = ["FORMAT_VERSION", "LatentSpace", "LatentSpaceFormatError", "fit_offset_pca"]
+
+FORMAT_VERSION = 1
+
+
+class LatentSpaceFormatError(ValueError):
+    """A latent-space file is missing, corrupt, or of another format version."""
+
+
+@dataclass(frozen=True)
+class OffsetPCA:
+    """One object's PCA in anchor space. mean (m + n, 3); components (k, m + n, 3); variance (k,)."""
+
+    mean: Tensor
+    components: Tensor
+    explained_variance: Tensor
+
+
+def fit_offset_pca(h: Tensor, o: Tensor, k: int = 32, *, chunk: int = 512) -> OffsetPCA:
+    """Exact PCA of the offsets ``o_j − h_i`` of N instances, in anchor space.
+
+    h: (N, m, 3) body anchors (pelvis frame), o: (N, n, 3) object anchors, metres. Returns k components.
+    Matches ``sklearn.decomposition.PCA(k)`` on the (N, 3·m·n) offsets up to component signs.
+    Works in float64, streaming over ``chunk`` instances so peak memory is O(chunk·(m + n) + (m + n)²).
+    """
+    if h.dim() != 3 or o.dim() != 3 or h.shape[0] != o.shape[0] or h.shape[-1] != 3 or o.shape[-1] != 3:
+        raise ValueError(f"expected h (N, m, 3) and o (N, n, 3), got {tuple(h.shape)} and {tuple(o.shape)}")
+    N, m = h.shape[:2]
+    n = o.shape[1]
+    p = 3 * (m + n)
+    if not 0 < k <= min(N - 1, p - 3):
+        raise ValueError(f"k={k} must be in 1..min(N - 1, 3(m + n) − 3) = {min(N - 1, p - 3)}")
+    if not (torch.isfinite(h).all() and torch.isfinite(o).all()):
+        raise ValueError("anchors contain NaN or inf; drop or replace those instances before fitting")
+
+    mean = torch.zeros(m + n, 3, dtype=torch.float64)
+    for s in range(0, N, chunk):
+        mean += stack_anchors(h[s : s + chunk].double(), o[s : s + chunk].double()).sum(dim=0)
+    mean /= N
+    scatter = torch.zeros(p, p, dtype=torch.float64)
+    for s in range(0, N, chunk):
+        y = stack_anchors(h[s : s + chunk].double(), o[s : s + chunk].double()) - mean
+        z = gram_power(y, m, 0.5).reshape(y.shape[0], p)
+        scatter += z.T @ z
+    scatter /= N - 1
+    evals, w = _top_eigenpairs(scatter, k)
+    w = w.reshape(k, m + n, 3)
+    # Deterministic signs: the largest-magnitude entry of each whitened component is positive.
+    flat = w.reshape(k, p)
+    signs = torch.sign(flat.gather(1, flat.abs().argmax(dim=1, keepdim=True)))
+    w = w * signs[:, :, None]
+    components = gram_power(w, m, -0.5)
+    return OffsetPCA(mean=mean, components=components, explained_variance=evals)
+
+
+def _top_eigenpairs(S: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """Largest k eigenpairs of a symmetric (p, p) matrix: values (k,) descending, vectors (k, p).
+
+    ARPACK (scipy) needs O(p·k) workspace where a full eigh needs O(p²) more; for k close to p the
+    full solver is used. The start vector is fixed so results are deterministic.
+    """
+    p = S.shape[0]
+    if k >= p // 2:
+        evals, evecs = torch.linalg.eigh(S)
+        return evals.flip(0)[:k].clamp_min(0.0), evecs.flip(1)[:, :k].T.contiguous()
+    from scipy.sparse.linalg import eigsh
+
+    vals, vecs = eigsh(S.numpy(), k=k, which="LA", v0=np.ones(p), tol=0.0)
+    order = np.argsort(vals)[::-1]
+    return torch.from_numpy(vals[order].copy()).clamp_min(0.0), torch.from_numpy(vecs[:, order].T.copy())
+
+
+@dataclass(frozen=True)
+class LatentSpace:
+    """Per-object latent spaces sharing one set of body anchors.
+
+    * ``object_names``: O names, in label order;
+    * ``body_anchor_indices`` (m,) int64 vertex indices into the body mesh (part-major);
+    * ``object_anchor_indices`` (O, n) int64 vertex indices into each centred template (−1 if sampled
+      off-vertex), ``object_anchors`` (O, n, 3) their centred-template positions, metres;
+    * ``mean`` (O, m + n, 3), ``components`` (O, k, m + n, 3), ``explained_variance`` (O, k), float64;
+    * ``body_model``: the body model the anchors index ('anny', 'smplh', …); ``meta``: free JSON (config).
+    """
+
+    object_names: tuple[str, ...]
+    body_anchor_indices: Tensor
+    object_anchor_indices: Tensor
+    object_anchors: Tensor
+    mean: Tensor
+    components: Tensor
+    explained_variance: Tensor
+    body_model: str
+    meta: dict
+
+    @property
+    def m(self) -> int:
+        return int(self.body_anchor_indices.shape[0])
+
+    @property
+    def n(self) -> int:
+        return int(self.object_anchor_indices.shape[1])
+
+    @property
+    def k(self) -> int:
+        return int(self.components.shape[1])
+
+    def label(self, name: str) -> int:
+        """Index of an object name; unknown names raise with the valid ones listed."""
+        try:
+            return self.object_names.index(name)
+        except ValueError:
+            raise KeyError(
+                f"unknown object {name!r}; this latent space has {list(self.object_names)}"
+            ) from None
+
+    # --- encode / decode -------------------------------------------------------------------------------
+
+    def _gather(self, labels: Tensor, dtype) -> tuple[Tensor, Tensor]:
+        labels = torch.as_tensor(labels, dtype=torch.long)
+        return self.mean[labels].to(dtype), self.components[labels].to(dtype)
+
+    def encode(self, h: Tensor, o: Tensor, labels: Tensor) -> Tensor:
+        """γ (B, k) from body anchors h (B, m, 3), object anchors o (B, n, 3), object labels (B,)."""
+        mean, comps = self._gather(labels, h.dtype)
+        gy = gram_apply(stack_anchors(h, o) - mean, self.m)
+        return torch.einsum("bkac,bac->bk", comps, gy)
+
+    def encode_offsets(self, offsets: Tensor, labels: Tensor) -> Tensor:
+        """γ (B, k) from dense offsets (B, m, n, 3) (e.g. official data): ``γ = Aᵀ Dᵀ (x − μ)``."""
+        mean, comps = self._gather(labels, offsets.dtype)
+        v = difference_adjoint(offsets - materialise_offsets(mean, self.m))
+        return torch.einsum("bkac,bac->bk", comps, v)
+
+    def decode(self, gamma: Tensor, labels: Tensor) -> Tensor:
+        """Anchors ŷ (B, m + n, 3) whose offsets ``D ŷ`` are the decoded offsets of γ (B, k)."""
+        mean, comps = self._gather(labels, gamma.dtype)
+        return mean + torch.einsum("bk,bkac->bac", gamma, comps)
+
+    def decode_offsets(self, gamma: Tensor, labels: Tensor) -> Tensor:
+        """Dense decoded offsets (B, m, n, 3). O(m·n) memory: for interop and tests."""
+        return materialise_offsets(self.decode(gamma, labels), self.m)
+
+    # --- persistence: safetensors, no pickle -------------------------------------------------------------
+
+    def save(self, path: str | Path) -> None:
+        """Write one ``.safetensors`` file atomically."""
+        from safetensors.torch import save_file
+
+        path = Path(path)
+        tensors = {
+            "body_anchor_indices": self.body_anchor_indices.to(torch.int64).contiguous(),
+            "object_anchor_indices": self.object_anchor_indices.to(torch.int64).contiguous(),
+            "object_anchors": self.object_anchors.double().contiguous(),
+            "mean": self.mean.double().contiguous(),
+            "components": self.components.double().contiguous(),
+            "explained_variance": self.explained_variance.double().contiguous(),
+        }
+        header = {
+            "format": "stackflow-suite/latent-space",
+            "format_version": str(FORMAT_VERSION),
+            "object_names": json.dumps(list(self.object_names)),
+            "body_model": self.body_model,
+            "meta": json.dumps(self.meta),
+        }
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        save_file(tensors, str(tmp), metadata=header)
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> LatentSpace:
+        """Read a file written by :meth:`save`; any corruption raises :class:`LatentSpaceFormatError`."""
+        from safetensors import safe_open
+
+        path = Path(path)
+        if not path.is_file():
+            raise LatentSpaceFormatError(f"{path}: no such latent-space file")
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                header = f.metadata() or {}
+                tensors = {key: f.get_tensor(key) for key in f.keys()}
+        except Exception as err:  # safetensors raises several types for truncated/garbled files
+            raise LatentSpaceFormatError(f"{path}: not a readable safetensors file ({err})") from err
+        if header.get("format") != "stackflow-suite/latent-space":
+            raise LatentSpaceFormatError(f"{path}: header field 'format' is {header.get('format')!r}")
+        if header.get("format_version") != str(FORMAT_VERSION):
+            raise LatentSpaceFormatError(
+                f"{path}: format_version {header.get('format_version')!r}, this code reads {FORMAT_VERSION}"
+            )
+        fields = ("body_anchor_indices", "object_anchor_indices", "object_anchors", "mean", "components")
+        for key in (*fields, "explained_variance"):
+            if key not in tensors:
+                raise LatentSpaceFormatError(f"{path}: missing tensor {key!r}")
+        try:
+            names = tuple(json.loads(header["object_names"]))
+            meta = json.loads(header.get("meta", "{}"))
+        except (KeyError, json.JSONDecodeError) as err:
+            raise LatentSpaceFormatError(
+                f"{path}: header field 'object_names'/'meta' is not valid JSON"
+            ) from err
+        space = cls(
+            object_names=names,
+            body_anchor_indices=tensors["body_anchor_indices"],
+            object_anchor_indices=tensors["object_anchor_indices"],
+            object_anchors=tensors["object_anchors"],
+            mean=tensors["mean"],
+            components=tensors["components"],
+            explained_variance=tensors["explained_variance"],
+            body_model=header.get("body_model", ""),
+            meta=meta,
+        )
+        space.validate(source=str(path))
+        return space
+
+    def validate(self, source: str = "latent space") -> None:
+        """Check that every field agrees in shape; raise :class:`LatentSpaceFormatError` naming the field."""
+        O, m, n = len(self.object_names), self.m, self.n
+        expect = {
+            "object_anchor_indices": (O, n),
+            "object_anchors": (O, n, 3),
+            "mean": (O, m + n, 3),
+            "components": (O, self.components.shape[1], m + n, 3),
+            "explained_variance": (O, self.components.shape[1]),
+        }
+        for key, shape in expect.items():
+            got = tuple(getattr(self, key).shape)
+            if got != shape:
+                raise LatentSpaceFormatError(f"{source}: field {key!r} has shape {got}, expected {shape}")
+        for key in ("object_anchors", "mean", "components", "explained_variance"):
+            if not torch.isfinite(getattr(self, key)).all():
+                raise LatentSpaceFormatError(f"{source}: field {key!r} contains NaN or inf")
