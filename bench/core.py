@@ -113,12 +113,18 @@ def cases_small(batch: int = 32, repeats: int = 20) -> dict:
 
     t_o, _, y_hat = measure(ours_ed, repeats=repeats)
     t_d, _, d_hat = measure(dense_ed, repeats=repeats)
-    out["encode_decode"] = {"ours_s": t_o, "baseline_s": t_d, "speedup": t_d / t_o,
-                            "max_rel_err": _rel(materialise_offsets(y_hat, M), d_hat)}  # fmt: skip
+    out["encode_decode"] = {
+        "ours_s": t_o,
+        "baseline_s": t_d,
+        "speedup": t_d / t_o,
+        "max_rel_err": _rel(materialise_offsets(y_hat, M), d_hat),
+    }
 
     # offset loss + gradient
     y = stack_anchors(hb, ob)
-    y_pred = (y + 0.01 * torch.randn(y.shape, generator=torch.Generator().manual_seed(0), dtype=y.dtype)).requires_grad_()
+    y_pred = (
+        y + 0.01 * torch.randn(y.shape, generator=torch.Generator().manual_seed(0), dtype=y.dtype)
+    ).requires_grad_()
 
     def loss_grad(fn):
         def run():
@@ -131,15 +137,23 @@ def cases_small(batch: int = 32, repeats: int = 20) -> dict:
 
     t_o, _, (l_o, g_o) = measure(loss_grad(offset_loss), repeats=repeats)
     t_d, _, (l_d, g_d) = measure(loss_grad(offset_loss_dense), repeats=max(3, repeats // 4))
-    out["offset_loss"] = {"ours_s": t_o, "baseline_s": t_d, "speedup": t_d / t_o,
-                          "max_rel_err": max(_rel(l_o, l_d), _rel(g_o, g_d))}  # fmt: skip
+    out["offset_loss"] = {
+        "ours_s": t_o,
+        "baseline_s": t_d,
+        "speedup": t_d / t_o,
+        "max_rel_err": max(_rel(l_o, l_d), _rel(g_o, g_d)),
+    }
 
     # Kabsch from a decode: n pairs (factored) vs m·n pairs (dense offsets)
     q = ob - ob.mean(dim=1, keepdim=True)
     t_o, _, (R_o, tr_o) = measure(lambda: object_pose_from_anchors(hb, y_hat, q), repeats=repeats)
     t_d, _, (R_d, tr_d) = measure(lambda: object_pose_from_offsets(hb, d_hat, q), repeats=repeats)
-    out["kabsch"] = {"ours_s": t_o, "baseline_s": t_d, "speedup": t_d / t_o,
-                     "max_rel_err": max(_rel(R_o, R_d), _rel(tr_o, tr_d))}  # fmt: skip
+    out["kabsch"] = {
+        "ours_s": t_o,
+        "baseline_s": t_d,
+        "speedup": t_d / t_o,
+        "max_rel_err": max(_rel(R_o, R_d), _rel(tr_o, tr_d)),
+    }
     return out
 
 
@@ -154,11 +168,15 @@ def run_core(*, instances: int = 5000, instances_large: int = 30000, repeats: in
         dense = run_isolated("bench.core:case_pca_dense", tmp)
         v_o, v_d = np.load(f"{tmp}/ours_var.npy"), np.load(f"{tmp}/dense_var.npy")
         results["pca_fit"] = {
-            "ours_s": ours["s"], "baseline_s": dense["s"], "speedup": dense["s"] / ours["s"],
-            "ours_peak_mb": ours["peak_mb"], "baseline_peak_mb": dense["peak_mb"],
+            "ours_s": ours["s"],
+            "baseline_s": dense["s"],
+            "speedup": dense["s"] / ours["s"],
+            "ours_peak_mb": ours["peak_mb"],
+            "baseline_peak_mb": dense["peak_mb"],
             "memory_ratio": dense["peak_mb"] / max(ours["peak_mb"], 1e-3),
-            "max_rel_err": float(np.max(np.abs(v_o - v_d) / v_d)), "instances": instances,
-        }  # fmt: skip
+            "max_rel_err": float(np.max(np.abs(v_o - v_d) / v_d)),
+            "instances": instances,
+        }
         del h, o
         big = Path(tmp) / "big"
         big.mkdir()
@@ -167,6 +185,10 @@ def run_core(*, instances: int = 5000, instances_large: int = 30000, repeats: in
         np.save(big / "o.npy", o)
         del h, o
         large = run_isolated("bench.core:case_pca_factored", str(big))
-        results["pca_fit_30k"] = {"ours_s": large["s"], "ours_peak_mb": large["peak_mb"], "instances": instances_large}
+        results["pca_fit_30k"] = {
+            "ours_s": large["s"],
+            "ours_peak_mb": large["peak_mb"],
+            "instances": instances_large,
+        }
     results.update(run_isolated("bench.core:cases_small", 32, repeats))
     return results

@@ -87,7 +87,7 @@ def print_table(title: str, results: dict) -> None:
         cells = []
         for c in cols:
             v = row.get(c)
-            cells.append(f"{'–':>18}" if v is None else f"{v:>18.4g}" if isinstance(v, (int, float)) else f"{v!s:>18}")
+            cells.append(
+                f"{'–':>18}" if v is None else f"{v:>18.4g}" if isinstance(v, (int, float)) else f"{v!s:>18}"
+            )
         print(f"{name:<22}" + "".join(cells))
-
-

@@ -5,7 +5,9 @@ from __future__ import annotations
 import torch
 
 
-def low_rank_anchors(N: int, m: int, n: int, rank: int, *, seed: int = 0, noise: float = 1e-3, dtype=torch.float64):
+def low_rank_anchors(
+    N: int, m: int, n: int, rank: int, *, seed: int = 0, noise: float = 1e-3, dtype=torch.float64
+):
     """h (N, m, 3), o (N, n, 3): a mean pose plus ``rank`` factors with geometric scales, plus noise."""
     g = torch.Generator().manual_seed(seed)
     p = 3 * (m + n)

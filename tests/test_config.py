@@ -33,7 +33,12 @@ def test_defaults_file_and_overrides(tmp_path):
     f.write_text("name: y\ninner:\n  count: 8\nanchors:\n  object_count: 32\n")
     cfg = load_config(Outer, f, ["inner.method=b", "resolution=[64,48]", "scale=2", "root=/data/behave"])
     assert cfg == Outer(
-        name="y", scale=2.0, resolution=(64, 48), root=Path("/data/behave"), inner=Inner(8, "b"), anchors=AnchorConfig(object_count=32)
+        name="y",
+        scale=2.0,
+        resolution=(64, 48),
+        root=Path("/data/behave"),
+        inner=Inner(8, "b"),
+        anchors=AnchorConfig(object_count=32),
     )
     assert isinstance(cfg.scale, float)
     save_config(cfg, tmp_path / "saved.yaml")

@@ -53,7 +53,9 @@ def test_kabsch_reflection_fix_and_float32():
 def test_kabsch_gradient_matches_finite_difference():
     q = torch.randn(1, 12, 3, generator=G, dtype=torch.float64)
     R = random_rotation(1, generator=G)
-    p = apply_rigid(q, R, torch.zeros(1, 3, dtype=torch.float64)) + 0.01 * torch.randn(1, 12, 3, generator=G, dtype=torch.float64)
+    p = apply_rigid(q, R, torch.zeros(1, 3, dtype=torch.float64)) + 0.01 * torch.randn(
+        1, 12, 3, generator=G, dtype=torch.float64
+    )
     p.requires_grad_()
     assert torch.autograd.gradcheck(lambda x: kabsch(q, x)[0].sum() + kabsch(q, x)[1].sum(), (p,))
 
@@ -120,7 +122,12 @@ def test_rot6d_rows_convention_and_round_trips():
     aa = matrix_to_axis_angle(R)
     torch.testing.assert_close(axis_angle_to_matrix(aa), R, atol=1e-10, rtol=0)
     x = torch.tensor([[0.0, 0.0, np.pi / 2]], dtype=torch.float64)  # 90° about z: x → y
-    torch.testing.assert_close(axis_angle_to_matrix(x)[0] @ torch.tensor([1.0, 0, 0], dtype=torch.float64), torch.tensor([0.0, 1.0, 0], dtype=torch.float64), atol=1e-12, rtol=0)
+    torch.testing.assert_close(
+        axis_angle_to_matrix(x)[0] @ torch.tensor([1.0, 0, 0], dtype=torch.float64),
+        torch.tensor([0.0, 1.0, 0], dtype=torch.float64),
+        atol=1e-12,
+        rtol=0,
+    )
     assert roma.is_rotation_matrix(rot6d_to_matrix(torch.randn(5, 6, dtype=torch.float64)), epsilon=1e-9)
     with pytest.raises(ValueError, match="rot6d"):
         rot6d_to_matrix(torch.zeros(3, 5))

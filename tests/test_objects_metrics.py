@@ -11,8 +11,20 @@ from hoi.anchors import AnchorConfig, sample_body_anchors, sample_object_anchors
 from hoi.metrics import chamfer_distance, hoi_chamfer, sample_surface
 from hoi.objects import DEFAULT_OBJECTS, load_object_mesh, make_default_object
 
-REQUIRED = {"boxsmall", "boxmedium", "boxlarge", "basketball", "stool", "chair", "tablesmall", "backpack",
-            "suitcase", "keyboard", "trashbin", "yogamat"}  # fmt: skip
+REQUIRED = {
+    "boxsmall",
+    "boxmedium",
+    "boxlarge",
+    "basketball",
+    "stool",
+    "chair",
+    "tablesmall",
+    "backpack",
+    "suitcase",
+    "keyboard",
+    "trashbin",
+    "yogamat",
+}
 
 
 @pytest.mark.parametrize("name", sorted(DEFAULT_OBJECTS))
@@ -72,7 +84,9 @@ def test_object_anchors_surface_even_spread_and_seeded():
     pts = obj.vertices[a]
     # Evenly spread: every face direction of the box holds some anchors.
     for axis in range(3):
-        assert (pts[:, axis] > obj.extent[axis] / 2 - 1e-6).any() and (pts[:, axis] < -obj.extent[axis] / 2 + 1e-6).any()
+        assert (pts[:, axis] > obj.extent[axis] / 2 - 1e-6).any() and (
+            pts[:, axis] < -obj.extent[axis] / 2 + 1e-6
+        ).any()
     r = sample_object_anchors(obj, 8, np.random.default_rng(1), method="random_vertex")
     assert r.shape == (8,)
     cfg = AnchorConfig(body_per_part=4, object_count=4, object_method="random_vertex")
@@ -95,14 +109,29 @@ def test_hoi_chamfer_alignment_removes_similarity_and_is_seeded():
     s, t = 1.3, np.array([0.2, -0.1, 2.0])
     rec_h, rec_o = s * human.vertices @ R.T + t, s * obj.vertices @ R.T + t
     kw = dict(samples=4000, seed=3)
-    aligned = hoi_chamfer(rec_h, rec_o, human.vertices, obj.vertices, human.faces, obj.faces, alignment="hoi", **kw)
-    raw = hoi_chamfer(rec_h, rec_o, human.vertices, obj.vertices, human.faces, obj.faces, alignment="none", **kw)
-    same = hoi_chamfer(human.vertices, obj.vertices, human.vertices, obj.vertices, human.faces, obj.faces, alignment="none", **kw)
+    aligned = hoi_chamfer(
+        rec_h, rec_o, human.vertices, obj.vertices, human.faces, obj.faces, alignment="hoi", **kw
+    )
+    raw = hoi_chamfer(
+        rec_h, rec_o, human.vertices, obj.vertices, human.faces, obj.faces, alignment="none", **kw
+    )
+    same = hoi_chamfer(
+        human.vertices,
+        obj.vertices,
+        human.vertices,
+        obj.vertices,
+        human.faces,
+        obj.faces,
+        alignment="none",
+        **kw,
+    )
     # After alignment the error is the sampling floor of identical surfaces.
     assert aligned.human_cm == pytest.approx(same.human_cm, rel=0.05)
     assert aligned.object_cm == pytest.approx(same.object_cm, rel=0.05)
     assert raw.human_cm > 100 * aligned.human_cm / 10
-    again = hoi_chamfer(rec_h, rec_o, human.vertices, obj.vertices, human.faces, obj.faces, alignment="hoi", **kw)
+    again = hoi_chamfer(
+        rec_h, rec_o, human.vertices, obj.vertices, human.faces, obj.faces, alignment="hoi", **kw
+    )
     assert again == aligned
     pts = sample_surface(obj.vertices, obj.faces, 1000, seed=1)
     assert np.abs(obj.nearest.signed_distance(pts)).max() < 1e-9

@@ -122,7 +122,10 @@ def test_offset_loss_gradients_agree_with_dense():
     gb = torch.autograd.grad(offset_loss_dense(y, y_hat, M).sum(), (y, y_hat))
     for a, b in zip(ga, gb):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-9)
-    assert torch.autograd.gradcheck(lambda a, b: offset_loss(a, b, 6), (y[:, :10].detach().requires_grad_(), y_hat[:, :10].detach().requires_grad_()))
+    assert torch.autograd.gradcheck(
+        lambda a, b: offset_loss(a, b, 6),
+        (y[:, :10].detach().requires_grad_(), y_hat[:, :10].detach().requires_grad_()),
+    )
 
 
 def test_encode_gradients_agree_with_dense(data):
@@ -134,7 +137,9 @@ def test_encode_gradients_agree_with_dense(data):
     labels = torch.zeros(3, dtype=torch.long)
     w = torch.randn(3, K, dtype=torch.float64)
     ga = torch.autograd.grad((space.encode(hb, ob, labels) * w).sum(), (hb, ob))
-    gb = torch.autograd.grad((dense.encode(materialise_offsets(stack_anchors(hb, ob), M)) * w).sum(), (hb, ob))
+    gb = torch.autograd.grad(
+        (dense.encode(materialise_offsets(stack_anchors(hb, ob), M)) * w).sum(), (hb, ob)
+    )
     for a, b in zip(ga, gb):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-9)
 

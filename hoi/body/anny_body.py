@@ -1,0 +1,337 @@
+"""Anny (NAVER, Apache-2.0, shipped in the ``anny`` pip package) behind the SMPL-style ``BodyModel`` API.
+
+Frame. Anny's native frame is z up, metres, the body facing -y with its left side at +x. Rest vertices and
+bone heads are rotated into the SMPL canonical frame (y up, facing +z, left at +x) by
+``ANNY_TO_CANONICAL``; no scaling is needed.
+
+Pose. A pose matrix means the same physical rotation as in SMPL: for SMPL joint j, ``pose[:, j]`` is the
+rotation of joint j relative to its parent, in canonical axes, about the joint, measured from the rest
+pose. Linear blend skinning only needs, per anny bone, the rigid motion from rest to posed, so the
+skinning here ignores anny's bone frames altogether: each anny bone c gets a world-axes rotation D_c
+about its head and the chain composes ``A_c = A_parent(c) D_c`` (exactly SMPL's kinematic chain, run by
+``anny.utils.kinematics.forward_kinematic`` on rest frames of identity orientation, where its
+``local-ref`` deltas are world-axes rotations about the bone heads). Anny bones that no SMPL joint drives
+keep D = I and follow their parents.
+
+Rest pose. anny's rest pose is an A-pose (arms 48 degrees down, elbows flexed 44 degrees forward), SMPL's
+is a T-pose. With ``rest_pose='tpose'`` (default) identity pose is turned into a T-pose by fixed swing
+rotations (computed per shape, so every shape gets one): at the shoulder, elbow and wrist the bone is
+swung by the smallest rotation that points it along +x (left) / -x (right), which raises the arms,
+straightens the elbows and leaves the palms facing down as in SMPL. A body pose R is then applied on top:
+the anny delta of joint j is ``D_j = E_p^T R_j E_j`` where ``E_j`` is the accumulated correction of
+joint j and ``E_p`` that of its parent, so that R acts in canonical axes on the T-posed body.
+``rest_pose='native'`` keeps anny's A-pose (E = I).
+
+SMPL joint -> anny bone(s) (``.L`` for the SMPL left side, ``.R`` for the right):
+
+===================  ==============================================  ===============================
+SMPL joint           anny bone                                       why
+===================  ==============================================  ===============================
+pelvis               root                                            the rig root, at the pelvis
+left/right_hip       upperleg01                                      head at the hip joint
+spine1               spine03                                         13.6 cm above the pelvis
+left/right_knee      lowerleg01                                      knee
+spine2               spine02                                         21 cm above the pelvis
+left/right_ankle     foot                                            ankle
+spine3               spine01                                         chest, parent of clavicles/neck
+left/right_foot      toe1-1 ... toe5-1 (all five, joint = mean)      ball of the foot
+neck                 neck01                                          base of the neck
+left/right_collar    clavicle                                        collar bone
+head                 head                                            top of the neck
+left/right_shoulder  upperarm01                                      gleno-humeral joint
+left/right_elbow     lowerarm01                                      elbow
+left/right_wrist     wrist                                           wrist
+===================  ==============================================  ===============================
+
+Unmapped bones (pelvis.L/R, spine05/04, twist bones upperleg02/lowerleg02/upperarm02/lowerarm02,
+shoulder01, neck02/03, fingers, metacarpals, toes beyond the first phalanx, eyes) keep identity rotation.
+
+Joints = posed heads of the mapped bones (the foot joint is the mean of the five toe heads). Parts =
+per-vertex argmax of anny's skinning weights, each anny bone assigned to the SMPL joint of its nearest
+mapped ancestor (itself if mapped). Shape = anny's phenotype parameters in ``ANNY_PHENOTYPE_NAMES`` order,
+each in [0, 1] (values outside are clamped by anny), default 0.5 (anny's neutral), except gender: 0 =
+male, 1 = female, 0.5 = neutral, picked by the ``gender`` argument. Face and foot keypoints come from the
+COCO-WholeBody-style regressor anny ships (``anny/data/keypoints/coco.pth``).
+
+The first instantiation builds anny's model cache under ``ANNY_CACHE_DIR`` (about 60 s); later ones
+load it (about 1 s).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from hoi.body.base import BodyModel
+from hoi.body.skeleton import FACE_FOOT_KEYPOINT_NAMES, NUM_BODY_JOINTS, SMPL_JOINT_NAMES, SMPL_PARENTS
+
+ANNY_PHENOTYPE_NAMES: tuple[str, ...] = ("gender", "age", "muscle", "weight", "height", "proportions")
+"""Order of the anny shape vector (B, 6); each value in [0, 1]."""
+
+ANNY_GENDER_VALUES: dict[str, float] = {"male": 0.0, "neutral": 0.5, "female": 1.0}
+
+ANNY_TO_CANONICAL: tuple[tuple[float, ...], ...] = ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0), (0.0, -1.0, 0.0))
+"""Rotation taking anny's native axes (z up, facing -y) to the SMPL canonical axes: x_can = M x_anny."""
+
+_TOES = ("toe1-1", "toe2-1", "toe3-1", "toe4-1", "toe5-1")
+
+ANNY_BONES_FOR_SMPL: dict[str, tuple[str, ...]] = {
+    "pelvis": ("root",),
+    "left_hip": ("upperleg01.L",),
+    "right_hip": ("upperleg01.R",),
+    "spine1": ("spine03",),
+    "left_knee": ("lowerleg01.L",),
+    "right_knee": ("lowerleg01.R",),
+    "spine2": ("spine02",),
+    "left_ankle": ("foot.L",),
+    "right_ankle": ("foot.R",),
+    "spine3": ("spine01",),
+    "left_foot": tuple(f"{t}.L" for t in _TOES),
+    "right_foot": tuple(f"{t}.R" for t in _TOES),
+    "neck": ("neck01",),
+    "left_collar": ("clavicle.L",),
+    "right_collar": ("clavicle.R",),
+    "head": ("head",),
+    "left_shoulder": ("upperarm01.L",),
+    "right_shoulder": ("upperarm01.R",),
+    "left_elbow": ("lowerarm01.L",),
+    "right_elbow": ("lowerarm01.R",),
+    "left_wrist": ("wrist.L",),
+    "right_wrist": ("wrist.R",),
+}
+"""SMPL joint name -> the anny bones it drives (see the module docstring)."""
+
+# T-pose alignment: SMPL joint -> (segment start bone, segment end bone, target direction, canonical).
+_TPOSE_SEGMENTS: dict[str, tuple[str, str, tuple[float, float, float]]] = {
+    "left_shoulder": ("upperarm01.L", "lowerarm01.L", (1.0, 0.0, 0.0)),
+    "right_shoulder": ("upperarm01.R", "lowerarm01.R", (-1.0, 0.0, 0.0)),
+    "left_elbow": ("lowerarm01.L", "wrist.L", (1.0, 0.0, 0.0)),
+    "right_elbow": ("lowerarm01.R", "wrist.R", (-1.0, 0.0, 0.0)),
+    "left_wrist": ("wrist.L", "finger3-1.L", (1.0, 0.0, 0.0)),
+    "right_wrist": ("wrist.R", "finger3-1.R", (-1.0, 0.0, 0.0)),
+}
+
+RestPose = Literal["tpose", "native"]
+
+
+class AnnyBody(BodyModel):
+    """Anny full-body model (13,718 vertices, 104 bones) with SMPL pose semantics; see the module docstring.
+
+    Args:
+        rest_pose: ``'tpose'`` (identity pose = SMPL-like T-pose) or ``'native'`` (anny's A-pose).
+        gender: sets the gender entry of ``default_shape`` (male 0, neutral 0.5, female 1).
+        dtype: floating dtype of buffers and outputs.
+        device: where the buffers live.
+    """
+
+    name = "anny"
+
+    def __init__(
+        self,
+        *,
+        rest_pose: RestPose = "tpose",
+        gender: Literal["neutral", "male", "female"] = "neutral",
+        dtype: torch.dtype = torch.float32,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__()
+        if rest_pose not in ("tpose", "native"):
+            raise ValueError(f"rest_pose: expected 'tpose' or 'native', got {rest_pose!r}")
+        if gender not in ANNY_GENDER_VALUES:
+            raise ValueError(f"gender: expected one of {sorted(ANNY_GENDER_VALUES)}, got {gender!r}")
+        # Imported here: building anny is heavy and only this backend needs it.
+        import anny
+        from anny.keypoints import KeypointsRegressor
+        from anny.skinning.skinning import dense_bone_weights
+
+        # Every argument spelled out: they form anny's cache key, so all users share one cache entry.
+        model = anny.Anny(
+            rig="anny",
+            topology="anny",
+            local_changes="none",
+            facial_actions="none",
+            phenotypes="default",
+            extrapolate_phenotypes=False,
+            pose_parameterization="local-ref",
+            skinning_method="lbs",
+            phenotype_blendshapes="compact",
+        )
+        if tuple(model.phenotype_labels) != ANNY_PHENOTYPE_NAMES:
+            raise RuntimeError(
+                f"anny exposes phenotypes {model.phenotype_labels}, this backend expects "
+                f"{ANNY_PHENOTYPE_NAMES}; check the installed anny version (0.6.2 expected)"
+            )
+        self.rest_pose: RestPose = rest_pose
+        self.shape_dim = len(ANNY_PHENOTYPE_NAMES)
+        self._default_gender = ANNY_GENDER_VALUES[gender]
+        self.bone_labels: tuple[str, ...] = tuple(model.bone_labels)
+        self.bone_parents: tuple[int, ...] = tuple(int(p) for p in model.bone_parents)
+        bone = {label: i for i, label in enumerate(self.bone_labels)}
+        if self.bone_parents[0] >= 0 or bone.get("root") != 0:
+            raise RuntimeError("anny rig: expected the root bone 'root' at index 0")
+        for joint, labels in ANNY_BONES_FOR_SMPL.items():
+            missing = [label for label in labels if label not in bone]
+            if missing:
+                raise RuntimeError(f"anny rig lacks bones {missing} needed for SMPL joint {joint!r}")
+
+        weights = dense_bone_weights(
+            model.vertex_bone_weights, model.vertex_bone_indices, len(self.bone_labels)
+        )
+        keypoints = KeypointsRegressor.coco(model, labels=list(FACE_FOOT_KEYPOINT_NAMES))
+
+        # Which SMPL joint drives each bone (0 = none: identity; the root is moved by the base class).
+        driver = [0] * len(self.bone_labels)
+        joint_from_bones = torch.zeros(NUM_BODY_JOINTS, len(self.bone_labels), dtype=torch.float64)
+        for j, joint in enumerate(SMPL_JOINT_NAMES):
+            labels = ANNY_BONES_FOR_SMPL[joint]
+            for label in labels:
+                driver[bone[label]] = j
+                joint_from_bones[j, bone[label]] = 1.0 / len(labels)
+        bone_part = self._bone_parts(driver)
+
+        self.anny = model.to(dtype=dtype)
+        segments = [_TPOSE_SEGMENTS.get(joint) for joint in SMPL_JOINT_NAMES]
+        self._tpose_joints = [j for j, s in enumerate(segments) if s is not None]
+        # Derived data, rebuilt at every construction: kept out of state_dict.
+        buffers = {
+            "faces": model.faces.to(torch.int64).clone(),
+            "parts": bone_part[weights.argmax(dim=1)],
+            "keypoint_weights": keypoints.regression_weights.to(dtype),
+            "bone_driver": torch.tensor(driver, dtype=torch.int64),
+            "joint_from_bones": joint_from_bones.to(dtype),
+            "to_canonical": torch.tensor(ANNY_TO_CANONICAL, dtype=dtype),
+            "smpl_parents": torch.tensor((0, *SMPL_PARENTS[1:]), dtype=torch.int64),
+            "tpose_bones": torch.tensor([[bone[s[0]], bone[s[1]]] for s in segments if s is not None]),
+            "tpose_targets": torch.tensor([s[2] for s in segments if s is not None], dtype=dtype),
+        }
+        for key, value in buffers.items():
+            self.register_buffer(key, value, persistent=False)
+        if device is not None:
+            self.to(device)
+
+    def _bone_parts(self, driver: list[int]) -> Tensor:
+        """(K,) SMPL part of each anny bone: the driver of its nearest driven ancestor (itself included)."""
+        parts = []
+        for b in range(len(self.bone_labels)):
+            a = b
+            while a > 0 and driver[a] == 0:
+                a = self.bone_parents[a]
+            parts.append(driver[a])  # reaching the root (a == 0) gives 0, the pelvis
+        return torch.tensor(parts, dtype=torch.int64)
+
+    # ---- shape ----------------------------------------------------------------------------------------
+
+    def default_shape(self, batch_size: int) -> Tensor:
+        """(B, 6) anny's neutral phenotype (0.5 everywhere), gender as chosen at construction."""
+        shape = torch.full((batch_size, self.shape_dim), 0.5, dtype=self.dtype, device=self.device)
+        shape[:, ANNY_PHENOTYPE_NAMES.index("gender")] = self._default_gender
+        return shape
+
+    def _blendshape_coefficients(self, shape: Tensor) -> Tensor:
+        """(B, C) anny blendshape coefficients of phenotypes (B, 6)."""
+        phenotypes = {name: shape[:, i] for i, name in enumerate(ANNY_PHENOTYPE_NAMES)}
+        return self.anny.get_phenotype_blendshape_coefficients(**phenotypes)
+
+    def _rest_heads(self, coefficients: Tensor) -> Tensor:
+        """(B, K, 3) rest bone heads, canonical frame, metres."""
+        from anny.skinning.skinning import apply_linear_blendshape
+
+        heads = apply_linear_blendshape(
+            self.anny.template_bone_heads, self.anny.bone_heads_blendshapes, coefficients
+        )
+        return heads @ self.to_canonical.T
+
+    def _rest_pelvis(self, shape: Tensor) -> Tensor:
+        return self._rest_heads(self._blendshape_coefficients(shape))[:, 0]
+
+    def rest_model(self, shape: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Anny's own rest body (its A-pose, whatever ``rest_pose``), canonical frame, metres.
+
+        Returns:
+            vertices (B, V, 3) and bone heads (B, K, 3), K = ``len(self.bone_labels)``.
+        """
+        shape = self._check_shape(shape, batch_size=None)
+        coefficients = self._blendshape_coefficients(shape)
+        vertices = self.anny.get_rest_vertices(coefficients) @ self.to_canonical.T
+        return vertices, self._rest_heads(coefficients)
+
+    # ---- pose -----------------------------------------------------------------------------------------
+
+    def _tpose_corrections(self, heads: Tensor) -> Tensor:
+        """(B, 22, 3, 3) accumulated rest -> T-pose rotation E_j of every SMPL joint, canonical axes."""
+        batch_size = heads.shape[0]
+        eye = torch.eye(3, dtype=heads.dtype, device=heads.device).expand(batch_size, 3, 3)
+        accumulated = [eye] * NUM_BODY_JOINTS
+        if self.rest_pose == "native":
+            return torch.stack(accumulated, dim=1)
+        segment = heads[:, self.tpose_bones[:, 1]] - heads[:, self.tpose_bones[:, 0]]  # (B, S, 3)
+        for j in range(1, NUM_BODY_JOINTS):  # SMPL order: parents come first
+            parent = accumulated[SMPL_PARENTS[j]]
+            if j not in self._tpose_joints:
+                accumulated[j] = parent  # follows the corrections above it
+                continue
+            s = self._tpose_joints.index(j)
+            # A_j = E_p c_j must send the segment to the target, so c_j swings it onto E_p^T target.
+            target = parent.transpose(1, 2) @ self.tpose_targets[s]  # (B, 3)
+            accumulated[j] = parent @ _swing(segment[:, s], target)
+        return torch.stack(accumulated, dim=1)
+
+    def _forward_local(self, body_pose: Tensor, shape: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        from anny.skinning.skinning import dense_linear_blend_skinning
+        from anny.utils.kinematics import forward_kinematic
+
+        batch_size = body_pose.shape[0]
+        coefficients = self._blendshape_coefficients(shape)
+        rest_vertices = self.anny.get_rest_vertices(coefficients) @ self.to_canonical.T
+        heads = self._rest_heads(coefficients)
+        eye = torch.eye(3, dtype=self.dtype, device=self.device)
+
+        # Deltas in world axes: D_j = E_p^T R_j E_j, with E the T-pose corrections (identity if native).
+        accumulated = self._tpose_corrections(heads)
+        parents = accumulated[:, self.smpl_parents[1:]]
+        joint_deltas = parents.transpose(-1, -2) @ body_pose @ accumulated[:, 1:]  # (B, 21, 3, 3)
+        # Row 0 is identity: it drives the root and the undriven bones (the base class applies the
+        # global orientation).
+        joint_deltas = torch.cat([eye.expand(batch_size, 1, 3, 3), joint_deltas], dim=1)
+        bone_deltas = joint_deltas[:, self.bone_driver]  # (B, K, 3, 3)
+
+        num_bones = len(self.bone_labels)
+        rest_frames = torch.zeros(batch_size, num_bones, 4, 4, dtype=self.dtype, device=self.device)
+        rest_frames[..., :3, :3] = eye
+        rest_frames[..., :3, 3] = heads
+        rest_frames[..., 3, 3] = 1.0
+        deltas = torch.zeros_like(rest_frames)
+        deltas[..., :3, :3] = bone_deltas
+        deltas[:, 0, :3, 3] = heads[:, 0]  # keeps the root where it rests
+        deltas[..., 3, 3] = 1.0
+        chain = (self.anny.kinematic_chain_levels, self.anny.kinematic_chain_indices)
+        transforms, posed_frames = forward_kinematic(chain, rest_frames, deltas, "local-ref", None)
+
+        vertices = dense_linear_blend_skinning(rest_vertices, self.anny.dense_vertex_bone_weights, transforms)
+        joints = torch.einsum("jk,bkd->bjd", self.joint_from_bones, posed_frames[..., :3, 3])
+        return vertices, joints, heads[:, 0]
+
+
+def _swing(a: Tensor, b: Tensor) -> Tensor:
+    """(B, 3, 3) smallest rotation taking direction a (B, 3) to direction b (B, 3).
+
+    Closed form ``I + [v]x + [v]x^2 / (1 + c)`` with v = a x b, c = a . b for unit a, b: smooth (also at
+    a = b, where an axis-angle form has an undefined axis), singular only for opposite directions.
+    """
+    a = a / a.norm(dim=-1, keepdim=True)
+    b = b / b.norm(dim=-1, keepdim=True)
+    v = torch.linalg.cross(a, b)
+    c = (a * b).sum(-1)
+    zero = torch.zeros_like(c)
+    k = torch.stack(
+        [
+            torch.stack([zero, -v[:, 2], v[:, 1]], dim=-1),
+            torch.stack([v[:, 2], zero, -v[:, 0]], dim=-1),
+            torch.stack([-v[:, 1], v[:, 0], zero], dim=-1),
+        ],
+        dim=-2,
+    )
+    eye = torch.eye(3, dtype=a.dtype, device=a.device)
+    return eye + k + (k @ k) / (1.0 + c)[:, None, None]

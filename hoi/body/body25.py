@@ -1,0 +1,109 @@
+"""OpenPose BODY_25 3D keypoints from a posed body (spec §7.1, §9.1-9.2).
+
+With EasyMocap's vertex regressor (``J_regressor_body25_smplh.txt`` / ``_smplx.txt``) the keypoints are
+``J_reg (25, V) @ vertices``, as StackFLOW's post-optimisation does. Without one (e.g. for anny, or when the
+file is not at hand) they are approximated:
+
+* neck, shoulders, elbows, wrists, hips, knees, ankles = the SMPL joints of the same name
+  (``hoi.body.skeleton.BODY25_FROM_SMPL``), mid-hip = mean of the two hips;
+* nose, eyes, ears, big/small toes, heels = ``model.keypoint_weights @ vertices``: for the SMPL family
+  smplx's OpenPose vertex picks (``smplx.vertex_ids``, one vertex each), for anny the COCO-WholeBody
+  regressor shipped with anny (``anny/data/keypoints/coco.pth``, weighted vertex means).
+
+The approximation differs from EasyMocap's regressor by a few cm (its joints are vertex regressions, not
+SMPL's skeleton joints); use the regressor where the 2D keypoints must match OpenPose closely.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from hoi.body.base import BodyModel, BodyOutput
+from hoi.body.skeleton import BODY25_FROM_FACE_FOOT, BODY25_FROM_SMPL, BODY25_NAMES, SMPL_JOINT_NAMES
+
+NUM_BODY25 = len(BODY25_NAMES)
+
+
+def load_body25_regressor(path: str | Path, *, dtype: torch.dtype = torch.float32) -> Tensor:
+    """Read EasyMocap's sparse regressor text file and return its first 25 rows, dense (25, V).
+
+    Format: a first line ``# rows cols`` (e.g. ``# 67 6890``), then one ``row col value`` line per
+    non-zero entry (0-based indices). Rows 25 and up (hands, face) are dropped.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: bad header, a malformed line, an index out of range, or fewer than 25 rows; the
+            message names the file and the line.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"BODY_25 regressor {path} does not exist (EasyMocap data/smplx/J_regressor_body25_*.txt)"
+        )
+    with path.open("r", encoding="ascii") as stream:
+        header = stream.readline().split()
+        if len(header) != 3 or header[0] != "#" or not header[1].isdigit() or not header[2].isdigit():
+            raise ValueError(f"{path}: line 1 must be '# rows cols', got {' '.join(header)!r}")
+        rows, cols = int(header[1]), int(header[2])
+        if rows < NUM_BODY25 or cols == 0:
+            raise ValueError(
+                f"{path}: header says {rows} rows x {cols} columns, expected >= {NUM_BODY25} rows"
+            )
+        dense = np.zeros((NUM_BODY25, cols), dtype=np.float64)
+        for number, line in enumerate(stream, start=2):
+            fields = line.split()
+            if not fields:
+                continue
+            try:
+                row, col, value = int(fields[0]), int(fields[1]), float(fields[2])
+                if len(fields) != 3:
+                    raise ValueError
+            except (ValueError, IndexError):
+                raise ValueError(
+                    f"{path}: line {number} must be 'row col value', got {line.strip()!r}"
+                ) from None
+            if not (0 <= row < rows and 0 <= col < cols) or not np.isfinite(value):
+                raise ValueError(
+                    f"{path}: line {number}: entry ({row}, {col}) = {value} outside a {rows} x {cols} matrix"
+                )
+            if row < NUM_BODY25:
+                dense[row, col] += value
+    return torch.from_numpy(dense).to(dtype)
+
+
+def body25(model: BodyModel, output: BodyOutput, regressor: Tensor | None = None) -> Tensor:
+    """(B, 25, 3) BODY_25 keypoints of a posed body, same frame and units as ``output``.
+
+    Args:
+        model: the body model that produced ``output`` (its ``keypoint_weights`` serve the approximation).
+        output: ``BodyOutput`` with vertices (B, V, 3) and joints (B, 22, 3).
+        regressor: optional (25, V) vertex regressor (``load_body25_regressor``); None = approximation
+            (see the module docstring).
+    """
+    vertices = output.vertices
+    if regressor is not None:
+        if regressor.ndim != 2 or tuple(regressor.shape) != (NUM_BODY25, vertices.shape[1]):
+            raise ValueError(
+                f"regressor: expected shape ({NUM_BODY25}, {vertices.shape[1]}) for a "
+                f"{vertices.shape[1]}-vertex body, got {tuple(regressor.shape)}"
+            )
+        return torch.einsum("kv,bvd->bkd", regressor.to(vertices), vertices)
+    if model.keypoint_weights.shape[1] != vertices.shape[1]:
+        raise ValueError(
+            f"output: {vertices.shape[1]} vertices, but the {model.name} model has "
+            f"{model.keypoint_weights.shape[1]}"
+        )
+    joints = output.joints
+    face_foot = torch.einsum("kv,bvd->bkd", model.keypoint_weights.to(vertices), vertices)
+    keypoints = [None] * NUM_BODY25
+    for k, j in BODY25_FROM_SMPL.items():
+        keypoints[k] = joints[:, j]
+    for k, row in BODY25_FROM_FACE_FOOT.items():
+        keypoints[k] = face_foot[:, row]
+    hips = [SMPL_JOINT_NAMES.index("left_hip"), SMPL_JOINT_NAMES.index("right_hip")]
+    keypoints[BODY25_NAMES.index("mid_hip")] = joints[:, hips].mean(dim=1)
+    return torch.stack(keypoints, dim=1)

@@ -1,0 +1,117 @@
+"""StackFLOW's EPro-PnP 2D–3D correspondences and GT coordinate maps.
+
+Formats: stackflow.md §9.3, datasets.md §3.3–3.4.
+
+* ``*.object_coor.<obj>.pkl`` (demo) / ``epro_pnp/<seq>/<frame>/k<c>.obj_coor.pkl`` (datasets):
+  ``{x3d (4096, 3), x2d (4096, 2), w2d (4096, 2)[, pose_opt (7,)]}`` float32.
+* ``object_coor_maps/<seq>/<frame>/k<c>.obj_coor.pkl``: ``{u, l, h, w: int, coor (h, w, 3) float32}`` at
+  half resolution, or an empty dict when the object is not rendered.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hoi.io.safe_pickle import safe_load_pickle
+
+__all__ = ["EProPnP", "ObjectCoorMap", "read_epropnp", "read_object_coor_map"]
+
+
+@dataclass(frozen=True, eq=False)  # eq=False: array fields
+class EProPnP:
+    """EPro-PnP output for one object in one image.
+
+    x3d: (N, 3) float32, metres, centred-template frame (N = 64·64 grid cells, row-major, y outer).
+    x2d: (N, 2) float32, full-resolution pixels (x, y) of the grid cells; may lie outside the image.
+    w2d: (N, 2) float32 ≥ 0, per-axis weights of the L1 reprojection loss.
+    pose_opt: (7,) float32 translation xyz then quaternion wxyz, or None (absent in the demo files).
+    """
+
+    x3d: np.ndarray
+    x2d: np.ndarray
+    w2d: np.ndarray
+    pose_opt: np.ndarray | None = None
+
+
+def _load_dict(path: Path) -> dict:
+    data = safe_load_pickle(path)
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a dict, got {type(data).__name__}")
+    return data
+
+
+def _array(path: Path, data: dict, key: str, width: int | None) -> np.ndarray:
+    if key not in data:
+        raise ValueError(f"{path}: field '{key}' is missing (keys: {sorted(map(str, data))})")
+    value = np.asarray(data[key])
+    if not np.issubdtype(value.dtype, np.number) or np.issubdtype(value.dtype, np.complexfloating):
+        raise ValueError(f"{path}: field '{key}' has dtype {value.dtype}; expected a real number array")
+    if width is not None and (value.ndim != 2 or value.shape[1] != width):
+        raise ValueError(f"{path}: field '{key}' has shape {value.shape}; expected (N, {width})")
+    if not np.isfinite(value).all():
+        raise ValueError(f"{path}: field '{key}' contains NaN or inf")
+    return value.astype(np.float32, copy=False)
+
+
+def read_epropnp(path: str | Path) -> EProPnP:
+    """Read an EPro-PnP pickle through the allowlist unpickler, checking keys, shapes and dtypes.
+
+    Raises FileNotFoundError for a missing file and ValueError naming the file and the key otherwise.
+    Unknown extra keys are ignored.
+    """
+    path = Path(path)
+    data = _load_dict(path)
+    x3d = _array(path, data, "x3d", 3)
+    x2d = _array(path, data, "x2d", 2)
+    w2d = _array(path, data, "w2d", 2)
+    for key, value in (("x2d", x2d), ("w2d", w2d)):
+        if len(value) != len(x3d):
+            raise ValueError(f"{path}: field '{key}' has {len(value)} rows but 'x3d' has {len(x3d)}")
+    if (w2d < 0).any():
+        raise ValueError(f"{path}: field 'w2d' has negative weights; expected ≥ 0")
+    pose_opt = None
+    if data.get("pose_opt") is not None:
+        pose_opt = _array(path, data, "pose_opt", None).reshape(-1)
+        if pose_opt.shape != (7,):
+            raise ValueError(
+                f"{path}: field 'pose_opt' has {pose_opt.size} numbers; expected 7 (t xyz, q wxyz)"
+            )
+    return EProPnP(x3d=x3d, x2d=x2d, w2d=w2d, pose_opt=pose_opt)
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectCoorMap:
+    """GT object-coordinate map of the visible surface, half-resolution pixels.
+
+    u, l: top row and left column of the box; h, w: its size. coor: (h, w, 3) float32, centred-template
+    coordinates ``Rᵀ (p_cam − t)`` in metres, 0 off the object.
+    """
+
+    u: int
+    l: int
+    h: int
+    w: int
+    coor: np.ndarray
+
+
+def read_object_coor_map(path: str | Path) -> ObjectCoorMap | None:
+    """Read ``k<c>.obj_coor.pkl``; None for the empty dict StackFLOW writes when the object is not visible."""
+    path = Path(path)
+    data = _load_dict(path)
+    if not data:
+        return None
+    box = {}
+    for key in ("u", "l", "h", "w"):
+        if key not in data:
+            raise ValueError(f"{path}: field '{key}' is missing")
+        value = np.asarray(data[key])
+        if value.size != 1 or not np.issubdtype(value.dtype, np.number) or value.reshape(()) % 1 != 0:
+            raise ValueError(f"{path}: field '{key}' must be one integer, got {data[key]!r}")
+        box[key] = int(value.reshape(()))
+    coor = _array(path, data, "coor", None)
+    if coor.shape != (box["h"], box["w"], 3):
+        raise ValueError(f"{path}: field 'coor' has shape {coor.shape}; expected ({box['h']}, {box['w']}, 3)")
+    return ObjectCoorMap(coor=coor, **box)

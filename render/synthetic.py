@@ -1,0 +1,454 @@
+"""The embedded HOI generator: plausible anny + default-template interactions, from a seed.
+
+Stages per instance (each draw uses one ``np.random.Generator`` seeded from (global seed, index)):
+
+1. **Interaction**: an interaction type compatible with the object category (:data:`INTERACTIONS`).
+2. **Body**: the type's key pose (standing, sitting, crouching, reaching …) plus Gaussian joint
+   perturbations, and an adult phenotype (age, weight, height, sex, muscle).
+3. **Fit**: where the pose must match the object size (two-hand holds, pushing a low box), one pose
+   parameter is solved by bisection so that the contact parts meet the surface.
+4. **Contact**: the object is placed in closed form so that the contact parts touch its surface.
+5. **Gates**: contact distance of every contact part < ``contact_tol`` (2 cm) and interpenetration depth
+   < ``penetration_tol``. A failed draw is rejected and re-drawn from the same generator, so the
+   result still depends only on (seed, index).
+
+Frames: the pose is built in the pelvis frame (identity global orientation, pelvis at the origin,
+y up, facing +z). The instance's world frame is y up with the floor at ``y = 0``; ``R_hoi`` is a random
+yaw. Joint rotations are written as axis-angle vectors in canonical axes (x = body left, y = up, z = front).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+
+from hoi.body.base import BodyModel
+from hoi.body.skeleton import SMPL_JOINT_NAMES
+from hoi.instance import HOIInstance, sample_seed
+from hoi.objects import DEFAULT_OBJECTS, ObjectTemplate, make_default_object
+from hoi.rotations import axis_angle_to_matrix
+
+__all__ = ["INTERACTIONS", "Interaction", "SyntheticConfig", "SyntheticGenerator"]
+
+J = {name: i for i, name in enumerate(SMPL_JOINT_NAMES)}
+HALF_PI = np.pi / 2
+
+Grip = Literal["two_hand", "hang_below", "seat", "hands_on_top", "push", "feet_on", "kick"]
+
+
+@dataclass(frozen=True)
+class Interaction:
+    """One interaction type.
+
+    ``pose``: joint name → axis-angle (canonical axes). ``fit``: joint name → axis-angle per unit of the
+    fitted parameter φ ∈ ``fit_range``; the pose is ``pose + φ·fit``. ``contacts``: SMPL part names whose
+    vertices must touch the object.
+    """
+
+    name: str
+    objects: tuple[str, ...]
+    grip: Grip
+    contacts: tuple[str, ...]
+    pose: dict[str, tuple[float, float, float]]
+    fit: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    fit_range: tuple[float, float] = (0.0, 1.0)
+    base_yaw_deg: float = 0.0  # object yaw in the pelvis frame (90: a suitcase's narrow side to the leg)
+    yaw_jitter_deg: float = 10.0
+
+
+_ARMS_FORWARD = {"left_shoulder": (0.0, -1.35, -0.25), "right_shoulder": (0.0, 1.35, 0.25)}
+_ARMS_DOWN = {"left_shoulder": (0.0, 0.0, -1.25), "right_shoulder": (0.0, 0.0, 1.25)}
+_SIT = {
+    "left_hip": (-HALF_PI, 0.0, 0.05),
+    "right_hip": (-HALF_PI, 0.0, -0.05),
+    "left_knee": (HALF_PI, 0, 0),
+    "right_knee": (HALF_PI, 0, 0),
+}
+_CROUCH = {
+    "left_hip": (-1.3, 0.0, 0.1),
+    "right_hip": (-1.3, 0.0, -0.1),
+    "left_knee": (1.7, 0, 0),
+    "right_knee": (1.7, 0, 0),
+    "left_ankle": (-0.35, 0, 0),
+    "right_ankle": (-0.35, 0, 0),
+    "spine1": (0.35, 0, 0),
+    "spine2": (0.15, 0, 0),
+}
+
+INTERACTIONS: tuple[Interaction, ...] = (
+    Interaction(
+        "hold_front",
+        ("boxsmall", "boxmedium", "basketball", "backpack"),
+        "two_hand",
+        ("left_wrist", "right_wrist"),
+        pose={**_ARMS_FORWARD, "left_elbow": (0.0, -0.2, 0.0), "right_elbow": (0.0, 0.2, 0.0)},
+        fit={"left_elbow": (0.0, -1.0, 0.0), "right_elbow": (0.0, 1.0, 0.0)},
+        fit_range=(0.0, 1.4),
+    ),
+    Interaction(
+        "lift_overhead",
+        ("boxsmall", "basketball"),
+        "two_hand",
+        ("left_wrist", "right_wrist"),
+        pose={"left_shoulder": (0.0, -0.3, 1.35), "right_shoulder": (0.0, 0.3, -1.35)},
+        fit={"left_elbow": (0.0, 0.0, 1.0), "right_elbow": (0.0, 0.0, -1.0)},
+        fit_range=(0.0, 1.5),
+    ),
+    Interaction(
+        "carry_side",
+        ("suitcase", "boxsmall"),
+        "hang_below",
+        ("right_wrist",),
+        base_yaw_deg=90.0,
+        pose={**_ARMS_DOWN, "right_shoulder": (0.0, 0.0, 1.35), "right_elbow": (0.0, 0.0, 0.05)},
+    ),
+    Interaction(
+        "sit",
+        ("stool", "chair"),
+        "seat",
+        ("pelvis", "left_hip", "right_hip"),
+        pose={**_SIT, **_ARMS_DOWN, "left_elbow": (0, -0.6, 0), "right_elbow": (0, 0.6, 0)},
+    ),
+    Interaction(
+        "lean_on",
+        ("tablesmall", "trashbin"),
+        "hands_on_top",
+        ("left_wrist", "right_wrist"),
+        pose={
+            "spine1": (0.3, 0, 0),
+            "spine2": (0.1, 0, 0),
+            "left_shoulder": (0.0, -1.0, -0.9),
+            "right_shoulder": (0.0, 1.0, 0.9),
+        },
+    ),
+    Interaction(
+        "push",
+        ("boxlarge",),
+        "push",
+        ("left_wrist", "right_wrist"),
+        pose={**_CROUCH, "left_shoulder": (0.0, -1.3, -0.5), "right_shoulder": (0.0, 1.3, 0.5)},
+        fit={
+            "left_hip": (-1.0, 0, 0),
+            "right_hip": (-1.0, 0, 0),
+            "left_knee": (1.4, 0, 0),
+            "right_knee": (1.4, 0, 0),
+            "left_ankle": (-0.5, 0, 0),
+            "right_ankle": (-0.5, 0, 0),
+        },
+        fit_range=(-0.6, 1.2),
+    ),
+    Interaction(
+        "type_on",
+        ("keyboard",),
+        "hands_on_top",
+        ("left_wrist", "right_wrist"),
+        pose={
+            **_SIT,
+            "left_shoulder": (0.0, -1.2, -0.7),
+            "right_shoulder": (0.0, 1.2, 0.7),
+            "left_elbow": (0.0, -0.9, 0.0),
+            "right_elbow": (0.0, 0.9, 0.0),
+        },
+    ),
+    Interaction(
+        "step_on",
+        ("yogamat",),
+        "feet_on",
+        ("left_ankle", "right_ankle"),
+        pose={**_ARMS_DOWN},
+    ),
+    Interaction(
+        "kick",
+        ("basketball",),
+        "kick",
+        ("right_foot",),
+        pose={**_ARMS_DOWN, "right_hip": (-0.45, 0, 0), "right_knee": (0.25, 0, 0), "left_hip": (0.15, 0, 0)},
+    ),
+)
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """Generator settings. Tolerances in metres, perturbations in radians."""
+
+    objects: tuple[str, ...] = tuple(sorted({o for i in INTERACTIONS for o in i.objects}))
+    interactions: tuple[str, ...] = tuple(i.name for i in INTERACTIONS)
+    pose_noise: float = 0.08
+    contact_tol: float = 0.02
+    penetration_tol: float = 0.03
+    max_draws: int = 20
+    bisection_steps: int = 10
+    age_range: tuple[float, float] = (0.6, 1.0)  # anny: 0.667 young adult … 1.0 old
+    weight_range: tuple[float, float] = (0.25, 0.75)
+    height_range: tuple[float, float] = (0.2, 0.8)
+    muscle_range: tuple[float, float] = (0.3, 0.7)
+
+
+_ARM_CHAIN = frozenset(
+    f"{side}_{j}" for side in ("left", "right") for j in ("collar", "shoulder", "elbow", "wrist")
+) | {"spine1", "spine2", "spine3"}
+
+
+class GateError(RuntimeError):
+    """No draw passed the quality gates."""
+
+
+def _yaw(angle: float) -> np.ndarray:
+    """(3, 3) rotation about the vertical y axis."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _pose_matrices(rotvecs: dict[str, np.ndarray], dtype) -> torch.Tensor:
+    aa = torch.zeros(22, 3, dtype=torch.float64)
+    for name, v in rotvecs.items():
+        aa[J[name]] = torch.as_tensor(v, dtype=torch.float64)
+    return axis_angle_to_matrix(aa).to(dtype)
+
+
+class SyntheticGenerator:
+    """Draws :class:`HOIInstance` objects; ``generate(index)`` depends only on (seed, index)."""
+
+    def __init__(self, body: BodyModel, cfg: SyntheticConfig = SyntheticConfig(), *, seed: int = 0):
+        unknown = sorted(set(cfg.objects) - set(DEFAULT_OBJECTS))
+        if unknown:
+            raise KeyError(f"unknown object(s) {unknown}; procedural objects are {sorted(DEFAULT_OBJECTS)}")
+        self.body = body
+        self.cfg = cfg
+        self.seed = seed
+        self._templates: dict[str, ObjectTemplate] = {}
+        self._samples: dict[str, np.ndarray] = {}
+        self._pairs = [
+            (i, o) for i in INTERACTIONS if i.name in cfg.interactions for o in i.objects if o in cfg.objects
+        ]
+        if not self._pairs:
+            raise ValueError(f"no interaction in {cfg.interactions} supports any object in {cfg.objects}")
+        self._parts = body.parts.cpu().numpy()
+
+    def template(self, name: str) -> ObjectTemplate:
+        if name not in self._templates:
+            self._templates[name] = make_default_object(name)
+        return self._templates[name]
+
+    def _surface_samples(self, obj: ObjectTemplate) -> np.ndarray:
+        """(4000, 3) fixed surface samples of a template, for nearest-point prefiltering."""
+        if obj.name not in self._samples:
+            self._samples[obj.name] = trimesh.sample.sample_surface(obj.mesh, 4000, seed=0)[0]
+        return self._samples[obj.name]
+
+    # --- body ------------------------------------------------------------------------------------------
+
+    def _sample_shape(self, rng: np.random.Generator) -> np.ndarray:
+        shape = self.body.default_shape(1)[0].double().numpy().copy()
+        if self.body.name == "anny":
+            from hoi.body.anny_body import ANNY_PHENOTYPE_NAMES
+
+            c = self.cfg
+            values = {
+                "gender": rng.uniform(0.0, 1.0),
+                "age": rng.uniform(*c.age_range),
+                "weight": rng.uniform(*c.weight_range),
+                "height": rng.uniform(*c.height_range),
+                "muscle": rng.uniform(*c.muscle_range),
+                "proportions": rng.uniform(0.0, 0.4),
+            }
+            for name, v in values.items():
+                shape[ANNY_PHENOTYPE_NAMES.index(name)] = v
+        else:
+            shape[:10] = rng.normal(scale=0.8, size=10)
+        return shape
+
+    def _root_body(
+        self, rotvecs: dict[str, np.ndarray], shape: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
+        """Vertices (V, 3) and joints (22, 3) in the pelvis frame, and the (22, 3, 3) pose."""
+        pose = _pose_matrices(rotvecs, self.body.dtype)
+        pose[0] = torch.eye(3, dtype=pose.dtype)
+        with torch.no_grad():
+            out = self.body(pose[None], torch.as_tensor(shape, dtype=self.body.dtype)[None])
+        pelvis = out.joints[0, 0]
+        return (out.vertices[0] - pelvis).double().numpy(), pose
+
+    def _part_vertices(self, vertices: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+        return vertices[np.isin(self._parts, [J[n] for n in names])]
+
+    # --- placement (closed form, pelvis frame) -------------------------------------------------------------
+
+    def _place(self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate) -> np.ndarray:
+        """Object translation t so that ``R q + t`` touches the contact parts (pelvis frame)."""
+        ov = obj.vertices @ R.T
+        lo, hi = ov.min(axis=0), ov.max(axis=0)
+        lh = self._part_vertices(verts, ("left_wrist",))
+        rh = self._part_vertices(verts, ("right_wrist",))
+        feet_y = verts[:, 1].min()
+        if inter.grip == "two_hand":
+            mid = np.array(
+                [
+                    (lh[:, 0].min() + rh[:, 0].max()) / 2,
+                    (lh[:, 1].mean() + rh[:, 1].mean()) / 2,
+                    (lh[:, 2].mean() + rh[:, 2].mean()) / 2,
+                ]
+            )
+            return mid - (lo + hi) / 2
+        if inter.grip == "hang_below":
+            hand = rh
+            return np.array(
+                [
+                    hand[:, 0].mean() - (lo[0] + hi[0]) / 2,
+                    hand[:, 1].min() - hi[1],
+                    hand[:, 2].mean() - (lo[2] + hi[2]) / 2,
+                ]
+            )
+        if inter.grip == "seat":
+            seat = self._part_vertices(verts, ("pelvis", "left_hip", "right_hip"))
+            low = seat[seat[:, 1] < seat[:, 1].min() + 0.03]
+            xz = low[:, [0, 2]].mean(axis=0) - 0.5 * (lo + hi)[[0, 2]]  # seat centre under the buttocks
+            # Height of the sitting surface there (the chair's backrest is higher and elsewhere).
+            surf = self._surface_samples(obj) @ R.T
+            below = np.linalg.norm(surf[:, [0, 2]] + xz - low[:, [0, 2]].mean(axis=0), axis=1) < 0.08
+            return np.array([xz[0], seat[:, 1].min() - surf[below, 1].max(), xz[1]])
+        if inter.grip == "hands_on_top":
+            hands = np.concatenate([lh, rh])
+            top = ov[ov[:, 1] > hi[1] - 0.01]
+            xz = hands[:, [0, 2]].mean(axis=0) - top[:, [0, 2]].mean(axis=0)
+            palms = 0.5 * (lh[:, 1].min() + rh[:, 1].min())  # split any height difference between hands
+            return np.array([xz[0], palms - hi[1], xz[1]])
+        if inter.grip == "push":
+            hands = np.concatenate([lh, rh])
+            return np.array(
+                [hands[:, 0].mean() - (lo[0] + hi[0]) / 2, feet_y - lo[1], hands[:, 2].max() - lo[2]]
+            )
+        if inter.grip == "feet_on":
+            feet = self._part_vertices(verts, ("left_foot", "right_foot", "left_ankle", "right_ankle"))
+            c = feet[:, [0, 2]].mean(axis=0)
+            return np.array([c[0] - (lo[0] + hi[0]) / 2, feet_y - hi[1], c[1] - (lo[2] + hi[2]) / 2])
+        if inter.grip == "kick":
+            foot = self._part_vertices(verts, ("right_foot",))
+            tip = foot[foot[:, 2].argmax()]
+            radius = (hi[1] - lo[1]) / 2
+            centre = np.array([tip[0], feet_y + radius, tip[2] + radius])
+            # Slide back along z until the nearest foot vertex is exactly on the sphere.
+            for _ in range(4):
+                gap = np.linalg.norm(foot - centre, axis=1).min() - radius
+                centre[2] -= gap
+            return centre - (lo + hi) / 2
+        raise ValueError(f"unknown grip {inter.grip!r}")
+
+    def _fit_residual(
+        self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate
+    ) -> float:
+        """Signed mismatch whose root makes the pose fit the object (decreasing in φ)."""
+        ov = obj.vertices @ R.T
+        lh = self._part_vertices(verts, ("left_wrist",))
+        rh = self._part_vertices(verts, ("right_wrist",))
+        if inter.grip == "two_hand":
+            return float((lh[:, 0].min() - rh[:, 0].max()) - (ov[:, 0].max() - ov[:, 0].min()))
+        if inter.grip == "push":  # hands at 85 % of the object's height above the floor
+            hands_y = np.concatenate([lh, rh])[:, 1].mean()
+            return float(hands_y - verts[:, 1].min() - 0.85 * (ov[:, 1].max() - ov[:, 1].min()))
+        return 0.0
+
+    # --- gates ---------------------------------------------------------------------------------------
+
+    def _gates(
+        self, inter: Interaction, verts: np.ndarray, R: np.ndarray, t: np.ndarray, obj: ObjectTemplate
+    ) -> dict:
+        mesh = trimesh.Trimesh(obj.vertices @ R.T + t, obj.faces, process=False)
+        samples = cKDTree(self._surface_samples(obj) @ R.T + t)
+        contact = {}
+        for part in inter.contacts:
+            pts = self._part_vertices(verts, (part,))
+            # Exact distances only for the vertices nearest to a dense surface sample (a prefilter).
+            approx, _ = samples.query(pts, k=1)
+            near = pts[np.argsort(approx)[:32]]
+            contact[part] = float(np.abs(trimesh.proximity.closest_point(mesh, near)[1]).min())
+        lo, hi = mesh.bounds
+        near = verts[np.all((verts > lo - 1e-3) & (verts < hi + 1e-3), axis=1)]
+        depth = float(trimesh.proximity.signed_distance(mesh, near).max()) if len(near) else 0.0
+        return {"contact_m": contact, "penetration_m": max(depth, 0.0)}
+
+    # --- one instance --------------------------------------------------------------------------------
+
+    def generate(self, index: int) -> tuple[HOIInstance, dict]:
+        """The instance of this index, and its gate report. Raises GateError after ``max_draws`` rejects."""
+        seed = sample_seed(self.seed, index)
+        rng = np.random.default_rng(seed)
+        for draw in range(self.cfg.max_draws):
+            inst, report = self._draw(rng, f"{index:06d}", seed)
+            report["draw"] = draw
+            if inst is not None:
+                return inst, report
+        raise GateError(f"instance {index}: no draw passed the gates in {self.cfg.max_draws} tries")
+
+    def _draw(self, rng: np.random.Generator, instance_id: str, seed: int) -> tuple[HOIInstance | None, dict]:
+        cfg = self.cfg
+        inter, obj_name = self._pairs[rng.integers(len(self._pairs))]
+        obj = self.template(obj_name)
+        shape = self._sample_shape(rng)
+        # Arms that must meet the object get less noise: the contact is placed, not searched for.
+        hands = any(p.endswith("wrist") for p in inter.contacts)
+        noise = {
+            n: rng.normal(scale=cfg.pose_noise * (0.35 if hands and n in _ARM_CHAIN else 1.0), size=3)
+            for n in SMPL_JOINT_NAMES[1:]
+        }
+        yaw = np.deg2rad(inter.base_yaw_deg + rng.uniform(-inter.yaw_jitter_deg, inter.yaw_jitter_deg))
+        R = _yaw(yaw)
+
+        def rotvecs(phi: float) -> dict[str, np.ndarray]:
+            out = {n: v.copy() for n, v in noise.items()}
+            for n, v in inter.pose.items():
+                out[n] = out[n] + np.asarray(v)
+            for n, v in inter.fit.items():
+                out[n] = out[n] + phi * np.asarray(v)
+            return out
+
+        phi = 0.0
+        if inter.fit:
+            residual = lambda p: self._fit_residual(inter, self._root_body(rotvecs(p), shape)[0], R, obj)  # noqa: E731
+            phi = self._bisect(residual, *inter.fit_range)
+        verts, pose = self._root_body(rotvecs(phi), shape)
+        t = self._place(inter, verts, R, obj)
+        report = self._gates(inter, verts, R, t, obj)
+        report.update(interaction=inter.name, object=obj_name)
+        if (
+            max(report["contact_m"].values()) >= cfg.contact_tol
+            or report["penetration_m"] >= cfg.penetration_tol
+        ):
+            return None, report
+        # World frame: a random yaw about the pelvis, the floor at y = 0.
+        pose = pose.double().numpy()
+        pose[0] = _yaw(rng.uniform(0, 2 * np.pi))
+        floor = min(verts[:, 1].min(), (obj.vertices @ R.T + t)[:, 1].min())
+        inst = HOIInstance(
+            instance_id=instance_id,
+            body_model=self.body.name,
+            shape=shape,
+            pose=pose,
+            t_hoi=np.array([0.0, -floor, 0.0]),
+            object_name=obj_name,
+            R_rel=R,
+            t_rel=t,
+            interaction=inter.name,
+            source="synthetic",
+            seed=seed,
+        )
+        return inst, report
+
+    def _bisect(self, g: Callable[[float], float], lo: float, hi: float) -> float:
+        g_lo, g_hi = g(lo), g(hi)
+        if g_lo * g_hi > 0:  # no root in range: take the closer end
+            return lo if abs(g_lo) < abs(g_hi) else hi
+        for _ in range(self.cfg.bisection_steps):
+            mid = 0.5 * (lo + hi)
+            g_mid = g(mid)
+            if g_mid * g_lo > 0:
+                lo, g_lo = mid, g_mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
