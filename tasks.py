@@ -73,7 +73,78 @@ def bench(c, suite="core", quick=False, out="bench/results"):
     print(f"\nwrote {path}")
 
 
-@task(help={"quick": "small sizes"})
-def demo(c, quick=False):
-    """The main job. Until the end-to-end demo lands, this runs the core benchmark."""
-    bench(c, suite="core", quick=quick)
+def _overrides(**flags) -> list[str]:
+    """CLI flags → config overrides (only the flags the user gave)."""
+    out = []
+    for key, value in flags.items():
+        if value is None:
+            continue
+        if key in ("resolution", "shard"):
+            sep = "/" if key == "shard" else ","
+            parts = str(value).replace("x", ",").split(sep)
+            value = "[" + ",".join(p.strip() for p in parts) + "]"
+        out.append(f"{key}={value}")
+    return out
+
+
+@task(
+    help={
+        "source": "synthetic (embedded default) | behave | intercap | dataset (re-render a suite dataset)",
+        "out": "output folder",
+        "root": "dataset root for behave / intercap / dataset",
+        "body": "anny (default) | smplh | smplx",
+        "body_model_dir": "folder with the SMPL-H / SMPL-X .npz model files",
+        "instances": "number of instances (synthetic) or at most this many annotated frames",
+        "views": "views per instance (default 12)",
+        "renderer": "raster (pyrender, default) | pathtrace (Mitsuba)",
+        "resolution": "W,H (default 512,384)",
+        "workers": "worker processes",
+        "shard": "I/N: render only shard I of N (then `invoke merge --out DIR`)",
+        "seed": "global seed",
+        "config": "YAML config file (configs/render.yaml); flags override it",
+        "set_": "extra key=value overrides, comma-separated (e.g. cameras.fill=[0.5,0.7])",
+        "layout": "suite | official | both (StackFLOW's rendered_images/ layout as well)",
+        "background_dir": "folder of background images (default: procedural backgrounds)",
+    }
+)
+def render(c, source=None, out=None, root=None, body=None, body_model_dir=None, instances=None, views=None,
+           renderer=None, resolution=None, workers=None, shard=None, seed=None, config=None, set_="", layout=None,
+           background_dir=None):  # fmt: skip
+    """Render a free-viewport augmented HOI dataset (resumable: a re-run continues where it stopped)."""
+    from hoi.config import load_config
+    from render.pipeline import RenderConfig, render_dataset
+
+    flags = _overrides(source=source, out=out, root=root, body=body, body_model_dir=body_model_dir, instances=instances,
+                       views=views, renderer=renderer, resolution=resolution, workers=workers, shard=shard, seed=seed,
+                       layout=layout, background_dir=background_dir)  # fmt: skip
+    extra = [s for s in set_.split(",") if s] if set_ else []
+    cfg = load_config(RenderConfig, config, flags + extra)
+    summary = render_dataset(cfg)
+    _print_summary("render", summary)
+
+
+def _print_summary(title: str, summary: dict) -> None:
+    print(f"\n== {title} summary ==")
+    for key, value in summary.items():
+        if isinstance(value, float):
+            value = f"{value:.3g}"
+        print(f"  {key:<16} {value}")
+
+
+@task(help={"out": "folder whose manifest.shard*.jsonl files are joined into manifest.jsonl"})
+def merge(c, out):
+    """Join shard manifests written by `invoke render --shard I/N`."""
+    from render.pipeline import merge_manifests
+
+    print(f"wrote {merge_manifests(out)}")
+
+
+@task(help={"out": "output folder (default out/demo)", "quick": "fewer, smaller views"})
+def demo(c, out="out/demo", quick=False):
+    """The main job on the embedded default: render a small synthetic HOI dataset with its contact sheet."""
+    from hoi.config import load_config
+    from render.pipeline import RenderConfig, render_dataset
+
+    sizes = ["instances=4", "views=4", "resolution=[256,192]"] if quick else ["instances=8", "views=12"]
+    cfg = load_config(RenderConfig, ROOT / "configs" / "render.yaml", [f"out={out}", *sizes])
+    _print_summary("demo", render_dataset(cfg))

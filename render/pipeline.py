@@ -61,7 +61,7 @@ class RenderConfig:
     split: str | None = None  # behave: 'train' / 'test' / None (all)
     body: Literal["anny", "smplh", "smplx"] = "anny"
     body_model_dir: Path | None = None
-    gender: Literal["neutral", "male", "female"] = "male"  # SMPL-H has no neutral model (spec §1)
+    gender: Literal["neutral", "male", "female"] | None = None  # None: male SMPL-H, neutral SMPL-X (spec §1)
     instances: int = 8
     views: int = 12  # paper: 12 virtual views per instance
     renderer: Literal["raster", "pathtrace"] = "raster"
@@ -90,14 +90,12 @@ class _Worker:
     """Body model, source, renderer and templates of one process."""
 
     def __init__(self, cfg: RenderConfig):
-        from hoi.body import build_body_model
         from render.sources import build_source
 
-        torch.set_num_threads(1 if cfg.workers > 1 else torch.get_num_threads())
+        # One thread: float reductions then run in one order, so any worker count gives the same bytes.
+        torch.set_num_threads(1)
         self.cfg = cfg
-        self.body = build_body_model(
-            cfg.body, model_dir=cfg.body_model_dir, gender=cfg.gender if cfg.body != "anny" else "neutral"
-        )
+        self.body = _body(cfg)
         self.source = build_source(
             cfg.source,
             body=self.body,
@@ -491,12 +489,9 @@ def render_dataset(cfg: RenderConfig, *, progress: bool = True) -> dict:
 
 
 def _probe_source(cfg: RenderConfig):
-    from hoi.body import build_body_model
     from render.sources import build_source
 
-    body = build_body_model(
-        cfg.body, model_dir=cfg.body_model_dir, gender=cfg.gender if cfg.body != "anny" else "neutral"
-    )
+    body = _body(cfg)
     return build_source(
         cfg.source,
         body=body,
@@ -506,6 +501,14 @@ def _probe_source(cfg: RenderConfig):
         synthetic_cfg=cfg.synthetic,
         split=cfg.split,
     )
+
+
+def _body(cfg: RenderConfig):
+    """The configured body model (StackFLOW's defaults: male SMPL-H, neutral SMPL-X)."""
+    from hoi.body import build_body_model
+
+    gender = cfg.gender or {"smplh": "male"}.get(cfg.body, "neutral")
+    return build_body_model(cfg.body, model_dir=cfg.body_model_dir, gender=gender)
 
 
 def _counts(entries: list[dict], key: str) -> dict:

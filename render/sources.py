@@ -49,7 +49,7 @@ class SyntheticSource:
 
 def annotation_to_instance(ann: HOIAnnotation, body: BodyModel, instance_id: str) -> HOIInstance:
     """A dataset annotation (world frame, y down) → an instance in the y-up, floor-at-0 render world."""
-    pose_aa = torch.as_tensor(np.asarray(ann.pose).reshape(-1, 3)[:22], dtype=torch.float64)
+    pose_aa = torch.tensor(np.array(ann.pose).reshape(-1, 3)[:22], dtype=torch.float64)
     pose = axis_angle_to_matrix(pose_aa).numpy()
     betas = torch.as_tensor(np.asarray(ann.betas)[None], dtype=body.dtype)
     j0 = body.rest_pelvis(betas)[0].double().numpy()

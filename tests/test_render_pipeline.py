@@ -1,0 +1,200 @@
+"""`invoke render` end to end: determinism, shards, workers, resume, file contents, real-data sources."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+from body_fixtures import write_fake_smplh, write_fake_smplx
+from conftest import ROOT
+from dataset_fixtures import write_behave_fixture, write_intercap_fixture
+
+from hoi.config import ConfigError, load_config
+from hoi.objects import make_default_object
+from render.exr import read_exr
+from render.pipeline import RenderConfig, instance_from_params, merge_manifests, render_dataset
+
+SMALL = ["instances=3", "views=2", "resolution=[64,48]", "contact_sheet=false"]
+
+
+def _cfg(out: Path, *extra: str) -> RenderConfig:
+    return load_config(RenderConfig, None, [f"out={out}", *SMALL, *extra])
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    """All output files except the config (which names the output folder)."""
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != "config.yaml" and not p.name.startswith("manifest.shard")
+    }
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("full")
+    summary = render_dataset(_cfg(out), progress=False)
+    assert summary["instances"] == 3 and summary["views"] == 6
+    return out
+
+
+def test_same_seed_same_bytes_with_two_workers(full_run, tmp_path):
+    render_dataset(_cfg(tmp_path, "workers=2"), progress=False)
+    a, b = _files(full_run), _files(tmp_path)
+    assert a.keys() == b.keys() and len(a) > 10
+    assert [k for k in a if a[k] != b[k]] == []
+    other = tmp_path / "seed1"
+    render_dataset(_cfg(other, "seed=1"), progress=False)
+    assert _files(other)["000000/k00_params.json"] != a["000000/k00_params.json"]
+
+
+def test_shards_merged_equal_one_full_run(full_run, tmp_path):
+    for i in range(2):
+        render_dataset(_cfg(tmp_path, f"shard=[{i},2]"), progress=False)
+    assert not (tmp_path / "manifest.jsonl").exists()
+    merge_manifests(tmp_path)
+    assert _files(tmp_path) == _files(full_run)
+
+
+def test_resume_after_kill_loses_nothing(full_run, tmp_path):
+    code = (
+        "import sys; from hoi.config import load_config; from render.pipeline import RenderConfig, render_dataset\n"
+        f"render_dataset(load_config(RenderConfig, None, {[f'out={tmp_path}', *SMALL]!r}), progress=False)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, cwd=ROOT)
+    manifest = tmp_path / "manifest.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (manifest.exists() and manifest.read_text().strip()):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = manifest.read_text().count("\n")
+    assert 1 <= done < 3, "the kill should land mid-run"
+    summary = render_dataset(_cfg(tmp_path), progress=False)
+    assert summary["skipped"] == done and summary["new_instances"] == 3 - done
+    assert _files(tmp_path) == _files(full_run)
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_params_round_trip_and_agree_with_images(full_run):
+    folder = full_run / "000000"
+    meta = json.loads((folder / "instance.json").read_text())
+    params = json.loads((folder / "k00_params.json").read_text())
+    cam = params["camera"]
+    K, R_wc, t_wc = (np.asarray(cam[k]) for k in ("K", "R_wc", "t_wc"))
+    inst_cam = instance_from_params(params)
+    from hoi.instance import HOIInstance
+
+    world = HOIInstance.from_json(meta["instance"])
+    expect = world.in_frame(R_wc, t_wc)
+    np.testing.assert_allclose(inst_cam.pose, expect.pose, atol=1e-9)
+    np.testing.assert_allclose(inst_cam.t_hoi, expect.t_hoi, atol=1e-9)
+    R_obj, t_obj = inst_cam.object_pose()
+    np.testing.assert_allclose(R_obj, params["object"]["R"], atol=1e-9)
+    # The object, posed from params.json alone, projects inside the amodal mask written to disk.
+    tpl = make_default_object(params["object"]["name"])
+    pts = trimesh.sample.sample_surface(tpl.mesh, 500, seed=0)[0] @ R_obj.T + t_obj
+    uv = pts[:, :2] / pts[:, 2:] * np.diag(K)[:2] + K[:2, 2]
+    full = cv2.imread(str(folder / "k00_object_mask_full.png"), cv2.IMREAD_GRAYSCALE)
+    full = cv2.dilate(full, np.ones((3, 3), np.uint8)) > 127  # 1-px tolerance at 64×48
+    H, W = full.shape
+    px = np.clip(np.floor(uv).astype(int), 0, [W - 1, H - 1])
+    assert full[px[:, 1], px[:, 0]].mean() > 0.97
+    assert full.mean() < 0.5  # and the mask is not trivially everything
+    # Depth + K + params pose give back the object-coordinate map (template frame).
+    depth = read_exr(folder / "k00_depth.exr")
+    coords = read_exr(folder / "k00_object_coords.exr")
+    vis = cv2.imread(str(folder / "k00_object_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    ys, xs = np.nonzero(vis)
+    assert len(ys) > 0
+    z = depth[ys, xs]
+    cam_pts = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    np.testing.assert_allclose((cam_pts - t_obj) @ R_obj, coords[ys, xs], atol=5e-3)
+    assert np.abs(tpl.mesh.nearest.signed_distance(coords[ys, xs])).max() < 5e-3
+    # 2-D joints: the pelvis projects where the camera-frame pelvis does.
+    p = np.asarray(params["t_hoi"])
+    np.testing.assert_allclose(params["joints_2d"][0], p[:2] / p[2] * np.diag(K)[:2] + K[:2, 2], atol=1e-6)
+    assert len(params["body25_2d"]) == 25 and 0.3 <= params["visible_ratio"] <= 1.0
+
+
+def test_official_layout_and_rerender_dataset(full_run, tmp_path):
+    render_dataset(_cfg(tmp_path / "off", "layout=official", "instances=1"), progress=False)
+    files = sorted((tmp_path / "off" / "rendered_images").rglob("k00_*"))
+    assert {f.name for f in files} == {
+        "k00_hoi_color.jpg",
+        "k00_person_mask.jpg",
+        "k00_object_mask.jpg",
+        "k00_params.json",
+    }
+    official = json.loads(next(f for f in files if f.suffix == ".json").read_text())
+    assert len(official["smplh_params"]["pose"]) == 72 and np.asarray(official["object_RT"]["R"]).shape == (
+        3,
+        3,
+    )
+    # Re-render a dataset this suite wrote: same instances, new views.
+    again = render_dataset(
+        _cfg(tmp_path / "again", "source=dataset", f"root={full_run}", "seed=5"), progress=False
+    )
+    assert again["instances"] == 3
+    a = json.loads((full_run / "000001" / "instance.json").read_text())["instance"]
+    b = json.loads((tmp_path / "again" / "000001" / "instance.json").read_text())["instance"]
+    assert a["pose"] == b["pose"] and a["object_name"] == b["object_name"]
+
+
+def test_behave_and_intercap_fixtures_render(tmp_path):
+    models = tmp_path / "models"
+    write_fake_smplh(models, seed=0, gender="male")
+    write_fake_smplx(models, seed=0, gender="neutral")
+    behave = write_behave_fixture(tmp_path / "B")
+    s = render_dataset(_cfg(tmp_path / "ob", "source=behave", f"root={behave}", "body=smplh", f"body_model_dir={models}",
+                            "visibility_filter=false"), progress=False)  # fmt: skip
+    assert s["instances"] == 2 and s["views"] == 4
+    params = json.loads(next((tmp_path / "ob").glob("*/k00_params.json")).read_text())
+    assert params["body_model"] == "smplh" and params["object"]["name"] == "chairwood"
+    intercap = write_intercap_fixture(tmp_path / "I")
+    s = render_dataset(_cfg(tmp_path / "oi", "source=intercap", f"root={intercap}", "body=smplx", f"body_model_dir={models}",
+                            "visibility_filter=false"), progress=False)  # fmt: skip
+    assert s["instances"] == 2
+
+
+def test_bad_inputs_give_clear_errors_and_no_partial_instance(tmp_path):
+    with pytest.raises(ConfigError, match="source: 'flickr' is not one of"):
+        _cfg(tmp_path, "source=flickr")
+    with pytest.raises(FileNotFoundError, match="backgrounds"):
+        render_dataset(_cfg(tmp_path / "o1", f"background_dir={tmp_path / 'backgrounds'}"), progress=False)
+    models = tmp_path / "models"
+    write_fake_smplh(models, seed=0, gender="male")
+    # A corrupt fit file: the error names it, and no instance folder is left behind.
+    behave = write_behave_fixture(tmp_path / "B")
+    fit = next(behave.rglob("person_fit.pkl"))
+    fit.write_bytes(fit.read_bytes()[:20])
+    out = tmp_path / "o2"
+    with pytest.raises(ValueError, match="person_fit.pkl"):
+        render_dataset(
+            _cfg(out, "source=behave", f"root={behave}", "body=smplh", f"body_model_dir={models}"),
+            progress=False,
+        )
+    assert not [p for p in out.iterdir() if p.is_dir()] if out.exists() else True
+    # A missing template.
+    behave2 = write_behave_fixture(tmp_path / "B2")
+    for p in (behave2 / "objects" / "chairwood").glob("*.ply"):
+        p.unlink()
+    with pytest.raises((FileNotFoundError, ValueError), match="chairwood"):
+        render_dataset(
+            _cfg(
+                tmp_path / "o3", "source=behave", f"root={behave2}", "body=smplh", f"body_model_dir={models}"
+            ),
+            progress=False,
+        )
+    with pytest.raises(ValueError, match="needs --root"):
+        render_dataset(_cfg(tmp_path / "o4", "source=behave"), progress=False)
