@@ -437,10 +437,11 @@ def procedural_background(width: int, height: int, rng: np.random.Generator) -> 
     W, H = int(width), int(height)
     c0, c1 = rng.uniform(0, 255, size=(2, 3))
     a = rng.uniform(0, 2 * np.pi)
-    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
-    t = xx * np.cos(a) + yy * np.sin(a)
-    t = (t - t.min()) / max(t.max() - t.min(), 1e-9)
-    img = (1 - t)[..., None] * c0 + t[..., None] * c1
+    # float32 throughout: this runs once per rendered view.
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    t = xx * np.float32(np.cos(a)) + yy * np.float32(np.sin(a))
+    t = (t - t.min()) / max(float(t.max() - t.min()), 1e-9)
+    img = (1 - t)[..., None] * c0.astype(np.float32) + t[..., None] * c1.astype(np.float32)
     grid = rng.uniform(-1, 1, size=(int(rng.integers(2, 7)), int(rng.integers(2, 7)), 3)).astype(np.float32)
     img += rng.uniform(10, 50) * cv2.resize(grid, (W, H), interpolation=cv2.INTER_CUBIC)
     scale = max(W, H)
@@ -457,12 +458,12 @@ def procedural_background(width: int, height: int, rng: np.random.Generator) -> 
         else:
             q = (int(rng.uniform(0, W)), int(rng.uniform(0, H)))
             cv2.line(layer, p, q, color, thickness=max(1, int(rng.uniform(0.005, 0.04) * scale)))
-        alpha = rng.uniform(0.3, 0.9)
-        img = (1 - alpha) * img + alpha * layer
+        alpha = np.float32(rng.uniform(0.3, 0.9))
+        img = cv2.addWeighted(img, float(1 - alpha), layer, float(alpha), 0.0)
     sigma = rng.uniform(0.0, 0.01) * scale
     if sigma > 0.3:
         img = cv2.GaussianBlur(img, (0, 0), sigma)
-    img += rng.normal(0.0, rng.uniform(0.0, 4.0), size=img.shape)
+    img += np.float32(rng.uniform(0.0, 4.0)) * rng.standard_normal(size=img.shape, dtype=np.float32)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 

@@ -22,6 +22,7 @@ import multiprocessing as mp
 import os
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -107,6 +108,8 @@ class _Worker:
         )
         self.backgrounds = BackgroundFolder(cfg.background_dir) if cfg.background_dir else None
         self.templates: dict[str, ObjectTemplate] = {}
+        self.scene_log: list[Scene] | None = None  # benchmarks set a list to record every rendered scene
+        self.writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="render-writer")
         W, H = cfg.resolution
         self.K = kinect_intrinsics(W, H)
         if cfg.renderer == "raster":
@@ -193,12 +196,15 @@ class _Worker:
         centre = np.concatenate([verts, obj_verts]).mean(axis=0)
         lights = sample_lights(rng, centre, cfg.appearance)
         ambient = sample_ambient(rng, cfg.appearance)
-        points = np.concatenate([verts, obj_verts])
+        # The frame test and the fill of a view depend only on the convex hull: ~100× fewer points.
+        import trimesh
+
+        points = trimesh.convex.convex_hull(np.concatenate([verts, obj_verts])).vertices
 
         tmp = out_dir / f".{key}.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
-        views, dropped, ratios = [], 0, []
+        views, dropped, ratios, pending = [], 0, [], []
         for v in range(cfg.views):
             vrng = np.random.default_rng(sample_seed(cfg.seed, "view", key, v))
             for _attempt in range(cfg.view_redraws + 1):
@@ -218,6 +224,8 @@ class _Worker:
                     background=bg,
                 )
                 result = self.renderer.render(scene)
+                if self.scene_log is not None:
+                    self.scene_log.append(scene)
                 if not cfg.visibility_filter or result.visible_ratio >= cfg.min_visible_ratio:
                     break
             else:
@@ -226,8 +234,11 @@ class _Worker:
             ratios.append(result.visible_ratio)
             name = f"k{len(views):02d}"
             params = view_params(inst, cam, result, joints, kp25, seed=sample_seed(cfg.seed, "view", key, v))
-            write_view(tmp, name, result, params, cfg.color_format)
+            # Encoding and writing overlap the next view's rendering (cv2 / OpenEXR release the GIL).
+            pending.append(self.writer.submit(write_view, tmp, name, result, params, cfg.color_format))
             views.append(name)
+        for job in pending:
+            job.result()  # re-raises a failed write before the instance is published
         atomic_write_json(
             tmp / "instance.json", {"instance": inst.to_json(), "gates": report, "views": views}
         )

@@ -1,0 +1,84 @@
+"""Render suite (``invoke bench --suite render``): raster / path-tracer throughput, pipeline overhead,
+differentiable-silhouette cost. Each case runs in a fresh process (see :mod:`bench.harness`)."""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+from bench.harness import run_isolated
+
+
+def case_raster(resolution: int, workers: int, views: int) -> dict:
+    from bench.cases_raster import bench_raster
+
+    r = bench_raster(resolution, workers, views=views)
+    return {"ours_s": r["ours_s"], "images_per_s": r["images_per_s"], "workers": workers, "views": views}
+
+
+def case_pipeline_overhead(instances: int, views: int, resolution: int) -> dict:
+    """Full raster pipeline with writing (ours) vs raw renderer calls on the same scenes (baseline).
+
+    Instances come from a dataset rendered beforehand (``source=dataset``), so instance generation is
+    not part of either figure: the overhead is scene building, appearance, checks and file writing.
+    """
+    from hoi.config import load_config
+    from render.pipeline import RenderConfig, _Worker, render_dataset
+
+    size = f"resolution=[{resolution},{resolution * 3 // 4}]"
+    with tempfile.TemporaryDirectory(prefix="bench-render-") as tmp:
+        base = [f"instances={instances}", f"views={views}", size, "contact_sheet=false"]
+        render_dataset(load_config(RenderConfig, None, [f"out={tmp}/src", *base]), progress=False)
+        cfg = load_config(
+            RenderConfig, None, [f"out={tmp}/ours", "source=dataset", f"root={tmp}/src", "seed=3", *base]
+        )
+        worker = _Worker(cfg)  # warm start: imports, EGL, body model
+        worker.scene_log = []
+        out = Path(tmp) / "ours"
+        out.mkdir()
+        t0 = time.perf_counter()
+        for key in worker.source.keys():
+            worker.run(key, out)
+        ours = time.perf_counter() - t0
+        scenes = worker.scene_log
+        t0 = time.perf_counter()
+        for scene in scenes:
+            worker.renderer.render(scene)
+        raw = time.perf_counter() - t0
+    return {"ours_s": ours, "baseline_s": raw, "overhead": ours / raw - 1.0, "images": len(scenes)}
+
+
+def case_pathtrace(resolution: int, views: int) -> dict:
+    from bench.cases_mitsuba import bench_pathtrace
+
+    r = bench_pathtrace(resolution, views=views)
+    return {"ours_s": r["ours_s"], "images_per_s": r["images_per_s"]}
+
+
+def case_silhouette(resolution: int, iters: int) -> dict:
+    from bench.cases_mitsuba import bench_silhouette
+
+    r = bench_silhouette(resolution, iters=iters)
+    return {"ours_s": r["ours_s"], "s_per_iter": r["s_per_iter"]}
+
+
+def run_render(*, quick: bool = False) -> dict:
+    views = 8 if quick else 48
+    res = {}
+    res["raster_256_w1"] = run_isolated("bench.render:case_raster", 256, 1, views)
+    res["raster_256_w2"] = run_isolated("bench.render:case_raster", 256, 2, views)
+    res["raster_512_w1"] = run_isolated("bench.render:case_raster", 512, 1, views)
+    res["pipeline_overhead"] = run_isolated(
+        "bench.render:case_pipeline_overhead", 2 if quick else 4, 3 if quick else 12, 256
+    )
+    res["pathtrace_256"] = run_isolated(
+        "bench.render:case_pathtrace", 64 if quick else 256, 1 if quick else 3
+    )
+    res["silhouette_128"] = run_isolated(
+        "bench.render:case_silhouette", 32 if quick else 128, 2 if quick else 5
+    )
+    res["silhouette_256"] = run_isolated(
+        "bench.render:case_silhouette", 64 if quick else 256, 2 if quick else 5
+    )
+    return res

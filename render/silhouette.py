@@ -1,0 +1,359 @@
+"""Differentiable two-channel (person, object) silhouettes with Mitsuba's projective integrators.
+
+Each mesh is a black surface that emits constant radiance, (1, 0, 0) for the person and (0, 1, 0) for
+the object, over a black background. Only directly seen emission is rendered, so the red and green
+channels of a box-filtered image are the fractions of each pixel covered by the *visible* person and
+object: mutual occlusion comes from ray tracing, and gradients with respect to the vertices come from
+the projective integrator's sampling of silhouette edges (Zhang et al. 2023, "Projective Sampling for
+Differentiable Rendering of Geometry"); the interior of a constant emitter has no derivative.
+
+The camera is folded into the vertices, so the Mitsuba scene (one sensor, two meshes) is built once and
+only vertex positions change per call. With OpenCV intrinsics ``K`` the camera-frame point
+``(x, y, z)`` projects to ``u = fx x / z + cx``. The linear map
+
+    x' = (fx x + (cx - c0) z) / f,   y' = (fy y + (cy - c1) z) / f,   z' = z
+
+sends it to a point that a canonical pinhole (focal ``f``, principal point ``(c0, c1)`` at the image
+centre) projects to the same pixel; it maps rays through the optical centre to rays and keeps the depth
+order along each, so visibility is unchanged. It is exact for any ``fx``, ``fy``, ``cx``, ``cy`` and the
+gradient also reaches ``K``, ``R_wc`` and ``t_wc`` through torch.
+
+Gotcha that shapes the design: ``mi.render``'s backward pass re-renders the scene *as it is when
+backward runs*, so wrapping it with ``dr.wrap`` gives wrong gradients once the scene is updated again
+(the next batch element, a second call) before ``loss.backward()``. :class:`_SilhouetteFunction` keeps
+the vertices of every call and sets them again in its backward pass.
+
+Emission is one-sided (Mitsuba's ``area`` emitter): faces are seen from their front only. Closed meshes
+are turned outward-facing automatically; open meshes must face the camera.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from render.mitsuba_util import make_mesh, mitsuba_modules, perspective_sensor
+
+__all__ = ["SilhouetteConfig", "SilhouetteRenderer", "fold_camera", "render_silhouettes"]
+
+log = logging.getLogger(__name__)
+
+IntegratorName = Literal["direct_projective", "prb_projective"]
+_ROLES = ("person", "object")
+_RADIANCE = {"person": (1.0, 0.0, 0.0), "object": (0.0, 1.0, 0.0)}
+
+
+@dataclass(frozen=True)
+class SilhouetteConfig:
+    """Image size in pixels, samples per pixel (primal and gradient passes), integrator and base seed."""
+
+    width: int
+    height: int
+    spp: int = 16
+    integrator: IntegratorName = "direct_projective"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("width", "height", "spp"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"SilhouetteConfig.{name}: expected a positive int, got {value!r}")
+        if self.integrator not in ("direct_projective", "prb_projective"):
+            raise ValueError(
+                f"SilhouetteConfig.integrator: expected 'direct_projective' or 'prb_projective', "
+                f"got {self.integrator!r}"
+            )
+        if not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
+            raise ValueError(f"SilhouetteConfig.seed: expected an int in [0, 2**32), got {self.seed!r}")
+
+    @property
+    def canonical_K(self) -> np.ndarray:
+        """(3, 3) intrinsics of the fixed Mitsuba sensor: focal max(W, H), principal point at the centre."""
+        f = float(max(self.width, self.height))
+        return np.array([[f, 0.0, self.width / 2 - 0.5], [0.0, f, self.height / 2 - 0.5], [0.0, 0.0, 1.0]])
+
+
+def _batched(name: str, value: torch.Tensor, tail: tuple[int, ...], batch: int) -> torch.Tensor:
+    if not isinstance(value, torch.Tensor):
+        raise ValueError(f"{name}: expected a torch.Tensor, got {type(value).__name__}")
+    if not value.is_floating_point():
+        raise ValueError(f"{name}: expected a floating-point tensor, got {value.dtype}")
+    if tuple(value.shape) == tail:
+        return value.expand(batch, *tail)
+    if value.ndim == len(tail) + 1 and tuple(value.shape[1:]) == tail and value.shape[0] in (1, batch):
+        return value.expand(batch, *tail)
+    shape = ", ".join(str(d) for d in tail)
+    raise ValueError(f"{name}: expected shape ({batch}, {shape}) or ({shape}), got {tuple(value.shape)}")
+
+
+def fold_camera(
+    verts_world: torch.Tensor,
+    K: torch.Tensor,
+    R_wc: torch.Tensor,
+    t_wc: torch.Tensor,
+    canonical_K: torch.Tensor,
+) -> torch.Tensor:
+    """(B, V, 3) world → (B, V, 3) points that the canonical camera sees where ``K, R_wc, t_wc`` sees them.
+
+    ``K`` (B, 3, 3), ``R_wc`` (B, 3, 3), ``t_wc`` (B, 3); ``canonical_K`` (3, 3) (see module docstring).
+    The result is in the canonical OpenCV camera frame (metres along z).
+    """
+    cam = torch.einsum("bij,bvj->bvi", R_wc, verts_world) + t_wc[:, None, :]
+    x, y, z = cam.unbind(-1)
+    f = canonical_K[1, 1]
+    xp = (K[:, 0, 0, None] * x + K[:, 0, 1, None] * y + (K[:, 0, 2, None] - canonical_K[0, 2]) * z) / f
+    yp = (K[:, 1, 1, None] * y + (K[:, 1, 2, None] - canonical_K[1, 2]) * z) / f
+    return torch.stack([xp, yp, z], dim=-1)
+
+
+def _check_faces(name: str, faces: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Validate (F, 3) faces, make their winding consistent; return them and whether the mesh is closed."""
+    import trimesh
+
+    faces = np.asarray(faces)
+    if (
+        faces.ndim != 2
+        or faces.shape[1] != 3
+        or faces.shape[0] == 0
+        or not np.issubdtype(faces.dtype, np.integer)
+    ):
+        raise ValueError(
+            f"{name}: expected a non-empty integer array of shape (F, 3), got {faces.dtype} {faces.shape}"
+        )
+    if faces.min() < 0:
+        raise ValueError(f"{name}: vertex indices must be >= 0, got {faces.min()}")
+    # Winding and closedness are topological, so placeholder vertices do.
+    mesh = trimesh.Trimesh(np.zeros((int(faces.max()) + 1, 3)), faces.astype(np.int64), process=False)
+    if not mesh.is_winding_consistent:
+        trimesh.repair.fix_winding(mesh)
+        log.warning("%s: face winding was inconsistent; fixed it so all faces emit on one side", name)
+    return np.asarray(mesh.faces, dtype=np.int64), bool(mesh.is_watertight)
+
+
+def _signed_volume(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """(B, V, 3), (F, 3) → (B,) enclosed volume, positive for outward-facing winding of a closed mesh."""
+    tri = verts[:, faces]  # (B, F, 3, 3)
+    return torch.einsum("bfi,bfi->b", tri[:, :, 0], torch.cross(tri[:, :, 1], tri[:, :, 2], dim=-1)) / 6.0
+
+
+class SilhouetteRenderer:
+    """Differentiable (person, object) silhouettes of two meshes with fixed topology.
+
+    ``faces_person`` (Fp, 3), ``faces_object`` (Fo, 3) int. Mitsuba work starts on the first call, which
+    builds the scene; later calls only update vertex positions.
+    """
+
+    def __init__(self, faces_person: np.ndarray, faces_object: np.ndarray, cfg: SilhouetteConfig) -> None:
+        if not isinstance(cfg, SilhouetteConfig):
+            raise ValueError(f"cfg: expected a SilhouetteConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        fp, closed_p = _check_faces("faces_person", faces_person)
+        fo, closed_o = _check_faces("faces_object", faces_object)
+        self._faces = {"person": fp, "object": fo}
+        self._faces_t = {role: torch.from_numpy(f) for role, f in self._faces.items()}
+        self._closed = {"person": closed_p, "object": closed_o}
+        self._flipped = {"person": False, "object": False}
+        self._scene: Any = None
+        self._params: Any = None
+
+    # --------------------------------------------------------------------------- Mitsuba state
+    def _build(self, verts: dict[str, np.ndarray]) -> None:
+        mi, _ = mitsuba_modules()
+        cfg = self.cfg
+        # The sampled boundary segments already carry the whole derivative: the interior of a constant
+        # emitter has none (sppc = 0) and only directly seen emission matters (sppi = 0, black BSDF).
+        integrator: dict[str, Any] = {"type": cfg.integrator, "sppc": 0, "sppi": 0}
+        if cfg.integrator == "prb_projective":
+            integrator["max_depth"] = 1
+        scene: dict[str, Any] = {
+            "type": "scene",
+            "integrator": integrator,
+            "sensor": perspective_sensor(
+                cfg.canonical_K,
+                np.eye(3),
+                np.zeros(3),
+                cfg.width,
+                cfg.height,
+                spp=cfg.spp,
+                rfilter="box",  # box filter: pixel value = covered fraction of the pixel
+                sample_border=True,  # gradients of shapes entering or leaving the frame
+            ),
+        }
+        for role in _ROLES:
+            scene[role] = make_mesh(
+                role,
+                verts[role],
+                self._faces[role],
+                bsdf={"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}},
+                emitter={"type": "area", "radiance": {"type": "rgb", "value": list(_RADIANCE[role])}},
+            )
+        self._scene = mi.load_dict(scene)
+        self._params = mi.traverse(self._scene)
+        self._params.keep([f"{role}.{key}" for role in _ROLES for key in ("vertex_positions", "faces")])
+
+    def _set_vertices(self, verts: dict[str, torch.Tensor], *, grad: bool) -> dict[str, Any]:
+        """Put (V, 3) canonical-frame vertices into the scene; return the Dr.Jit buffers."""
+        mi, dr = mitsuba_modules()
+        np_verts = {r: v.detach().to("cpu", torch.float32).numpy() for r, v in verts.items()}
+        if self._scene is None:
+            self._build(np_verts)
+        buffers = {}
+        for role in _ROLES:
+            buf = mi.Float(np_verts[role].reshape(-1))
+            if grad:
+                dr.enable_grad(buf)
+            self._params[f"{role}.vertex_positions"] = buf
+            buffers[role] = buf
+            if self._closed[role]:
+                inward = bool(_signed_volume(verts[role].detach()[None].cpu(), self._faces_t[role])[0] < 0)
+                if inward != self._flipped[role]:
+                    faces = self._faces[role][:, ::-1] if inward else self._faces[role]
+                    self._params[f"{role}.faces"] = mi.UInt32(
+                        np.ascontiguousarray(faces, dtype=np.uint32).ravel()
+                    )
+                    self._flipped[role] = inward
+        self._params.update()
+        return buffers
+
+    def _seeds(self, seed: int) -> tuple[int, int]:
+        mi, _ = mitsuba_modules()
+        # As mi.render does: a second, decorrelated seed for the gradient pass.
+        return seed, int(mi.sample_tea_32(seed, 1)[0])
+
+    def render_primal(
+        self, verts_person: torch.Tensor, verts_object: torch.Tensor, seed: int
+    ) -> torch.Tensor:
+        """(B, Vp, 3), (B, Vo, 3) canonical-frame vertices → (B, 2, H, W) float32 (no gradient)."""
+        mi, dr = mitsuba_modules()
+        images = []
+        with dr.suspend_grad():
+            for b in range(verts_person.shape[0]):
+                self._set_vertices({"person": verts_person[b], "object": verts_object[b]}, grad=False)
+                img = mi.render(self._scene, seed=self._seeds(seed)[0], spp=self.cfg.spp)
+                images.append(torch.from_numpy(np.array(img)[..., :2]).permute(2, 0, 1))
+        return torch.stack(images).to(verts_person.device)
+
+    def render_backward(
+        self, verts_person: torch.Tensor, verts_object: torch.Tensor, grad_image: torch.Tensor, seed: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Vector-Jacobian product: (B, 2, H, W) image gradient → gradients of the two vertex tensors."""
+        mi, dr = mitsuba_modules()
+        grads_p, grads_o = [], []
+        for b in range(verts_person.shape[0]):
+            g = grad_image[b].detach().to("cpu", torch.float32)
+            if not torch.any(g != 0):
+                grads_p.append(torch.zeros(verts_person.shape[1:]))
+                grads_o.append(torch.zeros(verts_object.shape[1:]))
+                continue
+            buffers = self._set_vertices({"person": verts_person[b], "object": verts_object[b]}, grad=True)
+            grad_in = np.zeros((self.cfg.height, self.cfg.width, 3), dtype=np.float32)
+            grad_in[..., :2] = g.permute(1, 2, 0).numpy()
+            self._scene.integrator().render_backward(
+                self._scene, self._params, mi.TensorXf(grad_in), seed=self._seeds(seed)[1], spp=self.cfg.spp
+            )
+            out = []
+            for role, verts in (("person", verts_person), ("object", verts_object)):
+                grad = np.array(dr.grad(buffers[role]), dtype=np.float32).reshape(verts.shape[1:])
+                # A degenerate (zero-length) silhouette edge yields 0/0; it carries no derivative.
+                out.append(torch.from_numpy(np.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)))
+                dr.disable_grad(buffers[role])
+            grads_p.append(out[0])
+            grads_o.append(out[1])
+        dev = verts_person.device
+        return torch.stack(grads_p).to(dev), torch.stack(grads_o).to(dev)
+
+    # --------------------------------------------------------------------------- public call
+    def __call__(
+        self,
+        verts_person: torch.Tensor,
+        verts_object: torch.Tensor,
+        K: torch.Tensor,
+        R_wc: torch.Tensor,
+        t_wc: torch.Tensor,
+        *,
+        seed: int | None = None,
+    ) -> torch.Tensor:
+        """Silhouettes of world-frame meshes seen by OpenCV cameras.
+
+        ``verts_person`` (B, Vp, 3), ``verts_object`` (B, Vo, 3) world frame, metres; ``K`` (B, 3, 3) or
+        (3, 3) pixels; ``R_wc`` (B, 3, 3) or (3, 3), ``t_wc`` (B, 3) or (3,) world → camera
+        (``x_cam = R_wc x + t_wc``). Returns (B, 2, H, W) float32 in [0, 1]: channel 0 the visible
+        person, channel 1 the visible object, per-pixel covered fractions. ``seed`` overrides
+        ``cfg.seed`` (vary it across optimisation steps to decorrelate the noise).
+        """
+        for name, v, faces in (
+            ("verts_person", verts_person, self._faces["person"]),
+            ("verts_object", verts_object, self._faces["object"]),
+        ):
+            if (
+                not isinstance(v, torch.Tensor)
+                or v.ndim != 3
+                or v.shape[-1] != 3
+                or not v.is_floating_point()
+            ):
+                got = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
+                raise ValueError(f"{name}: expected a float tensor of shape (B, V, 3), got {got}")
+            if v.shape[1] <= faces.max():
+                raise ValueError(
+                    f"{name}: faces index vertex {faces.max()}, but only {v.shape[1]} vertices given"
+                )
+        batch = verts_person.shape[0]
+        if batch == 0:
+            raise ValueError("verts_person: expected a batch of at least one mesh, got B = 0")
+        if verts_object.shape[0] != batch:
+            raise ValueError(f"verts_object: batch size {verts_object.shape[0]} != verts_person's {batch}")
+        K = _batched("K", K, (3, 3), batch)
+        R_wc = _batched("R_wc", R_wc, (3, 3), batch)
+        t_wc = _batched("t_wc", t_wc, (3,), batch)
+        seed = self.cfg.seed if seed is None else int(seed)
+        if not 0 <= seed < 2**32:
+            raise ValueError(f"seed: expected an int in [0, 2**32), got {seed}")
+
+        ck = torch.as_tensor(self.cfg.canonical_K, dtype=torch.float32, device=verts_person.device)
+        folded = [
+            fold_camera(v.float(), K.float(), R_wc.float(), t_wc.float(), ck)
+            for v in (verts_person, verts_object)
+        ]
+        return _SilhouetteFunction.apply(self, seed, folded[0], folded[1])
+
+
+class _SilhouetteFunction(torch.autograd.Function):
+    """Renders in forward; in backward sets each element's vertices again and runs the projective pass."""
+
+    @staticmethod
+    def forward(
+        ctx, renderer: SilhouetteRenderer, seed: int, vp: torch.Tensor, vo: torch.Tensor
+    ) -> torch.Tensor:
+        ctx.renderer = renderer
+        ctx.seed = seed
+        ctx.save_for_backward(vp, vo)
+        return renderer.render_primal(vp, vo, seed)
+
+    @staticmethod
+    def backward(
+        ctx, grad_image: torch.Tensor
+    ) -> tuple[None, None, torch.Tensor | None, torch.Tensor | None]:
+        vp, vo = ctx.saved_tensors
+        if not (ctx.needs_input_grad[2] or ctx.needs_input_grad[3]):
+            return None, None, None, None
+        gp, go = ctx.renderer.render_backward(vp, vo, grad_image, ctx.seed)
+        return None, None, gp.to(vp.dtype), go.to(vo.dtype)
+
+
+def render_silhouettes(
+    faces_person: np.ndarray,
+    faces_object: np.ndarray,
+    verts_person: torch.Tensor,
+    verts_object: torch.Tensor,
+    K: torch.Tensor,
+    R_wc: torch.Tensor,
+    t_wc: torch.Tensor,
+    cfg: SilhouetteConfig,
+) -> torch.Tensor:
+    """One-off functional form of :class:`SilhouetteRenderer` (builds a scene per call; reuse a
+    renderer inside loops). Shapes as in :meth:`SilhouetteRenderer.__call__`; returns (B, 2, H, W)."""
+    return SilhouetteRenderer(faces_person, faces_object, cfg)(verts_person, verts_object, K, R_wc, t_wc)
