@@ -65,8 +65,12 @@ def bench(c, suite="core", quick=False, out="bench/results"):
 
         sizes = dict(instances=600, instances_large=2000, repeats=3) if quick else {}
         results = run_core(**sizes)
+    elif suite == "render":
+        from bench.render import run_render
+
+        results = run_render(quick=quick)
     else:
-        raise SystemExit(f"unknown suite {suite!r}; choose from: core")
+        raise SystemExit(f"unknown suite {suite!r}; choose from: core, render")
     path = Path(out) / f"{suite}.json"
     write_results(results, path)
     print_table(f"bench --suite {suite}" + (" (quick)" if quick else ""), results)
