@@ -7,9 +7,12 @@ Each task reads top to bottom as its stages; the work itself lives in ``hoi/``, 
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from invoke import task
+
+from hoi.latent_build import LatentBuildConfig
 
 ROOT = Path(__file__).resolve().parent
 
@@ -143,12 +146,72 @@ def merge(c, out):
     print(f"wrote {merge_manifests(out)}")
 
 
+@dataclass(frozen=True)
+class LatentTaskConfig:
+    """``invoke latent``: which dataset, which body model, which templates, and the build settings."""
+
+    dataset: Path = Path("out/render")
+    out: Path = Path("out/latent.safetensors")
+    body: str = "anny"
+    body_model_dir: Path | None = None
+    templates: Path | None = None  # folder of <name>.ply; default: the procedural templates
+    build: LatentBuildConfig = field(default_factory=LatentBuildConfig)
+
+
+@task(
+    help={
+        "dataset": "a dataset written by `invoke render` (its instance.json files)",
+        "out": "output .safetensors file",
+        "k": "latent dimensions (default 32)",
+        "templates": "folder of <object>.ply templates (default: the procedural templates)",
+        "config": "YAML config (hoi fields of LatentTaskConfig)",
+        "set_": "extra key=value overrides, comma-separated (e.g. build.anchors.object_count=32)",
+    }
+)
+def latent(c, dataset=None, out=None, k=None, templates=None, config=None, set_=""):
+    """Fit the per-object HO-offset latent space (exact factored PCA) on a rendered dataset's instances."""
+    import json
+
+    from hoi.body import build_body_model
+    from hoi.config import load_config
+    from hoi.instance import HOIInstance
+    from hoi.latent_build import build_latent_space
+    from hoi.objects import load_object_mesh, make_default_object
+
+    flags = _overrides(dataset=dataset, out=out, templates=templates)
+    if k is not None:
+        flags.append(f"build.k={k}")
+    cfg = load_config(LatentTaskConfig, config, flags + ([s for s in set_.split(",") if s] if set_ else []))
+    files = sorted(Path(cfg.dataset).glob("*/instance.json"))
+    if not files:
+        raise SystemExit(f"{cfg.dataset}: no */instance.json files (render a dataset first)")
+    insts = [HOIInstance.from_json(json.loads(f.read_text())["instance"], where=str(f)) for f in files]
+    names = sorted({i.object_name for i in insts})
+    if cfg.templates:
+        tpls = {n: load_object_mesh(Path(cfg.templates) / f"{n}.ply", name=n) for n in names}
+    else:
+        tpls = {n: make_default_object(n) for n in names}
+    body = build_body_model(
+        cfg.body, model_dir=cfg.body_model_dir, gender="male" if cfg.body == "smplh" else "neutral"
+    )
+    space, report = build_latent_space(insts, body, tpls, cfg.build)
+    space.save(cfg.out)
+    for name, r in report.items():
+        print(
+            f"  {name:<12} instances {r['instances']:>6}  k {r['k']:>3}  variance {r['explained_variance']:.4g} m²"
+        )
+    print(f"wrote {cfg.out} ({len(space.object_names)} objects, {space.m} × {space.n} anchors)")
+
+
 @task(help={"out": "output folder (default out/demo)", "quick": "fewer, smaller views"})
 def demo(c, out="out/demo", quick=False):
     """The main job on the embedded default: render a small synthetic HOI dataset with its contact sheet."""
     from hoi.config import load_config
     from render.pipeline import RenderConfig, render_dataset
 
-    sizes = ["instances=4", "views=4", "resolution=[256,192]"] if quick else ["instances=8", "views=12"]
+    sizes = ["instances=4", "views=4", "resolution=[256,192]"] if quick else ["instances=16", "views=12"]
     cfg = load_config(RenderConfig, ROOT / "configs" / "render.yaml", [f"out={out}", *sizes])
-    _print_summary("demo", render_dataset(cfg))
+    summary = render_dataset(cfg)
+    _print_summary("demo", summary)
+    latent(c, dataset=out, out=f"{out}/latent.safetensors")
+    print(f"\nLook at {summary.get('contact_sheet')} for sample views with their masks.")

@@ -51,7 +51,7 @@ def annotation_to_instance(ann: HOIAnnotation, body: BodyModel, instance_id: str
     """A dataset annotation (world frame, y down) → an instance in the y-up, floor-at-0 render world."""
     pose_aa = torch.tensor(np.array(ann.pose).reshape(-1, 3)[:22], dtype=torch.float64)
     pose = axis_angle_to_matrix(pose_aa).numpy()
-    betas = torch.as_tensor(np.asarray(ann.betas)[None], dtype=body.dtype)
+    betas = torch.tensor(np.array(ann.betas)[None], dtype=body.dtype)
     j0 = body.rest_pelvis(betas)[0].double().numpy()
     t_hoi = j0 + np.asarray(ann.transl, dtype=np.float64)  # smplx transl semantics: pelvis = J0 + transl
     R_obj, t_obj = np.asarray(ann.object_R, dtype=np.float64), np.asarray(ann.object_t, dtype=np.float64)

@@ -26,7 +26,9 @@ def scene() -> Scene:
     return Scene(
         camera=cam,
         person=MeshLayer("person", person.vertices, person.faces, vertex_colors=grey(len(person.vertices))),
-        object=MeshLayer("object", obj_v, tpl.faces, vertex_colors=grey(len(obj_v)), template_vertices=tpl.vertices),
+        object=MeshLayer(
+            "object", obj_v, tpl.faces, vertex_colors=grey(len(obj_v)), template_vertices=tpl.vertices
+        ),
         lights=(Light("directional", direction=(0.2, -1.0, -0.3), intensity=3.0),),
         floor_y=0.0,
     )
