@@ -114,16 +114,45 @@ def _overrides(**flags) -> list[str]:
         "background_dir": "folder of background images (default: procedural backgrounds)",
     }
 )
-def render(c, source=None, out=None, root=None, body=None, body_model_dir=None, instances=None, views=None,
-           renderer=None, resolution=None, workers=None, shard=None, seed=None, config=None, set_="", layout=None,
-           background_dir=None):  # fmt: skip
+def render(
+    c,
+    source=None,
+    out=None,
+    root=None,
+    body=None,
+    body_model_dir=None,
+    instances=None,
+    views=None,
+    renderer=None,
+    resolution=None,
+    workers=None,
+    shard=None,
+    seed=None,
+    config=None,
+    set_="",
+    layout=None,
+    background_dir=None,
+):
     """Render a free-viewport augmented HOI dataset (resumable: a re-run continues where it stopped)."""
     from hoi.config import load_config
     from render.pipeline import RenderConfig, render_dataset
 
-    flags = _overrides(source=source, out=out, root=root, body=body, body_model_dir=body_model_dir, instances=instances,
-                       views=views, renderer=renderer, resolution=resolution, workers=workers, shard=shard, seed=seed,
-                       layout=layout, background_dir=background_dir)  # fmt: skip
+    flags = _overrides(
+        source=source,
+        out=out,
+        root=root,
+        body=body,
+        body_model_dir=body_model_dir,
+        instances=instances,
+        views=views,
+        renderer=renderer,
+        resolution=resolution,
+        workers=workers,
+        shard=shard,
+        seed=seed,
+        layout=layout,
+        background_dir=background_dir,
+    )
     extra = [s for s in set_.split(",") if s] if set_ else []
     cfg = load_config(RenderConfig, config, flags + extra)
     summary = render_dataset(cfg)

@@ -28,10 +28,10 @@ def _body_and_object() -> tuple[trimesh.Trimesh, trimesh.Trimesh]:
     with torch.no_grad():
         out = body(torch.eye(3).expand(1, 22, 3, 3))
     v = out.vertices[0].double().numpy()
-    v = v - out.joints[0, 0].double().numpy() + [0.0, 0.85, 0.0]
+    v = v - out.joints[0, 0].double().numpy() + np.array([0.0, 0.85, 0.0])
     person = trimesh.Trimesh(v, body.faces.numpy(), process=False)
     box = make_default_object("boxsmall")
-    obj = trimesh.Trimesh(box.vertices + [0.0, 1.05, 0.3], box.faces, process=False)
+    obj = trimesh.Trimesh(box.vertices + np.array([0.0, 1.05, 0.3]), box.faces, process=False)
     return person, obj
 
 

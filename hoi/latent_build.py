@@ -116,8 +116,14 @@ def build_latent_space(
         components=torch.stack(comps),
         explained_variance=torch.stack(variances),
         body_model=body.name,
-        meta={"k": cfg.k, "body_per_part": a.body_per_part, "object_count": a.object_count,
-              "object_method": a.object_method, "object_radius": a.object_radius, "seed": a.seed},
-    )  # fmt: skip
+        meta={
+            "k": cfg.k,
+            "body_per_part": a.body_per_part,
+            "object_count": a.object_count,
+            "object_method": a.object_method,
+            "object_radius": a.object_radius,
+            "seed": a.seed,
+        },
+    )
     space.validate()
     return space, report

@@ -27,8 +27,18 @@ def _instances(body, n: int, obj: str, seed: int) -> list[HOIInstance]:
     for i in range(n):
         pose = axis_angle_to_matrix(torch.as_tensor(rng.normal(scale=0.2, size=(22, 3)))).numpy()
         R = axis_angle_to_matrix(torch.as_tensor(rng.normal(scale=0.5, size=3))).numpy()
-        out.append(HOIInstance(f"{i:04d}", "anny", body.default_shape(1)[0].double().numpy(), pose, np.zeros(3), obj, R,
-                               rng.normal(scale=0.3, size=3) + [0, 0, 0.4]))  # fmt: skip
+        out.append(
+            HOIInstance(
+                f"{i:04d}",
+                "anny",
+                body.default_shape(1)[0].double().numpy(),
+                pose,
+                np.zeros(3),
+                obj,
+                R,
+                rng.normal(scale=0.3, size=3) + [0, 0, 0.4],
+            )
+        )
     return out
 
 
