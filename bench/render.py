@@ -17,7 +17,7 @@ def case_raster(resolution: int, workers: int, views: int) -> dict:
     return {"ours_s": r["ours_s"], "images_per_s": r["images_per_s"], "workers": workers, "views": views}
 
 
-def case_pipeline_overhead(instances: int, views: int, resolution: int) -> dict:
+def case_pipeline_overhead(instances: int, views: int, resolution: int, repeats: int = 5) -> dict:
     """Full raster pipeline with writing (ours) vs raw renderer calls on the same scenes (baseline).
 
     Instances come from a dataset rendered beforehand (``source=dataset``), so instance generation is
@@ -34,18 +34,20 @@ def case_pipeline_overhead(instances: int, views: int, resolution: int) -> dict:
             RenderConfig, None, [f"out={tmp}/ours", "source=dataset", f"root={tmp}/src", "seed=3", *base]
         )
         worker = _Worker(cfg)  # warm start: imports, EGL, body model
-        worker.scene_log = []
-        out = Path(tmp) / "ours"
-        out.mkdir()
-        t0 = time.perf_counter()
-        for key in worker.source.keys():
-            worker.run(key, out)
-        ours = time.perf_counter() - t0
-        scenes = worker.scene_log
-        t0 = time.perf_counter()
-        for scene in scenes:
-            worker.renderer.render(scene)
-        raw = time.perf_counter() - t0
+        ours, raw = float("inf"), float("inf")
+        for rep in range(repeats):  # best of `repeats` for each, interleaved: this machine is noisy
+            worker.scene_log = []
+            out = Path(tmp) / f"ours{rep}"
+            out.mkdir()
+            t0 = time.perf_counter()
+            for key in worker.source.keys():
+                worker.run(key, out)
+            ours = min(ours, time.perf_counter() - t0)
+            scenes = worker.scene_log
+            t0 = time.perf_counter()
+            for scene in scenes:
+                worker.renderer.render(scene)
+            raw = min(raw, time.perf_counter() - t0)
     return {"ours_s": ours, "baseline_s": raw, "overhead": ours / raw - 1.0, "images": len(scenes)}
 
 

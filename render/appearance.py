@@ -435,36 +435,57 @@ def procedural_background(width: int, height: int, rng: np.random.Generator) -> 
     if int(width) <= 0 or int(height) <= 0:
         raise ValueError(f"procedural_background: width and height must be positive, got {width}×{height}")
     W, H = int(width), int(height)
-    c0, c1 = rng.uniform(0, 255, size=(2, 3))
+    c0, c1 = rng.uniform(0, 255, size=(2, 3)).astype(np.float32)
     a = rng.uniform(0, 2 * np.pi)
-    # float32 throughout: this runs once per rendered view.
-    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    t = xx * np.float32(np.cos(a)) + yy * np.float32(np.sin(a))
+    # float32, broadcasting and per-shape regions of interest throughout: this runs once per view.
+    xs, ys = np.arange(W, dtype=np.float32)[None, :], np.arange(H, dtype=np.float32)[:, None]
+    t = xs * np.float32(np.cos(a)) + ys * np.float32(np.sin(a))
     t = (t - t.min()) / max(float(t.max() - t.min()), 1e-9)
-    img = (1 - t)[..., None] * c0.astype(np.float32) + t[..., None] * c1.astype(np.float32)
+    img = c0 + t[..., None] * (c1 - c0)
     grid = rng.uniform(-1, 1, size=(int(rng.integers(2, 7)), int(rng.integers(2, 7)), 3)).astype(np.float32)
-    img += rng.uniform(10, 50) * cv2.resize(grid, (W, H), interpolation=cv2.INTER_CUBIC)
+    img += np.float32(rng.uniform(10, 50)) * cv2.resize(grid, (W, H), interpolation=cv2.INTER_CUBIC)
     scale = max(W, H)
     for _ in range(int(rng.integers(3, 13))):
-        layer = img.copy()
         color = tuple(float(c) for c in rng.uniform(0, 255, size=3))
         kind = rng.integers(3)
-        p = (int(rng.uniform(0, W)), int(rng.uniform(0, H)))
+        p = np.array([int(rng.uniform(0, W)), int(rng.uniform(0, H))])
         if kind == 0:
-            q = (int(rng.uniform(0, W)), int(rng.uniform(0, H)))
-            cv2.rectangle(layer, p, q, color, thickness=-1)
+            q = np.array([int(rng.uniform(0, W)), int(rng.uniform(0, H))])
+            lo, hi = np.minimum(p, q), np.maximum(p, q)
         elif kind == 1:
-            cv2.circle(layer, p, int(rng.uniform(0.02, 0.3) * scale), color, thickness=-1)
+            radius = int(rng.uniform(0.02, 0.3) * scale)
+            lo, hi = p - radius - 1, p + radius + 1
         else:
-            q = (int(rng.uniform(0, W)), int(rng.uniform(0, H)))
-            cv2.line(layer, p, q, color, thickness=max(1, int(rng.uniform(0.005, 0.04) * scale)))
-        alpha = np.float32(rng.uniform(0.3, 0.9))
-        img = cv2.addWeighted(img, float(1 - alpha), layer, float(alpha), 0.0)
+            q = np.array([int(rng.uniform(0, W)), int(rng.uniform(0, H))])
+            thick = max(1, int(rng.uniform(0.005, 0.04) * scale))
+            lo, hi = np.minimum(p, q) - thick, np.maximum(p, q) + thick
+        alpha = float(rng.uniform(0.3, 0.9))
+        # Blend only the shape's bounding box: outside it the layer equals the image.
+        x0, y0 = np.maximum(lo, 0)
+        x1, y1 = np.minimum(hi + 1, (W, H))
+        if x1 <= x0 or y1 <= y0:
+            continue
+        roi = img[y0:y1, x0:x1]
+        layer = roi.copy()
+        o = np.array([x0, y0])
+        if kind == 0:
+            cv2.rectangle(layer, tuple(map(int, p - o)), tuple(map(int, q - o)), color, thickness=-1)
+        elif kind == 1:
+            cv2.circle(layer, tuple(map(int, p - o)), radius, color, thickness=-1)
+        else:
+            cv2.line(layer, tuple(map(int, p - o)), tuple(map(int, q - o)), color, thickness=thick)
+        img[y0:y1, x0:x1] = cv2.addWeighted(roi, 1.0 - alpha, layer, alpha, 0.0)
     sigma = rng.uniform(0.0, 0.01) * scale
     if sigma > 0.3:
         img = cv2.GaussianBlur(img, (0, 0), sigma)
-    img += np.float32(rng.uniform(0.0, 4.0)) * rng.standard_normal(size=img.shape, dtype=np.float32)
-    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    # Uniform grain with the variance of N(0, σ²): a third of the cost of normal draws at this size.
+    grain = rng.random(size=img.shape, dtype=np.float32)
+    grain -= np.float32(0.5)
+    grain *= np.float32(rng.uniform(0.0, 4.0) * np.sqrt(12.0))
+    img += grain
+    np.rint(img, out=img)
+    np.clip(img, 0, 255, out=img)
+    return img.astype(np.uint8)
 
 
 class BackgroundFolder:

@@ -169,7 +169,7 @@ def camera_from_params(
     else:
         while fill_at(hi) > params.fill:
             hi *= 2.0
-        for _ in range(60):
+        while hi - lo > 1e-6 * hi:  # ~20 halvings; far below a pixel at any resolution
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if fill_at(mid) > params.fill else (lo, mid)
         r = 0.5 * (lo + hi)

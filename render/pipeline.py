@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from hoi.instance import HOIInstance, sample_seed
-from hoi.io.atomic import atomic_write_json, atomic_write_text
+from hoi.io.atomic import atomic_write_json, atomic_write_text, fsync_path
 from hoi.objects import ObjectTemplate, load_object_mesh, make_default_object
 from hoi.rotations import matrix_to_axis_angle
 from render.appearance import (
@@ -75,6 +75,7 @@ class RenderConfig:
     view_redraws: int = 5
     layout: Literal["suite", "official", "both"] = "suite"
     color_format: Literal["jpg", "png"] = "jpg"
+    exr_compression: Literal["zip", "rle", "piz", "none"] = "rle"  # lossless either way
     background_dir: Path | None = None
     floor: bool = True
     pathtrace_spp: int = 64
@@ -132,39 +133,32 @@ class _Worker:
 
     # --- stage 2: scene ----------------------------------------------------------------------------
 
-    def meshes(self, inst: HOIInstance) -> tuple[np.ndarray, np.ndarray, np.ndarray, ObjectTemplate]:
-        """World-frame body vertices (V, 3), body joints (22, 3), object vertices (Vo, 3), template."""
+    def meshes(
+        self, inst: HOIInstance
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, ObjectTemplate]:
+        """World-frame body vertices (V, 3), body joints (22, 3), BODY_25 keypoints (25, 3), object
+        vertices (Vo, 3), and the object template."""
+        from hoi.body import body25
+
         body = self.body
-        shape = torch.as_tensor(inst.shape[None], dtype=body.dtype)
+        shape = torch.tensor(inst.shape[None], dtype=body.dtype)  # copies: inst arrays may be read-only
         j0 = body.rest_pelvis(shape)[0].double().numpy()
         with torch.no_grad():
             out = body(
-                torch.as_tensor(inst.pose[None], dtype=body.dtype),
+                torch.tensor(inst.pose[None], dtype=body.dtype),
                 shape,
                 torch.as_tensor((inst.t_hoi - j0)[None], dtype=body.dtype),
             )
+            kp25 = body25(body, out)[0].double().numpy()
         tpl = self.template(inst.object_name)
         R_obj, t_obj = inst.object_pose()
         return (
             out.vertices[0].double().numpy(),
             out.joints[0].double().numpy(),
+            kp25,
             tpl.vertices @ R_obj.T + t_obj,
             tpl,
         )
-
-    def body25_world(self, inst: HOIInstance) -> np.ndarray:
-        from hoi.body import body25
-
-        body = self.body
-        shape = torch.as_tensor(inst.shape[None], dtype=body.dtype)
-        j0 = body.rest_pelvis(shape)[0].double().numpy()
-        with torch.no_grad():
-            out = body(
-                torch.as_tensor(inst.pose[None], dtype=body.dtype),
-                shape,
-                torch.as_tensor((inst.t_hoi - j0)[None], dtype=body.dtype),
-            )
-            return body25(body, out)[0].double().numpy()
 
     # --- one instance: scene → render → write ----------------------------------------------------------
 
@@ -172,8 +166,7 @@ class _Worker:
         cfg = self.cfg
         W, H = cfg.resolution
         inst, report = self.source.instance(key)
-        verts, joints, obj_verts, tpl = self.meshes(inst)
-        kp25 = self.body25_world(inst)
+        verts, joints, kp25, obj_verts, tpl = self.meshes(inst)
         rng = np.random.default_rng(sample_seed(cfg.seed, "appearance", key))
         person = MeshLayer(
             "person",
@@ -235,16 +228,19 @@ class _Worker:
             name = f"k{len(views):02d}"
             params = view_params(inst, cam, result, joints, kp25, seed=sample_seed(cfg.seed, "view", key, v))
             # Encoding and writing overlap the next view's rendering (cv2 / OpenEXR release the GIL).
-            pending.append(self.writer.submit(write_view, tmp, name, result, params, cfg.color_format))
+            pending.append(self.writer.submit(write_view, tmp, name, result, params, cfg))
             views.append(name)
         for job in pending:
             job.result()  # re-raises a failed write before the instance is published
         atomic_write_json(
             tmp / "instance.json", {"instance": inst.to_json(), "gates": report, "views": views}
         )
+        # The views' files are flushed by the writer thread; instance.json flushes the folder. One rename
+        # publishes it: a reader (or a resume) sees either no instance or a complete one.
         final = out_dir / key
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
+        fsync_path(out_dir)
         if cfg.layout in ("official", "both"):
             write_official(out_dir, final, inst, views)
         return {
@@ -335,17 +331,31 @@ def instance_from_params(params: dict, *, where: str = "params.json") -> HOIInst
     )
 
 
-def write_view(folder: Path, name: str, out: RenderOutput, params: dict, color_format: str) -> None:
+def write_view(folder: Path, name: str, out: RenderOutput, params: dict, cfg: RenderConfig) -> None:
+    """One view's files into the instance's temporary folder, each flushed to disk before returning."""
     from render.exr import write_exr
     from render.images import write_image, write_mask
 
-    write_image(folder / f"{name}_color.{color_format}", out.color)
-    write_mask(folder / f"{name}_person_mask.png", out.person_mask)
-    write_mask(folder / f"{name}_object_mask.png", out.object_mask)
-    write_mask(folder / f"{name}_object_mask_full.png", out.object_mask_full)
-    write_exr(folder / f"{name}_depth.exr", out.depth.astype(np.float32))
-    write_exr(folder / f"{name}_object_coords.exr", out.object_coords.astype(np.float32))
-    atomic_write_json(folder / f"{name}_params.json", params)
+    paths = {
+        "color": folder / f"{name}_color.{cfg.color_format}",
+        "person": folder / f"{name}_person_mask.png",
+        "object": folder / f"{name}_object_mask.png",
+        "object_full": folder / f"{name}_object_mask_full.png",
+        "depth": folder / f"{name}_depth.exr",
+        "coords": folder / f"{name}_object_coords.exr",
+        "params": folder / f"{name}_params.json",
+    }
+    # Written unflushed, then flushed together: one folder fsync (by instance.json) instead of seven.
+    write_image(paths["color"], out.color, fsync=False)
+    write_mask(paths["person"], out.person_mask, fsync=False)
+    write_mask(paths["object"], out.object_mask, fsync=False)
+    write_mask(paths["object_full"], out.object_mask_full, fsync=False)
+    exr = {"compression": cfg.exr_compression, "fsync": False}
+    write_exr(paths["depth"], out.depth.astype(np.float32), **exr)
+    write_exr(paths["coords"], out.object_coords.astype(np.float32), **exr)
+    atomic_write_json(paths["params"], params, fsync=False)
+    for path in paths.values():
+        fsync_path(path)
 
 
 def write_official(out_dir: Path, folder: Path, inst: HOIInstance, views: list[str]) -> None:

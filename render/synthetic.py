@@ -5,12 +5,14 @@ Stages per instance (each draw uses one ``np.random.Generator`` seeded from (glo
 1. **Interaction**: an interaction type compatible with the object category (:data:`INTERACTIONS`).
 2. **Body**: the type's key pose (standing, sitting, crouching, reaching …) plus Gaussian joint
    perturbations, and an adult phenotype (age, weight, height, sex, muscle).
-3. **Fit**: where the pose must match the object size (two-hand holds, pushing a low box), one pose
-   parameter is solved by bisection so that the contact parts meet the surface.
-4. **Contact**: the object is placed in closed form so that the contact parts touch its surface.
-5. **Gates**: contact distance of every contact part < ``contact_tol`` (2 cm) and interpenetration depth
-   < ``penetration_tol``. A failed draw is rejected and re-drawn from the same generator, so the
-   result still depends only on (seed, index).
+3. **Fit**: where the pose must match the object (a grip's width, a table's or a seat's height, clearing the
+   leg), one pose parameter is solved by bisection; hands resting on a top are then levelled.
+4. **Contact**: the object is placed in closed form so that the contact parts touch its surface (a pushed
+   box, a table or a chair's rail also turns to face the hands).
+5. **Gates**: contact distance of every contact part < ``contact_tol`` (2 cm), interpenetration depth
+   < ``penetration_tol``, and support (a grounded object and the feet on the floor; a held object not
+   below the feet). A failed draw is rejected and re-drawn from the same generator, so the result still
+   depends only on (seed, index).
 
 Frames: the pose is built in the pelvis frame (identity global orientation, pelvis at the origin,
 y up, facing +z). The instance's world frame is y up with the floor at ``y = 0``; ``R_hoi`` is a random
@@ -48,7 +50,8 @@ class Interaction:
 
     ``pose``: joint name → axis-angle (canonical axes). ``fit``: joint name → axis-angle per unit of the
     fitted parameter φ ∈ ``fit_range``; the pose is ``pose + φ·fit``. ``contacts``: SMPL part names whose
-    vertices must touch the object.
+    vertices must touch the object. ``grounded``: the object stands on the floor with the person (both
+    must rest on it); otherwise it is held and may only not sink below the feet.
     """
 
     name: str
@@ -60,9 +63,10 @@ class Interaction:
     fit_range: tuple[float, float] = (0.0, 1.0)
     base_yaw_deg: float = 0.0  # object yaw in the pelvis frame (90: a suitcase's narrow side to the leg)
     yaw_jitter_deg: float = 10.0
+    grounded: bool = False
 
 
-_ARMS_FORWARD = {"left_shoulder": (0.0, -1.35, -0.25), "right_shoulder": (0.0, 1.35, 0.25)}
+_ARMS_FORWARD = {"left_shoulder": (0.0, -1.2, -0.25), "right_shoulder": (0.0, 1.2, 0.25)}
 _ARMS_DOWN = {"left_shoulder": (0.0, 0.0, -1.25), "right_shoulder": (0.0, 0.0, 1.25)}
 _SIT = {
     "left_hip": (-HALF_PI, 0.0, 0.05),
@@ -81,6 +85,16 @@ _CROUCH = {
     "spine2": (0.15, 0, 0),
 }
 
+# Legs bend, lowering the hands, per unit of the push and lean fits.
+_KNEE_BEND = {
+    "left_hip": (-1.0, 0, 0),
+    "right_hip": (-1.0, 0, 0),
+    "left_knee": (1.4, 0, 0),
+    "right_knee": (1.4, 0, 0),
+    "left_ankle": (-0.5, 0, 0),
+    "right_ankle": (-0.5, 0, 0),
+}
+
 INTERACTIONS: tuple[Interaction, ...] = (
     Interaction(
         "hold_front",
@@ -89,7 +103,7 @@ INTERACTIONS: tuple[Interaction, ...] = (
         ("left_wrist", "right_wrist"),
         pose={**_ARMS_FORWARD, "left_elbow": (0.0, -0.2, 0.0), "right_elbow": (0.0, 0.2, 0.0)},
         fit={"left_elbow": (0.0, -1.0, 0.0), "right_elbow": (0.0, 1.0, 0.0)},
-        fit_range=(0.0, 1.4),
+        fit_range=(-0.2, 1.4),  # from straight elbows to hands nearly together
     ),
     Interaction(
         "lift_overhead",
@@ -107,6 +121,9 @@ INTERACTIONS: tuple[Interaction, ...] = (
         ("right_wrist",),
         base_yaw_deg=90.0,
         pose={**_ARMS_DOWN, "right_shoulder": (0.0, 0.0, 1.35), "right_elbow": (0.0, 0.0, 0.05)},
+        # The arm abducts just enough for the object to clear the leg.
+        fit={"right_shoulder": (0.0, 0.0, -1.0)},
+        fit_range=(0.0, 0.6),
     ),
     Interaction(
         "sit",
@@ -114,18 +131,30 @@ INTERACTIONS: tuple[Interaction, ...] = (
         "seat",
         ("pelvis", "left_hip", "right_hip"),
         pose={**_SIT, **_ARMS_DOWN, "left_elbow": (0, -0.6, 0), "right_elbow": (0, 0.6, 0)},
+        # Knees rise (thighs up, more flexion) until the feet are no lower than the seat's legs.
+        fit={
+            "left_hip": (0.3, 0, 0),
+            "right_hip": (0.3, 0, 0),
+            "left_knee": (-0.4, 0, 0),
+            "right_knee": (-0.4, 0, 0),
+        },
+        fit_range=(-1.2, 0.0),
+        grounded=True,
     ),
     Interaction(
         "lean_on",
-        ("tablesmall", "trashbin"),
+        ("tablesmall", "chair"),  # the chair's backrest faces the person: hands on its top rail
         "hands_on_top",
         ("left_wrist", "right_wrist"),
         pose={
-            "spine1": (0.3, 0, 0),
-            "spine2": (0.1, 0, 0),
-            "left_shoulder": (0.0, -1.0, -0.9),
-            "right_shoulder": (0.0, 1.0, 0.9),
+            "spine1": (0.1, 0, 0),
+            "left_shoulder": (0.0, -1.5, -0.35),
+            "right_shoulder": (0.0, 1.5, 0.35),
         },
+        # Knees and spine bend until the palms are at the object's height.
+        fit={**_KNEE_BEND, "spine1": (0.3, 0, 0), "spine2": (0.15, 0, 0)},
+        fit_range=(0.0, 1.5),
+        grounded=True,
     ),
     Interaction(
         "push",
@@ -133,15 +162,24 @@ INTERACTIONS: tuple[Interaction, ...] = (
         "push",
         ("left_wrist", "right_wrist"),
         pose={**_CROUCH, "left_shoulder": (0.0, -1.3, -0.5), "right_shoulder": (0.0, 1.3, 0.5)},
-        fit={
-            "left_hip": (-1.0, 0, 0),
-            "right_hip": (-1.0, 0, 0),
-            "left_knee": (1.4, 0, 0),
-            "right_knee": (1.4, 0, 0),
-            "left_ankle": (-0.5, 0, 0),
-            "right_ankle": (-0.5, 0, 0),
-        },
+        fit=_KNEE_BEND,
         fit_range=(-0.6, 1.2),
+        grounded=True,
+    ),
+    Interaction(
+        "push",
+        ("trashbin",),
+        "push",
+        ("right_wrist",),
+        pose={
+            **_CROUCH,
+            "left_shoulder": (0.0, 0.0, -1.25),
+            "right_shoulder": (0.0, 1.35, 0.35),
+            "right_elbow": (0.0, 0.25, 0.0),
+        },
+        fit=_KNEE_BEND,
+        fit_range=(-0.6, 1.2),
+        grounded=True,
     ),
     Interaction(
         "type_on",
@@ -162,6 +200,7 @@ INTERACTIONS: tuple[Interaction, ...] = (
         "feet_on",
         ("left_ankle", "right_ankle"),
         pose={**_ARMS_DOWN},
+        grounded=True,
     ),
     Interaction(
         "kick",
@@ -169,6 +208,7 @@ INTERACTIONS: tuple[Interaction, ...] = (
         "kick",
         ("right_foot",),
         pose={**_ARMS_DOWN, "right_hip": (-0.45, 0, 0), "right_knee": (0.25, 0, 0), "left_hip": (0.15, 0, 0)},
+        grounded=True,
     ),
 )
 
@@ -182,6 +222,8 @@ class SyntheticConfig:
     pose_noise: float = 0.08
     contact_tol: float = 0.02
     penetration_tol: float = 0.03
+    floor_tol: float = 0.03  # grounded objects and feet: height above the floor
+    dangle_tol: float = 0.12  # sitting: the feet may hang this far above the floor
     max_draws: int = 20
     bisection_steps: int = 10
     age_range: tuple[float, float] = (0.6, 1.0)  # anny: 0.667 young adult … 1.0 old
@@ -190,6 +232,8 @@ class SyntheticConfig:
     muscle_range: tuple[float, float] = (0.3, 0.7)
 
 
+_LEVEL = np.array([0.0, 0.0, 1.0])  # about the body's front axis: raises the left arm, lowers the right
+_ARMS = tuple(f"{side}_{j}" for side in ("left", "right") for j in ("shoulder", "elbow", "wrist"))
 _ARM_CHAIN = frozenset(
     f"{side}_{j}" for side in ("left", "right") for j in ("collar", "shoulder", "elbow", "wrist")
 ) | {"spine1", "spine2", "spine3"}
@@ -203,6 +247,14 @@ def _yaw(angle: float) -> np.ndarray:
     """(3, 3) rotation about the vertical y axis."""
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _yaw_across(points: np.ndarray) -> np.ndarray:
+    """(3, 3) yaw turning the x axis along the horizontal line through two (2, 3) points, z forward."""
+    u = points[1] - points[0]
+    n = np.array([u[2], 0.0, -u[0]])
+    n = n if n[2] >= 0 else -n
+    return _yaw(float(np.arctan2(n[0], n[2])))
 
 
 def _pose_matrices(rotvecs: dict[str, np.ndarray], dtype) -> torch.Tensor:
@@ -278,10 +330,18 @@ class SyntheticGenerator:
     def _part_vertices(self, vertices: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
         return vertices[np.isin(self._parts, [J[n] for n in names])]
 
+    def _off_parts(self, vertices: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+        return vertices[~np.isin(self._parts, [J[n] for n in names])]
+
     # --- placement (closed form, pelvis frame) -------------------------------------------------------------
 
-    def _place(self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate) -> np.ndarray:
-        """Object translation t so that ``R q + t`` touches the contact parts (pelvis frame)."""
+    def _place(
+        self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Object rotation and translation ``(R', t)`` so that ``R' q + t`` touches the contact parts.
+
+        Pelvis frame. Only the push grip changes the rotation: the pushed face turns to the hands.
+        """
         ov = obj.vertices @ R.T
         lo, hi = ov.min(axis=0), ov.max(axis=0)
         lh = self._part_vertices(verts, ("left_wrist",))
@@ -295,14 +355,23 @@ class SyntheticGenerator:
                     (lh[:, 2].mean() + rh[:, 2].mean()) / 2,
                 ]
             )
-            return mid - (lo + hi) / 2
+            t = mid - (lo + hi) / 2
+            # Clear the torso: move the object forward past the body (arms aside) in its x-y span, as far
+            # as the hands still overlap its sides by 2 cm.
+            rest = self._off_parts(verts, _ARMS)
+            t_lo, t_hi = lo + t, hi + t
+            inside = np.all((rest[:, :2] > t_lo[:2]) & (rest[:, :2] < t_hi[:2]), axis=1)
+            if inside.any():
+                need = rest[inside, 2].max() + 0.005 - t_lo[2]
+                room = min(lh[:, 2].max(), rh[:, 2].max()) - 0.02 - t_lo[2]
+                t[2] += max(0.0, min(need, room))
+            return R, t
         if inter.grip == "hang_below":
-            hand = rh
-            return np.array(
+            return R, np.array(
                 [
-                    hand[:, 0].mean() - (lo[0] + hi[0]) / 2,
-                    hand[:, 1].min() - hi[1],
-                    hand[:, 2].mean() - (lo[2] + hi[2]) / 2,
+                    rh[:, 0].mean() - (lo[0] + hi[0]) / 2,
+                    rh[:, 1].min() - hi[1],
+                    rh[:, 2].mean() - (lo[2] + hi[2]) / 2,
                 ]
             )
         if inter.grip == "seat":
@@ -312,22 +381,24 @@ class SyntheticGenerator:
             # Height of the sitting surface there (the chair's backrest is higher and elsewhere).
             surf = self._surface_samples(obj) @ R.T
             below = np.linalg.norm(surf[:, [0, 2]] + xz - low[:, [0, 2]].mean(axis=0), axis=1) < 0.08
-            return np.array([xz[0], seat[:, 1].min() - surf[below, 1].max(), xz[1]])
+            return R, np.array([xz[0], seat[:, 1].min() - surf[below, 1].max(), xz[1]])
         if inter.grip == "hands_on_top":
-            hands = np.concatenate([lh, rh])
+            # Each hand rests on its lowest centimetre; the object's x axis runs through both (so a chair's
+            # narrow top rail lies under both hands).
+            low = [h[h[:, 1] < h[:, 1].min() + 0.01].mean(axis=0) for h in (lh, rh)]
+            R = _yaw_across(np.stack(low))
+            ov = obj.vertices @ R.T
+            hi = ov.max(axis=0)
             top = ov[ov[:, 1] > hi[1] - 0.01]
-            xz = hands[:, [0, 2]].mean(axis=0) - top[:, [0, 2]].mean(axis=0)
+            xz = 0.5 * (low[0] + low[1])[[0, 2]] - top[:, [0, 2]].mean(axis=0)
             palms = 0.5 * (lh[:, 1].min() + rh[:, 1].min())  # split any height difference between hands
-            return np.array([xz[0], palms - hi[1], xz[1]])
+            return R, np.array([xz[0], palms - hi[1], xz[1]])
         if inter.grip == "push":
-            hands = np.concatenate([lh, rh])
-            return np.array(
-                [hands[:, 0].mean() - (lo[0] + hi[0]) / 2, feet_y - lo[1], hands[:, 2].max() - lo[2]]
-            )
+            return self._place_push(inter, verts, R, obj)
         if inter.grip == "feet_on":
             feet = self._part_vertices(verts, ("left_foot", "right_foot", "left_ankle", "right_ankle"))
             c = feet[:, [0, 2]].mean(axis=0)
-            return np.array([c[0] - (lo[0] + hi[0]) / 2, feet_y - hi[1], c[1] - (lo[2] + hi[2]) / 2])
+            return R, np.array([c[0] - (lo[0] + hi[0]) / 2, feet_y - hi[1], c[1] - (lo[2] + hi[2]) / 2])
         if inter.grip == "kick":
             foot = self._part_vertices(verts, ("right_foot",))
             tip = foot[foot[:, 2].argmax()]
@@ -337,21 +408,58 @@ class SyntheticGenerator:
             for _ in range(4):
                 gap = np.linalg.norm(foot - centre, axis=1).min() - radius
                 centre[2] -= gap
-            return centre - (lo + hi) / 2
+            return R, centre - (lo + hi) / 2
         raise ValueError(f"unknown grip {inter.grip!r}")
+
+    def _place_push(
+        self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The object on the floor, its near face touching the front of every contact hand."""
+        hands = [self._part_vertices(verts, (p,)) for p in inter.contacts]
+        n = R @ np.array([0.0, 0.0, 1.0])  # push direction (horizontal)
+        if len(hands) == 2:  # turn the face parallel to the line through both palms
+            for _ in range(2):
+                R = _yaw_across(np.stack([h[np.argmax(h @ n)] for h in hands]))
+                n = R @ np.array([0.0, 0.0, 1.0])
+        tips = np.stack([h[np.argmax(h @ n)] for h in hands])
+        side = np.array([n[2], 0.0, -n[0]])
+        surf = self._surface_samples(obj) @ R.T
+        ty = verts[:, 1].min() - (obj.vertices @ R.T)[:, 1].min()
+        # The object's surface at the hands' height, around its lateral centre (a tapered bin's
+        # radius depends on the height).
+        band = surf[np.abs(surf[:, 1] + ty - tips[:, 1].mean()) < 0.02]
+        band = band if len(band) else surf
+        centre = 0.5 * ((band @ side).min() + (band @ side).max())
+        near = band[np.abs(band @ side - centre) < 0.03]
+        near = near if len(near) else band
+        t = n * ((tips @ n).max() - (near @ n).min()) + side * ((tips @ side).mean() - centre)
+        return R, t + np.array([0.0, ty, 0.0])
 
     def _fit_residual(
         self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate
     ) -> float:
         """Signed mismatch whose root makes the pose fit the object (decreasing in φ)."""
         ov = obj.vertices @ R.T
-        lh = self._part_vertices(verts, ("left_wrist",))
-        rh = self._part_vertices(verts, ("right_wrist",))
+        hands = [self._part_vertices(verts, (p,)) for p in inter.contacts if p.endswith("wrist")]
+        feet_y = verts[:, 1].min()
         if inter.grip == "two_hand":
+            lh, rh = hands
             return float((lh[:, 0].min() - rh[:, 0].max()) - (ov[:, 0].max() - ov[:, 0].min()))
         if inter.grip == "push":  # hands at 85 % of the object's height above the floor
-            hands_y = np.concatenate([lh, rh])[:, 1].mean()
-            return float(hands_y - verts[:, 1].min() - 0.85 * (ov[:, 1].max() - ov[:, 1].min()))
+            hands_y = np.concatenate(hands)[:, 1].mean()
+            return float(hands_y - feet_y - 0.85 * (ov[:, 1].max() - ov[:, 1].min()))
+        if inter.grip == "hands_on_top":  # palms at the object's height above the floor
+            palms = np.mean([h[:, 1].min() for h in hands])
+            return float(palms - feet_y - (ov[:, 1].max() - ov[:, 1].min()))
+        if inter.grip == "seat":  # the feet no lower than the seat's legs
+            R2, t = self._place(inter, verts, R, obj)
+            return float(feet_y - ((obj.vertices @ R2.T)[:, 1].min() + t[1]))
+        if inter.grip == "hang_below":  # > 0 while the object overlaps the body away from the arm
+            R2, t = self._place(inter, verts, R, obj)
+            ov2 = obj.vertices @ R2.T + t
+            rest = self._off_parts(verts, ("right_shoulder", "right_elbow", "right_wrist"))
+            inside = np.all((rest > ov2.min(axis=0) + 0.005) & (rest < ov2.max(axis=0) - 0.005), axis=1)
+            return float(inside.sum()) - 0.5
         return 0.0
 
     # --- gates ---------------------------------------------------------------------------------------
@@ -371,7 +479,22 @@ class SyntheticGenerator:
         lo, hi = mesh.bounds
         near = verts[np.all((verts > lo - 1e-3) & (verts < hi + 1e-3), axis=1)]
         depth = float(trimesh.proximity.signed_distance(mesh, near).max()) if len(near) else 0.0
-        return {"contact_m": contact, "penetration_m": max(depth, 0.0)}
+        return {
+            "contact_m": contact,
+            "penetration_m": max(depth, 0.0),
+            # Object bottom minus the person's lowest point: whichever is higher floats above the floor.
+            "floor_gap_m": float(lo[1] - verts[:, 1].min()),
+        }
+
+    def _passes(self, inter: Interaction, report: dict) -> bool:
+        c = self.cfg
+        if max(report["contact_m"].values()) >= c.contact_tol or report["penetration_m"] >= c.penetration_tol:
+            return False
+        gap = report["floor_gap_m"]
+        if not inter.grounded:  # a held object may not reach below the feet (it would lift the person)
+            return gap > -c.floor_tol
+        feet_tol = c.dangle_tol if inter.grip == "seat" else c.floor_tol
+        return -feet_tol < gap < c.floor_tol
 
     # --- one instance --------------------------------------------------------------------------------
 
@@ -394,7 +517,7 @@ class SyntheticGenerator:
         # Arms that must meet the object get less noise: the contact is placed, not searched for.
         hands = any(p.endswith("wrist") for p in inter.contacts)
         noise = {
-            n: rng.normal(scale=cfg.pose_noise * (0.35 if hands and n in _ARM_CHAIN else 1.0), size=3)
+            n: rng.normal(scale=cfg.pose_noise * (0.2 if hands and n in _ARM_CHAIN else 1.0), size=3)
             for n in SMPL_JOINT_NAMES[1:]
         }
         yaw = np.deg2rad(inter.base_yaw_deg + rng.uniform(-inter.yaw_jitter_deg, inter.yaw_jitter_deg))
@@ -412,14 +535,14 @@ class SyntheticGenerator:
         if inter.fit:
             residual = lambda p: self._fit_residual(inter, self._root_body(rotvecs(p), shape)[0], R, obj)  # noqa: E731
             phi = self._bisect(residual, *inter.fit_range)
-        verts, pose = self._root_body(rotvecs(phi), shape)
-        t = self._place(inter, verts, R, obj)
+        pose_vecs = rotvecs(phi)
+        if inter.grip == "hands_on_top":
+            pose_vecs = self._level_palms(pose_vecs, shape)
+        verts, pose = self._root_body(pose_vecs, shape)
+        R, t = self._place(inter, verts, R, obj)
         report = self._gates(inter, verts, R, t, obj)
-        report.update(interaction=inter.name, object=obj_name)
-        if (
-            max(report["contact_m"].values()) >= cfg.contact_tol
-            or report["penetration_m"] >= cfg.penetration_tol
-        ):
+        report.update(interaction=inter.name, object=obj_name, fit=float(phi))
+        if not self._passes(inter, report):
             return None, report
         # World frame: a random yaw about the pelvis, the floor at y = 0.
         pose = pose.double().numpy()
@@ -440,10 +563,26 @@ class SyntheticGenerator:
         )
         return inst, report
 
+    def _level_palms(self, rotvecs: dict[str, np.ndarray], shape: np.ndarray) -> dict[str, np.ndarray]:
+        """The pose with one shoulder raised and the other lowered (by ψ) until both palms are level."""
+
+        def level(psi: float) -> dict[str, np.ndarray]:
+            out = dict(rotvecs)
+            out["left_shoulder"] = out["left_shoulder"] + psi * _LEVEL
+            out["right_shoulder"] = out["right_shoulder"] + psi * _LEVEL
+            return out
+
+        def tilt(psi: float) -> float:  # right palm minus left palm: decreasing in ψ
+            v = self._root_body(level(psi), shape)[0]
+            right = self._part_vertices(v, ("right_wrist",))[:, 1].min()
+            return float(right - self._part_vertices(v, ("left_wrist",))[:, 1].min())
+
+        return level(self._bisect(tilt, -0.3, 0.3))
+
     def _bisect(self, g: Callable[[float], float], lo: float, hi: float) -> float:
         g_lo, g_hi = g(lo), g(hi)
-        if g_lo * g_hi > 0:  # no root in range: take the closer end
-            return lo if abs(g_lo) < abs(g_hi) else hi
+        if g_lo * g_hi > 0:  # no root in range: take the closer end (the lower on a tie)
+            return lo if abs(g_lo) <= abs(g_hi) else hi
         for _ in range(self.cfg.bisection_steps):
             mid = 0.5 * (lo + hi)
             g_mid = g(mid)

@@ -15,7 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_json", "atomic_write_text"]
+__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_json", "atomic_write_text", "fsync_path"]
 
 
 @functools.cache
@@ -28,11 +28,14 @@ def _umask() -> int:
     return 0o022
 
 
-def _fsync_dir(folder: Path) -> None:
-    # Makes the rename itself durable on POSIX; directories cannot be opened this way on Windows.
-    if os.name != "posix":
+def fsync_path(path: str | Path) -> None:
+    """Flush a file, or a folder's entries (which makes renames into it durable), to disk.
+
+    Folders cannot be opened this way on Windows; there only files are flushed.
+    """
+    if os.name != "posix" and Path(path).is_dir():
         return
-    fd = os.open(folder, os.O_RDONLY)
+    fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
     finally:
@@ -40,8 +43,11 @@ def _fsync_dir(folder: Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
+def atomic_path(path: str | Path, *, fsync: bool = True) -> Iterator[Path]:
     """Yield a temporary path next to ``path``; on success it is fsynced and renamed onto ``path``.
+
+    ``fsync=False`` keeps the atomic rename but leaves flushing to the caller (e.g. files in a temporary
+    folder that is itself published by one rename, flushed with :func:`fsync_path` off the hot path).
 
     The temporary name keeps the final suffix (``.x.1a2b.tmp.png`` for ``x.png``), so writers that pick
     the format from the extension (``cv2.imwrite``, ``np.savez``, ``trimesh.export``) still work. The
@@ -58,28 +64,30 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         # mkstemp creates 0600; give the final file the permissions a plain open() would.
         os.chmod(tmp, 0o666 & ~_umask())
         yield tmp
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
+        if fsync:
+            with open(tmp, "rb") as fh:
+                os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
         raise
-    _fsync_dir(folder)
+    if fsync:
+        fsync_path(folder)
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+def atomic_write_bytes(path: str | Path, data: bytes, *, fsync: bool = True) -> None:
     """Write ``data`` to ``path`` atomically."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+    with atomic_path(path, fsync=fsync) as tmp, open(tmp, "wb") as fh:
         fh.write(data)
         fh.flush()
 
 
-def atomic_write_text(path: str | Path, text: str, *, encoding: str = "utf-8") -> None:
+def atomic_write_text(path: str | Path, text: str, *, encoding: str = "utf-8", fsync: bool = True) -> None:
     """Write ``text`` to ``path`` atomically."""
-    atomic_write_bytes(path, text.encode(encoding))
+    atomic_write_bytes(path, text.encode(encoding), fsync=fsync)
 
 
-def atomic_write_json(path: str | Path, obj: Any, *, indent: int | None = 2) -> None:
+def atomic_write_json(path: str | Path, obj: Any, *, indent: int | None = 2, fsync: bool = True) -> None:
     """Serialise ``obj`` as JSON (NaN/inf refused: they are not JSON) and write it atomically."""
-    atomic_write_text(path, json.dumps(obj, indent=indent, allow_nan=False) + "\n")
+    atomic_write_text(path, json.dumps(obj, indent=indent, allow_nan=False) + "\n", fsync=fsync)
