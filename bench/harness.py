@@ -77,7 +77,10 @@ def write_results(results: dict, path: Path) -> None:
 def print_table(title: str, results: dict) -> None:
     """One-screen summary: one row per case."""
     cols = ["ours_s", "baseline_s", "speedup", "ours_peak_mb", "baseline_peak_mb", "max_rel_err"]
-    extra = sorted({k for r in results.values() for k in r} - set(cols) - {"note"})
+    # Scalars only: lists (e.g. per-repeat figures) stay in the JSON.
+    extra = sorted(
+        {k for r in results.values() for k, v in r.items() if not isinstance(v, list)} - set(cols) - {"note"}
+    )
     cols += extra
     print(f"\n{title}")
     header = f"{'case':<22}" + "".join(f"{c:>18}" for c in cols)

@@ -7,6 +7,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from bench.harness import run_isolated
 
 
@@ -17,7 +19,7 @@ def case_raster(resolution: int, workers: int, views: int) -> dict:
     return {"ours_s": r["ours_s"], "images_per_s": r["images_per_s"], "workers": workers, "views": views}
 
 
-def case_pipeline_overhead(instances: int, views: int, resolution: int, repeats: int = 5) -> dict:
+def case_pipeline_overhead(instances: int, views: int, resolution: int, repeats: int = 7) -> dict:
     """Full raster pipeline with writing (ours) vs raw renderer calls on the same scenes (baseline).
 
     Instances come from a dataset rendered beforehand (``source=dataset``), so instance generation is
@@ -34,21 +36,30 @@ def case_pipeline_overhead(instances: int, views: int, resolution: int, repeats:
             RenderConfig, None, [f"out={tmp}/ours", "source=dataset", f"root={tmp}/src", "seed=3", *base]
         )
         worker = _Worker(cfg)  # warm start: imports, EGL, body model
-        ours, raw = float("inf"), float("inf")
-        for rep in range(repeats):  # best of `repeats` for each, interleaved: this machine is noisy
+        ours, raw = [], []
+        # Interleaved pairs, and the median of the per-pair ratios: this machine's speed drifts by tens of
+        # per cent between runs, and a ratio of adjacent timings cancels most of that drift.
+        for rep in range(repeats):
             worker.scene_log = []
             out = Path(tmp) / f"ours{rep}"
             out.mkdir()
             t0 = time.perf_counter()
             for key in worker.source.keys():
                 worker.run(key, out)
-            ours = min(ours, time.perf_counter() - t0)
+            ours.append(time.perf_counter() - t0)
             scenes = worker.scene_log
             t0 = time.perf_counter()
             for scene in scenes:
                 worker.renderer.render(scene)
-            raw = min(raw, time.perf_counter() - t0)
-    return {"ours_s": ours, "baseline_s": raw, "overhead": ours / raw - 1.0, "images": len(scenes)}
+            raw.append(time.perf_counter() - t0)
+    ratios = [o / r for o, r in zip(ours, raw, strict=True)]
+    return {
+        "ours_s": float(np.median(ours)),
+        "baseline_s": float(np.median(raw)),
+        "overhead": float(np.median(ratios)) - 1.0,
+        "overhead_per_repeat": [x - 1.0 for x in ratios],
+        "images": len(scenes),
+    }
 
 
 def case_pathtrace(resolution: int, views: int) -> dict:

@@ -17,7 +17,7 @@ from typing import Literal
 import numpy as np
 import OpenEXR
 
-from hoi.io.atomic import atomic_path
+from hoi.io.atomic import output_path
 
 __all__ = ["read_exr", "read_exr_channels", "write_exr"]
 
@@ -39,9 +39,11 @@ def write_exr(
     channel_names: Sequence[str] | None = None,
     *,
     compression: Literal["zip", "rle", "piz", "none"] = "zip",
+    atomic: bool = True,
     fsync: bool = True,
 ) -> None:
-    """Write a float (H, W) or (H, W, C) array as float32 EXR, atomically (temp file + os.replace).
+    """Write a float (H, W) or (H, W, C) array as float32 EXR, atomically (temp file + os.replace; see
+    :func:`hoi.io.atomic.output_path` for ``atomic`` and ``fsync``).
 
     Float64 input is cast to float32; integer or boolean input is refused.
     """
@@ -69,7 +71,7 @@ def write_exr(
         "type": OpenEXR.scanlineimage,
         _ORDER_KEY: ",".join(names),
     }
-    with atomic_path(path, fsync=fsync) as tmp, OpenEXR.File(header, channels) as f:
+    with output_path(path, atomic=atomic, fsync=fsync) as tmp, OpenEXR.File(header, channels) as f:
         f.write(str(tmp))
 
 

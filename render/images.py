@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hoi.io.atomic import atomic_path
+from hoi.io.atomic import output_path
 
 __all__ = ["contact_sheet", "mask_overlay", "write_image", "write_mask"]
 
@@ -34,8 +34,11 @@ def _as_rgb_uint8(array: np.ndarray, what: str) -> np.ndarray:
     return a
 
 
-def write_image(path: str | Path, array: np.ndarray, *, jpeg_quality: int = 95, fsync: bool = True) -> None:
-    """Write (H, W, 3) RGB or (H, W) grey uint8 as PNG or JPEG (chosen by the extension), atomically."""
+def write_image(
+    path: str | Path, array: np.ndarray, *, jpeg_quality: int = 95, atomic: bool = True, fsync: bool = True
+) -> None:
+    """Write (H, W, 3) RGB or (H, W) grey uint8 as PNG or JPEG (chosen by the extension), atomically
+    (see :func:`hoi.io.atomic.output_path` for ``atomic`` and ``fsync``)."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in _SUFFIXES:
@@ -45,17 +48,17 @@ def write_image(path: str | Path, array: np.ndarray, *, jpeg_quality: int = 95, 
         raise ValueError(f"write_image {path}: expected (H, W) or (H, W, 3) uint8, got {a.shape} {a.dtype}")
     out = a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
     params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if suffix != ".png" else []
-    with atomic_path(path, fsync=fsync) as tmp:
+    with output_path(path, atomic=atomic, fsync=fsync) as tmp:
         if not cv2.imwrite(str(tmp), np.ascontiguousarray(out), params):
             raise OSError(f"cv2 could not write {path}")
 
 
-def write_mask(path: str | Path, mask: np.ndarray, *, fsync: bool = True) -> None:
+def write_mask(path: str | Path, mask: np.ndarray, *, atomic: bool = True, fsync: bool = True) -> None:
     """Write a (H, W) bool mask as 0 / 255 (PNG is lossless; JPEG needs thresholding at 127 on load)."""
     m = np.asarray(mask)
     if m.ndim != 2 or m.dtype != bool:
         raise ValueError(f"write_mask {path}: expected a (H, W) bool mask, got {m.shape} {m.dtype}")
-    write_image(path, m.astype(np.uint8) * 255, fsync=fsync)
+    write_image(path, m.astype(np.uint8) * 255, atomic=atomic, fsync=fsync)
 
 
 def mask_overlay(color: np.ndarray, person_mask: np.ndarray, object_mask: np.ndarray, *, alpha: float = 0.5):

@@ -226,9 +226,9 @@ class _Worker:
                 continue
             ratios.append(result.visible_ratio)
             name = f"k{len(views):02d}"
-            params = view_params(inst, cam, result, joints, kp25, seed=sample_seed(cfg.seed, "view", key, v))
-            # Encoding and writing overlap the next view's rendering (cv2 / OpenEXR release the GIL).
-            pending.append(self.writer.submit(write_view, tmp, name, result, params, cfg))
+            # Annotation, encoding and writing overlap the next view's rendering (cv2 / OpenEXR release the GIL).
+            view = (inst, cam, result, joints, kp25, sample_seed(cfg.seed, "view", key, v))
+            pending.append(self.writer.submit(_annotate_and_write, tmp, name, view, cfg))
             views.append(name)
         for job in pending:
             job.result()  # re-raises a failed write before the instance is published
@@ -331,6 +331,11 @@ def instance_from_params(params: dict, *, where: str = "params.json") -> HOIInst
     )
 
 
+def _annotate_and_write(folder: Path, name: str, view: tuple, cfg: RenderConfig) -> None:
+    inst, cam, out, joints, kp25, seed = view
+    write_view(folder, name, out, view_params(inst, cam, out, joints, kp25, seed=seed), cfg)
+
+
 def write_view(folder: Path, name: str, out: RenderOutput, params: dict, cfg: RenderConfig) -> None:
     """One view's files into the instance's temporary folder, each flushed to disk before returning."""
     from render.exr import write_exr
@@ -345,15 +350,17 @@ def write_view(folder: Path, name: str, out: RenderOutput, params: dict, cfg: Re
         "coords": folder / f"{name}_object_coords.exr",
         "params": folder / f"{name}_params.json",
     }
-    # Written unflushed, then flushed together: one folder fsync (by instance.json) instead of seven.
-    write_image(paths["color"], out.color, fsync=False)
-    write_mask(paths["person"], out.person_mask, fsync=False)
-    write_mask(paths["object"], out.object_mask, fsync=False)
-    write_mask(paths["object_full"], out.object_mask_full, fsync=False)
-    exr = {"compression": cfg.exr_compression, "fsync": False}
+    # Written in place (the folder is private and published by one rename) and flushed below, so the
+    # folder is flushed once (by instance.json) rather than once per file.
+    kw = {"atomic": False, "fsync": False}
+    write_image(paths["color"], out.color, **kw)
+    write_mask(paths["person"], out.person_mask, **kw)
+    write_mask(paths["object"], out.object_mask, **kw)
+    write_mask(paths["object_full"], out.object_mask_full, **kw)
+    exr = {"compression": cfg.exr_compression, **kw}
     write_exr(paths["depth"], out.depth.astype(np.float32), **exr)
     write_exr(paths["coords"], out.object_coords.astype(np.float32), **exr)
-    atomic_write_json(paths["params"], params, fsync=False)
+    paths["params"].write_text(json.dumps(params, indent=2, allow_nan=False) + "\n")
     for path in paths.values():
         fsync_path(path)
 

@@ -15,7 +15,14 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_json", "atomic_write_text", "fsync_path"]
+__all__ = [
+    "atomic_path",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "atomic_write_text",
+    "fsync_path",
+    "output_path",
+]
 
 
 @functools.cache
@@ -74,6 +81,25 @@ def atomic_path(path: str | Path, *, fsync: bool = True) -> Iterator[Path]:
         raise
     if fsync:
         fsync_path(folder)
+
+
+@contextlib.contextmanager
+def output_path(path: str | Path, *, atomic: bool = True, fsync: bool = True) -> Iterator[Path]:
+    """:func:`atomic_path`, or with ``atomic=False`` the path itself (for files inside a private temporary
+    folder that is published as a whole by one rename), flushed afterwards if ``fsync``."""
+    if atomic:
+        with atomic_path(path, fsync=fsync) as tmp:
+            yield tmp
+        return
+    path = Path(path)
+    try:
+        yield path
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+        raise
+    if fsync:
+        fsync_path(path)
 
 
 def atomic_write_bytes(path: str | Path, data: bytes, *, fsync: bool = True) -> None:
