@@ -20,6 +20,7 @@ from hoi.io import (
     atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
+    output_path,
     safe_load_pickle,
     safe_loads_pickle,
 )
@@ -225,3 +226,19 @@ def test_exception_mid_write_leaves_no_file(tmp_path):
 def test_atomic_path_needs_existing_folder(tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         atomic_write_bytes(tmp_path / "missing" / "x.bin", b"")
+
+
+def test_output_path_in_place_writes_directly_and_removes_a_failed_file(tmp_path):
+    target = tmp_path / "view.png"
+    with output_path(target, atomic=False) as path:
+        assert path == target  # no temporary name: the folder itself is the unit published by rename
+        assert cv2.imwrite(str(path), np.zeros((3, 4), np.uint8))
+    assert cv2.imread(str(target), cv2.IMREAD_GRAYSCALE).shape == (3, 4)
+    with pytest.raises(RuntimeError), output_path(tmp_path / "half.json", atomic=False, fsync=False) as path:
+        path.write_text('{"half": ')
+        raise RuntimeError("failed mid-write")
+    assert [p.name for p in tmp_path.iterdir()] == ["view.png"]
+    with output_path(tmp_path / "a.txt") as tmp:  # the default stays atomic
+        assert tmp != tmp_path / "a.txt"
+        tmp.write_text("x")
+    assert (tmp_path / "a.txt").read_text() == "x"

@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
-from hoi.io.atomic import atomic_path, atomic_write_bytes, atomic_write_json, atomic_write_text
+from hoi.io.atomic import (
+    atomic_path,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    fsync_path,
+    output_path,
+)
 from hoi.io.safe_pickle import (
     ALLOWED_GLOBALS,
     SafeUnpickler,
@@ -19,6 +26,8 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "fsync_path",
+    "output_path",
     "safe_load_pickle",
     "safe_loads_pickle",
 ]

@@ -72,8 +72,7 @@ def atomic_path(path: str | Path, *, fsync: bool = True) -> Iterator[Path]:
         os.chmod(tmp, 0o666 & ~_umask())
         yield tmp
         if fsync:
-            with open(tmp, "rb") as fh:
-                os.fsync(fh.fileno())
+            fsync_path(tmp)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
