@@ -110,6 +110,8 @@ class _Worker:
         self.backgrounds = BackgroundFolder(cfg.background_dir) if cfg.background_dir else None
         self.templates: dict[str, ObjectTemplate] = {}
         self.scene_log: list[Scene] | None = None  # benchmarks set a list to record every rendered scene
+        # Two helper threads overlap the renderer: one draws the next views, one annotates and writes.
+        self.prep = ThreadPoolExecutor(max_workers=1, thread_name_prefix="render-prep")
         self.writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="render-writer")
         W, H = cfg.resolution
         self.K = kinect_intrinsics(W, H)
@@ -160,11 +162,27 @@ class _Worker:
             tpl,
         )
 
+    # --- one view's camera and background ------------------------------------------------------------
+
+    def _draw_camera_and_background(
+        self, points: np.ndarray, rng: np.random.Generator
+    ) -> tuple[Camera, np.ndarray]:
+        W, H = self.cfg.resolution
+        cam = sample_views(points, 1, self.K, W, H, self.cfg.cameras, rng)[0]
+        bg = self.backgrounds.sample(W, H, rng) if self.backgrounds else procedural_background(W, H, rng)
+        return cam, bg
+
+    def _draw_view(
+        self, key: str, v: int, points: np.ndarray
+    ) -> tuple[np.random.Generator, Camera, np.ndarray]:
+        """The first draw of view ``v``, and its generator (for redraws)."""
+        rng = np.random.default_rng(sample_seed(self.cfg.seed, "view", key, v))
+        return (rng, *self._draw_camera_and_background(points, rng))
+
     # --- one instance: scene → render → write ----------------------------------------------------------
 
     def run(self, key: str, out_dir: Path) -> dict:
         cfg = self.cfg
-        W, H = cfg.resolution
         inst, report = self.source.instance(key)
         verts, joints, kp25, obj_verts, tpl = self.meshes(inst)
         rng = np.random.default_rng(sample_seed(cfg.seed, "appearance", key))
@@ -198,15 +216,16 @@ class _Worker:
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         views, dropped, ratios, pending = [], 0, [], []
+        # Each view's first camera and background are drawn ahead, on the prep thread, while the previous
+        # view renders. Redraws continue the same generator, so the draws are the same as in sequence.
+        ahead = {v: self.prep.submit(self._draw_view, key, v, points) for v in range(min(2, cfg.views))}
         for v in range(cfg.views):
-            vrng = np.random.default_rng(sample_seed(cfg.seed, "view", key, v))
-            for _attempt in range(cfg.view_redraws + 1):
-                cam = sample_views(points, 1, self.K, W, H, cfg.cameras, vrng)[0]
-                bg = (
-                    self.backgrounds.sample(W, H, vrng)
-                    if self.backgrounds
-                    else procedural_background(W, H, vrng)
-                )
+            vrng, cam, bg = ahead.pop(v).result()
+            if v + 2 < cfg.views:
+                ahead[v + 2] = self.prep.submit(self._draw_view, key, v + 2, points)
+            for attempt in range(cfg.view_redraws + 1):
+                if attempt:
+                    cam, bg = self._draw_camera_and_background(points, vrng)
                 scene = Scene(
                     camera=cam,
                     person=person,
@@ -360,7 +379,8 @@ def write_view(folder: Path, name: str, out: RenderOutput, params: dict, cfg: Re
     exr = {"compression": cfg.exr_compression, **kw}
     write_exr(paths["depth"], out.depth.astype(np.float32), **exr)
     write_exr(paths["coords"], out.object_coords.astype(np.float32), **exr)
-    paths["params"].write_text(json.dumps(params, indent=2, allow_nan=False) + "\n")
+    # Compact: the indenting encoder is pure Python and costs ~10x the C one, per view.
+    paths["params"].write_text(json.dumps(params, allow_nan=False) + "\n")
     for path in paths.values():
         fsync_path(path)
 
