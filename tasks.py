@@ -6,13 +6,17 @@ Each task reads top to bottom as its stages; the work itself lives in ``hoi/``, 
 
 from __future__ import annotations
 
+import functools
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from invoke import task
+import invoke
 
 from hoi.latent_build import LatentBuildConfig
+
+# Long flags only: invoke's automatic short flags gave `render` a `-h` (for --shard) that shadowed help.
+task = functools.partial(invoke.task, auto_shortflags=False)
 
 ROOT = Path(__file__).resolve().parent
 
