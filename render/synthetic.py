@@ -10,8 +10,8 @@ Stages per instance (each draw uses one ``np.random.Generator`` seeded from (glo
 4. **Contact**: the object is placed in closed form so that the contact parts touch its surface (a pushed
    box, a table or a chair's rail also turns to face the hands).
 5. **Gates**: contact distance of every contact part < ``contact_tol`` (2 cm), interpenetration depth
-   < ``penetration_tol``, and support (a grounded object and the feet on the floor; a held object not
-   below the feet). A failed draw is rejected and re-drawn from the same generator, so the result still
+   < ``penetration_tol``, and support (a grounded object and the feet on the floor, both feet where the
+   key pose plants them; a held object not below the feet). A failed draw is rejected and re-drawn from the same generator, so the result still
    depends only on (seed, index).
 
 Frames: the pose is built in the pelvis frame (identity global orientation, pelvis at the origin,
@@ -36,7 +36,14 @@ from hoi.instance import HOIInstance, sample_seed
 from hoi.objects import DEFAULT_OBJECTS, ObjectTemplate, make_default_object
 from hoi.rotations import axis_angle_to_matrix
 
-__all__ = ["INTERACTIONS", "Interaction", "SyntheticConfig", "SyntheticGenerator"]
+__all__ = [
+    "INTERACTIONS",
+    "GateError",
+    "Interaction",
+    "SyntheticConfig",
+    "SyntheticGenerator",
+    "feet_planted",
+]
 
 J = {name: i for i, name in enumerate(SMPL_JOINT_NAMES)}
 HALF_PI = np.pi / 2
@@ -48,9 +55,9 @@ Grip = Literal["two_hand", "hang_below", "seat", "hands_on_top", "push", "feet_o
 class Interaction:
     """One interaction type.
 
-    ``pose``: joint name → axis-angle (canonical axes). ``fit``: joint name → axis-angle per unit of the
+    ``pose``: joint name → axis-angle (canonical axes); ``variants`` add key-pose offsets to it. ``fit``: joint name → axis-angle per unit of the
     fitted parameter φ ∈ ``fit_range``; the pose is ``pose + φ·fit``. ``contacts``: SMPL part names whose
-    vertices must touch the object. ``grounded``: the object stands on the floor with the person (both
+    vertices must touch the object (``a+b``: either part may). ``grounded``: the object stands on the floor with the person (both
     must rest on it); otherwise it is held and may only not sink below the feet.
     """
 
@@ -64,6 +71,8 @@ class Interaction:
     base_yaw_deg: float = 0.0  # object yaw in the pelvis frame (90: a suitcase's narrow side to the leg)
     yaw_jitter_deg: float = 10.0
     grounded: bool = False
+    # Key poses: (name, joint offsets added to ``pose``); one is drawn per instance.
+    variants: tuple[tuple[str, dict[str, tuple[float, float, float]]], ...] = (("base", {}),)
 
 
 _ARMS_FORWARD = {"left_shoulder": (0.0, -1.2, -0.25), "right_shoulder": (0.0, 1.2, 0.25)}
@@ -85,6 +94,32 @@ _CROUCH = {
     "spine2": (0.15, 0, 0),
 }
 
+# Key-pose offsets (added to an interaction's pose): stances, crouches, gaze.
+_STEP = {"left_hip": (-0.35, 0, 0), "right_hip": (0.25, 0, 0), "left_knee": (0.2, 0, 0)}  # left foot forward
+_WIDE = {"left_hip": (0, 0, 0.2), "right_hip": (0, 0, -0.2)}  # feet apart
+_HALF_CROUCH = {
+    "left_hip": (-0.55, 0, 0),
+    "right_hip": (-0.55, 0, 0),
+    "left_knee": (0.9, 0, 0),
+    "right_knee": (0.9, 0, 0),
+    "left_ankle": (-0.3, 0, 0),
+    "right_ankle": (-0.3, 0, 0),
+    "spine1": (0.2, 0, 0),
+}
+_LOOK_DOWN = {"neck": (0.3, 0, 0), "head": (0.15, 0, 0)}
+_FEET_FORWARD = {"left_knee": (-0.35, 0, 0), "right_knee": (-0.35, 0, 0)}  # seated, shins forward
+_LUNGE = {"left_hip": (-0.45, 0, 0), "right_hip": (0.45, 0, 0), "left_knee": (0.3, 0, 0)}  # right leg back
+_STANDING = (("standing", {}), ("step", _STEP), ("wide", _WIDE), ("looking_down", _LOOK_DOWN))
+
+
+def _merged(*offsets: dict) -> dict:
+    out: dict[str, tuple[float, float, float]] = {}
+    for d in offsets:
+        for k, v in d.items():
+            out[k] = tuple(a + b for a, b in zip(out.get(k, (0.0, 0.0, 0.0)), v, strict=True))
+    return out
+
+
 # Legs bend, lowering the hands, per unit of the push and lean fits.
 _KNEE_BEND = {
     "left_hip": (-1.0, 0, 0),
@@ -104,6 +139,7 @@ INTERACTIONS: tuple[Interaction, ...] = (
         pose={**_ARMS_FORWARD, "left_elbow": (0.0, -0.2, 0.0), "right_elbow": (0.0, 0.2, 0.0)},
         fit={"left_elbow": (0.0, -1.0, 0.0), "right_elbow": (0.0, 1.0, 0.0)},
         fit_range=(-0.2, 1.4),  # from straight elbows to hands nearly together
+        variants=(*_STANDING, ("half_crouch", _merged(_HALF_CROUCH, _LOOK_DOWN))),
     ),
     Interaction(
         "lift_overhead",
@@ -113,6 +149,7 @@ INTERACTIONS: tuple[Interaction, ...] = (
         pose={"left_shoulder": (0.0, -0.3, 1.35), "right_shoulder": (0.0, 0.3, -1.35)},
         fit={"left_elbow": (0.0, 0.0, 1.0), "right_elbow": (0.0, 0.0, -1.0)},
         fit_range=(0.0, 1.5),
+        variants=(("standing", {}), ("step", _STEP), ("wide", _WIDE)),
     ),
     Interaction(
         "carry_side",
@@ -124,6 +161,7 @@ INTERACTIONS: tuple[Interaction, ...] = (
         # The arm abducts just enough for the object to clear the leg.
         fit={"right_shoulder": (0.0, 0.0, -1.0)},
         fit_range=(0.0, 0.6),
+        variants=(("standing", {}), ("walking", _STEP), ("looking_down", _LOOK_DOWN)),
     ),
     Interaction(
         "sit",
@@ -140,6 +178,12 @@ INTERACTIONS: tuple[Interaction, ...] = (
         },
         fit_range=(-1.2, 0.0),
         grounded=True,
+        variants=(
+            ("upright", {}),
+            ("feet_forward", _FEET_FORWARD),
+            ("leaning_forward", {"spine1": (0.25, 0, 0), "spine2": (0.1, 0, 0)}),
+            ("looking_down", _LOOK_DOWN),
+        ),
     ),
     Interaction(
         "lean_on",
@@ -155,6 +199,11 @@ INTERACTIONS: tuple[Interaction, ...] = (
         fit={**_KNEE_BEND, "spine1": (0.3, 0, 0), "spine2": (0.15, 0, 0)},
         fit_range=(0.0, 1.5),
         grounded=True,
+        variants=(
+            ("standing", {}),
+            ("right_leg_back", {"right_hip": (0.35, 0, 0)}),
+            ("looking_down", _LOOK_DOWN),
+        ),
     ),
     Interaction(
         "push",
@@ -165,6 +214,7 @@ INTERACTIONS: tuple[Interaction, ...] = (
         fit=_KNEE_BEND,
         fit_range=(-0.6, 1.2),
         grounded=True,
+        variants=(("crouching", {}), ("lunge", _LUNGE)),
     ),
     Interaction(
         "push",
@@ -180,6 +230,7 @@ INTERACTIONS: tuple[Interaction, ...] = (
         fit=_KNEE_BEND,
         fit_range=(-0.6, 1.2),
         grounded=True,
+        variants=(("crouching", {}), ("lunge", _LUNGE)),
     ),
     Interaction(
         "type_on",
@@ -193,14 +244,16 @@ INTERACTIONS: tuple[Interaction, ...] = (
             "left_elbow": (0.0, -0.9, 0.0),
             "right_elbow": (0.0, 0.9, 0.0),
         },
+        variants=(("upright", {}), ("looking_down", _LOOK_DOWN), ("feet_forward", _FEET_FORWARD)),
     ),
     Interaction(
         "step_on",
         ("yogamat",),
         "feet_on",
-        ("left_ankle", "right_ankle"),
+        ("left_ankle+left_foot", "right_ankle+right_foot"),  # heel or toes: whichever is down
         pose={**_ARMS_DOWN},
         grounded=True,
+        variants=(("standing", {}), ("squat", _HALF_CROUCH), ("looking_down", _LOOK_DOWN)),
     ),
     Interaction(
         "kick",
@@ -209,6 +262,11 @@ INTERACTIONS: tuple[Interaction, ...] = (
         ("right_foot",),
         pose={**_ARMS_DOWN, "right_hip": (-0.45, 0, 0), "right_knee": (0.25, 0, 0), "left_hip": (0.15, 0, 0)},
         grounded=True,
+        variants=(
+            ("swing", {}),
+            ("high", {"right_hip": (-0.3, 0, 0), "right_knee": (0.15, 0, 0)}),
+            ("low", {"right_hip": (0.2, 0, 0)}),
+        ),
     ),
 )
 
@@ -232,7 +290,34 @@ class SyntheticConfig:
     muscle_range: tuple[float, float] = (0.3, 0.7)
 
 
-_LEVEL = np.array([0.0, 0.0, 1.0])  # about the body's front axis: raises the left arm, lowers the right
+_LEFT_FOOT, _RIGHT_FOOT = ("left_ankle", "left_foot"), ("right_ankle", "right_foot")
+_ONE_FOOT_UP = frozenset({"step", "walking"})  # key poses with a foot off the floor by design
+
+
+def feet_planted(inter: Interaction, variant: str) -> bool:
+    """Whether both feet stand on the floor (not sitting, kicking or mid-step)."""
+    return inter.grip not in ("seat", "kick") and variant not in _ONE_FOOT_UP
+
+
+def _plus(rotvecs: dict[str, np.ndarray], offsets: dict) -> dict[str, np.ndarray]:
+    out = dict(rotvecs)
+    for n, v in offsets.items():
+        out[n] = out[n] + np.asarray(v)
+    return out
+
+
+def _raise_left_arm(psi: float) -> dict[str, np.ndarray]:
+    # About the body's front axis: raises the left arm and lowers the right.
+    return {"left_shoulder": np.array([0.0, 0.0, psi]), "right_shoulder": np.array([0.0, 0.0, psi])}
+
+
+def _raise_left_foot(psi: float) -> dict[str, np.ndarray]:
+    # Bends one knee (the hip flexing half as much keeps the shin upright): raises that foot only.
+    bend = np.array([1.0, 0.0, 0.0])
+    side = "left" if psi > 0 else "right"
+    return {f"{side}_knee": abs(psi) * bend, f"{side}_hip": -0.5 * abs(psi) * bend}
+
+
 _ARMS = tuple(f"{side}_{j}" for side in ("left", "right") for j in ("shoulder", "elbow", "wrist"))
 _ARM_CHAIN = frozenset(
     f"{side}_{j}" for side in ("left", "right") for j in ("collar", "shoulder", "elbow", "wrist")
@@ -471,7 +556,7 @@ class SyntheticGenerator:
         samples = cKDTree(self._surface_samples(obj) @ R.T + t)
         contact = {}
         for part in inter.contacts:
-            pts = self._part_vertices(verts, (part,))
+            pts = self._part_vertices(verts, tuple(part.split("+")))
             # Exact distances only for the vertices nearest to a dense surface sample (a prefilter).
             approx, _ = samples.query(pts, k=1)
             near = pts[np.argsort(approx)[:32]]
@@ -484,11 +569,19 @@ class SyntheticGenerator:
             "penetration_m": max(depth, 0.0),
             # Object bottom minus the person's lowest point: whichever is higher floats above the floor.
             "floor_gap_m": float(lo[1] - verts[:, 1].min()),
+            "feet_gap_m": float(
+                abs(
+                    self._part_vertices(verts, _LEFT_FOOT)[:, 1].min()
+                    - self._part_vertices(verts, _RIGHT_FOOT)[:, 1].min()
+                )
+            ),
         }
 
-    def _passes(self, inter: Interaction, report: dict) -> bool:
+    def _passes(self, inter: Interaction, variant: str, report: dict) -> bool:
         c = self.cfg
         if max(report["contact_m"].values()) >= c.contact_tol or report["penetration_m"] >= c.penetration_tol:
+            return False
+        if feet_planted(inter, variant) and report["feet_gap_m"] >= c.floor_tol:
             return False
         gap = report["floor_gap_m"]
         if not inter.grounded:  # a held object may not reach below the feet (it would lift the person)
@@ -512,6 +605,7 @@ class SyntheticGenerator:
     def _draw(self, rng: np.random.Generator, instance_id: str, seed: int) -> tuple[HOIInstance | None, dict]:
         cfg = self.cfg
         inter, obj_name = self._pairs[rng.integers(len(self._pairs))]
+        variant, offsets = inter.variants[rng.integers(len(inter.variants))]
         obj = self.template(obj_name)
         shape = self._sample_shape(rng)
         # Arms that must meet the object get less noise: the contact is placed, not searched for.
@@ -522,27 +616,37 @@ class SyntheticGenerator:
         }
         yaw = np.deg2rad(inter.base_yaw_deg + rng.uniform(-inter.yaw_jitter_deg, inter.yaw_jitter_deg))
         R = _yaw(yaw)
+        feet: dict = {}  # levelling of the feet, solved below
 
         def rotvecs(phi: float) -> dict[str, np.ndarray]:
             out = {n: v.copy() for n, v in noise.items()}
-            for n, v in inter.pose.items():
+            for n, v in _merged(inter.pose, offsets, feet).items():
                 out[n] = out[n] + np.asarray(v)
             for n, v in inter.fit.items():
                 out[n] = out[n] + phi * np.asarray(v)
             return out
 
+        # The fit to the object and the levelling of both feet on the floor depend on each other (a knee
+        # bend lowers uneven legs unevenly): alternate them; two rounds settle to well under a centimetre.
         phi = 0.0
-        if inter.fit:
-            residual = lambda p: self._fit_residual(inter, self._root_body(rotvecs(p), shape)[0], R, obj)  # noqa: E731
-            phi = self._bisect(residual, *inter.fit_range)
+        for _round in range(2 if inter.fit else 1):
+            if feet_planted(inter, variant):
+                level = self._level(rotvecs(phi), shape, _raise_left_foot, _LEFT_FOOT, _RIGHT_FOOT, limit=0.8)
+                feet = _merged(feet, level)
+            if inter.fit:
+                residual = lambda p: self._fit_residual(inter, self._root_body(rotvecs(p), shape)[0], R, obj)  # noqa: E731
+                phi = self._bisect(residual, *inter.fit_range)
         pose_vecs = rotvecs(phi)
-        if inter.grip == "hands_on_top":
-            pose_vecs = self._level_palms(pose_vecs, shape)
+        if inter.grip == "hands_on_top":  # both palms on the top
+            pose_vecs = _plus(
+                pose_vecs,
+                self._level(pose_vecs, shape, _raise_left_arm, ("left_wrist",), ("right_wrist",), limit=0.3),
+            )
         verts, pose = self._root_body(pose_vecs, shape)
         R, t = self._place(inter, verts, R, obj)
         report = self._gates(inter, verts, R, t, obj)
-        report.update(interaction=inter.name, object=obj_name, fit=float(phi))
-        if not self._passes(inter, report):
+        report.update(interaction=inter.name, variant=variant, object=obj_name, fit=float(phi))
+        if not self._passes(inter, variant, report):
             return None, report
         # World frame: a random yaw about the pelvis, the floor at y = 0.
         pose = pose.double().numpy()
@@ -563,21 +667,24 @@ class SyntheticGenerator:
         )
         return inst, report
 
-    def _level_palms(self, rotvecs: dict[str, np.ndarray], shape: np.ndarray) -> dict[str, np.ndarray]:
-        """The pose with one shoulder raised and the other lowered (by ψ) until both palms are level."""
+    def _level(
+        self,
+        rotvecs: dict[str, np.ndarray],
+        shape: np.ndarray,
+        offsets: Callable[[float], dict[str, np.ndarray]],
+        left: tuple[str, ...],
+        right: tuple[str, ...],
+        limit: float,
+    ) -> dict[str, np.ndarray]:
+        """``offsets(ψ)`` with ψ ∈ [−limit, limit] solved so that the lowest points of the ``left`` and ``right`` parts of the
+        pose plus those offsets are level (``offsets`` must raise the left side relative to the right as ψ
+        grows)."""
 
-        def level(psi: float) -> dict[str, np.ndarray]:
-            out = dict(rotvecs)
-            out["left_shoulder"] = out["left_shoulder"] + psi * _LEVEL
-            out["right_shoulder"] = out["right_shoulder"] + psi * _LEVEL
-            return out
+        def tilt(psi: float) -> float:  # right minus left: decreasing in ψ
+            v = self._root_body(_plus(rotvecs, offsets(psi)), shape)[0]
+            return float(self._part_vertices(v, right)[:, 1].min() - self._part_vertices(v, left)[:, 1].min())
 
-        def tilt(psi: float) -> float:  # right palm minus left palm: decreasing in ψ
-            v = self._root_body(level(psi), shape)[0]
-            right = self._part_vertices(v, ("right_wrist",))[:, 1].min()
-            return float(right - self._part_vertices(v, ("left_wrist",))[:, 1].min())
-
-        return level(self._bisect(tilt, -0.3, 0.3))
+        return offsets(self._bisect(tilt, -limit, limit))
 
     def _bisect(self, g: Callable[[float], float], lo: float, hi: float) -> float:
         g_lo, g_hi = g(lo), g(hi)

@@ -12,7 +12,7 @@ import trimesh
 from hoi.body import build_body_model
 from hoi.body.skeleton import SMPL_JOINT_NAMES
 from hoi.objects import make_default_object
-from render.synthetic import INTERACTIONS, GateError, SyntheticConfig, SyntheticGenerator
+from render.synthetic import INTERACTIONS, GateError, SyntheticConfig, SyntheticGenerator, feet_planted
 
 PAIRS = sorted({(i.name, o) for i in INTERACTIONS for o in i.objects})
 # The interaction types and the objects each must support.
@@ -67,7 +67,7 @@ def test_instances_touch_rest_on_the_floor_and_do_not_interpenetrate(body, inter
     verts, mesh = world_meshes(body, inst)
     parts = body.parts.numpy()
     for part in inter.contacts:
-        pts = verts[parts == SMPL_JOINT_NAMES.index(part)]
+        pts = verts[np.isin(parts, [SMPL_JOINT_NAMES.index(p) for p in part.split("+")])]
         dist = np.abs(trimesh.proximity.closest_point(mesh, pts)[1]).min()
         assert dist < cfg.contact_tol, (part, dist)
     # Points outside the object's box cannot be inside it: the signed distance there is exact anyway.
@@ -83,6 +83,12 @@ def test_instances_touch_rest_on_the_floor_and_do_not_interpenetrate(body, inter
         assert lowest_body < (cfg.dangle_tol if inter.grip == "seat" else cfg.floor_tol)
     else:
         assert lowest_body < cfg.floor_tol  # a held object never lifts the person off the floor
+    if feet_planted(inter, report["variant"]):  # both feet down, not one hovering
+        feet = [
+            verts[np.isin(parts, [SMPL_JOINT_NAMES.index(f"{side}_{p}") for p in ("ankle", "foot")])]
+            for side in ("left", "right")
+        ]
+        assert max(f[:, 1].min() for f in feet) < cfg.floor_tol
     # The gate report describes this instance.
     assert max(report["contact_m"].values()) < cfg.contact_tol
     assert report["penetration_m"] == pytest.approx(max(depth, 0.0), abs=2e-3)
