@@ -16,6 +16,8 @@ from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_
 
 import yaml
 
+from hoi.io.atomic import atomic_write_text
+
 __all__ = [
     "ConfigError",
     "apply_overrides",
@@ -170,7 +172,4 @@ def config_to_dict(cfg: Any) -> Any:
 
 def save_config(cfg: Any, path: str | Path) -> None:
     """Write the full config as YAML next to an output, atomically."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
-    tmp.replace(path)
+    atomic_write_text(path, yaml.safe_dump(config_to_dict(cfg), sort_keys=False))

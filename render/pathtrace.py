@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from render.mitsuba_util import make_mesh, mitsuba_modules, perspective_sensor, shape_id
-from render.scene import Camera, Light, MeshLayer, RenderOutput, Scene
+from render.scene import FLOOR_DROP, Camera, Light, MeshLayer, RenderOutput, Scene
 
 __all__ = ["PathTracer", "linear_to_srgb", "srgb_to_linear"]
 
@@ -141,7 +141,7 @@ def _floor(scene: Scene) -> dict[str, Any]:
     # Mitsuba's rectangle spans [-1, 1]² in z = 0 with normal +z; turn the normal to +y.
     to_world = (
         mi.ScalarTransform4f()
-        .translate([float(cx), float(scene.floor_y), float(cz)])
+        .translate([float(cx), float(scene.floor_y) - FLOOR_DROP, float(cz)])
         .rotate([1.0, 0.0, 0.0], -90.0)
         .scale([_FLOOR_HALF_SIZE, _FLOOR_HALF_SIZE, 1.0])
     )

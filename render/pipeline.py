@@ -22,7 +22,7 @@ import multiprocessing as mp
 import os
 import shutil
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -219,36 +219,41 @@ class _Worker:
         # Each view's first camera and background are drawn ahead, on the prep thread, while the previous
         # view renders. Redraws continue the same generator, so the draws are the same as in sequence.
         ahead = {v: self.prep.submit(self._draw_view, key, v, points) for v in range(min(2, cfg.views))}
-        for v in range(cfg.views):
-            vrng, cam, bg = ahead.pop(v).result()
-            if v + 2 < cfg.views:
-                ahead[v + 2] = self.prep.submit(self._draw_view, key, v + 2, points)
-            for attempt in range(cfg.view_redraws + 1):
-                if attempt:
-                    cam, bg = self._draw_camera_and_background(points, vrng)
-                scene = Scene(
-                    camera=cam,
-                    person=person,
-                    object=obj,
-                    lights=lights,
-                    ambient=ambient,
-                    floor_y=0.0 if cfg.floor else None,
-                    background=bg,
-                )
-                result = self.renderer.render(scene)
-                if self.scene_log is not None:
-                    self.scene_log.append(scene)
-                if not cfg.visibility_filter or result.visible_ratio >= cfg.min_visible_ratio:
-                    break
-            else:
-                dropped += 1
-                continue
-            ratios.append(result.visible_ratio)
-            name = f"k{len(views):02d}"
-            # Annotation, encoding and writing overlap the next view's rendering (cv2 / OpenEXR release the GIL).
-            view = (inst, cam, result, joints, kp25, sample_seed(cfg.seed, "view", key, v))
-            pending.append(self.writer.submit(_annotate_and_write, tmp, name, view, cfg))
-            views.append(name)
+        try:
+            for v in range(cfg.views):
+                vrng, cam, bg = ahead.pop(v).result()
+                if v + 2 < cfg.views:
+                    ahead[v + 2] = self.prep.submit(self._draw_view, key, v + 2, points)
+                for attempt in range(cfg.view_redraws + 1):
+                    if attempt:
+                        cam, bg = self._draw_camera_and_background(points, vrng)
+                    scene = Scene(
+                        camera=cam,
+                        person=person,
+                        object=obj,
+                        lights=lights,
+                        ambient=ambient,
+                        floor_y=0.0 if cfg.floor else None,
+                        background=bg,
+                    )
+                    result = self.renderer.render(scene)
+                    if self.scene_log is not None:
+                        self.scene_log.append(scene)
+                    if not cfg.visibility_filter or result.visible_ratio >= cfg.min_visible_ratio:
+                        break
+                else:
+                    dropped += 1
+                    continue
+                ratios.append(result.visible_ratio)
+                name = f"k{len(views):02d}"
+                # Annotation, encoding and writing overlap the next view's rendering (cv2 / OpenEXR release the GIL).
+                view = (inst, cam, result, joints, kp25, sample_seed(cfg.seed, "view", key, v))
+                pending.append(self.writer.submit(_annotate_and_write, tmp, name, view, cfg))
+                views.append(name)
+        finally:  # no helper job may outlive this call on this folder (a retry would race with it)
+            for job in ahead.values():
+                job.cancel()
+            wait([*pending, *ahead.values()])
         for job in pending:
             job.result()  # re-raises a failed write before the instance is published
         atomic_write_json(
@@ -474,24 +479,25 @@ def render_dataset(cfg: RenderConfig, *, progress: bool = True) -> dict:
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / "config.yaml")
-    manifest = out / (
-        MANIFEST if cfg.shard[1] == 1 else f"manifest.shard{cfg.shard[0]:03d}-of-{cfg.shard[1]:03d}.jsonl"
-    )
+    # Shards share the folder: each keeps its own config and manifest, and touches only its own keys.
+    suffix = "" if cfg.shard[1] == 1 else f".shard{cfg.shard[0]:03d}-of-{cfg.shard[1]:03d}"
+    save_config(cfg, out / f"config{suffix}.yaml")
+    manifest = out / (MANIFEST if not suffix else f"manifest{suffix}.jsonl")
     done = {e["instance_id"] for e in read_manifest(manifest)}
     if manifest.is_file():  # rewrite without a torn line before appending
         atomic_write_text(
             manifest, "".join(json.dumps(e, sort_keys=True) + "\n" for e in read_manifest(manifest))
         )
-    for stale in out.glob(".*.tmp"):
-        shutil.rmtree(stale, ignore_errors=True)
 
     from render.sources import iter_shard
 
     t0 = time.perf_counter()
     worker = _Worker(cfg) if cfg.workers <= 1 else None
     keys = (worker.source if worker else _probe_source(cfg)).keys()
-    todo = [k for k in iter_shard(keys, cfg.shard) if k not in done]
+    mine = list(iter_shard(keys, cfg.shard))
+    for key in mine:  # a killed run's unfinished folders; other shards' are theirs, maybe in progress
+        shutil.rmtree(out / f".{key}.tmp", ignore_errors=True)
+    todo = [k for k in mine if k not in done]
     results: list[dict] = []
     from tqdm import tqdm
 

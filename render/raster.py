@@ -44,7 +44,7 @@ import torch
 import trimesh
 
 from hoi.procrustes import apply_rigid, kabsch
-from render.scene import Camera, Light, MeshLayer, RenderOutput, Scene
+from render.scene import FLOOR_DROP, Camera, Light, MeshLayer, RenderOutput, Scene
 
 __all__ = ["RasterRenderer"]
 
@@ -349,7 +349,9 @@ class RasterRenderer:
             lo, hi = hoi.min(0), hoi.max(0)
             key = (float(scene.floor_y), *(0.5 * (lo + hi))[[0, 2]].tolist(), tuple(scene.floor_color))
             floor, corners = self._cached(
-                "floor", key, lambda: _floor_mesh(key[0], np.array(key[1:3]), self.floor_half_extent, key[3])
+                "floor",
+                key,
+                lambda: _floor_mesh(key[0] - FLOOR_DROP, np.array(key[1:3]), self.floor_half_extent, key[3]),
             )
             gl_scene.add(floor)
             z = np.concatenate([z, scene.camera.to_camera(corners)[:, 2]])

@@ -7,6 +7,8 @@ rendering backend.
 Frames and conventions
 ----------------------
 * World frame: metres, **y up** (the SMPL canonical frame); the floor is the plane ``y = floor_y``.
+  Renderers draw it :data:`FLOOR_DROP` lower, so a mesh resting exactly on it (a box, a chair's legs)
+  does not z-fight with it: coplanar depth ties resolve differently from run to run.
 * Camera: OpenCV pinhole (x right, y down, z forward). ``R_wc, t_wc`` map world to camera:
   ``x_cam = R_wc @ x_world + t_wc``. ``K`` is the (3, 3) intrinsic matrix for ``width × height`` pixels.
 """
@@ -18,7 +20,9 @@ from typing import Literal
 
 import numpy as np
 
-__all__ = ["Camera", "Light", "MeshLayer", "RenderOutput", "Scene"]
+__all__ = ["FLOOR_DROP", "Camera", "Light", "MeshLayer", "RenderOutput", "Scene"]
+
+FLOOR_DROP = 1e-3  # metres
 
 Role = Literal["person", "object"]
 

@@ -71,6 +71,7 @@ class Interaction:
     base_yaw_deg: float = 0.0  # object yaw in the pelvis frame (90: a suitcase's narrow side to the leg)
     yaw_jitter_deg: float = 10.0
     grounded: bool = False
+    seated: bool = False  # the feet need not reach the floor
     # Key poses: (name, joint offsets added to ``pose``); one is drawn per instance.
     variants: tuple[tuple[str, dict[str, tuple[float, float, float]]], ...] = (("base", {}),)
 
@@ -178,6 +179,7 @@ INTERACTIONS: tuple[Interaction, ...] = (
         },
         fit_range=(-1.2, 0.0),
         grounded=True,
+        seated=True,
         variants=(
             ("upright", {}),
             ("feet_forward", _FEET_FORWARD),
@@ -244,6 +246,7 @@ INTERACTIONS: tuple[Interaction, ...] = (
             "left_elbow": (0.0, -0.9, 0.0),
             "right_elbow": (0.0, 0.9, 0.0),
         },
+        seated=True,  # on a chair that is not part of the instance, as in BEHAVE's keyboard frames
         variants=(("upright", {}), ("looking_down", _LOOK_DOWN), ("feet_forward", _FEET_FORWARD)),
     ),
     Interaction(
@@ -296,7 +299,7 @@ _ONE_FOOT_UP = frozenset({"step", "walking"})  # key poses with a foot off the f
 
 def feet_planted(inter: Interaction, variant: str) -> bool:
     """Whether both feet stand on the floor (not sitting, kicking or mid-step)."""
-    return inter.grip not in ("seat", "kick") and variant not in _ONE_FOOT_UP
+    return not inter.seated and inter.grip != "kick" and variant not in _ONE_FOOT_UP
 
 
 def _plus(rotvecs: dict[str, np.ndarray], offsets: dict) -> dict[str, np.ndarray]:
@@ -312,10 +315,11 @@ def _raise_left_arm(psi: float) -> dict[str, np.ndarray]:
 
 
 def _raise_left_foot(psi: float) -> dict[str, np.ndarray]:
-    # Bends one knee (the hip flexing half as much keeps the shin upright): raises that foot only.
+    # Flexes one hip and its knee by the same angle: the shin keeps its tilt, so the foot rises without
+    # the toes dipping first (monotonic, which the bisection needs).
     bend = np.array([1.0, 0.0, 0.0])
     side = "left" if psi > 0 else "right"
-    return {f"{side}_knee": abs(psi) * bend, f"{side}_hip": -0.5 * abs(psi) * bend}
+    return {f"{side}_knee": abs(psi) * bend, f"{side}_hip": -abs(psi) * bend}
 
 
 _ARMS = tuple(f"{side}_{j}" for side in ("left", "right") for j in ("shoulder", "elbow", "wrist"))
@@ -586,7 +590,7 @@ class SyntheticGenerator:
         gap = report["floor_gap_m"]
         if not inter.grounded:  # a held object may not reach below the feet (it would lift the person)
             return gap > -c.floor_tol
-        feet_tol = c.dangle_tol if inter.grip == "seat" else c.floor_tol
+        feet_tol = c.dangle_tol if inter.seated else c.floor_tol
         return -feet_tol < gap < c.floor_tol
 
     # --- one instance --------------------------------------------------------------------------------

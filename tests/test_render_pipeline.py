@@ -31,11 +31,11 @@ def _cfg(out: Path, *extra: str) -> RenderConfig:
 
 
 def _files(folder: Path) -> dict[str, bytes]:
-    """All output files except the config (which names the output folder)."""
+    """All output files except the configs (which name the output folder) and shard manifests."""
     return {
         str(p.relative_to(folder)): p.read_bytes()
         for p in sorted(folder.rglob("*"))
-        if p.is_file() and p.name != "config.yaml" and not p.name.startswith("manifest.shard")
+        if p.is_file() and not p.name.startswith(("config", "manifest.shard"))
     }
 
 
@@ -58,8 +58,19 @@ def test_same_seed_same_bytes_with_two_workers(full_run, tmp_path):
 
 
 def test_shards_merged_equal_one_full_run(full_run, tmp_path):
-    for i in range(2):
-        render_dataset(_cfg(tmp_path, f"shard=[{i},2]"), progress=False)
+    from render.sources import iter_shard
+
+    keys = sorted(
+        json.loads(line)["instance_id"] for line in (full_run / "manifest.jsonl").read_text().splitlines()
+    )
+    # Shard 1 is mid-instance when shard 0 starts: shard 0 must leave its temporary folder alone.
+    busy = tmp_path / f".{next(iter(iter_shard(keys, (1, 2))))}.tmp"
+    busy.mkdir()
+    (busy / "k00_color.jpg").write_bytes(b"being written")
+    render_dataset(_cfg(tmp_path, "shard=[0,2]"), progress=False)
+    assert (busy / "k00_color.jpg").read_bytes() == b"being written"
+    render_dataset(_cfg(tmp_path, "shard=[1,2]"), progress=False)
+    assert not busy.exists()  # its own shard (re)starts the instance
     assert not (tmp_path / "manifest.jsonl").exists()
     merge_manifests(tmp_path)
     assert _files(tmp_path) == _files(full_run)
@@ -198,3 +209,20 @@ def test_bad_inputs_give_clear_errors_and_no_partial_instance(tmp_path):
         )
     with pytest.raises(ValueError, match="needs --root"):
         render_dataset(_cfg(tmp_path / "o4", "source=behave"), progress=False)
+
+
+def test_objects_resting_on_the_floor_render_the_same_bytes_every_time(tmp_path):
+    # A pushed bin stands exactly on the floor plane. Drawn there, the floor z-fights with the bin's base
+    # and the tie resolves differently from render to render (a few pixels' colour changed between runs).
+    from render.pipeline import _Worker
+
+    over = ["instances=1", "views=4", "resolution=[96,72]", "seed=7", "contact_sheet=false"]
+    over += ["synthetic.interactions=[push]", "synthetic.objects=[trashbin]", f"out={tmp_path}"]
+    worker = _Worker(load_config(RenderConfig, None, over))
+    worker.scene_log = []
+    worker.run(next(iter(worker.source.keys())), tmp_path)
+    for scene in worker.scene_log:
+        assert scene.object.vertices[:, 1].min() == pytest.approx(scene.floor_y, abs=1e-9)
+        first = worker.renderer.render(scene).color
+        for _ in range(5):
+            assert np.array_equal(worker.renderer.render(scene).color, first)

@@ -80,7 +80,7 @@ def test_instances_touch_rest_on_the_floor_and_do_not_interpenetrate(body, inter
     assert min(lowest_body, lowest_obj) == pytest.approx(0.0, abs=1e-9)
     if inter.grounded:
         assert lowest_obj < cfg.floor_tol
-        assert lowest_body < (cfg.dangle_tol if inter.grip == "seat" else cfg.floor_tol)
+        assert lowest_body < (cfg.dangle_tol if inter.seated else cfg.floor_tol)
     else:
         assert lowest_body < cfg.floor_tol  # a held object never lifts the person off the floor
     if feet_planted(inter, report["variant"]):  # both feet down, not one hovering
