@@ -5,11 +5,23 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("ANNY_CACHE_DIR", str(ROOT / ".cache" / "anny"))
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("MPLBACKEND", "Agg")
 Path(os.environ["ANNY_CACHE_DIR"]).mkdir(parents=True, exist_ok=True)
 
-SHARED = ROOT.parent / "shared"
+# The project's shared reference material: $STACKFLOW_SHARED, else shared/ in the checkout, else ../shared.
+_SHARED_CANDIDATES = [Path(p) for p in [os.environ.get("STACKFLOW_SHARED")] if p] + [
+    ROOT / "shared",
+    ROOT.parent / "shared",
+]
+SHARED = next((p for p in _SHARED_CANDIDATES if (p / "reference-demo").is_dir()), _SHARED_CANDIDATES[-1])
 REFERENCE_DEMO = SHARED / "reference-demo"
+# Tests on the real reference-demo files (BEHAVE frames, OpenPose JSON, EPro-PnP pickles, a template PLY).
+needs_reference_demo = pytest.mark.skipif(
+    not REFERENCE_DEMO.is_dir(),
+    reason=f"reference demo files not found in {[str(p) for p in _SHARED_CANDIDATES]}; set STACKFLOW_SHARED",
+)

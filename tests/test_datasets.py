@@ -15,7 +15,7 @@ import shutil
 import numpy as np
 import pytest
 import trimesh
-from conftest import REFERENCE_DEMO
+from conftest import REFERENCE_DEMO, needs_reference_demo
 from dataset_fixtures import (
     BEHAVE_ABSENT_SEQUENCE,
     BEHAVE_BALL_SEQUENCE,
@@ -136,6 +136,7 @@ def intercap(tmp_path_factory) -> InterCapDataset:
 # --- OpenPose -----------------------------------------------------------------------------------------------
 
 
+@needs_reference_demo
 def test_openpose_reference_demo():
     kp = read_openpose(MULTI / f"{DEMO_ID}.color_keypoints.json")
     assert kp.shape == (25, 3)
@@ -192,6 +193,7 @@ def test_openpose_malformed_names_file_and_field(tmp_path, content, field):
         ("tablesmall", (682, 832), 11.78125, 132.80),
     ],
 )
+@needs_reference_demo
 def test_epropnp_reference_demo(obj, start, step, w2d_sum):
     e = read_epropnp(MULTI / f"{DEMO_ID}.object_coor.{obj}.pkl")
     assert e.x3d.shape == (4096, 3) and e.x2d.shape == (4096, 2) and e.w2d.shape == (4096, 2)
@@ -230,6 +232,7 @@ def test_epropnp_with_pose_opt_and_coor_maps(behave):
         (lambda d: d.__setitem__("pose_opt", np.zeros(6, np.float32)), "pose_opt"),
     ],
 )
+@needs_reference_demo
 def test_epropnp_validation_names_file_and_key(tmp_path, mutate, field):
     with open(MULTI / f"{DEMO_ID}.object_coor.keyboard.pkl", "rb") as fh:
         data = pickle.load(fh)  # our shipped reference file
@@ -254,12 +257,14 @@ def test_epropnp_validation_names_file_and_key(tmp_path, mutate, field):
         (MULTI / f"{DEMO_ID}.object_mask.tablesmall.jpg", (898, 1012, 1218, 1508)),
     ],
 )
+@needs_reference_demo
 def test_mask_bbox_reference_demo(path, box):
     mask = read_mask(path)
     assert mask.dtype == bool and mask.shape == (1536, 2048)  # the 3-channel object masks come back grey
     assert mask_bbox(mask) == box
 
 
+@needs_reference_demo
 def test_read_image_is_rgb_and_size_from_header(behave):
     path = behave.image_path(BEHAVE_SEQUENCE, BEHAVE_FRAMES[0], 1)
     image = read_image(path)

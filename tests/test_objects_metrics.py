@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
-from conftest import REFERENCE_DEMO
+from conftest import REFERENCE_DEMO, needs_reference_demo
 
 from hoi.anchors import AnchorConfig, sample_body_anchors, sample_object_anchors
 from hoi.metrics import chamfer_distance, hoi_chamfer, sample_surface
@@ -42,6 +42,7 @@ def test_registry_covers_behave_like_set():
         make_default_object("sofa")
 
 
+@needs_reference_demo
 def test_reference_basketball_ply_loads_and_centres():
     path = REFERENCE_DEMO / "occlusion" / "basketball.ply"
     raw = trimesh.load(str(path), process=False)

@@ -10,7 +10,7 @@ import pickle
 import cv2
 import numpy as np
 import pytest
-from conftest import REFERENCE_DEMO
+from conftest import REFERENCE_DEMO, needs_reference_demo
 from dataset_fixtures import python2_numpy_pickle
 
 from hoi.io import (
@@ -47,6 +47,7 @@ def test_allowlist_is_exactly_the_spec():
     assert set(ALLOWED_GLOBALS) == expected
 
 
+@needs_reference_demo
 @pytest.mark.parametrize("obj", ["keyboard", "stool", "tablesmall"])
 def test_loads_reference_epropnp_pickles(obj):
     data = safe_load_pickle(DEMO / f"3_4_keyboard_typing_026_3.object_coor.{obj}.pkl")
