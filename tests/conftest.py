@@ -20,6 +20,13 @@ _SHARED_CANDIDATES = [Path(p) for p in [os.environ.get("STACKFLOW_SHARED")] if p
 ]
 SHARED = next((p for p in _SHARED_CANDIDATES if (p / "reference-demo").is_dir()), _SHARED_CANDIDATES[-1])
 REFERENCE_DEMO = SHARED / "reference-demo"
+# Known content of the reference EPro-PnP pickles (object → x2d corner, grid step in px, sum of w2d), read
+# off the files once by hand: the 64 × 64 sampling grid runs x inner, y outer.
+REFERENCE_EPROPNP = {
+    "keyboard": ((834, 830), 6.53125, 115.31),
+    "stool": ((770, 1090), 5.78125, 59.45),
+    "tablesmall": ((682, 832), 11.78125, 132.80),
+}
 # Tests on the real reference-demo files (BEHAVE frames, OpenPose JSON, EPro-PnP pickles, a template PLY).
 needs_reference_demo = pytest.mark.skipif(
     not REFERENCE_DEMO.is_dir(),

@@ -15,7 +15,7 @@ import shutil
 import numpy as np
 import pytest
 import trimesh
-from conftest import REFERENCE_DEMO, needs_reference_demo
+from conftest import REFERENCE_DEMO, REFERENCE_EPROPNP, needs_reference_demo
 from dataset_fixtures import (
     BEHAVE_ABSENT_SEQUENCE,
     BEHAVE_BALL_SEQUENCE,
@@ -73,7 +73,7 @@ from hoi.datasets.camera import (
     transform_points,
 )
 from hoi.datasets.masks import image_size, read_image
-from hoi.io import UnsafePickleError
+from hoi.io import UnsafePickleError, safe_load_pickle
 
 MULTI = REFERENCE_DEMO / "multi_objects"
 OCCLUSION = REFERENCE_DEMO / "occlusion"
@@ -185,14 +185,7 @@ def test_openpose_malformed_names_file_and_field(tmp_path, content, field):
 # --- EPro-PnP -----------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(
-    ("obj", "start", "step", "w2d_sum"),
-    [
-        ("keyboard", (834, 830), 6.53125, 115.31),
-        ("stool", (770, 1090), 5.78125, 59.45),
-        ("tablesmall", (682, 832), 11.78125, 132.80),
-    ],
-)
+@pytest.mark.parametrize(("obj", "start", "step", "w2d_sum"), [(k, *v) for k, v in REFERENCE_EPROPNP.items()])
 @needs_reference_demo
 def test_epropnp_reference_demo(obj, start, step, w2d_sum):
     e = read_epropnp(MULTI / f"{DEMO_ID}.object_coor.{obj}.pkl")
@@ -234,8 +227,7 @@ def test_epropnp_with_pose_opt_and_coor_maps(behave):
 )
 @needs_reference_demo
 def test_epropnp_validation_names_file_and_key(tmp_path, mutate, field):
-    with open(MULTI / f"{DEMO_ID}.object_coor.keyboard.pkl", "rb") as fh:
-        data = pickle.load(fh)  # our shipped reference file
+    data = safe_load_pickle(MULTI / f"{DEMO_ID}.object_coor.keyboard.pkl")
     mutate(data)
     path = tmp_path / "k1.obj_coor.pkl"
     path.write_bytes(pickle.dumps(data))
@@ -650,8 +642,7 @@ def test_behave_30fps_bad_rows(tmp_path):
 
 
 def _rewrite_pickle(path, **changes):
-    with open(path, "rb") as fh:
-        data = pickle.load(fh)  # a file this test suite just wrote
+    data = safe_load_pickle(path)
     data.update(changes)
     path.write_bytes(pickle.dumps(data))
 
@@ -809,8 +800,7 @@ def test_annotation_record_validates(behave):
 def test_intercap_errors(tmp_path):
     root = write_intercap_fixture(tmp_path / "I")
     res_2 = root / "Res" / "01" / "01" / "Seg_0" / "res_2.pkl"
-    with open(res_2, "rb") as fh:
-        data = pickle.load(fh)  # written by this test
+    data = safe_load_pickle(res_2)
     data["ob_trans"] = np.array([[0, 0, 0], [0, np.nan, 0]], np.float32)
     res_2.write_bytes(pickle.dumps(data))
     with pytest.raises(ValueError, match=r"res_2\.pkl: field 'ob_trans' contains NaN"):
@@ -820,8 +810,7 @@ def test_intercap_errors(tmp_path):
     with pytest.raises(ValueError, match=r"field 'ob_trans\[1\]' has 2 numbers"):
         InterCapDataset(root).read_object_fits(INTERCAP_SEQUENCE)
     res_1 = res_2.with_name("res_1.pkl")
-    with open(res_1, "rb") as fh:
-        frames = pickle.load(fh)
+    frames = safe_load_pickle(res_1)
     del frames[1]["body_pose"]
     res_1.write_bytes(pickle.dumps(frames))
     with pytest.raises(ValueError, match=r"res_1\.pkl: field '\[1\]\.body_pose' is missing"):

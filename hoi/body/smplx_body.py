@@ -9,9 +9,9 @@ Model files. Only ``.npz`` is accepted, read with ``np.load(allow_pickle=False)`
 hold chumpy objects and unpickling runs arbitrary code, so we refuse them. For SMPL and SMPL-H the arrays
 reach smplx as its ``data_struct`` and smplx opens nothing. ``SMPLX.__init__`` always re-reads its file
 (with ``allow_pickle=True``; SMPL-X ``.npz`` files may carry pickled extra fields), so for SMPL-X we
-write the checked numeric arrays to a private temporary ``.npz`` and hand smplx that one. To convert a
-``.pkl`` once, on a machine with chumpy installed, run the script in ``PKL_TO_NPZ`` (the ``.pkl`` error
-message prints it).
+write the checked numeric arrays to a private temporary ``.npz`` and hand smplx that one. Where ``.npz``
+files come from is in ``NPZ_SOURCES`` (the ``.pkl`` error message prints it); this package never unpickles
+a body model.
 
 Where the file is looked up (``model_dir`` may also be the file itself): ``model_dir/<name>/<FILE>`` then
 ``model_dir/<FILE>``, with ``<FILE>`` = ``SMPL_NEUTRAL.npz``, ``SMPLH_MALE.npz``, ``SMPLX_NEUTRAL.npz`` ...
@@ -58,19 +58,15 @@ _VERTEX_ID_KEYS = (
     "RHeel",
 )
 
-PKL_TO_NPZ = """\
-pip install "numpy<1.24" scipy chumpy   # chumpy needs an old numpy: use a throw-away environment
-python - SMPLH_MALE.pkl SMPLH_MALE.npz <<'EOF'
-import pickle, sys, numpy as np
-keep = ("v_template", "f", "shapedirs", "posedirs", "J_regressor", "kintree_table", "weights",
-        "hands_componentsl", "hands_componentsr", "hands_meanl", "hands_meanr",
-        "lmk_faces_idx", "lmk_bary_coords")
-data = pickle.load(open(sys.argv[1], "rb"), encoding="latin1")
-plain = lambda v: np.asarray(v.todense() if hasattr(v, "todense") else getattr(v, "r", v))
-np.savez(sys.argv[2], **{k: plain(v) for k, v in data.items() if k in keep})
-EOF
+NPZ_SOURCES = """\
+  SMPL-X: MPI's download already holds SMPLX_<GENDER>.npz.
+  SMPL-H: MPI's "Extended SMPL+H model" (the AMASS release) holds smplh/<gender>/model.npz;
+          put it here as SMPLH_<GENDER>.npz (its missing hand PCA fields are filled with zeros).
+  SMPL:   convert the .pkl once, in a throw-away environment with chumpy, with the smplx repository's
+          tools/clean_ch.py, then np.savez the arrays (v_template, f, shapedirs, posedirs, J_regressor,
+          kintree_table, weights).
 """
-"""Shell script converting an MPI ``.pkl`` body model to the ``.npz`` this module reads."""
+"""Where ``.npz`` body models come from (printed by the ``.pkl`` error)."""
 
 _REQUIRED_KEYS = ("v_template", "f", "shapedirs", "posedirs", "J_regressor", "kintree_table", "weights")
 # Needed by smplx's constructors but unused with flat hands / no face contour: zeros when absent.
@@ -116,8 +112,7 @@ def resolve_model_file(name: SmplName, model_dir: str | Path, gender: Gender) ->
 def _pkl_message(path: Path) -> str:
     return (
         f"{path}: .pkl body-model files are refused (MPI's pickles hold chumpy objects and unpickling runs "
-        f"code). Convert it once to {path.with_suffix('.npz').name} where chumpy is installed, e.g.:\n"
-        + PKL_TO_NPZ.replace("SMPLH_MALE", path.stem)
+        f"code). Use the .npz release instead, as {path.with_suffix('.npz').name}:\n" + NPZ_SOURCES
     )
 
 
