@@ -247,8 +247,9 @@ class _Worker:
                 ratios.append(result.visible_ratio)
                 name = f"k{len(views):02d}"
                 # Annotation, encoding and writing overlap the next view's rendering (cv2 / OpenEXR release the GIL).
-                view = (inst, cam, result, joints, kp25, sample_seed(cfg.seed, "view", key, v))
-                pending.append(self.writer.submit(_annotate_and_write, tmp, name, view, cfg))
+                seed = sample_seed(cfg.seed, "view", key, v)
+                args = (tmp, name, cfg, inst, cam, result, joints, kp25, seed)
+                pending.append(self.writer.submit(_annotate_and_write, *args))
                 views.append(name)
         finally:  # no helper job may outlive this call on this folder (a retry would race with it)
             for job in ahead.values():
@@ -355,8 +356,18 @@ def instance_from_params(params: dict, *, where: str = "params.json") -> HOIInst
     )
 
 
-def _annotate_and_write(folder: Path, name: str, view: tuple, cfg: RenderConfig) -> None:
-    inst, cam, out, joints, kp25, seed = view
+def _annotate_and_write(
+    folder: Path,
+    name: str,
+    cfg: RenderConfig,
+    inst: HOIInstance,
+    cam: Camera,
+    out: RenderOutput,
+    joints: np.ndarray,
+    kp25: np.ndarray,
+    seed: int,
+) -> None:
+    """:func:`view_params` then :func:`write_view`: both run on the writer thread."""
     write_view(folder, name, out, view_params(inst, cam, out, joints, kp25, seed=seed), cfg)
 
 
@@ -483,21 +494,19 @@ def render_dataset(cfg: RenderConfig, *, progress: bool = True) -> dict:
     suffix = "" if cfg.shard[1] == 1 else f".shard{cfg.shard[0]:03d}-of-{cfg.shard[1]:03d}"
     save_config(cfg, out / f"config{suffix}.yaml")
     manifest = out / (MANIFEST if not suffix else f"manifest{suffix}.jsonl")
-    done = {e["instance_id"] for e in read_manifest(manifest)}
+    finished = read_manifest(manifest)
+    done = {e["instance_id"] for e in finished}
     if manifest.is_file():  # rewrite without a torn line before appending
-        atomic_write_text(
-            manifest, "".join(json.dumps(e, sort_keys=True) + "\n" for e in read_manifest(manifest))
-        )
+        atomic_write_text(manifest, "".join(json.dumps(e, sort_keys=True) + "\n" for e in finished))
 
     from render.sources import iter_shard
 
     t0 = time.perf_counter()
     worker = _Worker(cfg) if cfg.workers <= 1 else None
     keys = (worker.source if worker else _probe_source(cfg)).keys()
-    mine = list(iter_shard(keys, cfg.shard))
-    for key in mine:  # a killed run's unfinished folders; other shards' are theirs, maybe in progress
-        shutil.rmtree(out / f".{key}.tmp", ignore_errors=True)
-    todo = [k for k in mine if k not in done]
+    # A killed run's unfinished `.{key}.tmp` is cleared by run() when it redoes that key; other shards'
+    # temporary folders are theirs, maybe in progress.
+    todo = [k for k in iter_shard(keys, cfg.shard) if k not in done]
     results: list[dict] = []
     from tqdm import tqdm
 

@@ -113,11 +113,12 @@ _LUNGE = {"left_hip": (-0.45, 0, 0), "right_hip": (0.45, 0, 0), "left_knee": (0.
 _STANDING = (("standing", {}), ("step", _STEP), ("wide", _WIDE), ("looking_down", _LOOK_DOWN))
 
 
-def _merged(*offsets: dict) -> dict:
-    out: dict[str, tuple[float, float, float]] = {}
-    for d in offsets:
+def _add(*rotvecs: dict) -> dict[str, np.ndarray]:
+    """Joint-wise sum of axis-angle dicts (a joint absent from a dict adds nothing)."""
+    out: dict[str, np.ndarray] = {}
+    for d in rotvecs:
         for k, v in d.items():
-            out[k] = tuple(a + b for a, b in zip(out.get(k, (0.0, 0.0, 0.0)), v, strict=True))
+            out[k] = out.get(k, np.zeros(3)) + np.asarray(v, dtype=np.float64)
     return out
 
 
@@ -140,7 +141,7 @@ INTERACTIONS: tuple[Interaction, ...] = (
         pose={**_ARMS_FORWARD, "left_elbow": (0.0, -0.2, 0.0), "right_elbow": (0.0, 0.2, 0.0)},
         fit={"left_elbow": (0.0, -1.0, 0.0), "right_elbow": (0.0, 1.0, 0.0)},
         fit_range=(-0.2, 1.4),  # from straight elbows to hands nearly together
-        variants=(*_STANDING, ("half_crouch", _merged(_HALF_CROUCH, _LOOK_DOWN))),
+        variants=(*_STANDING, ("half_crouch", _add(_HALF_CROUCH, _LOOK_DOWN))),
     ),
     Interaction(
         "lift_overhead",
@@ -300,13 +301,6 @@ _ONE_FOOT_UP = frozenset({"step", "walking"})  # key poses with a foot off the f
 def feet_planted(inter: Interaction, variant: str) -> bool:
     """Whether both feet stand on the floor (not sitting, kicking or mid-step)."""
     return not inter.seated and inter.grip != "kick" and variant not in _ONE_FOOT_UP
-
-
-def _plus(rotvecs: dict[str, np.ndarray], offsets: dict) -> dict[str, np.ndarray]:
-    out = dict(rotvecs)
-    for n, v in offsets.items():
-        out[n] = out[n] + np.asarray(v)
-    return out
 
 
 def _raise_left_arm(psi: float) -> dict[str, np.ndarray]:
@@ -623,12 +617,8 @@ class SyntheticGenerator:
         feet: dict = {}  # levelling of the feet, solved below
 
         def rotvecs(phi: float) -> dict[str, np.ndarray]:
-            out = {n: v.copy() for n, v in noise.items()}
-            for n, v in _merged(inter.pose, offsets, feet).items():
-                out[n] = out[n] + np.asarray(v)
-            for n, v in inter.fit.items():
-                out[n] = out[n] + phi * np.asarray(v)
-            return out
+            fitted = {n: phi * np.asarray(v) for n, v in inter.fit.items()}
+            return _add(noise, inter.pose, offsets, feet, fitted)
 
         # The fit to the object and the levelling of both feet on the floor depend on each other (a knee
         # bend lowers uneven legs unevenly): alternate them; two rounds settle to well under a centimetre.
@@ -636,16 +626,16 @@ class SyntheticGenerator:
         for _round in range(2 if inter.fit else 1):
             if feet_planted(inter, variant):
                 level = self._level(rotvecs(phi), shape, _raise_left_foot, _LEFT_FOOT, _RIGHT_FOOT, limit=0.8)
-                feet = _merged(feet, level)
+                feet = _add(feet, level)
             if inter.fit:
                 residual = lambda p: self._fit_residual(inter, self._root_body(rotvecs(p), shape)[0], R, obj)  # noqa: E731
                 phi = self._bisect(residual, *inter.fit_range)
         pose_vecs = rotvecs(phi)
         if inter.grip == "hands_on_top":  # both palms on the top
-            pose_vecs = _plus(
-                pose_vecs,
-                self._level(pose_vecs, shape, _raise_left_arm, ("left_wrist",), ("right_wrist",), limit=0.3),
+            palms = self._level(
+                pose_vecs, shape, _raise_left_arm, ("left_wrist",), ("right_wrist",), limit=0.3
             )
+            pose_vecs = _add(pose_vecs, palms)
         verts, pose = self._root_body(pose_vecs, shape)
         R, t = self._place(inter, verts, R, obj)
         report = self._gates(inter, verts, R, t, obj)
@@ -680,12 +670,12 @@ class SyntheticGenerator:
         right: tuple[str, ...],
         limit: float,
     ) -> dict[str, np.ndarray]:
-        """``offsets(ψ)`` with ψ ∈ [−limit, limit] solved so that the lowest points of the ``left`` and ``right`` parts of the
-        pose plus those offsets are level (``offsets`` must raise the left side relative to the right as ψ
-        grows)."""
+        """``offsets(ψ)``, ψ ∈ [−limit, limit], solved so that the lowest points of the ``left`` and ``right``
+        parts of the pose plus those offsets are level (``offsets`` must raise the left side relative to the
+        right as ψ grows)."""
 
         def tilt(psi: float) -> float:  # right minus left: decreasing in ψ
-            v = self._root_body(_plus(rotvecs, offsets(psi)), shape)[0]
+            v = self._root_body(_add(rotvecs, offsets(psi)), shape)[0]
             return float(self._part_vertices(v, right)[:, 1].min() - self._part_vertices(v, left)[:, 1].min())
 
         return offsets(self._bisect(tilt, -limit, limit))

@@ -101,18 +101,18 @@ def output_path(path: str | Path, *, atomic: bool = True, fsync: bool = True) ->
         fsync_path(path)
 
 
-def atomic_write_bytes(path: str | Path, data: bytes, *, fsync: bool = True) -> None:
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
-    with atomic_path(path, fsync=fsync) as tmp, open(tmp, "wb") as fh:
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         fh.write(data)
         fh.flush()
 
 
-def atomic_write_text(path: str | Path, text: str, *, encoding: str = "utf-8", fsync: bool = True) -> None:
+def atomic_write_text(path: str | Path, text: str, *, encoding: str = "utf-8") -> None:
     """Write ``text`` to ``path`` atomically."""
-    atomic_write_bytes(path, text.encode(encoding), fsync=fsync)
+    atomic_write_bytes(path, text.encode(encoding))
 
 
-def atomic_write_json(path: str | Path, obj: Any, *, indent: int | None = 2, fsync: bool = True) -> None:
+def atomic_write_json(path: str | Path, obj: Any, *, indent: int | None = 2) -> None:
     """Serialise ``obj`` as JSON (NaN/inf refused: they are not JSON) and write it atomically."""
-    atomic_write_text(path, json.dumps(obj, indent=indent, allow_nan=False) + "\n", fsync=fsync)
+    atomic_write_text(path, json.dumps(obj, indent=indent, allow_nan=False) + "\n")
