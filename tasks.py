@@ -7,7 +7,11 @@ Each task reads top to bottom as its stages; the work itself lives in ``hoi/``, 
 from __future__ import annotations
 
 import functools
+import importlib
+import inspect
+import os
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,26 +20,140 @@ import invoke
 from hoi.latent_build import LatentBuildConfig
 
 # Long flags only: invoke's automatic short flags gave `render` a `-h` (for --shard) that shadowed help.
-task = functools.partial(invoke.task, auto_shortflags=False)
+_invoke_task = functools.partial(invoke.task, auto_shortflags=False)
 
 ROOT = Path(__file__).resolve().parent
+DEBUG_ENV = "STACKFLOW_DEBUG"
+DEBUG_HELP = f"on an error, show the Python traceback (also: {DEBUG_ENV}=1)"
+
+# Errors a user can fix from the message alone; anything else is a bug and says so.
+_USER_ERRORS = (ValueError, OSError, RuntimeError)
+
+
+def error_line(err: BaseException) -> str:
+    """``error: <file or key>: <what is wrong>; <what to do>`` on one line."""
+    if isinstance(err, OSError) and err.filename is not None and err.strerror:
+        text = f"{err.filename}: {err.strerror}"
+    elif isinstance(err, SystemExit):
+        text = str(err.code)
+    elif isinstance(err, KeyboardInterrupt):
+        text = "interrupted; rerun the same command to resume where it stopped"
+    elif isinstance(err, MemoryError):
+        text = "out of memory; use smaller sizes (resolution, instances, workers)"
+    elif isinstance(err, KeyError) and err.args and isinstance(err.args[0], str) and " " in err.args[0]:
+        text = err.args[0]  # a KeyError raised with a message (``KeyError("file: instance 'x' ...")``)
+    elif isinstance(err, _USER_ERRORS) and str(err):
+        text = str(err)
+    else:
+        text = f"internal error ({type(err).__name__}: {err}); rerun with --debug and report the traceback"
+    return "error: " + " ".join(text.split())
+
+
+def _debugging(flag: bool) -> bool:
+    return bool(flag) or os.environ.get(DEBUG_ENV, "").strip() not in ("", "0", "false", "no")
+
+
+def reports_errors(body: Callable) -> Callable:
+    """Give a task body the suite's error style and a ``--debug`` flag.
+
+    Any exception becomes one line on stderr (:func:`error_line`) and exit status 2; with ``--debug`` (or
+    ``STACKFLOW_DEBUG=1``) it propagates with its traceback. A failed shell command (``c.run``) keeps
+    invoke's own report.
+    """
+    sig = inspect.signature(body)
+
+    @functools.wraps(body)
+    def wrapper(c, *args, debug=False, **kwargs):
+        try:
+            return body(c, *args, **kwargs)
+        except (invoke.Exit, invoke.UnexpectedExit):
+            raise
+        except SystemExit as err:
+            if err.code in (None, 0) or isinstance(err.code, int) or _debugging(debug):
+                raise
+            raise invoke.Exit(error_line(err), code=2) from None
+        except BaseException as err:
+            if _debugging(debug):
+                raise
+            code = 130 if isinstance(err, KeyboardInterrupt) else 2
+            raise invoke.Exit(error_line(err), code=code) from None
+
+    debug_param = inspect.Parameter("debug", inspect.Parameter.KEYWORD_ONLY, default=False)
+    wrapper.__signature__ = sig.replace(parameters=[*sig.parameters.values(), debug_param])
+    return wrapper
+
+
+def task(*args, help=None, **kwargs):
+    """``invoke.task`` with long flags only, the suite's error style and ``--debug`` (see :func:`reports_errors`)."""
+    if len(args) == 1 and callable(args[0]) and not kwargs and help is None:
+        return _invoke_task(reports_errors(args[0]), help={"debug": DEBUG_HELP})
+    return lambda body: _invoke_task(
+        reports_errors(body), *args, help={**(help or {}), "debug": DEBUG_HELP}, **kwargs
+    )
+
+
+SET_HELP = (
+    "key=value override of any config field, YAML value (e.g. cameras.fill=[0.5,0.7]); repeatable, "
+    "or comma-separated (commas inside [] stay)"
+)
+
+
+def config_task(cls: type, *, help=None, extra: dict[str, tuple[str, str]] | None = None, name=None):
+    """A task whose flags are ``cls``'s top-level fields, plus ``--config``, ``--set`` and ``--debug``.
+
+    Each field is a flag (``body_model_dir`` → ``--body-model-dir``) with help derived from its type,
+    range, default and source comment (:func:`hoi.config.field_help`); a new field is a new flag. Nested
+    sections are set with ``--set section.key=value``. ``extra`` maps more flags to a dotted key and their
+    help (``{"k": ("build.k", "latent dimensions")}``). The body is called as ``body(c, cfg)``.
+    """
+    from hoi.config import field_help, flag_overrides, load_config, split_overrides
+
+    extra = extra or {}
+    fields = field_help(cls)
+    helps = {**fields, **{k: h for k, (_, h) in extra.items()}, **(help or {})}
+    helps |= {"config": f"YAML config file ({cls.__name__}); flags override it", "set_": SET_HELP}
+    P = inspect.Parameter
+    params = [P("c", P.POSITIONAL_OR_KEYWORD)]
+    params += [P(k, P.KEYWORD_ONLY, default=None) for k in [*fields, *extra, "config"]]
+    params.append(P("set_", P.KEYWORD_ONLY, default=None))
+
+    def decorate(body: Callable) -> invoke.Task:
+        def run(c, **flags):
+            unknown = sorted(set(flags) - {p.name for p in params})
+            if unknown:
+                raise TypeError(f"{body.__name__}() got unknown flag(s) {unknown}")
+            config, sets = flags.pop("config", None), flags.pop("set_", None) or []
+            sets = split_overrides([sets] if isinstance(sets, str) else sets)
+            given = {k: v for k, v in flags.items() if k in fields}
+            dotted = [f"{extra[k][0]}={v}" for k, v in flags.items() if k in extra and v is not None]
+            cfg = load_config(cls, config, [*flag_overrides(cls, given), *dotted, *sets])
+            return body(c, cfg)
+
+        run.__signature__ = inspect.Signature(params)
+        functools.update_wrapper(run, body, assigned=("__module__", "__name__", "__qualname__", "__doc__"))
+        return task(help=helps, iterable=["set_"], name=name)(run)
+
+    return decorate
 
 
 @task(
     help={
         "slow": "also run tests marked slow (skipped by default)",
+        "fast": "skip the end-to-end smoke test (`invoke demo --quick`, marked e2e) for quick loops",
         "k": "only tests matching this pytest -k expression",
         "lint": "run ruff (lint + format check) first (default: yes)",
     }
 )
-def test(c, slow=False, k="", lint=True):
+def test(c, slow=False, fast=False, k="", lint=True):
     """Lint with ruff, then run the test suite (pytest)."""
     if lint:
         c.run("ruff check .", pty=False)
         c.run("ruff format --check .", pty=False)
     args = ["pytest", "-q"]
-    if slow:
-        args += ["-m", "''"]
+    skip = [] if slow else ["slow"]
+    if fast:
+        skip.append("e2e")
+    args += ["-m", repr(" and ".join(f"not {m}" for m in skip))] if skip else ["-m", "''"]
     if k:
         args += ["-k", repr(k)]
     c.run(" ".join(args), pty=False)
@@ -55,9 +173,17 @@ def format_(c):
     c.run("ruff format .")
 
 
+BENCH_SUITES = {
+    "render": ("bench.render", "run_render"),
+    "train": ("bench.train", "run_train"),
+    "body": ("bench.body", "run_body"),
+    "evaluate": ("bench.evaluate", "run_evaluate"),
+}
+
+
 @task(
     help={
-        "suite": "core (offsets / latent space / Kabsch) or render",
+        "suite": "core (offsets / latent space / Kabsch), render, train, body or evaluate",
         "quick": "small sizes, to check that the benchmark runs (figures not comparable)",
         "out": "results folder (default bench/results)",
     }
@@ -72,95 +198,15 @@ def bench(c, suite="core", quick=False, out="bench/results"):
 
         sizes = dict(instances=600, instances_large=2000, repeats=3) if quick else {}
         results = run_core(**sizes)
-    elif suite == "render":
-        from bench.render import run_render
-
-        results = run_render(quick=quick)
+    elif suite in BENCH_SUITES:
+        module, function = BENCH_SUITES[suite]
+        results = getattr(importlib.import_module(module), function)(quick=quick)
     else:
-        raise SystemExit(f"unknown suite {suite!r}; choose from: core, render")
+        raise ValueError(f"--suite: unknown suite {suite!r}; choose from: core, {', '.join(BENCH_SUITES)}")
     path = Path(out) / f"{suite}.json"
     write_results(results, path)
     print_table(f"bench --suite {suite}" + (" (quick)" if quick else ""), results)
     print(f"\nwrote {path}")
-
-
-def _overrides(**flags) -> list[str]:
-    """CLI flags → config overrides (only the flags the user gave)."""
-    out = []
-    for key, value in flags.items():
-        if value is None:
-            continue
-        if key in ("resolution", "shard"):
-            sep = "/" if key == "shard" else ","
-            parts = str(value).replace("x", ",").split(sep)
-            value = "[" + ",".join(p.strip() for p in parts) + "]"
-        out.append(f"{key}={value}")
-    return out
-
-
-@task(
-    help={
-        "source": "synthetic (embedded default) | behave | intercap | dataset (re-render a suite dataset)",
-        "out": "output folder",
-        "root": "dataset root for behave / intercap / dataset",
-        "body": "anny (default) | smplh | smplx",
-        "body_model_dir": "folder with the SMPL-H / SMPL-X .npz model files",
-        "instances": "number of instances (synthetic) or at most this many annotated frames",
-        "views": "views per instance (default 12)",
-        "renderer": "raster (pyrender, default) | pathtrace (Mitsuba)",
-        "resolution": "W,H (default 512,384)",
-        "workers": "worker processes",
-        "shard": "I/N: render only shard I of N (then `invoke merge --out DIR`)",
-        "seed": "global seed",
-        "config": "YAML config file (configs/render.yaml); flags override it",
-        "set_": "extra key=value overrides, comma-separated (e.g. cameras.fill=[0.5,0.7])",
-        "layout": "suite | official | both (StackFLOW's rendered_images/ layout as well)",
-        "background_dir": "folder of background images (default: procedural backgrounds)",
-    }
-)
-def render(
-    c,
-    source=None,
-    out=None,
-    root=None,
-    body=None,
-    body_model_dir=None,
-    instances=None,
-    views=None,
-    renderer=None,
-    resolution=None,
-    workers=None,
-    shard=None,
-    seed=None,
-    config=None,
-    set_="",
-    layout=None,
-    background_dir=None,
-):
-    """Render a free-viewport augmented HOI dataset (resumable: a re-run continues where it stopped)."""
-    from hoi.config import load_config
-    from render.pipeline import RenderConfig, render_dataset
-
-    flags = _overrides(
-        source=source,
-        out=out,
-        root=root,
-        body=body,
-        body_model_dir=body_model_dir,
-        instances=instances,
-        views=views,
-        renderer=renderer,
-        resolution=resolution,
-        workers=workers,
-        shard=shard,
-        seed=seed,
-        layout=layout,
-        background_dir=background_dir,
-    )
-    extra = [s for s in set_.split(",") if s] if set_ else []
-    cfg = load_config(RenderConfig, config, flags + extra)
-    summary = render_dataset(cfg)
-    _print_summary("render", summary)
 
 
 def _print_summary(title: str, summary: dict) -> None:
@@ -171,80 +217,147 @@ def _print_summary(title: str, summary: dict) -> None:
         print(f"  {key:<16} {value}")
 
 
+try:
+    from render.pipeline import RenderConfig
+except Exception as _render_import_error:
+    _RENDER_IMPORT_ERROR: Exception | None = _render_import_error
+
+    @dataclass(frozen=True)
+    class RenderConfig:  # type: ignore[no-redef]
+        """Placeholder: the render package failed to import."""
+else:
+    _RENDER_IMPORT_ERROR = None
+
+
+@config_task(RenderConfig)
+def render(c, cfg: RenderConfig):
+    """Render a free-viewport augmented HOI dataset (resumable: a re-run continues where it stopped).
+
+    Every top-level RenderConfig field is a flag; nested settings (synthetic.*, cameras.*, appearance.*)
+    take --set, e.g. --set cameras.fill=[0.5,0.7] --set appearance.bald_prob=0.
+    """
+    if _RENDER_IMPORT_ERROR is not None:
+        raise RuntimeError(f"render: the render package failed to import ({_RENDER_IMPORT_ERROR})")
+    from render.pipeline import render_dataset
+
+    _print_summary("render", render_dataset(cfg))
+
+
 @task(help={"out": "folder whose manifest.shard*.jsonl files are joined into manifest.jsonl"})
 def merge(c, out):
     """Join shard manifests written by `invoke render --shard I/N`."""
     from render.pipeline import merge_manifests
 
+    if not str(out).strip():
+        raise ValueError("--out: an empty path is not allowed; give the rendered folder")
     print(f"wrote {merge_manifests(out)}")
 
 
 @dataclass(frozen=True)
 class LatentTaskConfig:
-    """``invoke latent``: which dataset, which body model, which templates, and the build settings."""
+    """``invoke latent``: which dataset, which body model, and the build settings.
 
-    dataset: Path = Path("out/render")
-    out: Path = Path("out/latent.safetensors")
-    body: str = "anny"
-    body_model_dir: Path | None = None
-    templates: Path | None = None  # folder of <name>.ply; default: the procedural templates
+    The object templates are the ones recorded with the dataset (``templates.json``; procedural ones for
+    datasets written before it existed), so the latent space indexes the same meshes the renders used.
+    """
+
+    dataset: Path = Path(
+        "out/render"
+    )  # a dataset written by `invoke render` (its manifest and instance.json files)
+    out: Path = Path("out/latent.safetensors")  # output .safetensors file
+    body: str = "anny"  # anny | smplh | smplx
+    body_model_dir: Path | None = None  # folder with the SMPL-H / SMPL-X .npz model files
     build: LatentBuildConfig = field(default_factory=LatentBuildConfig)
 
 
-@task(
-    help={
-        "dataset": "a dataset written by `invoke render` (its instance.json files)",
-        "out": "output .safetensors file",
-        "k": "latent dimensions (default 32)",
-        "templates": "folder of <object>.ply templates (default: the procedural templates)",
-        "config": "YAML config (hoi fields of LatentTaskConfig)",
-        "set_": "extra key=value overrides, comma-separated (e.g. build.anchors.object_count=32)",
-    }
-)
-def latent(c, dataset=None, out=None, k=None, templates=None, config=None, set_=""):
+def check_output_file(path: Path, *, key: str, suffix: str) -> Path:
+    """Refuse an output file path that is a folder or has the wrong suffix (before any work is done)."""
+    if path.is_dir():
+        raise ValueError(f"{key}: {path} is a folder; give a file name such as {path / ('x' + suffix)}")
+    if path.suffix != suffix:
+        raise ValueError(f"{key}: {path} does not end in {suffix}; give a {suffix} file name")
+    for parent in path.parents:
+        if parent.exists() and not parent.is_dir():
+            raise ValueError(f"{key}: {parent} is a file, so {path} cannot be written; choose another path")
+    return path
+
+
+@config_task(LatentTaskConfig, extra={"k": ("build.k", "latent dimensions (default 32)")})
+def latent(c, cfg: LatentTaskConfig):
     """Fit the per-object HO-offset latent space (exact factored PCA) on a rendered dataset's instances."""
-    import json
-
     from hoi.body import build_body_model
-    from hoi.config import load_config
-    from hoi.instance import HOIInstance
-    from hoi.latent_build import build_latent_space
-    from hoi.objects import load_object_mesh, make_default_object
+    from hoi.instance import default_gender
+    from hoi.latent_build import latent_from_dataset, save_latent
 
-    flags = _overrides(dataset=dataset, out=out, templates=templates)
-    if k is not None:
-        flags.append(f"build.k={k}")
-    cfg = load_config(LatentTaskConfig, config, flags + ([s for s in set_.split(",") if s] if set_ else []))
-    files = sorted(Path(cfg.dataset).glob("*/instance.json"))
-    if not files:
-        raise SystemExit(f"{cfg.dataset}: no */instance.json files (render a dataset first)")
-    insts = [HOIInstance.from_json(json.loads(f.read_text())["instance"], where=str(f)) for f in files]
-    names = sorted({i.object_name for i in insts})
-    if cfg.templates:
-        tpls = {n: load_object_mesh(Path(cfg.templates) / f"{n}.ply", name=n) for n in names}
-    else:
-        tpls = {n: make_default_object(n) for n in names}
-    body = build_body_model(
-        cfg.body, model_dir=cfg.body_model_dir, gender="male" if cfg.body == "smplh" else "neutral"
-    )
-    space, report = build_latent_space(insts, body, tpls, cfg.build)
-    space.save(cfg.out)
+    out = check_output_file(Path(cfg.out), key="out", suffix=".safetensors")
+    body = build_body_model(cfg.body, model_dir=cfg.body_model_dir, gender=default_gender(cfg.body))
+    space, report = latent_from_dataset(cfg.dataset, body, cfg.build)
+    save_latent(space, out)
     for name, r in report.items():
         print(
             f"  {name:<12} instances {r['instances']:>6}  k {r['k']:>3}  variance {r['explained_variance']:.4g} m²"
         )
-    print(f"wrote {cfg.out} ({len(space.object_names)} objects, {space.m} × {space.n} anchors)")
+    print(f"wrote {out} ({len(space.object_names)} objects, {space.m} × {space.n} anchors)")
+
+
+def _pca_config():
+    from train.pca import PcaConfig
+
+    return PcaConfig
+
+
+@config_task(_pca_config(), extra={"k": ("build.k", "latent dimensions (default 32)")})
+def pca(c, cfg):
+    """Latent spaces from a source's training instances, with the held-out reconstruction error per object."""
+    from train.pca import format_table, run_pca
+
+    print(format_table(run_pca(cfg)))
+
+
+@task(
+    help={
+        "config": "YAML train config (configs/train/NAME.yaml: behave, behave_aug, intercap, cpu_small, cpu_tiny)",
+        "data": "a source [real=|augmented=]kind:PATH (behave:, intercap:, suite:, official-aug:); repeatable",
+        "out": "run folder (default: the config's out, else runs/train/<config name>)",
+        "resume": "continue the run in --out exactly where it stopped",
+        "set_": "key=value override of any TrainRunConfig field (e.g. trainer.max_epochs=3); repeatable",
+    },
+    iterable=["data", "set_"],
+)
+def train(c, config=None, data=None, out=None, resume=False, set_=None):
+    """Train StackFLOW on a mix of real and augmented sources (resumable; torchrun for DDP)."""
+    from hoi.config import split_overrides
+    from train.cli import train_main
+
+    sets = split_overrides(set_ or [])
+    train_main(config, data or [], out, resume, sets, argv=sys.argv)
+
+
+@task(
+    help={
+        "images": "folder of photos (*.jpg, *.png)",
+        "out": "folder for the OpenPose-format <stem>_keypoints.json files",
+        "pattern": "glob of the photos inside --images (default *.jpg)",
+    }
+)
+def keypoints(c, images, out, pattern="*.jpg"):
+    """Detect OpenPose BODY_25 keypoints offline (mediapipe's bundled pose model) and write OpenPose JSON."""
+    from train.detect import detect_folder
+
+    written = detect_folder(images, out, pattern=pattern)
+    print(f"wrote {len(written)} keypoint files to {out}")
 
 
 @task(help={"out": "output folder (default out/demo)", "quick": "fewer, smaller views"})
 def demo(c, out="out/demo", quick=False):
     """The main job on the embedded default: render a small synthetic HOI dataset with its contact sheet."""
-    from hoi.config import load_config
-    from render.pipeline import RenderConfig, render_dataset
+    from hoi.config import flag_overrides, load_config
+    from render.pipeline import render_dataset
 
     sizes = ["instances=4", "views=4", "resolution=[256,192]"] if quick else ["instances=16", "views=12"]
-    cfg = load_config(RenderConfig, ROOT / "configs" / "render.yaml", [f"out={out}", *sizes])
+    overrides = [*flag_overrides(RenderConfig, {"out": out}), *sizes]
+    cfg = load_config(RenderConfig, ROOT / "configs" / "render.yaml", overrides)
     summary = render_dataset(cfg)
     _print_summary("demo", summary)
-    latent(c, dataset=out, out=f"{out}/latent.safetensors")
+    latent(c, dataset=out, out=str(Path(out) / "latent.safetensors"))
     print(f"\nLook at {summary.get('contact_sheet')} for sample views with their masks.")

@@ -7,13 +7,14 @@ peak-memory figures count only the method being measured.
 
 from __future__ import annotations
 
+import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from bench.harness import measure, run_isolated
+from bench.harness import best_run, machine_load, measure, run_isolated
 
 M, N = 704, 64
 K = 32
@@ -41,23 +42,23 @@ def _load(folder: str) -> tuple[torch.Tensor, torch.Tensor]:
 # --- isolated cases (each runs in its own process) -------------------------------------------------------
 
 
-def case_pca_factored(folder: str) -> dict:
+def case_pca_factored(folder: str, repeats: int = 3) -> dict:
     from hoi.latent import fit_offset_pca
 
     h, o = _load(folder)
     fit_offset_pca(h[:64, :40], o[:64, :8], 4)  # warm-up: load LAPACK kernels outside the measurement
-    secs, peak, pca = measure(lambda: fit_offset_pca(h, o, K))
+    secs, peak, pca = measure(lambda: fit_offset_pca(h, o, K), repeats=repeats)
     np.save(f"{folder}/ours_var.npy", pca.explained_variance.numpy())
     return {"s": secs, "peak_mb": peak}
 
 
-def case_pca_dense(folder: str) -> dict:
+def case_pca_dense(folder: str, repeats: int = 1) -> dict:
     from hoi.dense_reference import fit_dense_pca
 
     h, o = _load(folder)
     fit_dense_pca(h[:64, :40], o[:64, :8], 4, svd_solver="auto")  # warm-up, as for ours
     # sklearn's default solver ('auto' → randomised at this size), as the official extract_pca.py.
-    secs, peak, pca = measure(lambda: fit_dense_pca(h, o, K, svd_solver="auto"))
+    secs, peak, pca = measure(lambda: fit_dense_pca(h, o, K, svd_solver="auto"), repeats=repeats)
     np.save(f"{folder}/dense_var.npy", pca.explained_variance)
     return {"s": secs, "peak_mb": peak}
 
@@ -157,15 +158,25 @@ def cases_small(batch: int = 32, repeats: int = 20) -> dict:
     return out
 
 
-def run_core(*, instances: int = 5000, instances_large: int = 30000, repeats: int = 20) -> dict:
-    """All core cases; returns {case: entry}."""
+def run_core(
+    *, instances: int = 5000, instances_large: int = 30000, repeats: int = 20, fit_repeats: int = 3
+) -> dict:
+    """All core cases; returns {case: entry}.
+
+    ``pca_fit`` is the best of ``fit_repeats`` fresh processes per method, run alternately (ours, dense,
+    ours, …) so that both see the same machine load; the 1-minute load average around it is recorded.
+    """
     results: dict = {}
     with tempfile.TemporaryDirectory(prefix="bench-core-") as tmp:
         h, o = make_anchors(instances, seed=0)
         np.save(f"{tmp}/h.npy", h)
         np.save(f"{tmp}/o.npy", o)
-        ours = run_isolated("bench.core:case_pca_factored", tmp)
-        dense = run_isolated("bench.core:case_pca_dense", tmp)
+        load_before = machine_load()
+        runs: dict[str, list[dict]] = {"ours": [], "dense": []}
+        for _ in range(fit_repeats):
+            runs["ours"].append(run_isolated("bench.core:case_pca_factored", tmp))
+            runs["dense"].append(run_isolated("bench.core:case_pca_dense", tmp))
+        ours, dense = best_run(runs["ours"]), best_run(runs["dense"])
         v_o, v_d = np.load(f"{tmp}/ours_var.npy"), np.load(f"{tmp}/dense_var.npy")
         results["pca_fit"] = {
             "ours_s": ours["s"],
@@ -176,6 +187,14 @@ def run_core(*, instances: int = 5000, instances_large: int = 30000, repeats: in
             "memory_ratio": dense["peak_mb"] / max(ours["peak_mb"], 1e-3),
             "max_rel_err": float(np.max(np.abs(v_o - v_d) / v_d)),
             "instances": instances,
+            "repeats": fit_repeats,
+            "ours_s_runs": [r["s"] for r in runs["ours"]],
+            "baseline_s_runs": [r["s"] for r in runs["dense"]],
+            "ours_peak_mb_runs": [r["peak_mb"] for r in runs["ours"]],
+            "baseline_peak_mb_runs": [r["peak_mb"] for r in runs["dense"]],
+            "load_1min_before": load_before,
+            "load_1min_after": machine_load(),
+            "cpus": os.cpu_count(),
         }
         del h, o
         big = Path(tmp) / "big"
@@ -184,7 +203,7 @@ def run_core(*, instances: int = 5000, instances_large: int = 30000, repeats: in
         np.save(big / "h.npy", h)
         np.save(big / "o.npy", o)
         del h, o
-        large = run_isolated("bench.core:case_pca_factored", str(big))
+        large = run_isolated("bench.core:case_pca_factored", str(big), 2)
         results["pca_fit_30k"] = {
             "ours_s": large["s"],
             "ours_peak_mb": large["peak_mb"],

@@ -1,8 +1,11 @@
 """Benchmark plumbing: run a measurement in a fresh process, collect its time and peak memory.
 
 Peak memory is the growth of the child's resident set over its baseline after it has loaded its
-inputs (``ru_maxrss`` − RSS at the start of the measurement), so allocations made by numpy, torch and
-LAPACK all count, and no earlier case leaves memory behind.
+inputs (peak RSS − RSS at the start of the measurement), so allocations made by numpy, torch and
+LAPACK all count, and no earlier case leaves memory behind. The peak is the kernel's ``VmHWM``, reset
+to the current RSS when the measurement starts (``/proc/self/clear_refs``). ``ru_maxrss`` is not used
+where that works: it keeps the high-water mark of the forked parent's image across ``exec``, so a child
+of a large benchmark process reported the parent's size as its own peak.
 """
 
 from __future__ import annotations
@@ -16,19 +19,34 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["measure", "print_table", "run_isolated", "write_results"]
+__all__ = ["best_run", "machine_load", "measure", "print_table", "run_isolated", "write_results"]
 
 
-def _rss_mb() -> float:
+def _status_mb(field: str) -> float:
     with open("/proc/self/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 1024.0
     return 0.0
 
 
+def _rss_mb() -> float:
+    return _status_mb("VmRSS")
+
+
+def _reset_peak() -> bool:
+    """Reset this process's peak RSS (VmHWM) to its current RSS; False where the kernel does not allow it."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
 def measure(fn: Callable[[], object], *, repeats: int = 1) -> tuple[float, float, object]:
     """(best seconds over ``repeats``, peak RSS growth in MB, last result) of ``fn()`` in this process."""
+    exact = _reset_peak()
     base = _rss_mb()
     best = float("inf")
     out = None
@@ -36,8 +54,24 @@ def measure(fn: Callable[[], object], *, repeats: int = 1) -> tuple[float, float
         t0 = time.perf_counter()
         out = fn()
         best = min(best, time.perf_counter() - t0)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 - base
-    return best, max(peak, 0.0), out
+    top = _status_mb("VmHWM") if exact else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return best, max(top - base, 0.0), out
+
+
+def best_run(runs: list[dict]) -> dict:
+    """The fastest of several isolated runs (``{"s", "peak_mb"}``), with the largest peak memory of all:
+    time is the best a quiet moment allows, memory the worst any run needed."""
+    best = dict(min(runs, key=lambda r: r["s"]))
+    best["peak_mb"] = max(r["peak_mb"] for r in runs)
+    return best
+
+
+def machine_load() -> float:
+    """The 1-minute load average (runnable processes; compare with the CPU count), 0 where unknown."""
+    try:
+        return float(os.getloadavg()[0])
+    except OSError:
+        return 0.0
 
 
 def run_isolated(func: str, *args: object, timeout: float = 1800) -> dict:

@@ -26,7 +26,7 @@ def case_pipeline_overhead(instances: int, views: int, resolution: int, repeats:
     not part of either figure: the overhead is scene building, appearance, checks and file writing.
     """
     from hoi.config import load_config
-    from render.pipeline import RenderConfig, _Worker, render_dataset
+    from render.pipeline import InstanceRenderer, RenderConfig, render_dataset
 
     size = f"resolution=[{resolution},{resolution * 3 // 4}]"
     with tempfile.TemporaryDirectory(prefix="bench-render-") as tmp:
@@ -35,7 +35,7 @@ def case_pipeline_overhead(instances: int, views: int, resolution: int, repeats:
         cfg = load_config(
             RenderConfig, None, [f"out={tmp}/ours", "source=dataset", f"root={tmp}/src", "seed=3", *base]
         )
-        worker = _Worker(cfg)  # warm start: imports, EGL, body model
+        worker = InstanceRenderer(cfg)  # warm start: imports, EGL, body model
         ours, raw = [], []
         # Interleaved pairs, and the median of the per-pair ratios: this machine's speed drifts by tens of
         # per cent between runs, and a ratio of adjacent timings cancels most of that drift.
@@ -45,7 +45,7 @@ def case_pipeline_overhead(instances: int, views: int, resolution: int, repeats:
             out.mkdir()
             t0 = time.perf_counter()
             for key in worker.source.keys():
-                worker.run(key, out)
+                worker.render(key, out)
             ours.append(time.perf_counter() - t0)
             scenes = worker.scene_log
             t0 = time.perf_counter()

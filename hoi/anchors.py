@@ -19,6 +19,7 @@ from typing import Literal
 import numpy as np
 import trimesh
 
+from hoi.config import NonNegativeFloat, PositiveInt, Seed
 from hoi.objects import ObjectTemplate
 
 __all__ = ["AnchorConfig", "sample_body_anchors", "sample_object_anchors"]
@@ -28,12 +29,12 @@ __all__ = ["AnchorConfig", "sample_body_anchors", "sample_object_anchors"]
 class AnchorConfig:
     """Anchor counts and method. Defaults: the main model, 704 × 64 (config follows [rel])."""
 
-    body_per_part: int = 32
-    num_parts: int = 22
-    object_count: int = 64
+    body_per_part: PositiveInt = 32
+    num_parts: PositiveInt = 22
+    object_count: PositiveInt = 64
     object_method: Literal["surface_even", "random_vertex"] = "surface_even"
-    object_radius: float = 0.02  # metres; [rel] uses 0.02 for BEHAVE, 0.01 for InterCap
-    seed: int = 7
+    object_radius: NonNegativeFloat = 0.02  # metres; [rel] uses 0.02 for BEHAVE, 0.01 for InterCap
+    seed: Seed = 7
 
     @property
     def body_count(self) -> int:

@@ -12,10 +12,22 @@ Composition in any frame F where the body has orientation ``R_hoi`` and pelvis `
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-__all__ = ["HOIInstance", "relative_object_pose", "sample_seed"]
+if TYPE_CHECKING:  # hoi.body imports torch; keep `import hoi.instance` light
+    from hoi.body.base import BodyModel, BodyOutput
+
+__all__ = [
+    "HOIInstance",
+    "PosedBody",
+    "default_gender",
+    "instance_from_annotation",
+    "pose_body",
+    "relative_object_pose",
+    "sample_seed",
+]
 
 
 def _arr(x, shape: tuple[int, ...], name: str, where: str) -> np.ndarray:
@@ -123,3 +135,84 @@ def sample_seed(global_seed: int, *keys: int | str) -> int:
         else:
             ints.append(int(k))
     return int(np.random.SeedSequence(ints).generate_state(1, dtype=np.uint64)[0] % (2**63))
+
+
+def default_gender(body_model: str, gender: str | None = None) -> str:
+    """The body-model gender used when none is given: male SMPL-H (as StackFLOW does), neutral otherwise.
+
+    The one place this rule lives (spec §1; the official augmented data also treats gender as male).
+    """
+    if gender is not None:
+        return gender
+    return "male" if body_model == "smplh" else "neutral"
+
+
+@dataclass(frozen=True)
+class PosedBody:
+    """A body posed for an instance, in the instance's frame.
+
+    vertices (V, 3), joints (22, 3) float64 metres; ``output`` is the body model's own batch-of-one
+    output (for regressors such as :func:`hoi.body.body25`).
+    """
+
+    vertices: np.ndarray
+    joints: np.ndarray
+    output: BodyOutput
+
+
+def pose_body(body: BodyModel, inst: HOIInstance) -> PosedBody:
+    """Pose ``body`` for ``inst``: ``V = R_hoi (V(β, θ) − J0) + t_hoi`` in the instance's frame.
+
+    The model rotates about the rest pelvis J0, so its ``transl`` is ``t_hoi − J0``.
+    """
+    import torch
+
+    if inst.body_model != body.name:
+        raise ValueError(f"instance {inst.instance_id}: body model {inst.body_model!r}, given {body.name!r}")
+    # Copies: instance arrays may be read-only views, which torch.as_tensor would warn about.
+    shape = torch.tensor(np.array(inst.shape)[None], dtype=body.dtype)
+    with torch.no_grad():
+        j0 = body.rest_pelvis(shape)[0].double().numpy()
+        out = body(
+            torch.tensor(np.array(inst.pose)[None], dtype=body.dtype),
+            shape,
+            torch.as_tensor((inst.t_hoi - j0)[None], dtype=body.dtype),
+        )
+    return PosedBody(out.vertices[0].double().numpy(), out.joints[0].double().numpy(), out)
+
+
+def instance_from_annotation(
+    ann, body: BodyModel, instance_id: str, *, source: str = "dataset"
+) -> HOIInstance:
+    """A BEHAVE / InterCap annotation (:class:`hoi.datasets.behave.HOIAnnotation`) → an instance in the
+    annotation's **world** frame (``ann.R_wc``, ``ann.t_wc`` take it to the camera frame).
+
+    The first 22 joints of ``ann.pose`` become rotation matrices; ``t_hoi = J0(β) + transl`` (smplx
+    semantics: the model rotates about the rest pelvis); the object pose is made relative to the pelvis
+    frame (spec §1). The gender is the annotation's.
+    """
+    import torch
+
+    from hoi.rotations import axis_angle_to_matrix
+
+    pose_aa = torch.tensor(np.array(ann.pose, dtype=np.float64).reshape(-1, 3)[:22])
+    pose = axis_angle_to_matrix(pose_aa).numpy()
+    betas = np.asarray(ann.betas, dtype=np.float64)
+    with torch.no_grad():
+        j0 = body.rest_pelvis(torch.tensor(betas[None], dtype=body.dtype))[0].double().numpy()
+    t_hoi = j0 + np.asarray(ann.transl, dtype=np.float64)
+    R_obj, t_obj = np.asarray(ann.object_R, dtype=np.float64), np.asarray(ann.object_t, dtype=np.float64)
+    R_rel, t_rel = relative_object_pose(pose[0], t_hoi, R_obj, t_obj)
+    return HOIInstance(
+        instance_id=instance_id,
+        body_model=body.name,
+        shape=betas,
+        pose=pose,
+        t_hoi=t_hoi,
+        object_name=ann.object_name,
+        R_rel=R_rel,
+        t_rel=t_rel,
+        gender=ann.gender,
+        interaction="",
+        source=source,
+    )

@@ -57,42 +57,90 @@ def fit_offset_pca(h: Tensor, o: Tensor, k: int = 32, *, chunk: int = 512) -> Of
     p = 3 * (m + n)
     if not 0 < k <= min(N - 1, p - 3):
         raise ValueError(f"k={k} must be in 1..min(N - 1, 3(m + n) − 3) = {min(N - 1, p - 3)}")
-    if not (torch.isfinite(h).all() and torch.isfinite(o).all()):
+    h_np, o_np = h.detach().cpu().numpy(), o.detach().cpu().numpy()
+    mean = np.concatenate([_column_sum(h_np), _column_sum(o_np)]) / N
+    # A NaN or inf anywhere reaches the float64 column sums, so this one check covers every entry.
+    if not np.isfinite(mean).all():
         raise ValueError("anchors contain NaN or inf; drop or replace those instances before fitting")
-
-    mean = torch.zeros(m + n, 3, dtype=torch.float64)
-    for s in range(0, N, chunk):
-        mean += stack_anchors(h[s : s + chunk].double(), o[s : s + chunk].double()).sum(dim=0)
-    mean /= N
-    scatter = torch.zeros(p, p, dtype=torch.float64)
-    for s in range(0, N, chunk):
-        y = stack_anchors(h[s : s + chunk].double(), o[s : s + chunk].double()) - mean
-        z = gram_power(y, m, 0.5).reshape(y.shape[0], p)
-        scatter += z.T @ z
+    scatter = _scatter_upper(h_np, o_np, mean, chunk)
     scatter /= N - 1
-    evals, w = _top_eigenpairs(scatter, k)
+    evals, w = _top_eigenpairs(scatter, m, k)
     w = w.reshape(k, m + n, 3)
     # Deterministic signs: the largest-magnitude entry of each whitened component is positive.
     flat = w.reshape(k, p)
     signs = torch.sign(flat.gather(1, flat.abs().argmax(dim=1, keepdim=True)))
     w = w * signs[:, :, None]
     components = gram_power(w, m, -0.5)
-    return OffsetPCA(mean=mean, components=components, explained_variance=evals)
+    return OffsetPCA(mean=torch.from_numpy(mean), components=components, explained_variance=evals)
 
 
-def _top_eigenpairs(S: Tensor, k: int) -> tuple[Tensor, Tensor]:
-    """Largest k eigenpairs of a symmetric (p, p) matrix: values (k,) descending, vectors (k, p).
+def _column_sum(a: np.ndarray) -> np.ndarray:
+    """(N, r, 3) → (r, 3) float64 sum over instances, without a float64 copy of ``a``."""
+    return np.add.reduce(a, axis=0, dtype=np.float64)
 
-    ARPACK (scipy) needs O(p·k) workspace where a full eigh needs O(p²) more; for k close to p the
-    full solver is used. The start vector is fixed so results are deterministic.
+
+def _scatter_upper(h: np.ndarray, o: np.ndarray, mean: np.ndarray, chunk: int) -> np.ndarray:
+    """Upper triangle of the anchor scatter ``Σ (y − ȳ)(y − ȳ)ᵀ``: (p, p) float64, Fortran order.
+
+    h (N, m, 3), o (N, n, 3), mean (m + n, 3). The whitening ``G^{1/2}`` is not applied here but in the
+    eigensolver's products (O(p) per vector), and BLAS ``syrk`` fills one triangle only: half the
+    flops of ``Zᵀ Z``, which is most of the fit's time. Each chunk is converted into one reused
+    float64 buffer (numpy, single-threaded: no thread-pool barriers per elementwise step).
     """
-    p = S.shape[0]
-    if k >= p // 2:
-        evals, evecs = torch.linalg.eigh(S)
-        return evals.flip(0)[:k].clamp_min(0.0), evecs.flip(1)[:, :k].T.contiguous()
-    from scipy.sparse.linalg import eigsh
+    from scipy.linalg.blas import dsyrk
 
-    vals, vecs = eigsh(S.numpy(), k=k, which="LA", v0=np.ones(p), tol=0.0)
+    N, m = h.shape[:2]
+    p = 3 * (m + o.shape[1])
+    flat_mean = mean.reshape(p)
+    scatter = np.zeros((p, p), order="F")
+    buf = np.empty((min(chunk, N), p))
+    for s in range(0, N, chunk):
+        y = buf[: min(chunk, N - s)]
+        y[:, : 3 * m] = h[s : s + chunk].reshape(len(y), 3 * m)
+        y[:, 3 * m :] = o[s : s + chunk].reshape(len(y), p - 3 * m)
+        y -= flat_mean
+        # y is C-ordered (c, p), so y.T is a Fortran (p, c) matrix A: syrk's A Aᵀ = yᵀ y, no copy.
+        scatter = dsyrk(1.0, y.T, beta=1.0, c=scatter, trans=0, lower=0, overwrite_c=1)
+    return scatter
+
+
+def _top_eigenpairs(C: np.ndarray, m: int, k: int) -> tuple[Tensor, Tensor]:
+    """Largest k eigenpairs of the whitened scatter ``S = G^{1/2} C G^{1/2}``: values (k,), vectors (k, p).
+
+    C: (p, p) anchor scatter, upper triangle filled, Fortran order; p = 3(m + n). ``S`` is never formed
+    for ARPACK (scipy), which needs only products ``S v = G^{1/2} C G^{1/2} v`` (a symmetric BLAS product
+    plus two closed-form O(p) whitenings) and O(p·k) workspace; for k close to p a full eigh of the
+    explicit ``S`` is used.
+    """
+    from scipy.linalg.blas import dsymv
+    from scipy.sparse.linalg import LinearOperator, eigsh
+    from threadpoolctl import threadpool_limits  # a scikit-learn dependency
+
+    p = C.shape[0]
+
+    def whiten(v: np.ndarray) -> np.ndarray:  # G^{1/2} on the columns of a (p, c) array
+        y = torch.from_numpy(np.ascontiguousarray(v.T)).reshape(-1, p // 3, 3)
+        return gram_power(y, m, 0.5).reshape(-1, p).T.numpy()
+
+    if k >= p // 2:
+        full = np.triu(C) + np.triu(C, 1).T
+        S = whiten(whiten(full).T)
+        evals, evecs = np.linalg.eigh((S + S.T) / 2)
+        return (
+            torch.from_numpy(evals[::-1][:k].copy()).clamp_min(0.0),
+            torch.from_numpy(evecs[:, ::-1][:, :k].T.copy()),
+        )
+
+    def matvec(v: np.ndarray) -> np.ndarray:
+        return whiten(dsymv(1.0, C, whiten(v.reshape(p, 1))[:, 0], lower=0)[:, None])[:, 0]
+
+    op = LinearOperator((p, p), matvec=matvec, dtype=np.float64)
+    # A fixed, seeded start vector (deterministic results); a constant one would lie in G's null space.
+    v0 = np.random.default_rng(0).standard_normal(p)
+    # ARPACK's steps are vector-sized BLAS calls: thread start-up and barriers cost more than they save
+    # (3-5x slower with two threads on a busy 2-core machine), so BLAS runs single-threaded here.
+    with threadpool_limits(limits=1, user_api="blas"):
+        vals, vecs = eigsh(op, k=k, which="LA", v0=v0, tol=0.0)
     order = np.argsort(vals)[::-1]
     return torch.from_numpy(vals[order].copy()).clamp_min(0.0), torch.from_numpy(vecs[:, order].T.copy())
 

@@ -10,27 +10,36 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from hoi.anchors import AnchorConfig, sample_body_anchors, sample_object_anchors
 from hoi.body.base import BodyModel
-from hoi.instance import HOIInstance
+from hoi.config import PositiveInt, config_to_dict
+from hoi.instance import HOIInstance, sample_seed
 from hoi.latent import LatentSpace, OffsetPCA, fit_offset_pca
 from hoi.objects import ObjectTemplate
 
-__all__ = ["LatentBuildConfig", "anchors_of", "build_latent_space"]
+__all__ = [
+    "LatentBuildConfig",
+    "anchors_of",
+    "build_latent_space",
+    "latent_from_dataset",
+    "object_anchor_seed",
+    "save_latent",
+]
 
 
 @dataclass(frozen=True)
 class LatentBuildConfig:
     """k latent dimensions (32 in [rel]), the anchor layout, and the per-object instance cap."""
 
-    k: int = 32
+    k: PositiveInt = 32
     anchors: AnchorConfig = field(default_factory=AnchorConfig)
-    max_instances: int = 30_000
-    batch: int = 64
+    max_instances: PositiveInt = 30_000
+    batch: PositiveInt = 64
 
 
 def anchors_of(
@@ -78,12 +87,15 @@ def build_latent_space(
     if missing:
         raise KeyError(f"no template for object(s) {missing}; have {sorted(templates)}")
     a = cfg.anchors
-    rng = np.random.default_rng(a.seed)
-    body_idx = sample_body_anchors(body.parts.cpu().numpy(), a.body_per_part, rng, a.num_parts)
+    body_idx = sample_body_anchors(
+        body.parts.cpu().numpy(), a.body_per_part, np.random.default_rng(a.seed), a.num_parts
+    )
     names = tuple(sorted(by_object))
     means, comps, variances, obj_idx, obj_pts, report = [], [], [], [], [], {}
     for name in names:
         tpl = templates[name]
+        # Each object's own stream: adding an object to a dataset leaves the others' anchors unchanged.
+        rng = np.random.default_rng(object_anchor_seed(a.seed, name))
         idx = sample_object_anchors(tpl, a.object_count, rng, method=a.object_method, radius=a.object_radius)
         insts = by_object[name]
         order = np.random.default_rng([a.seed, len(insts)]).permutation(len(insts))[: cfg.max_instances]
@@ -116,14 +128,47 @@ def build_latent_space(
         components=torch.stack(comps),
         explained_variance=torch.stack(variances),
         body_model=body.name,
+        # The whole build config (hoi.config: config_from_dict(LatentBuildConfig, meta["build"]) rebuilds it).
         meta={
-            "k": cfg.k,
-            "body_per_part": a.body_per_part,
-            "object_count": a.object_count,
-            "object_method": a.object_method,
-            "object_radius": a.object_radius,
-            "seed": a.seed,
+            "build": config_to_dict(cfg),
+            "object_anchor_seed": "sample_seed(anchors.seed, 'object', name)",
         },
     )
     space.validate()
     return space, report
+
+
+def object_anchor_seed(seed: int, name: str) -> int:
+    """The seed of object ``name``'s anchor draw: from (anchor seed, name) only."""
+    return sample_seed(seed, "object", name)
+
+
+def latent_from_dataset(
+    dataset_dir: str | Path, body: BodyModel, build_cfg: LatentBuildConfig = LatentBuildConfig()
+) -> tuple[LatentSpace, dict]:
+    """The latent space of a dataset written by ``invoke render``: its finished instances (manifest) and
+    the templates recorded with it (:meth:`hoi.datasets.suite.SuiteDataset.templates`)."""
+    from hoi.datasets.suite import SuiteDataset
+
+    ds = SuiteDataset(dataset_dir)
+    keys = ds.instance_ids()
+    if not keys:
+        raise ValueError(
+            f"{Path(dataset_dir) / 'manifest.jsonl'}: no finished instances to fit a latent space on"
+        )
+    instances = [ds.instance(k) for k in keys]
+    templates = ds.templates().subset(i.object_name for i in instances)
+    return build_latent_space(instances, body, templates, build_cfg)
+
+
+def save_latent(space: LatentSpace, path: str | Path) -> Path:
+    """Write ``space`` to ``path`` atomically (flushed, then renamed; a failure leaves no temporary file)."""
+    from hoi.io.atomic import atomic_path
+
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a folder; name the .safetensors file to write")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        space.save(tmp)
+    return path

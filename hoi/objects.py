@@ -51,24 +51,54 @@ def _centred(name: str, vertices: np.ndarray, faces: np.ndarray, source: str) ->
 def load_object_mesh(path: str | Path, name: str | None = None) -> ObjectTemplate:
     """Load a user mesh (PLY/OBJ/…, e.g. BEHAVE ``*_f1000.ply``), keeping the vertex order, and centre it.
 
-    Raises FileNotFoundError for a missing file and ValueError for a file without faces or with
-    non-finite vertices.
+    Raises FileNotFoundError for a missing file and ValueError naming the file for one that cannot be
+    read, has no faces, vertices that are not (V, 3) finite numbers, or face indices outside [0, V).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"object mesh {path} does not exist")
+    if path.stat().st_size > MAX_MESH_BYTES:
+        raise ValueError(f"{path}: {path.stat().st_size / 2**20:.0f} MiB is too large for an object template")
+    if path.suffix.lower() == ".obj":
+        _check_obj_vertices(path)
     try:
         # process=False: keep vertex order and duplicates, since anchors are vertex indices (spec §1.10).
         mesh = trimesh.load(str(path), force="mesh", process=False)
     except Exception as err:
-        raise ValueError(f"{path}: cannot read mesh ({err})") from err
+        raise ValueError(f"{path}: cannot read mesh ({type(err).__name__}: {err})") from err
     faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))))
     if faces.ndim != 2 or len(faces) == 0:
         raise ValueError(f"{path}: field 'faces' is empty; an object template needs a triangle mesh")
-    vertices = np.asarray(mesh.vertices)
+    vertices = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))))
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) < 3:
+        raise ValueError(f"{path}: field 'vertices' has shape {vertices.shape}; expected (V, 3) with V >= 3")
     if not np.isfinite(vertices).all():
         raise ValueError(f"{path}: field 'vertices' contains NaN or inf")
+    if faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"{path}: field 'faces' has shape {faces.shape}; expected (F, 3) vertex indices")
+    bad = (faces < 0) | (faces >= len(vertices))
+    if bad.any():
+        face = int(np.flatnonzero(bad.any(axis=1))[0])
+        raise ValueError(
+            f"{path}: field 'faces' row {face} is {faces[face].tolist()}; indices must lie in [0, {len(vertices)})"
+        )
     return _centred(name or path.stem, vertices, faces, source=str(path))
+
+
+MAX_MESH_BYTES = 512 << 20
+_OBJ_VERTEX_WIDTHS = (3, 4, 6, 7)  # x y z [w] | x y z r g b [a]
+
+
+def _check_obj_vertices(path: Path) -> None:
+    # trimesh reads an OBJ with a short `v` line as a 2-D mesh; name the line instead.
+    with path.open("rb") as f:
+        for number, line in enumerate(f, 1):
+            if line.startswith(b"v ") or line.startswith(b"v\t"):
+                width = len(line.split()) - 1
+                if width not in _OBJ_VERTEX_WIDTHS:
+                    raise ValueError(
+                        f"{path}:{number}: vertex line has {width} numbers; expected x y z (optionally w or rgb)"
+                    )
 
 
 # --- procedural defaults ------------------------------------------------------------------------------

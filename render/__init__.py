@@ -1,10 +1,6 @@
 """render: renderers, free-viewport augmentation and the differentiable silhouette.
 
-Importing this package points Dr.Jit at a libLLVM >= 16 (see :mod:`hoi.llvm`) before Mitsuba is
-imported anywhere, and raises :class:`hoi.llvm.LLVMNotFoundError` naming the Debian package if
-there is none.
+Importing ``render`` (or ``render.exr``, ``render.cameras``, ``render.raster``, ...) needs neither Mitsuba
+nor libLLVM: Dr.Jit is configured in :mod:`render.mitsuba_util` where the Mitsuba variant is chosen, on
+first use of the path tracer or the silhouette.
 """
-
-from hoi.llvm import configure_drjit_llvm
-
-configure_drjit_llvm()

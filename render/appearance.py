@@ -18,12 +18,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import cv2
 import numpy as np
 from scipy.ndimage import map_coordinates
 
+from hoi.body.skeleton import SMPL_JOINT_NAMES
+from hoi.config import Fraction, Interval
+from render.images import srgb_to_linear
 from render.scene import Light
 
 __all__ = [
@@ -45,50 +48,28 @@ __all__ = [
     "srgb_to_linear",
 ]
 
-SMPL_PART_NAMES = (
-    "pelvis",
-    "left_hip",
-    "right_hip",
-    "spine1",
-    "left_knee",
-    "right_knee",
-    "spine2",
-    "left_ankle",
-    "right_ankle",
-    "spine3",
-    "left_foot",
-    "right_foot",
-    "neck",
-    "left_collar",
-    "right_collar",
-    "head",
-    "left_shoulder",
-    "right_shoulder",
-    "left_elbow",
-    "right_elbow",
-    "left_wrist",
-    "right_wrist",
-)
+SMPL_PART_NAMES = SMPL_JOINT_NAMES  # a part is named by the joint at its root
+
+
+def _parts(*names: str) -> tuple[int, ...]:
+    return tuple(SMPL_PART_NAMES.index(n) for n in names)
+
 
 Region = Literal["skin", "hair", "top", "bottom", "shoes"]
 REGIONS: tuple[Region, ...] = ("skin", "hair", "top", "bottom", "shoes")
 PatternKind = Literal["solid", "stripes", "checks", "noise"]
 PATTERN_KINDS: tuple[PatternKind, ...] = ("solid", "stripes", "checks", "noise")
 
-_TOP_PARTS = (3, 6, 9, 13, 14, 16, 17)
-_BOTTOM_PARTS = (0, 1, 2)
-_SHIN_PARTS = (4, 5)
-_FOREARM_PARTS = (18, 19)
-_SHOE_PARTS = (7, 8, 10, 11)
-_SKIN_PARTS = (12, 15, 20, 21)
-_HEAD, _NECK = 15, 12
+_TOP_PARTS = _parts(
+    "spine1", "spine2", "spine3", "left_collar", "right_collar", "left_shoulder", "right_shoulder"
+)
+_BOTTOM_PARTS = _parts("pelvis", "left_hip", "right_hip")
+_SHIN_PARTS = _parts("left_knee", "right_knee")
+_FOREARM_PARTS = _parts("left_elbow", "right_elbow")
+_SHOE_PARTS = _parts("left_ankle", "right_ankle", "left_foot", "right_foot")
+_SKIN_PARTS = _parts("neck", "head", "left_wrist", "right_wrist")
+(_HEAD,), (_NECK,) = _parts("head"), _parts("neck")
 _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
-
-
-def srgb_to_linear(c) -> np.ndarray:
-    """sRGB in [0, 1] → linear RGB (IEC 61966-2-1)."""
-    c = np.asarray(c, dtype=np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
 def _palette(hex_colors: str) -> np.ndarray:
@@ -116,23 +97,23 @@ class AppearanceConfig:
     in kelvin; light placement in metres relative to the centre; ``ambient`` linear grey level.
     """
 
-    short_sleeve_prob: float = 0.5
-    shorts_prob: float = 0.3
-    bald_prob: float = 0.1
+    short_sleeve_prob: Fraction = 0.5
+    shorts_prob: Fraction = 0.3
+    bald_prob: Fraction = 0.1
     pattern_probs: tuple[float, float, float, float] = (0.4, 0.25, 0.15, 0.2)  # solid, stripes, checks, noise
-    pattern_frequency: tuple[float, float] = (4.0, 16.0)
-    color_jitter: float = 0.08
-    hairline: tuple[float, float] = (0.55, 0.75)
-    metallic_prob: float = 0.15
-    roughness: tuple[float, float] = (0.3, 0.9)
-    n_point_lights: tuple[int, int] = (1, 3)
-    point_irradiance: tuple[float, float] = (0.2, 1.2)
-    key_irradiance: tuple[float, float] = (1.5, 4.0)
-    key_elevation_deg: tuple[float, float] = (35.0, 75.0)
-    temperature_k: tuple[float, float] = (3200.0, 7500.0)
+    pattern_frequency: Annotated[tuple[float, float], Interval(0, 1000, open_lo=True)] = (4.0, 16.0)
+    color_jitter: Fraction = 0.08
+    hairline: Annotated[tuple[float, float], Interval(0, 1)] = (0.55, 0.75)
+    metallic_prob: Fraction = 0.15
+    roughness: Annotated[tuple[float, float], Interval(0, 1)] = (0.3, 0.9)
+    n_point_lights: Annotated[tuple[int, int], Interval(0, 3)] = (1, 3)
+    point_irradiance: Annotated[tuple[float, float], Interval(0, None)] = (0.2, 1.2)
+    key_irradiance: Annotated[tuple[float, float], Interval(0, None)] = (1.5, 4.0)
+    key_elevation_deg: Annotated[tuple[float, float], Interval(0, 90)] = (35.0, 75.0)
+    temperature_k: Annotated[tuple[float, float], Interval(1667, 25000)] = (3200.0, 7500.0)
     light_height_m: tuple[float, float] = (1.0, 3.0)
-    light_radius_m: tuple[float, float] = (1.0, 4.0)
-    ambient: tuple[float, float] = (0.08, 0.3)
+    light_radius_m: Annotated[tuple[float, float], Interval(0, None, open_lo=True)] = (1.0, 4.0)
+    ambient: Annotated[tuple[float, float], Interval(0, 1)] = (0.08, 0.3)
 
     def __post_init__(self) -> None:
         for name in ("short_sleeve_prob", "shorts_prob", "bald_prob", "metallic_prob"):

@@ -9,10 +9,14 @@ views and keeps only those that see every point.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Annotated, Literal
 
 import numpy as np
 
+from hoi.config import Fraction, Interval, NonNegativeFloat, PositiveInt, Range
+from hoi.datasets.camera import KINECT_INTRINSICS, KINECT_SIZE, kinect_intrinsics
+from render.rig import RigConfig
 from render.scene import Camera
 
 __all__ = [
@@ -28,23 +32,7 @@ __all__ = [
     "sample_views",
 ]
 
-KINECT_SIZE = (2048, 1536)  # (width, height) in pixels of the intrinsics below
-KINECT_INTRINSICS = (1018.952, 779.486, 979.7844, 979.840)  # (cx, cy, fx, fy), spec §9.9
-
 _WORLD_UP = np.array([0.0, 1.0, 0.0])
-
-
-def kinect_intrinsics(width: int, height: int) -> np.ndarray:
-    """(3, 3) K of the fixed BEHAVE-augmentation Kinect camera at ``width × height`` pixels.
-
-    x terms scale by ``width / 2048`` and y terms by ``height / 1536`` (as the spec halves K for
-    half-resolution images); a size that is not 4:3 therefore gives non-square pixels.
-    """
-    if int(width) <= 0 or int(height) <= 0:
-        raise ValueError(f"kinect_intrinsics: width and height must be positive, got {width}×{height}")
-    cx, cy, fx, fy = KINECT_INTRINSICS
-    sx, sy = width / KINECT_SIZE[0], height / KINECT_SIZE[1]
-    return np.array([[fx * sx, 0.0, cx * sx], [0.0, fy * sy, cy * sy], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -61,12 +49,15 @@ class ViewSamplerConfig:
     * ``max_tries``: draws per view before :func:`sample_views` gives up on a view that leaves the frame.
     """
 
-    elevation_deg: tuple[float, float] = (-10.0, 45.0)
-    fill: tuple[float, float] = (0.4, 0.8)
-    lookat_jitter_m: float = 0.05
-    roll_deg: float = 5.0
-    azimuth_jitter: float = 1.0
-    max_tries: int = 50
+    elevation_deg: Annotated[tuple[float, float], Interval(-89, 89)] = (-10.0, 45.0)
+    fill: Annotated[tuple[float, float], Interval(0, 1, open_lo=True, open_hi=True)] = (0.4, 0.8)
+    lookat_jitter_m: NonNegativeFloat = 0.05
+    roll_deg: Annotated[float, Range(0, 90, open_hi=True)] = 5.0
+    azimuth_jitter: Fraction = 1.0
+    max_tries: PositiveInt = 50
+    # free: the sampled views above; rig: a fixed 4-camera rig like BEHAVE's Kinects (render/rig.py)
+    mode: Literal["free", "rig"] = "free"
+    rig: RigConfig = field(default_factory=RigConfig)
 
     def __post_init__(self) -> None:
         lo, hi = self.elevation_deg

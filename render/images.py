@@ -14,11 +14,23 @@ import numpy as np
 
 from hoi.io.atomic import output_path
 
-__all__ = ["contact_sheet", "mask_overlay", "write_image", "write_mask"]
+__all__ = ["contact_sheet", "linear_to_srgb", "mask_overlay", "srgb_to_linear", "write_image", "write_mask"]
 
 _SUFFIXES = (".png", ".jpg", ".jpeg")
 PERSON_TINT = (60, 140, 255)  # RGB
 OBJECT_TINT = (255, 90, 40)
+
+
+def srgb_to_linear(c) -> np.ndarray:
+    """sRGB in [0, 1] → linear RGB (IEC 61966-2-1 decoding), float64."""
+    c = np.asarray(c, dtype=np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(linear) -> np.ndarray:
+    """Linear RGB → sRGB in [0, 1] (IEC 61966-2-1 encoding); the input is clipped to [0, 1] first."""
+    x = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
 
 
 def _as_rgb_uint8(array: np.ndarray, what: str) -> np.ndarray:

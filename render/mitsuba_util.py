@@ -3,7 +3,9 @@
 Mitsuba is imported on first use (:func:`mitsuba_modules`), never at import of this module. The variant
 is Mitsuba's one process-wide setting: ``cuda_ad_rgb`` when torch sees a CUDA device and Mitsuba can
 start it, else ``llvm_ad_rgb``. Both are differentiable RGB variants, so the silhouette term and the
-path tracer share one.
+path tracer share one. Dr.Jit is pointed at a libLLVM >= 16 here, just before Mitsuba is first imported
+(:func:`hoi.llvm.configure_drjit_llvm`), so nothing else in ``render`` needs libLLVM; on a CUDA machine
+without it the CUDA variant is used and only the LLVM one is unavailable.
 
 Camera conventions
 ------------------
@@ -20,6 +22,8 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
+
+from hoi.llvm import LLVMNotFoundError, configure_drjit_llvm
 
 __all__ = [
     "OPENCV_FROM_MITSUBA_CAMERA",
@@ -41,8 +45,6 @@ _MAX_ASPECT_MISMATCH = 1e-3
 
 @functools.cache
 def _choose_variant() -> str:
-    import mitsuba as mi  # the `render` package has already pointed Dr.Jit at libLLVM >= 16
-
     candidates = ["llvm_ad_rgb"]
     try:
         import torch
@@ -52,6 +54,15 @@ def _choose_variant() -> str:
     except ImportError:
         pass
     errors = []
+    try:
+        configure_drjit_llvm()  # Dr.Jit reads DRJIT_LIBLLVM_PATH when it is first imported, just below
+    except LLVMNotFoundError as exc:
+        if candidates == ["llvm_ad_rgb"]:
+            raise
+        candidates.remove("llvm_ad_rgb")
+        errors.append(f"llvm_ad_rgb: {exc}")
+    import mitsuba as mi
+
     for name in candidates:
         if name not in mi.variants():
             errors.append(f"{name}: not compiled into this Mitsuba build")

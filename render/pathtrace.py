@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from render.images import linear_to_srgb, srgb_to_linear
 from render.mitsuba_util import make_mesh, mitsuba_modules, perspective_sensor, shape_id
 from render.scene import FLOOR_DROP, Camera, Light, MeshLayer, RenderOutput, Scene
 
@@ -31,60 +32,6 @@ __all__ = ["PathTracer", "linear_to_srgb", "srgb_to_linear"]
 
 _DEFAULT_COLOR = (0.6, 0.6, 0.6)  # linear base colour of a mesh given without vertex colours
 _FLOOR_HALF_SIZE = 50.0  # metres; far enough that its edge is rarely in view
-
-
-def srgb_to_linear(srgb: np.ndarray) -> np.ndarray:
-    """IEC 61966-2-1 decoding of values in [0, 1]."""
-    return np.where(srgb <= 0.04045, srgb / 12.92, ((srgb + 0.055) / 1.055) ** 2.4)
-
-
-def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
-    """IEC 61966-2-1 encoding; input clipped to [0, 1]."""
-    x = np.clip(linear, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
-def _check_layer(name: str, layer: MeshLayer, role: str) -> None:
-    if layer.role != role:
-        raise ValueError(f"scene.{name}.role: expected {role!r}, got {layer.role!r}")
-    v, f = np.asarray(layer.vertices), np.asarray(layer.faces)
-    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
-        raise ValueError(f"scene.{name}.vertices: expected shape (V, 3), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"scene.{name}.vertices: contains NaN or inf")
-    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or not np.issubdtype(f.dtype, np.integer):
-        raise ValueError(
-            f"scene.{name}.faces: expected a non-empty int array of shape (F, 3), got {f.dtype} {f.shape}"
-        )
-    if f.min() < 0 or f.max() >= len(v):
-        raise ValueError(f"scene.{name}.faces: indices must lie in [0, {len(v)}), got [{f.min()}, {f.max()}]")
-    for field in ("vertex_colors", "template_vertices"):
-        value = getattr(layer, field)
-        if value is not None and np.asarray(value).shape != v.shape:
-            raise ValueError(f"scene.{name}.{field}: expected shape {v.shape}, got {np.asarray(value).shape}")
-
-
-def _check_scene(scene: Scene) -> None:
-    cam = scene.camera
-    if not isinstance(cam, Camera):
-        raise ValueError(f"scene.camera: expected a Camera, got {type(cam).__name__}")
-    _check_layer("person", scene.person, "person")
-    _check_layer("object", scene.object, "object")
-    if scene.object.template_vertices is None:
-        raise ValueError("scene.object.template_vertices: required for object_coords, got None")
-    if scene.background is not None:
-        bg = np.asarray(scene.background)
-        if bg.shape != (cam.height, cam.width, 3) or bg.dtype != np.uint8:
-            raise ValueError(
-                f"scene.background: expected uint8 ({cam.height}, {cam.width}, 3), got {bg.dtype} {bg.shape}"
-            )
-    for i, light in enumerate(scene.lights):
-        if light.kind == "point" and light.position is None:
-            raise ValueError(f"scene.lights[{i}].position: required for a point light")
-        if light.kind == "directional" and light.direction is None:
-            raise ValueError(f"scene.lights[{i}].direction: required for a directional light")
-        if light.kind not in ("point", "directional"):
-            raise ValueError(f"scene.lights[{i}].kind: expected 'point' or 'directional', got {light.kind!r}")
 
 
 def _light_dict(light: Light) -> dict[str, Any]:
@@ -182,9 +129,25 @@ class PathTracer:
         self.max_depth = max_depth
         self.seed = seed
 
-    def render(self, scene: Scene) -> RenderOutput:
-        """Render one view. Arrays at the camera resolution (see :class:`RenderOutput`)."""
-        _check_scene(scene)
+    def close(self) -> None:
+        """Nothing to free (Mitsuba scenes are built per view); for the :class:`render.scene.Renderer` protocol."""
+
+    def __enter__(self) -> PathTracer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def render(self, scene: Scene, *, seed: int | None = None) -> RenderOutput:
+        """Render one view. Arrays at the camera resolution (see :class:`RenderOutput`).
+
+        ``seed`` (an int in [0, 2³¹)) seeds the colour sampler for this view; None uses ``self.seed``.
+        """
+        scene.validate()
+        if seed is None:
+            seed = self.seed
+        if not isinstance(seed, int | np.integer) or not 0 <= seed < 2**31:
+            raise ValueError(f"PathTracer.render: seed must be an int in [0, 2**31), got {seed!r}")
         mi, _ = mitsuba_modules()
         cam = scene.camera
         H, W = cam.height, cam.width
@@ -209,7 +172,7 @@ class PathTracer:
         mscene = mi.load_dict(desc)
 
         # ------------------------------------------------------------------ colour
-        rgba = np.array(mi.render(mscene, seed=self.seed, spp=self.spp), dtype=np.float64)
+        rgba = np.array(mi.render(mscene, seed=int(seed), spp=self.spp), dtype=np.float64)
         if scene.background is not None:
             behind = srgb_to_linear(np.asarray(scene.background, dtype=np.float64) / 255.0)
         else:

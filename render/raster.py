@@ -27,6 +27,11 @@ Conventions
   these are radiometric quantities that a path tracer can match.
 * ``color`` is pyrender's display output (linear shading raised to 1/2.2), uint8. With no
   ``Scene.background`` the backdrop is the ``ambient`` colour encoded the same way.
+* Light order is fixed: pyrender keeps a scene's nodes in ``set``s and binds the lights to the shader's
+  light slots in set iteration order, which for address-hashed nodes changes with the heap layout (hence
+  with thread timing). The shader sums the lights in slot order, and float addition is not associative,
+  so a pixel near a rounding boundary changed by one level from run to run. Every node here is a
+  :class:`_Node`, hashed by its insertion rank, so the order depends only on the scene.
 * Only directional lights cast shadows (one 2048² shadow map each; pyrender's cube-map point-light
   shadows cost six extra passes per light). The shadow map covers the scene's bounding box, floor
   included, so ``floor_half_extent`` trades floor coverage for shadow sharpness.
@@ -55,6 +60,29 @@ _MAX_LIGHTS_PER_KIND = 4  # pyrender.constants.MAX_N_LIGHTS
 _RIGID_RMS_TOL = 1e-4  # metres: object vertices must be a rigid copy of the template
 
 
+class _Node(pyrender.Node):
+    """A pyrender node hashed by its insertion rank in its scene instead of its memory address.
+
+    pyrender stores nodes in sets and iterates them to order the lights' shader slots and the draw calls;
+    rank hashes make that iteration order a function of the insertion sequence alone (see the module
+    docstring, "Light order"). Equality stays identity, which rank hashing is consistent with.
+    """
+
+    def __init__(self, rank: int, **kwargs):
+        super().__init__(**kwargs)
+        self._rank = int(rank)
+
+    def __hash__(self) -> int:
+        return self._rank
+
+
+def _add(gl_scene: pyrender.Scene, **kwargs) -> _Node:
+    """Add a :class:`_Node` holding ``mesh=``, ``light=`` or ``camera=`` (and ``matrix=``), ranked next."""
+    node = _Node(len(gl_scene.nodes), **kwargs)
+    gl_scene.add_node(node)
+    return node
+
+
 def _object_pose(layer: MeshLayer) -> tuple[np.ndarray, np.ndarray]:
     """Rigid world ← template transform of the object: ``vertices ≈ template_vertices @ R.T + t``."""
     src = torch.as_tensor(np.asarray(layer.template_vertices, dtype=np.float64))[None]
@@ -67,24 +95,6 @@ def _object_pose(layer: MeshLayer) -> tuple[np.ndarray, np.ndarray]:
             f"(RMS residual {rms:.2e} m > {_RIGID_RMS_TOL:g} m); object_coords need a rigid object"
         )
     return R[0].numpy(), t[0].numpy()
-
-
-def _check_layer(layer: MeshLayer, name: str) -> None:
-    v, f = np.asarray(layer.vertices), np.asarray(layer.faces)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"Scene.{name}.vertices: expected (V, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
-        raise ValueError(f"Scene.{name}.faces: expected (F, 3) integers, got {f.shape} {f.dtype}")
-    if f.size and (f.min() < 0 or f.max() >= len(v)):
-        raise ValueError(f"Scene.{name}.faces: indices must lie in [0, {len(v)}), got [{f.min()}, {f.max()}]")
-    if layer.vertex_colors is not None:
-        c = np.asarray(layer.vertex_colors)
-        if c.shape != v.shape:
-            raise ValueError(f"Scene.{name}.vertex_colors: expected {v.shape}, got {c.shape}")
-    if layer.template_vertices is not None and np.shape(layer.template_vertices) != v.shape:
-        raise ValueError(
-            f"Scene.{name}.template_vertices: expected {v.shape}, got {np.shape(layer.template_vertices)}"
-        )
 
 
 def _bounded_mesh(
@@ -133,30 +143,20 @@ def _floor_mesh(y: float, centre_xz: np.ndarray, half: float, color) -> tuple[py
     return _bounded_mesh(corners, faces, None, material), corners
 
 
-def _light_node(light: Light) -> pyrender.Node:
+def _gl_light(light: Light) -> tuple[pyrender.Light, np.ndarray]:
+    """pyrender light and its node pose for a validated :class:`Light`."""
     color = np.asarray(light.color, dtype=np.float64)
+    pose = np.eye(4)
     if light.kind == "point":
-        if light.position is None:
-            raise ValueError("Light(kind='point') needs a position (3,) in the world frame")
-        pose = np.eye(4)
         pose[:3, 3] = light.position
-        gl_light = pyrender.PointLight(color=color, intensity=float(light.intensity) / (4.0 * np.pi))
-        return pyrender.Node(light=gl_light, matrix=pose)
-    if light.kind == "directional":
-        if light.direction is None:
-            raise ValueError("Light(kind='directional') needs a direction (3,): the way the light travels")
-        d = np.asarray(light.direction, dtype=np.float64)
-        if not np.linalg.norm(d) > 0:
-            raise ValueError(f"Light.direction must be non-zero, got {light.direction}")
-        z = -d / np.linalg.norm(d)  # pyrender lights shine along their node's -z
-        helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        x = np.cross(helper, z)
-        x /= np.linalg.norm(x)
-        pose = np.eye(4)
-        pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-        gl_light = pyrender.DirectionalLight(color=color, intensity=float(light.intensity))
-        return pyrender.Node(light=gl_light, matrix=pose)
-    raise ValueError(f"Light.kind must be 'point' or 'directional', got {light.kind!r}")
+        return pyrender.PointLight(color=color, intensity=float(light.intensity) / (4.0 * np.pi)), pose
+    d = np.asarray(light.direction, dtype=np.float64)
+    z = -d / np.linalg.norm(d)  # pyrender lights shine along their node's -z
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    return pyrender.DirectionalLight(color=color, intensity=float(light.intensity)), pose
 
 
 def _camera_pose(camera: Camera) -> np.ndarray:
@@ -191,6 +191,9 @@ def _release(gl: pyrender.OffscreenRenderer) -> None:
         return
     platform.make_current()
     gl._renderer.delete()
+    # pyrender's delete() forgets its framebuffers but not the shadow one, and its __del__ calls delete()
+    # again, maybe later, in another renderer's context: it would free that context's framebuffer 1.
+    gl._renderer._shadow_fb = None
     eglMakeCurrent(display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
     eglDestroyContext(display, context)
     # Disarm pyrender's __del__ hooks, which would otherwise call eglTerminate.
@@ -243,13 +246,15 @@ class RasterRenderer:
         self.close()
 
     # -- rendering ------------------------------------------------------------------------------------
-    def render(self, scene: Scene) -> RenderOutput:
-        """Render one view; see :class:`render.scene.RenderOutput` for the arrays.
+    def render(self, scene: Scene, *, seed: int = 0) -> RenderOutput:
+        """Render one view; see :class:`render.scene.RenderOutput` for the arrays. ``seed`` is unused
+        (rasterisation draws nothing at random); it is there for the :class:`render.scene.Renderer` protocol.
 
         ``extras``: ``'object_depth_full'`` (H, W) float32 camera-frame z of the whole object (0 off it).
         """
         if self._gl is None:
             raise RuntimeError("RasterRenderer.render called after close()")
+        scene.validate()
         cam = scene.camera
         if (cam.width, cam.height) != (self.width, self.height):
             raise ValueError(
@@ -257,15 +262,6 @@ class RasterRenderer:
                 f"{self.width}×{self.height}; make one renderer per resolution"
             )
         K = np.asarray(cam.K, dtype=np.float64)
-        if K.shape != (3, 3):
-            raise ValueError(f"Scene.camera.K: expected (3, 3), got {K.shape}")
-        _check_layer(scene.person, "person")
-        _check_layer(scene.object, "object")
-        if scene.background is not None and np.shape(scene.background) != (self.height, self.width, 3):
-            raise ValueError(
-                f"Scene.background: expected ({self.height}, {self.width}, 3) uint8, "
-                f"got {np.shape(scene.background)}"
-            )
         n_dir = sum(light.kind == "directional" for light in scene.lights)
         if max(n_dir, len(scene.lights) - n_dir) > _MAX_LIGHTS_PER_KIND:
             raise ValueError(
@@ -273,11 +269,12 @@ class RasterRenderer:
             )
 
         gl_scene, person_node, object_node, near, far = self._build(scene)
-        gl_scene.add(
-            pyrender.IntrinsicsCamera(
+        _add(
+            gl_scene,
+            camera=pyrender.IntrinsicsCamera(
                 fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5, znear=near, zfar=far
             ),
-            pose=_camera_pose(cam),
+            matrix=_camera_pose(cam),
         )
 
         # 1. colour
@@ -296,24 +293,16 @@ class RasterRenderer:
         color = np.clip(np.rint(rgba[..., :3] + (1.0 - alpha) * bg), 0, 255).astype(np.uint8)
 
         # 2. visible labels and depth (person + object, no floor)
-        seg_map = {}
-        if person_node is not None:
-            seg_map[person_node] = _PERSON_SEG
-        if object_node is not None:
-            seg_map[object_node] = _OBJECT_SEG
+        seg_map = {person_node: _PERSON_SEG, object_node: _OBJECT_SEG}
         seg, depth = self._gl.render(gl_scene, flags=pyrender.RenderFlags.SEG, seg_node_map=seg_map)
         person_mask = seg[..., 0] > 127
         object_mask = seg[..., 1] > 127
 
         # 3. amodal object
-        if object_node is not None:
-            seg_o, depth_o = self._gl.render(
-                gl_scene, flags=pyrender.RenderFlags.SEG, seg_node_map={object_node: _OBJECT_SEG}
-            )
-            object_mask_full = seg_o[..., 1] > 127
-        else:
-            object_mask_full = np.zeros((self.height, self.width), dtype=bool)
-            depth_o = np.zeros((self.height, self.width), dtype=np.float32)
+        seg_o, depth_o = self._gl.render(
+            gl_scene, flags=pyrender.RenderFlags.SEG, seg_node_map={object_node: _OBJECT_SEG}
+        )
+        object_mask_full = seg_o[..., 1] > 127
 
         depth = np.where(person_mask | object_mask, depth, 0.0).astype(np.float32)
         coords = self._object_coords(scene, depth, object_mask)
@@ -332,18 +321,13 @@ class RasterRenderer:
         gl_scene = pyrender.Scene(
             ambient_light=np.asarray(scene.ambient, dtype=np.float64), bg_color=(0, 0, 0, 0)
         )
-        nodes = []
-        points = []
-        for slot, layer in (("person", scene.person), ("object", scene.object)):
-            if len(layer.faces) == 0:
-                nodes.append(None)
-                continue
-            nodes.append(gl_scene.add(self._cached(slot, layer, lambda layer=layer: _layer_mesh(layer))))
-            points.append(np.asarray(layer.vertices, dtype=np.float64))
-        if points:
-            hoi = np.concatenate(points)
-        else:
-            hoi = np.zeros((1, 3))
+        nodes = [
+            _add(gl_scene, mesh=self._cached(slot, layer, lambda layer=layer: _layer_mesh(layer)))
+            for slot, layer in (("person", scene.person), ("object", scene.object))
+        ]
+        hoi = np.concatenate(
+            [np.asarray(layer.vertices, dtype=np.float64) for layer in (scene.person, scene.object)]
+        )
         z = scene.camera.to_camera(hoi)[:, 2]
         if scene.floor_y is not None:
             lo, hi = hoi.min(0), hoi.max(0)
@@ -353,10 +337,11 @@ class RasterRenderer:
                 key,
                 lambda: _floor_mesh(key[0] - FLOOR_DROP, np.array(key[1:3]), self.floor_half_extent, key[3]),
             )
-            gl_scene.add(floor)
+            _add(gl_scene, mesh=floor)
             z = np.concatenate([z, scene.camera.to_camera(corners)[:, 2]])
         for light in scene.lights:
-            gl_scene.add_node(_light_node(light))
+            gl_light, pose = _gl_light(light)
+            _add(gl_scene, light=gl_light, matrix=pose)
         z_front = z[z > 1e-6]
         # A near plane at half the closest depth keeps 24-bit depth precise (error ∝ z² / near).
         near = float(np.clip(0.5 * z_front.min(), 1e-3, 1.0)) if z_front.size else 0.05

@@ -11,16 +11,33 @@ Frames and conventions
   does not z-fight with it: coplanar depth ties resolve differently from run to run.
 * Camera: OpenCV pinhole (x right, y down, z forward). ``R_wc, t_wc`` map world to camera:
   ``x_cam = R_wc @ x_world + t_wc``. ``K`` is the (3, 3) intrinsic matrix for ``width × height`` pixels.
+
+Renderers
+---------
+Every renderer checks its input with :meth:`Scene.validate` (one contract, one set of error messages),
+then only its own limits (pyrender: 4 lights of each kind; Mitsuba: square pixels). They follow the
+:class:`Renderer` protocol and are built by name with :func:`make_renderer`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 
-__all__ = ["FLOOR_DROP", "Camera", "Light", "MeshLayer", "RenderOutput", "Scene"]
+__all__ = [
+    "FLOOR_DROP",
+    "RENDERERS",
+    "Camera",
+    "Light",
+    "MeshLayer",
+    "RenderOutput",
+    "Renderer",
+    "Scene",
+    "make_renderer",
+]
 
 FLOOR_DROP = 1e-3  # metres
 
@@ -95,6 +112,88 @@ class Scene:
     background: np.ndarray | None = None
     ambient: tuple[float, float, float] = (0.25, 0.25, 0.25)
 
+    def validate(self) -> Scene:
+        """Check everything a renderer relies on; raise ValueError naming the field. Returns ``self``."""
+        _check_camera(self.camera)
+        _check_layer(self.person, "person")
+        _check_layer(self.object, "object")
+        if self.object.template_vertices is None:
+            raise ValueError("Scene.object.template_vertices: required (it feeds object_coords), got None")
+        for i, light in enumerate(self.lights):
+            _check_light(light, f"Scene.lights[{i}]")
+        for name in ("floor_color", "ambient"):
+            _check_rgb(getattr(self, name), f"Scene.{name}")
+        if self.floor_y is not None and not np.isfinite(self.floor_y):
+            raise ValueError(f"Scene.floor_y: expected a finite height in metres or None, got {self.floor_y}")
+        if self.background is not None:
+            bg, cam = np.asarray(self.background), self.camera
+            if bg.shape != (cam.height, cam.width, 3) or bg.dtype != np.uint8:
+                raise ValueError(
+                    f"Scene.background: expected ({cam.height}, {cam.width}, 3) uint8 (the camera size), "
+                    f"got {bg.shape} {bg.dtype}"
+                )
+        return self
+
+
+def _check_camera(cam: Camera) -> None:
+    if not isinstance(cam, Camera):
+        raise ValueError(f"Scene.camera: expected a Camera, got {type(cam).__name__}")
+    for name, shape in (("K", (3, 3)), ("R_wc", (3, 3)), ("t_wc", (3,))):
+        a = np.asarray(getattr(cam, name))
+        if a.shape != shape or not np.all(np.isfinite(a)):
+            raise ValueError(f"Scene.camera.{name}: expected finite {shape}, got {a.shape}")
+    if not (isinstance(cam.width, int | np.integer) and isinstance(cam.height, int | np.integer)):
+        raise ValueError(f"Scene.camera.width/height: expected ints, got {cam.width!r} × {cam.height!r}")
+    if cam.width < 1 or cam.height < 1:
+        raise ValueError(f"Scene.camera.width/height: expected positive, got {cam.width} × {cam.height}")
+    K = np.asarray(cam.K)
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise ValueError(f"Scene.camera.K: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+
+
+def _check_layer(layer: MeshLayer, slot: str) -> None:
+    where = f"Scene.{slot}"
+    if layer.role != slot:
+        raise ValueError(f"{where}.role: expected {slot!r}, got {layer.role!r}")
+    v, f = np.asarray(layer.vertices), np.asarray(layer.faces)
+    if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
+        raise ValueError(f"{where}.vertices: expected (V, 3) with V > 0, got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{where}.vertices: contains NaN or inf")
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"{where}.faces: expected a non-empty (F, 3) integer array, got {f.shape} {f.dtype}")
+    if f.min() < 0 or f.max() >= len(v):
+        raise ValueError(f"{where}.faces: indices must lie in [0, {len(v)}), got [{f.min()}, {f.max()}]")
+    for name in ("vertex_colors", "template_vertices"):
+        value = getattr(layer, name)
+        if value is not None and np.shape(value) != v.shape:
+            raise ValueError(f"{where}.{name}: expected {v.shape}, got {np.shape(value)}")
+    for name in ("roughness", "metallic"):
+        if not 0.0 <= float(getattr(layer, name)) <= 1.0:
+            raise ValueError(f"{where}.{name}: expected a value in [0, 1], got {getattr(layer, name)}")
+
+
+def _check_rgb(value, where: str) -> None:
+    c = np.asarray(value, dtype=np.float64)
+    if c.shape != (3,) or not np.all(np.isfinite(c)) or (c < 0).any():
+        raise ValueError(f"{where}: expected 3 finite non-negative linear RGB values, got {value}")
+
+
+def _check_light(light: Light, where: str) -> None:
+    if light.kind not in ("point", "directional"):
+        raise ValueError(f"{where}.kind: expected 'point' or 'directional', got {light.kind!r}")
+    _check_rgb(light.color, f"{where}.color")
+    if not (np.isfinite(light.intensity) and light.intensity >= 0):
+        raise ValueError(f"{where}.intensity: expected a finite value >= 0, got {light.intensity}")
+    name, value = ("position", light.position) if light.kind == "point" else ("direction", light.direction)
+    if value is None:
+        raise ValueError(f"{where}.{name}: required for a {light.kind} light")
+    a = np.asarray(value, dtype=np.float64)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{where}.{name}: expected 3 finite values, got {value}")
+    if light.kind == "directional" and not np.linalg.norm(a) > 0:
+        raise ValueError(f"{where}.direction: must be non-zero, got {value}")
+
 
 @dataclass
 class RenderOutput:
@@ -119,3 +218,41 @@ class RenderOutput:
         """Visible / amodal object pixels (0 when the object is out of view)."""
         full = int(self.object_mask_full.sum())
         return float(self.object_mask.sum()) / full if full else 0.0
+
+
+class Renderer(Protocol):
+    """What the pipeline needs of a renderer: one view per call, and a way to free its resources.
+
+    ``seed`` drives any sampling (the path tracer's); a deterministic renderer ignores it. Equal scenes
+    and seeds give equal bytes.
+    """
+
+    def render(self, scene: Scene, *, seed: int = 0) -> RenderOutput: ...
+
+    def close(self) -> None: ...
+
+
+def _raster(*, width: int, height: int, **_) -> Renderer:
+    from render.raster import RasterRenderer
+
+    return RasterRenderer(width=width, height=height)
+
+
+def _pathtrace(*, spp: int, seed: int, **_) -> Renderer:
+    from render.pathtrace import PathTracer
+
+    return PathTracer(spp=spp, seed=seed)
+
+
+# name → factory; each imports its backend only when called (Mitsuba and libLLVM only for pathtrace).
+RENDERERS: dict[str, Callable[..., Renderer]] = {"raster": _raster, "pathtrace": _pathtrace}
+
+
+def make_renderer(name: str, *, width: int, height: int, spp: int = 64, seed: int = 0) -> Renderer:
+    """The renderer called ``name`` (a key of :data:`RENDERERS`) for ``width × height`` views.
+
+    ``spp`` (samples per pixel) and ``seed`` (the default sampling seed) matter to sampling renderers.
+    """
+    if name not in RENDERERS:
+        raise ValueError(f"renderer: expected one of {sorted(RENDERERS)}, got {name!r}")
+    return RENDERERS[name](width=int(width), height=int(height), spp=int(spp), seed=int(seed))

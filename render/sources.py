@@ -8,20 +8,19 @@ OpenCV camera frames (y down), so they are turned 180° about x and lowered onto
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Literal, Protocol
 
 import numpy as np
-import torch
 
 from hoi.body.base import BodyModel
 from hoi.datasets.behave import HOIAnnotation
-from hoi.instance import HOIInstance, relative_object_pose
-from hoi.rotations import axis_angle_to_matrix
+from hoi.datasets.suite import SuiteDataset, validate_instance_id
+from hoi.instance import HOIInstance, instance_from_annotation, pose_body
+from hoi.templates import TemplateLibrary
 
-__all__ = ["InstanceSource", "build_source"]
+__all__ = ["InstanceSource", "annotation_to_instance", "build_source"]
 
 SourceName = Literal["synthetic", "behave", "intercap", "dataset"]
 _Y_UP = np.diag([1.0, -1.0, -1.0])  # OpenCV (y down) world → y-up world
@@ -32,51 +31,37 @@ class InstanceSource(Protocol):
 
     def instance(self, key: str) -> tuple[HOIInstance, dict]: ...
 
+    def templates(self) -> TemplateLibrary: ...
+
 
 class SyntheticSource:
-    def __init__(self, body: BodyModel, count: int, seed: int, cfg):
+    def __init__(self, body: BodyModel, count: int, seed: int, cfg, first: int = 0):
         from render.synthetic import SyntheticGenerator
 
-        self.count = count
+        self.count, self.first = count, first  # ids first … first + count - 1 (disjoint sets)
         self.generator = SyntheticGenerator(body, cfg, seed=seed)
 
     def keys(self) -> list[str]:
-        return [f"{i:06d}" for i in range(self.count)]
+        return [f"{i:06d}" for i in range(self.first, self.first + self.count)]
 
     def instance(self, key: str) -> tuple[HOIInstance, dict]:
         return self.generator.generate(int(key))
 
+    def templates(self) -> TemplateLibrary:
+        return self.generator.templates  # shared: each procedural mesh is built once per process
+
 
 def annotation_to_instance(ann: HOIAnnotation, body: BodyModel, instance_id: str) -> HOIInstance:
-    """A dataset annotation (world frame, y down) → an instance in the y-up, floor-at-0 render world."""
-    pose_aa = torch.tensor(np.array(ann.pose).reshape(-1, 3)[:22], dtype=torch.float64)
-    pose = axis_angle_to_matrix(pose_aa).numpy()
-    betas = torch.tensor(np.array(ann.betas)[None], dtype=body.dtype)
-    j0 = body.rest_pelvis(betas)[0].double().numpy()
-    t_hoi = j0 + np.asarray(ann.transl, dtype=np.float64)  # smplx transl semantics: pelvis = J0 + transl
-    R_obj, t_obj = np.asarray(ann.object_R, dtype=np.float64), np.asarray(ann.object_t, dtype=np.float64)
-    R_rel, t_rel = relative_object_pose(pose[0], t_hoi, R_obj, t_obj)
+    """A dataset annotation → an instance in the y-up, floor-at-0 render world.
+
+    :func:`hoi.instance.instance_from_annotation` gives it in the dataset's world frame (an OpenCV
+    camera frame, y down); here it is turned 180° about x and lowered so its lowest vertex is at y = 0.
+    """
+    inst = instance_from_annotation(ann, body, instance_id, source="dataset")
+    pose = inst.pose.copy()
     pose[0] = _Y_UP @ pose[0]
-    inst = HOIInstance(
-        instance_id=instance_id,
-        body_model=body.name,
-        shape=np.asarray(ann.betas, dtype=np.float64),
-        pose=pose,
-        t_hoi=_Y_UP @ t_hoi,
-        object_name=ann.object_name,
-        R_rel=R_rel,
-        t_rel=t_rel,
-        gender=ann.gender,
-        interaction="",
-        source="dataset",
-    )
-    with torch.no_grad():
-        out = body(
-            torch.as_tensor(inst.pose[None], dtype=body.dtype),
-            betas,
-            torch.as_tensor((inst.t_hoi - j0)[None], dtype=body.dtype),
-        )
-    floor = float(out.vertices[0, :, 1].min())
+    inst = HOIInstance(**{**inst.__dict__, "pose": pose, "t_hoi": _Y_UP @ inst.t_hoi})
+    floor = float(pose_body(body, inst).vertices[:, 1].min())
     return HOIInstance(**{**inst.__dict__, "t_hoi": inst.t_hoi - np.array([0.0, floor, 0.0])})
 
 
@@ -94,9 +79,12 @@ class AnnotationSource:
             anns = InterCapDataset(root).annotations(camera=1)
         self.body = body
         self.anns: dict[str, HOIAnnotation] = {}
+        self._templates = TemplateLibrary(procedural_fallback=False)
         for ann in anns:
-            key = ann.img_id.replace("/", "_")
+            key = validate_instance_id(ann.img_id.replace("/", "_"), where=f"{name} root {root}: image id")
             self.anns[key] = ann
+            # The dataset's own scan for every object: a re-render of the output gets the same mesh.
+            self._templates.add_mesh(ann.object_name, ann.object_template)
             if count is not None and len(self.anns) >= count:
                 break
         if not self.anns:
@@ -108,35 +96,27 @@ class AnnotationSource:
     def instance(self, key: str) -> tuple[HOIInstance, dict]:
         return annotation_to_instance(self.anns[key], self.body, key), {}
 
+    def templates(self) -> TemplateLibrary:
+        return self._templates
+
 
 class DatasetSource:
-    """Instances of a dataset this suite wrote (``manifest.jsonl`` + ``<id>/instance.json``)."""
+    """Instances of a dataset this suite wrote, read through :class:`hoi.datasets.suite.SuiteDataset`."""
 
     def __init__(self, root: Path, count: int | None):
-        manifest = Path(root) / "manifest.jsonl"
-        if not manifest.is_file():
-            raise FileNotFoundError(f"{manifest}: not a dataset written by `invoke render` (no manifest)")
-        ids = []
-        for n, line in enumerate(manifest.read_text().splitlines(), 1):
-            if not line.strip():
-                continue
-            try:
-                ids.append(json.loads(line)["instance_id"])
-            except (json.JSONDecodeError, KeyError) as err:
-                raise ValueError(f"{manifest}:{n}: field 'instance_id' unreadable ({err})") from err
-        self.root = Path(root)
+        self.dataset = SuiteDataset(root)
+        ids = self.dataset.instance_ids()
         self.ids = ids[:count] if count else ids
+        self._templates = self.dataset.templates()
 
     def keys(self) -> list[str]:
         return list(self.ids)
 
     def instance(self, key: str) -> tuple[HOIInstance, dict]:
-        path = self.root / key / "instance.json"
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise ValueError(f"{path}: unreadable instance file ({err})") from err
-        return HOIInstance.from_json(data["instance"], where=str(path)), {}
+        return self.dataset.instance(key), {}
+
+    def templates(self) -> TemplateLibrary:
+        return self._templates
 
 
 def build_source(
@@ -148,10 +128,11 @@ def build_source(
     seed: int,
     synthetic_cfg,
     split: str | None = None,
+    first: int = 0,
 ) -> InstanceSource:
     """The named source. Unknown names raise with the valid ones."""
     if name == "synthetic":
-        return SyntheticSource(body, count or 8, seed, synthetic_cfg)
+        return SyntheticSource(body, count or 8, seed, synthetic_cfg, first)
     if name in ("behave", "intercap", "dataset"):
         if root is None:
             raise ValueError(f"source {name!r} needs --root PATH")

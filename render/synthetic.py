@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -32,13 +32,17 @@ from scipy.spatial import cKDTree
 
 from hoi.body.base import BodyModel
 from hoi.body.skeleton import SMPL_JOINT_NAMES
+from hoi.config import Interval, NonNegativeFloat, NonNegativeInt, PositiveInt, names_from
 from hoi.instance import HOIInstance, sample_seed
-from hoi.objects import DEFAULT_OBJECTS, ObjectTemplate, make_default_object
+from hoi.objects import DEFAULT_OBJECTS, ObjectTemplate
 from hoi.rotations import axis_angle_to_matrix
+from hoi.templates import TemplateLibrary
 
 __all__ = [
+    "GRIP_RULES",
     "INTERACTIONS",
     "GateError",
+    "GripRule",
     "Interaction",
     "SyntheticConfig",
     "SyntheticGenerator",
@@ -279,19 +283,24 @@ INTERACTIONS: tuple[Interaction, ...] = (
 class SyntheticConfig:
     """Generator settings. Tolerances in metres, perturbations in radians."""
 
-    objects: tuple[str, ...] = tuple(sorted({o for i in INTERACTIONS for o in i.objects}))
-    interactions: tuple[str, ...] = tuple(i.name for i in INTERACTIONS)
-    pose_noise: float = 0.08
-    contact_tol: float = 0.02
-    penetration_tol: float = 0.03
-    floor_tol: float = 0.03  # grounded objects and feet: height above the floor
-    dangle_tol: float = 0.12  # sitting: the feet may hang this far above the floor
-    max_draws: int = 20
-    bisection_steps: int = 10
-    age_range: tuple[float, float] = (0.6, 1.0)  # anny: 0.667 young adult … 1.0 old
-    weight_range: tuple[float, float] = (0.25, 0.75)
-    height_range: tuple[float, float] = (0.2, 0.8)
-    muscle_range: tuple[float, float] = (0.3, 0.7)
+    objects: Annotated[tuple[str, ...], names_from(DEFAULT_OBJECTS)] = tuple(
+        sorted({o for i in INTERACTIONS for o in i.objects})
+    )
+    interactions: Annotated[tuple[str, ...], names_from(i.name for i in INTERACTIONS)] = tuple(
+        i.name for i in INTERACTIONS
+    )
+    pose_noise: NonNegativeFloat = 0.08
+    contact_tol: NonNegativeFloat = 0.02
+    penetration_tol: NonNegativeFloat = 0.03
+    floor_tol: NonNegativeFloat = 0.03  # grounded objects and feet: height above the floor
+    dangle_tol: NonNegativeFloat = 0.12  # sitting: the feet may hang this far above the floor
+    max_draws: PositiveInt = 20
+    bisection_steps: NonNegativeInt = 10
+    # anny: 0.667 young adult … 1.0 old
+    age_range: Annotated[tuple[float, float], Interval(0, 1)] = (0.6, 1.0)
+    weight_range: Annotated[tuple[float, float], Interval(0, 1)] = (0.25, 0.75)
+    height_range: Annotated[tuple[float, float], Interval(0, 1)] = (0.2, 0.8)
+    muscle_range: Annotated[tuple[float, float], Interval(0, 1)] = (0.3, 0.7)
 
 
 _LEFT_FOOT, _RIGHT_FOOT = ("left_ankle", "left_foot"), ("right_ankle", "right_foot")
@@ -357,7 +366,7 @@ class SyntheticGenerator:
         self.body = body
         self.cfg = cfg
         self.seed = seed
-        self._templates: dict[str, ObjectTemplate] = {}
+        self.templates = TemplateLibrary.procedural(cfg.objects)  # names resolve in hoi.templates only
         self._samples: dict[str, np.ndarray] = {}
         self._pairs = [
             (i, o) for i in INTERACTIONS if i.name in cfg.interactions for o in i.objects if o in cfg.objects
@@ -367,9 +376,7 @@ class SyntheticGenerator:
         self._parts = body.parts.cpu().numpy()
 
     def template(self, name: str) -> ObjectTemplate:
-        if name not in self._templates:
-            self._templates[name] = make_default_object(name)
-        return self._templates[name]
+        return self.templates.get(name)
 
     def _surface_samples(self, obj: ObjectTemplate) -> np.ndarray:
         """(4000, 3) fixed surface samples of a template, for nearest-point prefiltering."""
@@ -423,76 +430,112 @@ class SyntheticGenerator:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Object rotation and translation ``(R', t)`` so that ``R' q + t`` touches the contact parts.
 
-        Pelvis frame. Only the push grip changes the rotation: the pushed face turns to the hands.
+        Pelvis frame; ``R`` is the object's rotation before placement. Only the push and hands-on-top
+        grips change the rotation (the pushed face, the top rail, turn to the hands). Dispatches on
+        :data:`GRIP_RULES`.
         """
+        return _grip_rule(inter).place(self, inter, verts, R, obj)
+
+    def _hands(self, verts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self._part_vertices(verts, ("left_wrist",)), self._part_vertices(verts, ("right_wrist",))
+
+    def _place_two_hand(
+        self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Centred between the palms, then moved forward off the chest."""
         ov = obj.vertices @ R.T
         lo, hi = ov.min(axis=0), ov.max(axis=0)
-        lh = self._part_vertices(verts, ("left_wrist",))
+        lh, rh = self._hands(verts)
+        mid = np.array(
+            [
+                (lh[:, 0].min() + rh[:, 0].max()) / 2,
+                (lh[:, 1].mean() + rh[:, 1].mean()) / 2,
+                (lh[:, 2].mean() + rh[:, 2].mean()) / 2,
+            ]
+        )
+        t = mid - (lo + hi) / 2
+        # Clear the torso: move the object forward past the body (arms aside) in its x-y span, as far
+        # as the hands still overlap its sides by 2 cm.
+        rest = self._off_parts(verts, _ARMS)
+        t_lo, t_hi = lo + t, hi + t
+        inside = np.all((rest[:, :2] > t_lo[:2]) & (rest[:, :2] < t_hi[:2]), axis=1)
+        if inside.any():
+            need = rest[inside, 2].max() + 0.005 - t_lo[2]
+            room = min(lh[:, 2].max(), rh[:, 2].max()) - 0.02 - t_lo[2]
+            t[2] += max(0.0, min(need, room))
+        return R, t
+
+    def _place_hang_below(
+        self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Hanging from the right hand: its top at the hand's lowest point, centred under it."""
+        ov = obj.vertices @ R.T
+        lo, hi = ov.min(axis=0), ov.max(axis=0)
         rh = self._part_vertices(verts, ("right_wrist",))
-        feet_y = verts[:, 1].min()
-        if inter.grip == "two_hand":
-            mid = np.array(
-                [
-                    (lh[:, 0].min() + rh[:, 0].max()) / 2,
-                    (lh[:, 1].mean() + rh[:, 1].mean()) / 2,
-                    (lh[:, 2].mean() + rh[:, 2].mean()) / 2,
-                ]
-            )
-            t = mid - (lo + hi) / 2
-            # Clear the torso: move the object forward past the body (arms aside) in its x-y span, as far
-            # as the hands still overlap its sides by 2 cm.
-            rest = self._off_parts(verts, _ARMS)
-            t_lo, t_hi = lo + t, hi + t
-            inside = np.all((rest[:, :2] > t_lo[:2]) & (rest[:, :2] < t_hi[:2]), axis=1)
-            if inside.any():
-                need = rest[inside, 2].max() + 0.005 - t_lo[2]
-                room = min(lh[:, 2].max(), rh[:, 2].max()) - 0.02 - t_lo[2]
-                t[2] += max(0.0, min(need, room))
-            return R, t
-        if inter.grip == "hang_below":
-            return R, np.array(
-                [
-                    rh[:, 0].mean() - (lo[0] + hi[0]) / 2,
-                    rh[:, 1].min() - hi[1],
-                    rh[:, 2].mean() - (lo[2] + hi[2]) / 2,
-                ]
-            )
-        if inter.grip == "seat":
-            seat = self._part_vertices(verts, ("pelvis", "left_hip", "right_hip"))
-            low = seat[seat[:, 1] < seat[:, 1].min() + 0.03]
-            xz = low[:, [0, 2]].mean(axis=0) - 0.5 * (lo + hi)[[0, 2]]  # seat centre under the buttocks
-            # Height of the sitting surface there (the chair's backrest is higher and elsewhere).
-            surf = self._surface_samples(obj) @ R.T
-            below = np.linalg.norm(surf[:, [0, 2]] + xz - low[:, [0, 2]].mean(axis=0), axis=1) < 0.08
-            return R, np.array([xz[0], seat[:, 1].min() - surf[below, 1].max(), xz[1]])
-        if inter.grip == "hands_on_top":
-            # Each hand rests on its lowest centimetre; the object's x axis runs through both (so a chair's
-            # narrow top rail lies under both hands).
-            low = [h[h[:, 1] < h[:, 1].min() + 0.01].mean(axis=0) for h in (lh, rh)]
-            R = _yaw_across(np.stack(low))
-            ov = obj.vertices @ R.T
-            hi = ov.max(axis=0)
-            top = ov[ov[:, 1] > hi[1] - 0.01]
-            xz = 0.5 * (low[0] + low[1])[[0, 2]] - top[:, [0, 2]].mean(axis=0)
-            palms = 0.5 * (lh[:, 1].min() + rh[:, 1].min())  # split any height difference between hands
-            return R, np.array([xz[0], palms - hi[1], xz[1]])
-        if inter.grip == "push":
-            return self._place_push(inter, verts, R, obj)
-        if inter.grip == "feet_on":
-            feet = self._part_vertices(verts, ("left_foot", "right_foot", "left_ankle", "right_ankle"))
-            c = feet[:, [0, 2]].mean(axis=0)
-            return R, np.array([c[0] - (lo[0] + hi[0]) / 2, feet_y - hi[1], c[1] - (lo[2] + hi[2]) / 2])
-        if inter.grip == "kick":
-            foot = self._part_vertices(verts, ("right_foot",))
-            tip = foot[foot[:, 2].argmax()]
-            radius = (hi[1] - lo[1]) / 2
-            centre = np.array([tip[0], feet_y + radius, tip[2] + radius])
-            # Slide back along z until the nearest foot vertex is exactly on the sphere.
-            for _ in range(4):
-                gap = np.linalg.norm(foot - centre, axis=1).min() - radius
-                centre[2] -= gap
-            return R, centre - (lo + hi) / 2
-        raise ValueError(f"unknown grip {inter.grip!r}")
+        return R, np.array(
+            [
+                rh[:, 0].mean() - (lo[0] + hi[0]) / 2,
+                rh[:, 1].min() - hi[1],
+                rh[:, 2].mean() - (lo[2] + hi[2]) / 2,
+            ]
+        )
+
+    def _place_seat(
+        self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The sitting surface under the buttocks, at their height."""
+        ov = obj.vertices @ R.T
+        lo, hi = ov.min(axis=0), ov.max(axis=0)
+        seat = self._part_vertices(verts, ("pelvis", "left_hip", "right_hip"))
+        low = seat[seat[:, 1] < seat[:, 1].min() + 0.03]
+        xz = low[:, [0, 2]].mean(axis=0) - 0.5 * (lo + hi)[[0, 2]]  # seat centre under the buttocks
+        # Height of the sitting surface there (the chair's backrest is higher and elsewhere).
+        surf = self._surface_samples(obj) @ R.T
+        below = np.linalg.norm(surf[:, [0, 2]] + xz - low[:, [0, 2]].mean(axis=0), axis=1) < 0.08
+        return R, np.array([xz[0], seat[:, 1].min() - surf[below, 1].max(), xz[1]])
+
+    def _place_hands_on_top(
+        self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Each hand rests on its lowest centimetre; the object's x axis runs through both (so a chair's
+        narrow top rail lies under both hands)."""
+        lh, rh = self._hands(verts)
+        low = [h[h[:, 1] < h[:, 1].min() + 0.01].mean(axis=0) for h in (lh, rh)]
+        R = _yaw_across(np.stack(low))
+        ov = obj.vertices @ R.T
+        hi = ov.max(axis=0)
+        top = ov[ov[:, 1] > hi[1] - 0.01]
+        xz = 0.5 * (low[0] + low[1])[[0, 2]] - top[:, [0, 2]].mean(axis=0)
+        palms = 0.5 * (lh[:, 1].min() + rh[:, 1].min())  # split any height difference between hands
+        return R, np.array([xz[0], palms - hi[1], xz[1]])
+
+    def _place_feet_on(
+        self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Under the feet: its top at the soles, centred under both feet."""
+        ov = obj.vertices @ R.T
+        lo, hi = ov.min(axis=0), ov.max(axis=0)
+        feet = self._part_vertices(verts, ("left_foot", "right_foot", "left_ankle", "right_ankle"))
+        c = feet[:, [0, 2]].mean(axis=0)
+        return R, np.array(
+            [c[0] - (lo[0] + hi[0]) / 2, verts[:, 1].min() - hi[1], c[1] - (lo[2] + hi[2]) / 2]
+        )
+
+    def _place_kick(
+        self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """A ball on the floor in front of the right foot's toe, touching it."""
+        ov = obj.vertices @ R.T
+        lo, hi = ov.min(axis=0), ov.max(axis=0)
+        foot = self._part_vertices(verts, ("right_foot",))
+        tip = foot[foot[:, 2].argmax()]
+        radius = (hi[1] - lo[1]) / 2
+        centre = np.array([tip[0], verts[:, 1].min() + radius, tip[2] + radius])
+        # Slide back along z until the nearest foot vertex is exactly on the sphere.
+        for _ in range(4):
+            gap = np.linalg.norm(foot - centre, axis=1).min() - radius
+            centre[2] -= gap
+        return R, centre - (lo + hi) / 2
 
     def _place_push(
         self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate
@@ -521,29 +564,44 @@ class SyntheticGenerator:
     def _fit_residual(
         self, inter: Interaction, verts: np.ndarray, R: np.ndarray, obj: ObjectTemplate
     ) -> float:
-        """Signed mismatch whose root makes the pose fit the object (decreasing in φ)."""
+        """Signed mismatch whose root makes the pose fit the object (decreasing in φ); 0 for a grip with
+        nothing to fit. Dispatches on :data:`GRIP_RULES`."""
+        residual = _grip_rule(inter).residual
+        return 0.0 if residual is None else float(residual(self, inter, verts, R, obj))
+
+    def _contact_hands(self, inter: Interaction, verts: np.ndarray) -> list[np.ndarray]:
+        return [self._part_vertices(verts, (p,)) for p in inter.contacts if p.endswith("wrist")]
+
+    def _residual_two_hand(self, inter, verts, R, obj) -> float:
+        """The gap between the palms minus the object's width."""
         ov = obj.vertices @ R.T
-        hands = [self._part_vertices(verts, (p,)) for p in inter.contacts if p.endswith("wrist")]
-        feet_y = verts[:, 1].min()
-        if inter.grip == "two_hand":
-            lh, rh = hands
-            return float((lh[:, 0].min() - rh[:, 0].max()) - (ov[:, 0].max() - ov[:, 0].min()))
-        if inter.grip == "push":  # hands at 85 % of the object's height above the floor
-            hands_y = np.concatenate(hands)[:, 1].mean()
-            return float(hands_y - feet_y - 0.85 * (ov[:, 1].max() - ov[:, 1].min()))
-        if inter.grip == "hands_on_top":  # palms at the object's height above the floor
-            palms = np.mean([h[:, 1].min() for h in hands])
-            return float(palms - feet_y - (ov[:, 1].max() - ov[:, 1].min()))
-        if inter.grip == "seat":  # the feet no lower than the seat's legs
-            R2, t = self._place(inter, verts, R, obj)
-            return float(feet_y - ((obj.vertices @ R2.T)[:, 1].min() + t[1]))
-        if inter.grip == "hang_below":  # > 0 while the object overlaps the body away from the arm
-            R2, t = self._place(inter, verts, R, obj)
-            ov2 = obj.vertices @ R2.T + t
-            rest = self._off_parts(verts, ("right_shoulder", "right_elbow", "right_wrist"))
-            inside = np.all((rest > ov2.min(axis=0) + 0.005) & (rest < ov2.max(axis=0) - 0.005), axis=1)
-            return float(inside.sum()) - 0.5
-        return 0.0
+        lh, rh = self._contact_hands(inter, verts)
+        return float((lh[:, 0].min() - rh[:, 0].max()) - (ov[:, 0].max() - ov[:, 0].min()))
+
+    def _residual_push(self, inter, verts, R, obj) -> float:
+        """Hands at 85 % of the object's height above the floor."""
+        ov = obj.vertices @ R.T
+        hands_y = np.concatenate(self._contact_hands(inter, verts))[:, 1].mean()
+        return float(hands_y - verts[:, 1].min() - 0.85 * (ov[:, 1].max() - ov[:, 1].min()))
+
+    def _residual_hands_on_top(self, inter, verts, R, obj) -> float:
+        """Palms at the object's height above the floor."""
+        ov = obj.vertices @ R.T
+        palms = np.mean([h[:, 1].min() for h in self._contact_hands(inter, verts)])
+        return float(palms - verts[:, 1].min() - (ov[:, 1].max() - ov[:, 1].min()))
+
+    def _residual_seat(self, inter, verts, R, obj) -> float:
+        """The feet no lower than the seat's legs."""
+        R2, t = self._place_seat(inter, verts, R, obj)
+        return float(verts[:, 1].min() - ((obj.vertices @ R2.T)[:, 1].min() + t[1]))
+
+    def _residual_hang_below(self, inter, verts, R, obj) -> float:
+        """> 0 while the object overlaps the body away from the arm."""
+        R2, t = self._place_hang_below(inter, verts, R, obj)
+        ov2 = obj.vertices @ R2.T + t
+        rest = self._off_parts(verts, ("right_shoulder", "right_elbow", "right_wrist"))
+        inside = np.all((rest > ov2.min(axis=0) + 0.005) & (rest < ov2.max(axis=0) - 0.005), axis=1)
+        return float(inside.sum()) - 0.5
 
     # --- gates ---------------------------------------------------------------------------------------
 
@@ -692,3 +750,46 @@ class SyntheticGenerator:
             else:
                 hi = mid
         return 0.5 * (lo + hi)
+
+
+# --- grips: one row per grip ---------------------------------------------------------------------------
+
+_Placement = Callable[
+    [SyntheticGenerator, Interaction, np.ndarray, np.ndarray, ObjectTemplate], tuple[np.ndarray, np.ndarray]
+]
+_Residual = Callable[[SyntheticGenerator, Interaction, np.ndarray, np.ndarray, ObjectTemplate], float]
+
+
+@dataclass(frozen=True)
+class GripRule:
+    """How one grip places the object (closed form) and what its pose fit solves for.
+
+    ``place(gen, inter, verts, R, obj) -> (R', t)`` in the pelvis frame; ``residual(...)`` is the signed
+    mismatch whose root the fitted pose parameter is bisected to, decreasing in φ; None when the grip fits
+    nothing (the interaction's ``fit`` is empty).
+    """
+
+    place: _Placement
+    residual: _Residual | None = None
+
+
+G = SyntheticGenerator
+GRIP_RULES: dict[str, GripRule] = {
+    "two_hand": GripRule(G._place_two_hand, G._residual_two_hand),
+    "hang_below": GripRule(G._place_hang_below, G._residual_hang_below),
+    "seat": GripRule(G._place_seat, G._residual_seat),
+    "hands_on_top": GripRule(G._place_hands_on_top, G._residual_hands_on_top),
+    "push": GripRule(G._place_push, G._residual_push),
+    "feet_on": GripRule(G._place_feet_on),
+    "kick": GripRule(G._place_kick),
+}
+del G
+
+
+def _grip_rule(inter: Interaction) -> GripRule:
+    rule = GRIP_RULES.get(inter.grip)
+    if rule is None:
+        raise ValueError(
+            f"interaction {inter.name!r}: unknown grip {inter.grip!r}; known: {sorted(GRIP_RULES)}"
+        )
+    return rule

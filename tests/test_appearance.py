@@ -260,3 +260,22 @@ def test_config_validation():
         AppearanceConfig(n_point_lights=(0, 5))
     with pytest.raises(ValueError, match="temperature_k"):
         dataclasses.replace(AppearanceConfig(), temperature_k=(1000.0, 6500.0))
+
+
+def test_sample_backgrounds_in_assets_load():
+    """assets/backgrounds: the shipped samples decode, are listed in assets/README.md and are small."""
+    from conftest import ROOT
+
+    folder = ROOT / "assets" / "backgrounds"
+    bg = BackgroundFolder(folder, min_crop=1.0)
+    assert len(bg) >= 4 and sum(p.stat().st_size for p in bg.paths) < 200_000
+    readme = (ROOT / "assets" / "README.md").read_text()
+    assert "backgrounds/" in readme and "CC0" in readme
+    images = [bg.load(i) for i in range(len(bg))]
+    assert all(im.shape == (192, 256, 3) and im.std() > 10 for im in images)
+    # A full-size crop at the images' own size is one of the files, maybe mirrored.
+    for seed in range(4):
+        s = bg.sample(256, 192, np.random.default_rng(seed))
+        assert any(np.array_equal(s, im) or np.array_equal(s, im[:, ::-1]) for im in images)
+    small = BackgroundFolder(folder).sample(64, 48, np.random.default_rng(0))
+    assert small.shape == (48, 64, 3) and small.dtype == np.uint8

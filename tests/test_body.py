@@ -579,3 +579,145 @@ def test_write_fake_smplh_layout(tmp_path):
     assert path == tmp_path / "smplh" / "SMPLH_MALE.npz" and path.stat().st_size < 5_000_000
     with np.load(path, allow_pickle=False) as archive:
         assert archive["kintree_table"].shape == (2, 52) and archive["posedirs"].shape == (6890, 3, 459)
+
+
+# ---- vertex subsets (forward(..., vertex_ids=...)) -------------------------------------------------------
+
+
+def _subset_ids(num_vertices: int) -> torch.Tensor:
+    """Unsorted ids with repeats, the first and the last vertex among them."""
+    ids = torch.from_numpy(np.random.default_rng(21).choice(num_vertices, 40, replace=False))
+    return torch.cat([ids, ids[:5], torch.tensor([num_vertices - 1, 0, ids[3]])])
+
+
+def _subset_vs_full(body, shape: torch.Tensor) -> None:
+    """The subset path against the dense reference: values and gradients (pose and shape), float64."""
+    batch_size = shape.shape[0]
+    ids = _subset_ids(body.num_vertices)
+    rng = np.random.default_rng(22)
+    rotvec = torch.from_numpy(rng.normal(0.0, 0.6, (batch_size, 22, 3)))
+    transl = torch.from_numpy(rng.normal(0.0, 1.0, (batch_size, 3)))
+    wv = torch.from_numpy(rng.normal(0.0, 1.0, (batch_size, len(ids), 3)))
+    wj = torch.from_numpy(rng.normal(0.0, 1.0, (batch_size, 22, 3)))
+    results = []
+    for subset in (False, True):
+        r, s = rotvec.clone().requires_grad_(True), shape.clone().requires_grad_(True)
+        if subset:
+            out = body(roma.rotvec_to_rotmat(r), s, transl, vertex_ids=ids)
+            vertices = out.vertices
+        else:
+            out = body(roma.rotvec_to_rotmat(r), s, transl)
+            vertices = out.vertices[:, ids]
+        # A loss that weighs every coordinate differently, so every gradient entry is checked.
+        ((wv * vertices).sum() + (wj * out.joints).sum() + vertices.square().sum()).backward()
+        results.append((vertices.detach(), out.joints.detach(), r.grad, s.grad))
+    (v_full, j_full, gr_full, gs_full), (v_sub, j_sub, gr_sub, gs_sub) = results
+    assert v_sub.shape == (batch_size, len(ids), 3)
+    np.testing.assert_allclose(v_sub.numpy(), v_full.numpy(), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(j_sub.numpy(), j_full.numpy(), rtol=0, atol=1e-10)
+    assert gr_full.abs().max() > 1e-3 and gs_full.abs().max() > 1e-3  # the check below is not vacuous
+    np.testing.assert_allclose(gr_sub.numpy(), gr_full.numpy(), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(gs_sub.numpy(), gs_full.numpy(), rtol=0, atol=1e-10)
+
+
+def test_anny_vertex_subset_equals_full(anny, anny_native, monkeypatch):
+    shape = torch.from_numpy(np.random.default_rng(23).uniform(0.1, 0.9, (3, 6)))
+    for body in (anny, anny_native):
+        _subset_vs_full(body, shape)
+        ids = _subset_ids(anny.num_vertices)
+        ref = body(random_pose(2, seed=24), shape[:2]).joints
+        # The subset path never blends the full mesh.
+        with monkeypatch.context() as patch:
+            patch.setattr(body.anny, "get_rest_vertices", lambda *a: pytest.fail("full mesh blended"))
+            out = body(random_pose(2, seed=24), shape[:2], vertex_ids=ids)
+        assert torch.equal(out.joints, ref)  # same operations as the full path: bit-identical joints
+
+
+@pytest.mark.parametrize("name", SMPL_NAMES)
+def test_smplx_vertex_subset_equals_full(smpl_models, name, monkeypatch):
+    body = smpl_models[(name, "blend")]
+    _subset_vs_full(body, torch.from_numpy(np.random.default_rng(25).normal(0.0, 1.0, (3, 10))))
+    # The subset path never runs smplx's full-mesh layer; the rest pelvis agrees with the shaped mesh's.
+    betas = torch.from_numpy(np.random.default_rng(26).normal(0.0, 1.0, (2, 10)))
+    with monkeypatch.context() as patch:
+        patch.setattr(body.layer, "forward", lambda *a, **k: pytest.fail("full mesh posed"))
+        body(random_pose(2, seed=27), betas, vertex_ids=torch.tensor([4, 2]))
+    a = arrays64(name)
+    v_shaped = a["v_template"][None] + np.einsum("vdk,bk->bvd", a["shapedirs"][:, :, :10], betas.numpy())
+    np.testing.assert_allclose(
+        body.rest_pelvis(betas).numpy(), np.einsum("v,bvd->bd", a["J_regressor"][0], v_shaped), atol=1e-10
+    )
+
+
+def test_vertex_ids_validation(smpl_models):
+    body = smpl_models[("smpl", "blend")]
+    pose = identity_pose(1)
+    for bad, match in (
+        (torch.tensor([0.0, 1.0]), "integer"),
+        (torch.tensor([[0, 1]]), "1-D"),
+        (torch.tensor([True, False]), "1-D integer"),
+        (torch.tensor([0, 6890]), r"0\.\.6889"),
+        (torch.tensor([-1, 3]), r"0\.\.6889"),
+        ([0, 1], "integer torch.Tensor"),
+    ):
+        with pytest.raises(ValueError, match=f"vertex_ids: .*{match}"):
+            body(pose, vertex_ids=bad)
+    assert body(pose, vertex_ids=torch.tensor([7], dtype=torch.int32)).vertices.shape == (1, 1, 3)
+
+
+def _shared_vs_repeated(body, shapes: torch.Tensor) -> None:
+    """shape_index against the repeated shapes, with and without a vertex subset, values and gradients."""
+    index = torch.tensor([1, 0, 1, 2, 1])
+    rng = np.random.default_rng(28)
+    rotvec = torch.from_numpy(rng.normal(0.0, 0.6, (len(index), 22, 3)))
+    for ids in (None, _subset_ids(body.num_vertices)):
+        results = []
+        for shared in (False, True):
+            r, s = rotvec.clone().requires_grad_(True), shapes.clone().requires_grad_(True)
+            kwargs = {"shape_index": index} if shared else {}
+            out = body(roma.rotvec_to_rotmat(r), s if shared else s[index], vertex_ids=ids, **kwargs)
+            (out.vertices.square().sum() + out.joints.square().sum()).backward()
+            results.append((out.vertices.detach(), out.joints.detach(), r.grad, s.grad))
+        for a, b in zip(*results):
+            np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=0, atol=1e-10)
+        assert results[0][3][1].abs().max() > 1e-3  # shape row 1 (three bodies) gets its gradient
+
+
+def test_anny_shared_shapes(anny):
+    _shared_vs_repeated(anny, torch.from_numpy(np.random.default_rng(29).uniform(0.1, 0.9, (3, 6))))
+
+
+@pytest.mark.parametrize("name", SMPL_NAMES)
+def test_smplx_shared_shapes(smpl_models, name):
+    body = smpl_models[(name, "blend")]
+    _shared_vs_repeated(body, torch.from_numpy(np.random.default_rng(30).normal(0.0, 1.0, (3, 10))))
+
+
+def test_shape_index_validation(smpl_models):
+    body = smpl_models[("smpl", "blend")]
+    pose, shapes = identity_pose(3), torch.zeros(2, 10, dtype=F64)
+    for bad, match in (
+        (torch.tensor([0, 1]), r"one row index per body, shape \(3,\)"),
+        (torch.tensor([0, 1, 2]), r"0\.\.1"),
+        (torch.tensor([0.0, 1.0, 0.0]), "integer"),
+    ):
+        with pytest.raises(ValueError, match=f"shape_index: .*{match}"):
+            body(pose, shapes, shape_index=bad)
+    with pytest.raises(ValueError, match="shape_index: needs the distinct shapes"):
+        body(pose, shape_index=torch.zeros(3, dtype=torch.int64))
+
+
+def test_evaluate_body_anchor_subset(smpl_models):
+    """train.losses.evaluate_body: the anchors-only evaluation equals the full-mesh one."""
+    from train.losses import evaluate_body
+
+    body = smpl_models[("smplh", "blend")]
+    pose = random_pose(4, seed=31)
+    shape = torch.from_numpy(np.random.default_rng(32).normal(0.0, 1.0, (2, 10)))
+    index = torch.tensor([0, 1, 0, 1])
+    anchors = _subset_ids(body.num_vertices)
+    full = evaluate_body(body, pose, shape[index], anchors)
+    sub = evaluate_body(body, pose, shape, anchors, mesh=False, shape_index=index)
+    assert sub.vertices is None and full.vertices.shape == (4, body.num_vertices, 3)
+    np.testing.assert_allclose(sub.anchors.numpy(), full.anchors.numpy(), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(sub.joints.numpy(), full.joints.numpy(), rtol=0, atol=1e-10)

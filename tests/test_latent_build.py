@@ -73,3 +73,40 @@ def test_build_rejects_bad_input(body):
         build_latent_space(_instances(body, 3, "chair", 0), body, templates)
     with pytest.raises(ValueError, match="no instances"):
         build_latent_space([], body, templates)
+
+
+def test_adding_an_object_leaves_the_others_unchanged(body):
+    names = ("basketball", "boxsmall", "chair")
+    templates = {n: make_default_object(n) for n in names}
+    cfg = LatentBuildConfig(k=4, anchors=AnchorConfig(body_per_part=2, object_count=12))
+    box, chair = _instances(body, 8, "boxsmall", 0), _instances(body, 7, "chair", 1)
+    ball = _instances(body, 6, "basketball", 2)  # sorts first: it used to shift every other object's draw
+    a, _ = build_latent_space(box + chair, body, templates, cfg)
+    b, _ = build_latent_space(ball + box + chair, body, templates, cfg)
+    assert b.object_names == names and a.object_names == names[1:]
+    np.testing.assert_array_equal(a.body_anchor_indices.numpy(), b.body_anchor_indices.numpy())
+    for name in ("boxsmall", "chair"):
+        i, j = a.label(name), b.label(name)
+        np.testing.assert_array_equal(a.object_anchor_indices[i].numpy(), b.object_anchor_indices[j].numpy())
+        for key in ("mean", "components", "explained_variance"):
+            np.testing.assert_array_equal(getattr(a, key)[i].numpy(), getattr(b, key)[j].numpy())
+    # The two objects' draws differ from each other (independent streams, not one stream restarted).
+    assert not np.array_equal(a.object_anchor_indices[0].numpy(), a.object_anchor_indices[1].numpy())
+
+
+def test_metadata_is_the_whole_config_and_saving_is_atomic(body, tmp_path):
+    from hoi.config import config_from_dict
+    from hoi.latent_build import save_latent
+
+    cfg = LatentBuildConfig(
+        k=3, max_instances=5, anchors=AnchorConfig(body_per_part=2, num_parts=22, object_count=8)
+    )
+    space, report = build_latent_space(_instances(body, 9, "boxsmall", 0), body, {"boxsmall": make_default_object("boxsmall")}, cfg)  # fmt: skip
+    assert report["boxsmall"]["instances"] == 5  # the cap applies
+    path = save_latent(space, tmp_path / "sub" / "latent.safetensors")
+    back = LatentSpace.load(path)
+    assert config_from_dict(LatentBuildConfig, back.meta["build"]) == cfg  # num_parts, max_instances kept
+    with pytest.raises(IsADirectoryError, match="is a folder"):
+        save_latent(space, tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sub"]
+    assert sorted(p.name for p in (tmp_path / "sub").iterdir()) == ["latent.safetensors"]

@@ -73,6 +73,27 @@ def test_pca_components_and_eigenvalues_match_sklearn(data):
     np.testing.assert_allclose(materialise_offsets(ours.mean, M).reshape(-1).numpy(), dense.mean, atol=1e-10)
 
 
+def test_pca_full_eigh_path_matches_sklearn():
+    # k ≥ p / 2 takes the explicit whitened scatter and a full eigh instead of ARPACK.
+    m, n, k = 6, 4, 18
+    h, o = low_rank_anchors(300, m, n, rank=20, seed=4)
+    ours = fit_offset_pca(h, o, k)
+    dense = fit_dense_pca(h, o, k, svd_solver="full")
+    np.testing.assert_allclose(ours.explained_variance.numpy(), dense.explained_variance, rtol=1e-8)
+    comps = materialise_offsets(ours.components, m).reshape(k, -1).numpy()
+    np.testing.assert_allclose(comps @ comps.T, np.eye(k), atol=1e-10)
+    np.testing.assert_allclose(comps.T @ comps, dense.components.T @ dense.components, atol=1e-8)
+
+
+def test_pca_same_fit_from_float32_and_any_chunk(data):
+    h, o = data
+    ref = fit_offset_pca(h.float().double(), o.float().double(), K)
+    for fit in (fit_offset_pca(h.float(), o.float(), K), fit_offset_pca(h.float(), o.float(), K, chunk=7)):
+        torch.testing.assert_close(fit.explained_variance, ref.explained_variance, rtol=1e-12, atol=0)
+        torch.testing.assert_close(fit.components, ref.components, rtol=0, atol=1e-10)
+        torch.testing.assert_close(fit.mean, ref.mean, rtol=0, atol=1e-12)
+
+
 def _space(h, o, k=K) -> LatentSpace:
     pca = fit_offset_pca(h, o, k)
     return LatentSpace(
@@ -175,6 +196,10 @@ def test_fit_rejects_bad_input(data):
     bad[0, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="NaN"):
         fit_offset_pca(bad, o, K)
+    bad_o = o.clone()
+    bad_o[-1, -1, 2] = float("inf")
+    with pytest.raises(ValueError, match="NaN or inf"):
+        fit_offset_pca(h, bad_o, K)
     with pytest.raises(ValueError, match="expected h"):
         fit_offset_pca(h[..., :2], o, K)
     with pytest.raises(ValueError, match="k="):

@@ -19,9 +19,9 @@ from conftest import ROOT
 from dataset_fixtures import write_behave_fixture, write_intercap_fixture
 
 from hoi.config import ConfigError, load_config
-from hoi.objects import make_default_object
+from hoi.objects import load_object_mesh, make_default_object
 from render.exr import read_exr
-from render.pipeline import RenderConfig, instance_from_params, merge_manifests, render_dataset
+from render.pipeline import RenderConfig, instance_from_params, merge_manifests, read_manifest, render_dataset
 
 SMALL = ["instances=3", "views=2", "resolution=[64,48]", "contact_sheet=false"]
 
@@ -152,6 +152,19 @@ def test_official_layout_and_rerender_dataset(full_run, tmp_path):
         3,
         3,
     )
+    # The mirror reads back (hoi.datasets.suite.OfficialAugDataset) as the suite view it came from.
+    from hoi.datasets.suite import OfficialAugDataset, SuiteDataset
+
+    (key, view), *_ = OfficialAugDataset(tmp_path / "off").items()
+    mirror = OfficialAugDataset(tmp_path / "off").view(key, view)
+    suite = SuiteDataset(tmp_path / "off").view("000000", view)
+    np.testing.assert_allclose(mirror.instance.pose, suite.instance.pose, atol=1e-9)
+    np.testing.assert_allclose(mirror.instance.t_hoi, suite.instance.t_hoi, atol=1e-12)
+    for got, want in zip(mirror.instance.object_pose(), suite.instance.object_pose(), strict=True):
+        np.testing.assert_allclose(got, want, atol=1e-9)
+    np.testing.assert_allclose(mirror.K, suite.K, atol=1e-12)
+    assert mirror.instance.object_name == suite.instance.object_name
+    np.testing.assert_allclose(mirror.object_box, suite.object_box, atol=1)  # JPEG masks: ±1 px
     # Re-render a dataset this suite wrote: same instances, new views.
     again = render_dataset(
         _cfg(tmp_path / "again", "source=dataset", f"root={full_run}", "seed=5"), progress=False
@@ -172,6 +185,7 @@ def test_behave_and_intercap_fixtures_render(tmp_path):
     assert s["instances"] == 2 and s["views"] == 4
     params = json.loads(next((tmp_path / "ob").glob("*/k00_params.json")).read_text())
     assert params["body_model"] == "smplh" and params["object"]["name"] == "chairwood"
+    _rerender_behave_dataset_gets_its_own_meshes(tmp_path, behave, models)
     intercap = write_intercap_fixture(tmp_path / "I")
     s = render_dataset(_cfg(tmp_path / "oi", "source=intercap", f"root={intercap}", "body=smplx", f"body_model_dir={models}",
                             "visibility_filter=false"), progress=False)  # fmt: skip
@@ -214,15 +228,144 @@ def test_bad_inputs_give_clear_errors_and_no_partial_instance(tmp_path):
 def test_objects_resting_on_the_floor_render_the_same_bytes_every_time(tmp_path):
     # A pushed bin stands exactly on the floor plane. Drawn there, the floor z-fights with the bin's base
     # and the tie resolves differently from render to render (a few pixels' colour changed between runs).
-    from render.pipeline import _Worker
+    from render.pipeline import InstanceRenderer
 
     over = ["instances=1", "views=4", "resolution=[96,72]", "seed=7", "contact_sheet=false"]
     over += ["synthetic.interactions=[push]", "synthetic.objects=[trashbin]", f"out={tmp_path}"]
-    worker = _Worker(load_config(RenderConfig, None, over))
+    worker = InstanceRenderer(load_config(RenderConfig, None, over))
     worker.scene_log = []
-    worker.run(next(iter(worker.source.keys())), tmp_path)
+    worker.render(next(iter(worker.source.keys())), tmp_path)
     for scene in worker.scene_log:
         assert scene.object.vertices[:, 1].min() == pytest.approx(scene.floor_y, abs=1e-9)
         first = worker.renderer.render(scene).color
         for _ in range(5):
             assert np.array_equal(worker.renderer.render(scene).color, first)
+
+
+def _rerender_behave_dataset_gets_its_own_meshes(tmp_path: Path, behave: Path, models: Path) -> None:
+    """`--source dataset` on a BEHAVE-derived dataset renders (and fits) the BEHAVE scan, not a stand-in."""
+    from dataset_fixtures import BEHAVE_TEMPLATE_FILE
+
+    from hoi.anchors import AnchorConfig
+    from hoi.body import build_body_model
+    from hoi.latent_build import LatentBuildConfig, latent_from_dataset
+    from hoi.templates import TemplateLibrary
+
+    scan = load_object_mesh(behave / "objects" / "chairwood" / BEHAVE_TEMPLATE_FILE["chairwood"])
+    again = tmp_path / "again"
+    s = render_dataset(_cfg(again, "source=dataset", f"root={tmp_path / 'ob'}", "body=smplh",
+                            f"body_model_dir={models}", "visibility_filter=false", "seed=3"), progress=False)  # fmt: skip
+    assert s["instances"] == 2
+    lib = TemplateLibrary.load(again)
+    assert lib.records["chairwood"].kind == "mesh" and lib.records["chairwood"].path.is_relative_to(again)
+    np.testing.assert_array_equal(lib.get("chairwood").vertices, scan.vertices)
+    # The rendered object-coordinate map lies on the scan's surface (and on no procedural chair).
+    folder = next(p for p in again.iterdir() if (p / "instance.json").is_file())
+    coords = read_exr(folder / "k00_object_coords.exr")
+    vis = cv2.imread(str(folder / "k00_object_mask.png"), cv2.IMREAD_GRAYSCALE) > 127
+    assert vis.sum() > 10
+    _, dist, _ = trimesh.proximity.closest_point(scan.mesh, coords[vis])
+    assert dist.max() < 5e-3
+    # The latent space of the re-rendered dataset anchors on the same scan.
+    body = build_body_model("smplh", model_dir=models, gender="male")
+    cfg = LatentBuildConfig(k=1, anchors=AnchorConfig(body_per_part=1, object_count=4))
+    space, _ = latent_from_dataset(again, body, cfg)
+    idx = space.object_anchor_indices[space.label("chairwood")].numpy()
+    np.testing.assert_allclose(space.object_anchors[space.label("chairwood")].numpy(), scan.vertices[idx])
+
+
+def test_path_tracer_seed_is_the_recorded_view_seed(tmp_path):
+    from render.pipeline import InstanceRenderer
+
+    worker = InstanceRenderer(_cfg(tmp_path, "instances=1", "views=2", "visibility_filter=false"))
+    seen = []
+
+    class Recorder:  # stands in for a seeded renderer: records the seed each render runs with
+        seed = 0
+
+        def render(self, scene):
+            seen.append(self.seed)
+            return raster.render(scene)
+
+    raster, worker.renderer = worker.renderer, Recorder()
+    worker.render("000000", tmp_path)
+    recorded = [json.loads((tmp_path / "000000" / f"k0{v}_params.json").read_text())["seed"] for v in (0, 1)]
+    assert len(set(recorded)) == 2 and seen == [r % 2**31 for r in recorded]
+
+
+def test_a_run_whose_views_are_all_dropped_ends_with_its_summary(tmp_path):
+    out = tmp_path / "o"
+    s = render_dataset(_cfg(out, "instances=1", "views=2", "min_visible_ratio=1.0", "view_redraws=1",
+                            "synthetic.interactions=[sit]", "synthetic.objects=[chair]", "contact_sheet=true"),
+                       progress=False)  # fmt: skip
+    assert s["instances"] == 0 and s["views"] == 0 and s["dropped_views"] == 2
+    assert s["instances_without_views"] == ["000000"]
+    assert "min_visible_ratio=1.0" in s["warning"] and "000000" in s["warning"]
+    assert read_manifest(out / "manifest.jsonl") == []  # not recorded as done
+    assert (
+        not (out / "000000").exists()
+        and not list(out.glob(".*.tmp"))
+        and not (out / "contact_sheet.png").exists()
+    )
+
+
+def _victims(tmp_path: Path) -> tuple[Path, Path, dict]:
+    """An earlier render folder and a sibling beside it, with their contents, to check nothing moved."""
+    victim = tmp_path / "out" / "victim"
+    sibling = tmp_path / "out" / "sibling"
+    for folder in (victim, sibling, tmp_path / "abs_target", tmp_path / "dir"):
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "sentinel.txt").write_text(f"keep {folder.name}")
+    snapshot = {str(p): p.read_bytes() for p in sorted(tmp_path.rglob("*")) if p.is_file()}
+    return victim, sibling, snapshot
+
+
+@pytest.mark.parametrize("form", [".", "..", "absolute", "../../dir", "official instance_id"])
+def test_crafted_ids_touch_nothing_outside_out(full_run, tmp_path, form):
+    """Issue 7 items 1-2: every id form leaves the folders beside (and the earlier render in) --out alone."""
+    ds = tmp_path / "ds"
+    ds.mkdir()
+    record = json.loads((full_run / "000000" / "instance.json").read_text())
+    key = {".": ".", "..": "..", "absolute": str(tmp_path / "abs_target"), "../../dir": "../../dir"}.get(
+        form, "000000"
+    )
+    if form == "official instance_id":
+        record["instance"]["instance_id"] = "../../../../elsewhere/x_1_2"
+    for folder in (ds, ds / "000000"):
+        folder.mkdir(exist_ok=True)
+        (folder / "instance.json").write_text(json.dumps(record))
+    (ds / "manifest.jsonl").write_text(json.dumps({"instance_id": key}) + "\n")
+    victim, _, before = _victims(tmp_path)
+    with pytest.raises(ValueError, match="not a plain name"):
+        render_dataset(_cfg(victim, "source=dataset", f"root={ds}", "instances=1", "views=1", "layout=both"),
+                       progress=False)  # fmt: skip
+    after = {str(p): p.read_bytes() for p in sorted(tmp_path.rglob("*")) if p.is_file()}
+    assert after == before  # nothing written, deleted or replaced anywhere
+    assert not (tmp_path / "elsewhere").exists()
+
+
+def test_resume_with_other_settings_is_refused_naming_the_keys(tmp_path):
+    out = tmp_path / "r"
+    render_dataset(_cfg(out, "instances=1", "views=1", "seed=0"), progress=False)
+    config = (out / "config.yaml").read_bytes()
+    for _ in ("fingerprint", "legacy config.yaml"):
+        with pytest.raises(ValueError, match=r"other settings: resolution .*seed \(0 there, 7 now\)"):
+            render_dataset(
+                _cfg(out, "instances=2", "views=1", "seed=7", "resolution=[96,72]"), progress=False
+            )
+        assert (out / "config.yaml").read_bytes() == config and not (out / "000001").exists()
+        # Then as a folder written before run.json: its config.yaml decides.
+        (out / "run.json").unlink(missing_ok=True)
+    # The same settings resume (and may extend the instance count).
+    s = render_dataset(_cfg(out, "instances=2", "views=1", "seed=0"), progress=False)
+    assert s["skipped"] == 1 and s["new_instances"] == 1
+
+
+def test_out_inside_or_equal_to_root_is_refused(full_run, tmp_path):
+    before = {str(p): p.read_bytes() for p in sorted(full_run.rglob("*")) if p.is_file()}
+    for out in (full_run, full_run / "again", tmp_path / "x" / ".."):
+        with pytest.raises(ValueError, match="out: "):
+            root = full_run if out != tmp_path / "x" / ".." else tmp_path / "x"
+            (tmp_path / "x").mkdir(exist_ok=True)
+            render_dataset(_cfg(out, "source=dataset", f"root={root}"), progress=False)
+    assert {str(p): p.read_bytes() for p in sorted(full_run.rglob("*")) if p.is_file()} == before

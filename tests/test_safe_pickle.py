@@ -242,3 +242,69 @@ def test_output_path_in_place_writes_directly_and_removes_a_failed_file(tmp_path
         assert tmp != tmp_path / "a.txt"
         tmp.write_text("x")
     assert (tmp_path / "a.txt").read_text() == "x"
+
+
+# --- size limits: bombs refused, documented dataset shapes accepted ------------------------------------------
+
+
+class _Call:
+    def __init__(self, func, *args):
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return self.func, self.args
+
+
+def _nest(levels):
+    x = []
+    for _ in range(levels):
+        x = [x, x]
+    return x
+
+
+@pytest.mark.parametrize(
+    ("payload", "message"),
+    [
+        (lambda: pickle.dumps(_Call(np.ndarray, (10**10,))), r"74.5 GiB exceeds the 2 GiB limit"),
+        (lambda: pickle.dumps({"pose": _nest(30)}), r"expands to more than 50,000,000 elements"),
+        (lambda: b"\x80\x02" + b"]" * 100_000 + b"a" * 99_999 + b".", r"nested more than 32 levels"),
+        (lambda: b"\x80\x02]q\x00h\x00a.", r"refers to itself"),
+    ],
+)
+def test_bombs_are_refused_quickly_naming_the_file(tmp_path, payload, message):
+    import time
+
+    from hoi.io.safe_pickle import FileLimitError
+
+    path = tmp_path / "bomb.pkl"
+    path.write_bytes(payload())
+    t0 = time.perf_counter()
+    with pytest.raises(FileLimitError, match=f"bomb.pkl: .*{message}"):
+        safe_load_pickle(path)
+    assert time.perf_counter() - t0 < 2.0  # refused from the reference graph, not by expanding it
+
+
+def test_limits_pass_documented_dataset_shapes():
+    # datasets.md §3: a StackFLOW annotation list (dict of per-sample lists of arrays, depth 3) and a PCA
+    # model (135,168-dim offsets × 32 components, float64); arrays shared between samples stay shared.
+    shared = np.zeros((22, 3), np.float32)
+    annotations = {
+        "img_id": [f"Date01_Sub01_x_{i}" for i in range(20_000)],
+        "smpler_betas": [np.zeros(10, np.float32) for _ in range(20_000)],
+        "joints": [shared] * 20_000,
+    }
+    data = safe_loads_pickle(pickle.dumps(annotations, protocol=4), source="behave_train_list.pkl")
+    assert len(data["joints"]) == 20_000 and type(data["joints"][0]) is np.ndarray
+    assert data["joints"][0] is data["joints"][1]
+    pca = {"mean": np.zeros(135_168), "components": np.ones((32, 135_168)), "labels": ["chair"]}
+    out = safe_loads_pickle(pickle.dumps(pca, protocol=4), source="pca.pkl")
+    assert out["components"].shape == (32, 135_168) and type(out["components"]) is np.ndarray
+    assert float(out["components"].sum()) == 32 * 135_168
+
+
+def test_object_arrays_round_trip_as_plain_arrays():
+    a = np.array([1, None, "x", np.arange(3)], dtype=object)
+    out = safe_loads_pickle(pickle.dumps({"a": a, "t": (a, a)}, protocol=2))
+    assert type(out["a"]) is np.ndarray and out["a"][1] is None and out["a"][2] == "x"
+    np.testing.assert_array_equal(out["a"][3], [0, 1, 2])
+    assert out["t"][0] is out["a"] and out["t"][1] is out["a"]

@@ -11,6 +11,11 @@ Example::
     body = build_body_model("anny")  # or build_body_model("smplh", model_dir="data/models", gender="male")
     out = body(torch.eye(3).expand(1, 22, 3, 3))  # identity pose, default shape, zero translation
     keypoints = body25(body, out)  # (1, 25, 3) OpenPose BODY_25
+    anchors = body(pose, shape, vertex_ids=ids).vertices  # (B, len(ids), 3): skins those vertices only
+
+``vertex_ids`` (any order, repeats allowed) gives the full result's ``vertices[:, ids]`` at the cost of
+those vertices; ``shape_index`` lets bodies that share a shape (a mode and its samples) share its blend
+shapes (``hoi.body.base``).
 """
 
 from __future__ import annotations

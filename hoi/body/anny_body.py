@@ -278,18 +278,43 @@ class AnnyBody(BodyModel):
             accumulated[j] = parent @ _swing(segment[:, s], target)
         return torch.stack(accumulated, dim=1)
 
-    def _forward_local(self, body_pose: Tensor, shape: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _rest_vertices(self, coefficients: Tensor, vertex_ids: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Rest vertices (B, V', 3), canonical frame, and their skinning weights (V', K).
+
+        ``vertex_ids`` None gives all V vertices; otherwise only the rows ``vertex_ids`` of the template,
+        the blend shapes and the weights take part (anny's ``apply_linear_blendshape`` on the subset).
+        """
+        from anny.skinning.skinning import apply_linear_blendshape
+
+        weights = self.anny.dense_vertex_bone_weights
+        if vertex_ids is None:
+            rest = self.anny.get_rest_vertices(coefficients)
+        else:
+            template = self.anny.template_vertices.index_select(0, vertex_ids)
+            blendshapes = self.anny.blendshapes.index_select(1, vertex_ids)
+            rest = apply_linear_blendshape(template, blendshapes, coefficients)
+            weights = weights.index_select(0, vertex_ids)
+        return rest @ self.to_canonical.T, weights
+
+    def _forward_local(
+        self, body_pose: Tensor, shape: Tensor, vertex_ids: Tensor | None, shape_index: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         from anny.skinning.skinning import dense_linear_blend_skinning
         from anny.utils.kinematics import forward_kinematic
 
         batch_size = body_pose.shape[0]
+        # The shape part, once per row of ``shape``: blend-shape coefficients, the rest mesh, the rest
+        # skeleton and its T-pose corrections. The joints come from the bone heads' own blend shapes,
+        # never from the vertices: a vertex subset changes nothing but which vertices are skinned.
         coefficients = self._blendshape_coefficients(shape)
-        rest_vertices = self.anny.get_rest_vertices(coefficients) @ self.to_canonical.T
+        rest_vertices, weights = self._rest_vertices(coefficients, vertex_ids)
         heads = self._rest_heads(coefficients)
+        accumulated = self._tpose_corrections(heads)
+        if shape_index is not None:
+            rest_vertices, heads, accumulated = (x[shape_index] for x in (rest_vertices, heads, accumulated))
         eye = torch.eye(3, dtype=self.dtype, device=self.device)
 
         # Deltas in world axes: D_j = E_p^T R_j E_j, with E the T-pose corrections (identity if native).
-        accumulated = self._tpose_corrections(heads)
         parents = accumulated[:, self.smpl_parents[1:]]
         joint_deltas = parents.transpose(-1, -2) @ body_pose @ accumulated[:, 1:]  # (B, 21, 3, 3)
         # Row 0 is identity: it drives the root and the undriven bones (the base class applies the
@@ -309,7 +334,7 @@ class AnnyBody(BodyModel):
         chain = (self.anny.kinematic_chain_levels, self.anny.kinematic_chain_indices)
         transforms, posed_frames = forward_kinematic(chain, rest_frames, deltas, "local-ref", None)
 
-        vertices = dense_linear_blend_skinning(rest_vertices, self.anny.dense_vertex_bone_weights, transforms)
+        vertices = dense_linear_blend_skinning(rest_vertices, weights, transforms)
         joints = torch.einsum("jk,bkd->bjd", self.joint_from_bones, posed_frames[..., :3, 3])
         return vertices, joints, heads[:, 0]
 

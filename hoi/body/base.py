@@ -11,6 +11,16 @@ rest body, exactly as smplx does::
 where ``v_local`` is the body posed with identity global orientation and zero translation. This module
 holds that shared part (input checks, the global rigid transform); a backend only implements
 ``_forward_local`` (identity global orientation, zero translation), ``default_shape`` and ``rest_pelvis``.
+
+Vertex subsets. ``forward(..., vertex_ids=ids)`` returns only the vertices ``ids`` (any order, repeats
+allowed), equal to the full result's ``vertices[:, ids]``, with the joints unchanged; a backend computes
+them by blending and skinning only those vertices (its joints never need the full mesh), so a loss that
+reads a few hundred anchors pays for those, not for the whole mesh.
+
+Shared shapes. ``forward(pose, shape, shape_index=idx)`` takes S distinct shapes (S, shape_dim) and the
+(B,) index of each body's shape; the shape-dependent part (blend shapes of the rest mesh and skeleton,
+rest joints) is computed once per distinct shape. Equal to ``forward(pose, shape[idx])``; it pays off
+when several bodies share one shape (a mode and its samples, which share β̂).
 """
 
 from __future__ import annotations
@@ -78,14 +88,19 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
         """(B, 3) pelvis J0 of the shaped rest body, for a checked ``shape`` (B, shape_dim)."""
 
     @abc.abstractmethod
-    def _forward_local(self, body_pose: Tensor, shape: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _forward_local(
+        self, body_pose: Tensor, shape: Tensor, vertex_ids: Tensor | None, shape_index: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """Body with identity global orientation and zero translation.
 
         Args:
             body_pose: (B, 21, 3, 3) parent-relative rotations of SMPL joints 1..21, checked, model dtype.
-            shape: (B, shape_dim), checked, model dtype.
+            shape: (B, shape_dim), or (S, shape_dim) with ``shape_index``; checked, model dtype.
+            vertex_ids: (V',) int64 checked vertex indices on the model device, or None for all vertices.
+            shape_index: (B,) int64 checked row of ``shape`` for each body, or None (row b for body b).
         Returns:
-            vertices (B, V, 3), joints (B, 22, 3) and the rest pelvis J0 (B, 3), metres, canonical frame.
+            vertices (B, V, 3) (or (B, V', 3): the vertices ``vertex_ids`` only), joints (B, 22, 3) and the
+            rest pelvis J0 (B, 3), metres, canonical frame.
         """
 
     def rest_pelvis(self, shape: Tensor | None) -> Tensor:
@@ -97,7 +112,15 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
         shape = self._check_shape(shape, batch_size=None)
         return self._rest_pelvis(shape)
 
-    def forward(self, pose: Tensor, shape: Tensor | None = None, transl: Tensor | None = None) -> BodyOutput:
+    def forward(
+        self,
+        pose: Tensor,
+        shape: Tensor | None = None,
+        transl: Tensor | None = None,
+        *,
+        vertex_ids: Tensor | None = None,
+        shape_index: Tensor | None = None,
+    ) -> BodyOutput:
         """Pose the body.
 
         Args:
@@ -105,16 +128,36 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
                 relative to their parents, canonical axes. Cast to the model dtype.
             shape: (B, shape_dim), or None for the default shape.
             transl: (B, 3) metres, or None for zero.
+            vertex_ids: (V',) integer vertex indices in ``0..V-1`` (any order, repeats allowed), or None.
+                When given, only those vertices are blended and skinned and ``vertices`` is (B, V', 3),
+                equal to the full result's ``vertices[:, vertex_ids]``; the joints are unchanged.
+            shape_index: (B,) integer row of ``shape`` (then (S, shape_dim), S distinct shapes) for each
+                body, or None. The shape part is computed once per row; equal to ``shape[shape_index]``.
         Returns:
             ``BodyOutput`` with ``v = R0 (v_local - J0) + J0 + transl`` (see the module docstring).
         Raises:
-            ValueError: on a wrong shape, a non-floating tensor or a NaN/inf value in any argument.
+            ValueError: on a wrong shape, a non-floating tensor or a NaN/inf value in any argument, or
+                ``vertex_ids`` / ``shape_index`` not a 1-D integer tensor of valid indices.
         """
         pose = self._check_pose(pose)
         batch_size = pose.shape[0]
-        shape = self._check_shape(shape, batch_size=batch_size)
+        if shape_index is None:
+            shape = self._check_shape(shape, batch_size=batch_size)
+        else:
+            if shape is None:
+                raise ValueError("shape_index: needs the distinct shapes (S, shape_dim) as shape, got None")
+            shape = self._check_shape(shape, batch_size=None)
+            shape_index = _check_index("shape_index", shape_index, shape.shape[0], self.device, "shape rows")
+            if shape_index.shape[0] != batch_size:
+                raise ValueError(
+                    f"shape_index: expected one row index per body, shape ({batch_size},), "
+                    f"got {tuple(shape_index.shape)}"
+                )
         transl = self._check_transl(transl, batch_size=batch_size)
-        vertices, joints, pelvis = self._forward_local(pose[:, 1:], shape)
+        if vertex_ids is not None:
+            where = f"vertices of the {self.name} model"
+            vertex_ids = _check_index("vertex_ids", vertex_ids, self.num_vertices, self.device, where)
+        vertices, joints, pelvis = self._forward_local(pose[:, 1:], shape, vertex_ids, shape_index)
         return BodyOutput(
             vertices=_rigid_about(vertices, pose[:, 0], pelvis, transl),
             joints=_rigid_about(joints, pose[:, 0], pelvis, transl),
@@ -176,6 +219,24 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
             raise ValueError(f"transl: expected shape {expected} (metres), got {tuple(transl.shape)}")
         self._check_finite("transl", transl)
         return transl
+
+
+def _check_index(name: str, index: object, size: int, device: torch.device, what: str) -> Tensor:
+    """A 1-D integer tensor of indices in ``0..size-1``, as int64 on ``device``; else a ValueError."""
+    if not isinstance(index, Tensor) or index.is_floating_point() or index.is_complex():
+        got = index.dtype if isinstance(index, Tensor) else type(index).__name__
+        raise ValueError(f"{name}: expected an integer torch.Tensor of shape (N,), got {got}")
+    if index.ndim != 1 or index.dtype == torch.bool:
+        raise ValueError(
+            f"{name}: expected a 1-D integer tensor (N,), got {index.dtype} of shape {tuple(index.shape)}"
+        )
+    index = index.to(device=device, dtype=torch.int64)
+    if index.numel() and (int(index.min()) < 0 or int(index.max()) >= size):
+        raise ValueError(
+            f"{name}: indices must lie in 0..{size - 1} ({what}), "
+            f"got the range {int(index.min())}..{int(index.max())}"
+        )
+    return index
 
 
 def _rigid_about(points: Tensor, rotation: Tensor, pivot: Tensor, transl: Tensor) -> Tensor:

@@ -255,10 +255,17 @@ class SMPLXBody(BodyModel):
         vertex_ids = np.array([_vertex_ids(name)[k] for k in _VERTEX_ID_KEYS])
         keypoint_weights = torch.zeros(len(FACE_FOOT_KEYPOINT_NAMES), NUM_VERTICES[name], dtype=dtype)
         keypoint_weights[torch.arange(len(vertex_ids)), torch.from_numpy(vertex_ids)] = 1.0
+        # The joint regressor applied to the template and to the shape directions: the rest joints
+        # J(β) = J_regressor (v_template + shapedirs β) = J_template + J_shapedirs β need no shaped mesh.
+        regressor = self.layer.J_regressor.to(torch.float64)
+        j_template = regressor @ self.layer.v_template.to(torch.float64)
+        j_shapedirs = torch.einsum("jv,vdk->jdk", regressor, self.layer.shapedirs.to(torch.float64))
         buffers = {
             "faces": torch.as_tensor(arrays["f"].astype(np.int64)),
             "parts": torch.as_tensor(arrays["weights"][:, :NUM_BODY_JOINTS].argmax(axis=1).astype(np.int64)),
             "keypoint_weights": keypoint_weights,
+            "j_template": j_template.to(dtype),
+            "j_shapedirs": j_shapedirs[..., :NUM_BETAS].to(dtype),
         }
         for key, value in buffers.items():
             self.register_buffer(key, value, persistent=False)
@@ -267,13 +274,20 @@ class SMPLXBody(BodyModel):
         """(B, 10) zero betas: the template shape."""
         return torch.zeros(batch_size, NUM_BETAS, dtype=self.dtype, device=self.device)
 
+    def _rest_joints(self, shape: Tensor) -> Tensor:
+        """(B, J, 3) rest joints of all J model joints (hands, jaw, eyes included) for betas (B, 10)."""
+        return self.j_template + torch.einsum("jdk,bk->bjd", self.j_shapedirs, shape)
+
     def _rest_pelvis(self, shape: Tensor) -> Tensor:
-        from smplx.lbs import blend_shapes
+        return self.j_template[0] + shape @ self.j_shapedirs[0].T
 
-        v_shaped = self.layer.v_template + blend_shapes(shape, self.layer.shapedirs)
-        return torch.einsum("v,bvd->bd", self.layer.J_regressor[0], v_shaped)
-
-    def _forward_local(self, body_pose: Tensor, shape: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _forward_local(
+        self, body_pose: Tensor, shape: Tensor, vertex_ids: Tensor | None, shape_index: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        if vertex_ids is not None:
+            return self._forward_subset(body_pose, shape, vertex_ids, shape_index)
+        if shape_index is not None:  # smplx's layer blends per body: nothing to share on the full mesh
+            shape = shape[shape_index]
         batch_size = body_pose.shape[0]
         eye = torch.eye(3, dtype=self.dtype, device=self.device)
         if self.name == "smpl":  # SMPL's 23 body joints end with the two hand joints: kept flat
@@ -285,6 +299,49 @@ class SMPLXBody(BodyModel):
             transl=torch.zeros(batch_size, 3, dtype=self.dtype, device=self.device),
         )
         return output.vertices, output.joints[:, :NUM_BODY_JOINTS], self._rest_pelvis(shape)
+
+    def _forward_subset(
+        self, body_pose: Tensor, shape: Tensor, vertex_ids: Tensor, shape_index: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """smplx's ``lbs`` restricted to the vertices ``vertex_ids`` (V',): same vertices, same joints.
+
+        The rest joints come from the precomputed regressor of the template and shape directions. Hand,
+        jaw and eye joints are identity (flat hands), so their pose-corrective rows multiply exact zeros
+        and only the 21 body joints' rows of ``posedirs`` are kept. The shaped rest joints and vertices
+        are computed once per row of ``shape`` and gathered by ``shape_index``.
+        """
+        from smplx.lbs import batch_rigid_transform, blend_shapes
+
+        layer = self.layer
+        batch_size = body_pose.shape[0]
+        num_joints = self.j_template.shape[0]
+        eye = torch.eye(3, dtype=self.dtype, device=self.device)
+        rotations = torch.cat(
+            [
+                eye.expand(batch_size, 1, 3, 3),
+                body_pose,
+                eye.expand(batch_size, num_joints - 1 - body_pose.shape[1], 3, 3),
+            ],
+            dim=1,
+        )
+        shapedirs = layer.shapedirs[..., :NUM_BETAS].index_select(0, vertex_ids)
+        rest_joints = self._rest_joints(shape)
+        v_shaped = layer.v_template.index_select(0, vertex_ids) + blend_shapes(shape, shapedirs)
+        if shape_index is not None:
+            rest_joints, v_shaped = rest_joints[shape_index], v_shaped[shape_index]
+        posed_joints, transforms = batch_rigid_transform(
+            rotations, rest_joints, layer.parents, dtype=self.dtype
+        )
+
+        num_vertices = layer.v_template.shape[0]
+        feature = (body_pose - eye).reshape(batch_size, -1)  # (B, 21 * 9)
+        posedirs = layer.posedirs[: feature.shape[1]].reshape(feature.shape[1], num_vertices, 3)
+        posedirs = posedirs.index_select(1, vertex_ids).reshape(feature.shape[1], -1)
+        v_posed = v_shaped + (feature @ posedirs).reshape(batch_size, -1, 3)
+        weights = layer.lbs_weights.index_select(0, vertex_ids)  # (V', J)
+        blend = torch.einsum("vj,bjik->bvik", weights, transforms[:, :, :3, :])  # (B, V', 3, 4)
+        vertices = (blend[..., :3] @ v_posed[..., None])[..., 0] + blend[..., 3]
+        return vertices, posed_joints[:, :NUM_BODY_JOINTS], rest_joints[:, 0]
 
 
 def _vertex_ids(name: SmplName) -> dict[str, int]:

@@ -18,8 +18,8 @@ produces the same type.
 
 from __future__ import annotations
 
-import json
 import re
+import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +34,8 @@ from hoi.datasets.camera import (
     object_world_to_camera,
     smpl_world_to_camera,
 )
+from hoi.io.bounds import PICKLE_LIMITS, FileLimitError
+from hoi.io.bounds import read_json as bounded_read_json
 from hoi.io.safe_pickle import safe_load_pickle
 
 __all__ = [
@@ -140,13 +142,9 @@ def checked_vector(value: Any, *, source: str | Path, field: str, size: int) -> 
 
 
 def read_json(path: Path) -> Any:
-    """Parse a JSON file; FileNotFoundError if missing, ValueError naming the file if malformed."""
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist")
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from err
+    """Parse a JSON file; FileNotFoundError if missing, ValueError naming the file if malformed or beyond
+    the size / depth limits of :mod:`hoi.io.bounds`."""
+    return bounded_read_json(path)
 
 
 def _read_dict_pickle(path: Path) -> dict:
@@ -447,10 +445,27 @@ class Fit30fps:
 def _npz_get(path: Path, data: Any, key: str) -> np.ndarray:
     if key not in data.files:
         raise ValueError(f"{path}: field '{key}' is missing (keys: {sorted(data.files)})")
+    _check_npz_member(path, data, key)
     try:  # np.load is lazy: a pickled (object) member only fails here
         return data[key]
     except ValueError as err:
         raise ValueError(f"{path}: field '{key}' cannot be read without pickle ({err})") from err
+
+
+def _check_npz_member(path: Path, data: Any, key: str) -> None:
+    # A compressed member can claim (and inflate to) any size: read its header before the array.
+    try:
+        with data.zip.open(f"{key}.npy") as f:
+            fmt = np.lib.format
+            read = fmt.read_array_header_1_0 if fmt.read_magic(f) == (1, 0) else fmt.read_array_header_2_0
+            shape, _, dtype = read(f)
+    except (OSError, ValueError, KeyError, UnicodeDecodeError):
+        return  # the read below reports a malformed member with the file and field
+    nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if nbytes > PICKLE_LIMITS.max_array_bytes:
+        raise FileLimitError(
+            f"{path}: field '{key}' claims {nbytes / 2**30:.3g} GiB (shape {shape}); refusing it"
+        )
 
 
 def _npz_rows(path: Path, data: Any, key: str, width: int, rows: int) -> np.ndarray:
@@ -485,7 +500,7 @@ def _load_npz(path: Path) -> Any:
         raise FileNotFoundError(f"{path} does not exist")
     try:
         return np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as err:
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
         raise ValueError(f"{path}: not a readable pickle-free .npz ({err})") from err
 
 

@@ -20,11 +20,15 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 __all__ = [
+    "KINECT",
+    "KINECT_INTRINSICS",
+    "KINECT_SIZE",
     "Intrinsics",
     "axis_angle_to_matrix_np",
     "behave_world_to_camera",
     "intercap_world_to_camera",
     "invert_rigid",
+    "kinect_intrinsics",
     "object_world_to_camera",
     "smpl_world_to_camera",
     "transform_points",
@@ -46,6 +50,40 @@ class Intrinsics:
     def K(self) -> np.ndarray:
         """(3, 3) float64 camera matrix."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def scaled(self, width: int, height: int) -> Intrinsics:
+        """The same camera at ``width × height``: x terms scale by ``width / self.width``, y terms by
+        ``height / self.height`` (a size of another aspect ratio gives non-square pixels)."""
+        if int(width) <= 0 or int(height) <= 0:
+            raise ValueError(f"intrinsics: width and height must be positive, got {width}×{height}")
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, int(width), int(height))
+
+
+# The fixed Kinect camera of the demo and of StackFLOW's augmented data (spec §9.9, §10).
+KINECT_SIZE = (2048, 1536)  # (width, height) in pixels of the intrinsics below
+KINECT_INTRINSICS = (1018.952, 779.486, 979.7844, 979.840)  # (cx, cy, fx, fy), spec §9.9
+KINECT = Intrinsics(
+    fx=KINECT_INTRINSICS[2],
+    fy=KINECT_INTRINSICS[3],
+    cx=KINECT_INTRINSICS[0],
+    cy=KINECT_INTRINSICS[1],
+    width=KINECT_SIZE[0],
+    height=KINECT_SIZE[1],
+)
+
+
+def kinect_intrinsics(width: int, height: int) -> np.ndarray:
+    """(3, 3) K of the fixed BEHAVE-augmentation Kinect camera at ``width × height`` pixels.
+
+    x terms scale by ``width / 2048`` and y terms by ``height / 1536`` (as the spec halves K for
+    half-resolution images); a size that is not 4:3 therefore gives non-square pixels.
+    """
+    if int(width) <= 0 or int(height) <= 0:
+        raise ValueError(f"kinect_intrinsics: width and height must be positive, got {width}×{height}")
+    cx, cy, fx, fy = KINECT_INTRINSICS
+    sx, sy = width / KINECT_SIZE[0], height / KINECT_SIZE[1]
+    return np.array([[fx * sx, 0.0, cx * sx], [0.0, fy * sy, cy * sy], [0.0, 0.0, 1.0]])
 
 
 def _mat(x: np.ndarray, name: str) -> np.ndarray:

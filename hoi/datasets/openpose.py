@@ -7,14 +7,17 @@ BODY_25 order: 0 nose, 1 neck, 2–4 right shoulder/elbow/wrist, 5–7 left shou
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from hoi.io.bounds import Limits, read_json
+
 __all__ = ["BODY25_NUM_JOINTS", "read_openpose"]
 
 BODY25_NUM_JOINTS = 25
+# An OpenPose 1.3 file is ~1 KB per person and 4 levels deep (people[i].pose_keypoints_2d[j]).
+OPENPOSE_LIMITS = Limits(max_file_bytes=16 << 20, max_depth=8, max_items=1_000_000)
 
 
 def read_openpose(path: str | Path) -> np.ndarray:
@@ -27,10 +30,7 @@ def read_openpose(path: str | Path) -> np.ndarray:
     zeros = np.zeros((BODY25_NUM_JOINTS, 3))
     if not path.is_file():
         return zeros
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from err
+    data = read_json(path, OPENPOSE_LIMITS)  # ValueError naming the file: not JSON, too large, too deep
     if not isinstance(data, dict) or not isinstance(data.get("people"), list):
         raise ValueError(f"{path}: field 'people' must be a list (OpenPose 1.3 JSON)")
     if not data["people"]:

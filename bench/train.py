@@ -1,0 +1,200 @@
+"""Train suite (``invoke bench --suite train``): the train step, the loader and inference, at the CPU config.
+
+Inputs: a small synthetic set rendered once into a temporary folder (anny body, procedural objects) and
+the latent space fitted on it (:func:`train.pca.run_pca`); every case then runs in its own process with
+``configs/train/cpu_small.yaml`` (ResNet-18, 128 px crops, batch 16, small flows).
+
+* ``train_step``: one full step of :class:`train.trainer.Trainer` (StackFlow losses, backward, clipping,
+  AdamW) = ``ours_s``, against the raw backbone (the same torchvision ResNet, same batch and resolution:
+  forward, a scalar of the features, backward, AdamW) = ``baseline_s``; ``overhead = ours_s / baseline_s − 1``
+  (target ≤ 0.30). ``model_s`` is the model's own step without the trainer (losses, backward, AdamW), so
+  ``trainer_overhead = ours_s / model_s − 1`` is the trainer's share. They are timed in turn and the
+  medians compared, so load on the machine hits all three.
+* ``loader``: ``images_per_s`` of the training DataLoader (``data.num_workers`` processes, worker start-up
+  included) on 512×384 renders, and ``ratio`` = that over what ``train_step`` consumes (``batch / ours_s``;
+  target ≥ 2).
+* ``fwd``: ``s_per_image`` of ``StackFlow.predict`` (the mode, no post-optimisation), eval mode, no grad.
+"""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from bench.harness import run_isolated
+
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "train" / "cpu_small.yaml"
+
+__all__ = ["run_train"]
+
+
+def case_prepare(folder: str, quick: bool) -> dict:
+    """Render the bench set into ``folder/set`` and fit its latent space (``folder/latent.safetensors``)."""
+    from hoi.config import load_config
+    from render.pipeline import RenderConfig, render_dataset
+    from train.pca import PcaConfig, run_pca
+
+    sizes = ["instances=3", "views=2"] if quick else ["instances=8", "views=4"]
+    cfg = load_config(
+        RenderConfig,
+        None,
+        [f"out={folder}/set", *sizes, "resolution=[512,384]", "contact_sheet=false", "seed=11"],
+    )
+    t0 = time.perf_counter()
+    render_dataset(cfg, progress=False)
+    run_pca(PcaConfig(data=f"suite:{folder}/set", out=Path(folder) / "latent.safetensors", test_fraction=0.0))
+    return {"prepare_s": time.perf_counter() - t0}
+
+
+def _run_config(folder: str, *extra: str):
+    from train.cli import load_run_config
+
+    return load_run_config(
+        CONFIG,
+        [f"latent={folder}/latent.safetensors", "data.test_fraction=0.0", *extra],
+        [f"suite:{folder}/set"],
+    )
+
+
+def _model_and_batch(folder: str):
+    from torch.utils.data import default_collate
+
+    from train.cli import build_run
+
+    cfg = _run_config(folder)
+    model, train_set, _, _ = build_run(cfg)
+    n = min(cfg.trainer.batch_size, len(train_set))
+    batch = default_collate([train_set[i] for i in range(n)])
+    return cfg, model, train_set, batch
+
+
+def case_train_step(folder: str, quick: bool) -> dict:
+    import torch
+    import torchvision
+
+    from train.trainer import Trainer
+
+    cfg, model, train_set, batch = _model_and_batch(folder)
+    trainer = Trainer(model, cfg.trainer, train_set)
+    trainer._build(resume=False)  # the stages up to the loop: device, optimiser, generators
+
+    backbone = getattr(torchvision.models, cfg.model.backbone)(weights=None)
+    backbone.fc = torch.nn.Identity()
+    opt = torch.optim.AdamW(backbone.parameters(), lr=cfg.trainer.lr, weight_decay=cfg.trainer.weight_decay)
+    image = batch["image"]
+
+    def baseline() -> None:
+        opt.zero_grad(set_to_none=True)
+        backbone(image).square().mean().backward()
+        opt.step()
+
+    def ours() -> None:
+        trainer._step(batch)
+
+    # The model alone (losses, backward, AdamW; no trainer): splits the overhead into model and trainer.
+    model_opt = torch.optim.AdamW(
+        model.parameters(), lr=cfg.trainer.lr, weight_decay=cfg.trainer.weight_decay
+    )
+    gen = torch.Generator().manual_seed(0)
+
+    def model_only() -> None:
+        model_opt.zero_grad(set_to_none=True)
+        model.training_losses(batch, epoch=0, generator=gen)["total"].backward()
+        model_opt.step()
+
+    ours()  # warm-up: ActNorm's data-dependent initialisation, allocator, kernels
+    baseline()
+    repeats = 2 if quick else 3
+    t_ours, t_base, t_model = [], [], []
+    for _ in range(repeats):
+        for fn, out in ((ours, t_ours), (baseline, t_base), (model_only, t_model)):
+            t0 = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t0)
+    o, b, m = statistics.median(t_ours), statistics.median(t_base), statistics.median(t_model)
+    return {
+        "ours_s": o,
+        "baseline_s": b,
+        "overhead": o / b - 1.0,
+        "model_s": m,
+        "trainer_overhead": o / m - 1.0,
+        "batch": int(image.shape[0]),
+        "resolution": int(image.shape[-1]),
+        "backbone": cfg.model.backbone,
+        "images_per_s": image.shape[0] / o,
+        "ours_runs": t_ours,
+        "baseline_runs": t_base,
+        "model_runs": t_model,
+        "threads": torch.get_num_threads(),
+    }
+
+
+def case_loader(folder: str, quick: bool) -> dict:
+    import torch
+    from torch.utils.data import DataLoader
+
+    from train.cli import build_run
+    from train.data import _worker_init
+
+    cfg = _run_config(folder)
+    _, train_set, _, _ = build_run(cfg)
+    n, b = len(train_set), cfg.trainer.batch_size
+    count = 4 if quick else 16
+    # batches of the config's size cycling over the set, so that a small set still gives a steady state
+    batches = [[(j * b + i) % n for i in range(b)] for j in range(count)]
+    workers = cfg.data.num_workers
+    loader = DataLoader(
+        train_set,
+        batch_sampler=batches,
+        num_workers=workers,
+        worker_init_fn=_worker_init if workers else None,
+        generator=torch.Generator().manual_seed(0),
+    )
+    # Timed from the iterator's creation: the workers' start-up counts (a lower bound on the steady state;
+    # timing from the first batch would credit the batches the other workers prefetched meanwhile).
+    t0 = time.perf_counter()
+    images = sum(batch["image"].shape[0] for batch in loader)
+    seconds = time.perf_counter() - t0
+    return {"images_per_s": images / seconds, "num_workers": workers, "batch": b, "images": images}
+
+
+def case_fwd(folder: str, quick: bool) -> dict:
+    import torch
+
+    _, model, _, batch = _model_and_batch(folder)
+    model.eval()
+    with torch.no_grad():
+        model.predict(batch)  # warm-up
+        runs = []
+        for _ in range(2 if quick else 5):
+            t0 = time.perf_counter()
+            model.predict(batch)
+            runs.append(time.perf_counter() - t0)
+    n = int(batch["image"].shape[0])
+    return {"s_per_image": statistics.median(runs) / n, "batch": n, "runs": runs}
+
+
+def run_train(quick: bool = False) -> dict:
+    """All train cases; returns {case: entry} in the core suite's shape."""
+    with tempfile.TemporaryDirectory(prefix="bench-train-") as tmp:
+        prep = run_isolated("bench.train:case_prepare", tmp, quick)
+        step = run_isolated("bench.train:case_train_step", tmp, quick)
+        loader = run_isolated("bench.train:case_loader", tmp, quick)
+        fwd = run_isolated("bench.train:case_fwd", tmp, quick)
+    consumed = step["batch"] / step["ours_s"]
+    loader["consumed_images_per_s"] = consumed
+    loader["ratio"] = loader["images_per_s"] / consumed
+    step["note"] = (
+        "cpu_small.yaml; baseline = the raw backbone's forward + backward + AdamW at the same batch and "
+        f"resolution; set prepared in {prep['prepare_s']:.0f} s"
+    )
+    return {"train_step": step, "loader": loader, "fwd": fwd}
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(json.dumps(run_train(quick="--quick" in sys.argv), indent=2))

@@ -1,0 +1,20 @@
+# Post-optimisation, release recipe (spec §7.1, [rel] stackflow/utils/optimization.py, BEHAVE values).
+recipe: release
+lr: 0.04
+stages: 2
+steps: 150
+decay: 10.0           # stage weight = w / (1 + 10 · it)
+w_offset: 0.0         # the release has no explicit offset term (only the γ posterior couples H and O)
+w_keypoints: 0.1
+w_coor: 10.0
+w_theta_post: 1.0
+w_gamma_post: 1.0
+coor_weighting: raw   # [rel] uses w2d as given, no λ_coor
+early_stop_rtol: 1.0e-4
+early_stop_patience: 20
+silhouette: false
+w_silhouette: 10.0
+silhouette_resolution: 128
+silhouette_spp: 8
+silhouette_steps: 30
+silhouette_padding: 1.1

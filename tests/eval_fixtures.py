@@ -1,0 +1,72 @@
+"""Shared fixtures of the evaluator tests: a tiny rendered set, its latent space and a tiny StackFLOW.
+
+The network is untrained (random backbone, small flows): its mode is arbitrary, so the tests start the
+post-optimisation from the GT perturbed by a known amount instead, and keep the posterior terms (which pull
+towards that arbitrary mode) off unless a test is about them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+TINY_RENDER = ["instances=2", "views=2", "resolution=[192,144]", "contact_sheet=false"]
+
+
+def make_tiny_setup(root: Path) -> dict:
+    from hoi.anchors import AnchorConfig
+    from hoi.body import build_body_model
+    from hoi.config import load_config
+    from hoi.datasets.suite import SuiteDataset
+    from hoi.latent_build import LatentBuildConfig, latent_from_dataset, save_latent
+    from render.pipeline import RenderConfig, render_dataset
+    from train.losses import LossConfig
+    from train.model import ModelConfig
+    from train.stackflow import StackFlow
+
+    data = root / "data"
+    render_dataset(load_config(RenderConfig, None, [f"out={data}", *TINY_RENDER]), progress=False)
+    body = build_body_model("anny")
+    cfg = LatentBuildConfig(k=2, anchors=AnchorConfig(body_per_part=2, object_count=16))
+    space, _ = latent_from_dataset(data, body, cfg)
+    latent = save_latent(space, root / "latent.safetensors")
+    torch.manual_seed(0)
+    model_cfg = ModelConfig(backbone="resnet18", head_hidden=32, flow_hidden=16, flow_layers=2, flow_blocks=1)
+    model = StackFlow.from_config(model_cfg, LossConfig(), latent, "anny").eval()
+    return {
+        "data": data,
+        "dataset": SuiteDataset(data),
+        "model": model,
+        "latent": latent,
+        "model_cfg": model_cfg,
+    }
+
+
+def perturbed_init(samples, model, *, object_shift=(0.05, 0.0, 0.0), object_rot_deg=10.0,
+                   body_shift=(0.03, -0.02, 0.0)) -> dict:  # fmt: skip
+    """GT (camera frame) of the samples' views with the object moved by ``object_shift`` (pelvis frame,
+    metres) and turned by ``object_rot_deg`` about its y axis, and the body moved by ``body_shift``; γ is the
+    GT's encoding, so the decoded offsets are the GT offsets."""
+    from hoi.rotations import axis_angle_to_matrix, matrix_to_rot6d
+    from train.losses import gt_latent_targets
+
+    inst = [s.instance for s in samples]
+    f = lambda key: torch.tensor(np.stack([getattr(i, key) for i in inst]), dtype=torch.float32)  # noqa: E731
+    pose, shape, R_rel, t_rel, t_hoi = f("pose"), f("shape"), f("R_rel"), f("t_rel"), f("t_hoi")
+    labels = torch.tensor([model.object_names.index(i.object_name) for i in inst])
+    gamma, _ = gt_latent_targets(model.body, model.latent, pose, shape, R_rel, t_rel, labels)
+    turn = axis_angle_to_matrix(torch.tensor([0.0, float(np.deg2rad(object_rot_deg)), 0.0])).float()
+    return {
+        "gt": {"pose": pose, "shape": shape, "R_rel": R_rel, "t_rel": t_rel, "t_hoi": t_hoi},
+        "init": {
+            "shape": shape,
+            "theta": matrix_to_rot6d(pose).reshape(len(inst), 132),
+            "gamma": gamma.float(),
+            "t_hoi": t_hoi + torch.tensor(body_shift),
+            "R_rel": R_rel @ turn,
+            "t_rel": t_rel + torch.tensor(object_shift),
+        },
+        "labels": labels,
+    }

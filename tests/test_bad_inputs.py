@@ -1,0 +1,884 @@
+"""A catalogue of bad inputs (issue 7): each gets a one-line error naming the file or key, and leaves nothing.
+
+Every case builds its bad input in a fresh folder, snapshots the whole tree, runs, and checks:
+* the exit status (2, for a task) or the exception type (for a library call);
+* that the message is one line and names the file or the key at fault;
+* that nothing was created, changed or deleted anywhere in the tree (outside ``--out`` and inside it).
+
+Tasks are called in-process (``tasks.render(c, ...)`` raises ``invoke.Exit``); a handful of real
+``invoke`` subprocesses prove the exit status, the single stderr line and the ``--debug`` traceback.
+``SCORE`` at the end prints "N of M bad inputs answered with a one-line error and nothing left".
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from dataset_fixtures import write_ply
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import invoke  # noqa: E402
+
+import tasks  # noqa: E402
+from hoi.config import ConfigError  # noqa: E402
+from hoi.datasets.behave import BehaveDataset  # noqa: E402
+from hoi.datasets.epropnp import read_epropnp  # noqa: E402
+from hoi.datasets.intercap import InterCapDataset  # noqa: E402
+from hoi.datasets.openpose import read_openpose  # noqa: E402
+from hoi.io import UnsafePickleError, safe_load_pickle  # noqa: E402
+from hoi.io.bounds import FileLimitError  # noqa: E402
+from hoi.latent import LatentSpace  # noqa: E402
+from hoi.objects import load_object_mesh  # noqa: E402
+
+TINY = ["instances=1", "views=1", "resolution=[32,24]", "contact_sheet=false"]
+TASK = "task"  # expected outcome of a task call: invoke.Exit with code 2
+
+
+# --- the case table ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Case:
+    """``make(work)`` builds the bad input under ``work`` and returns ``(call, names)``: the call that must
+    fail, and the text (file or key) its message must contain. ``error``: TASK or an exception type."""
+
+    make: Callable[[Path], tuple[Callable[[], object], str]]
+    error: object = TASK
+
+
+def _task(fn, **flags):
+    return lambda: fn(invoke.Context(), **flags)
+
+
+def render_flags(names: str, **flags) -> Case:
+    def make(work: Path):
+        return _task(tasks.render, out=str(work / "out"), **{k: str(v) for k, v in flags.items()}), names
+
+    return Case(make)
+
+
+def render_set(names: str, *sets: str, **flags) -> Case:
+    def make(work: Path):
+        return _task(tasks.render, out=str(work / "out"), set_=list(sets), **flags), names
+
+    return Case(make)
+
+
+def render_yaml(content: bytes | str | None, names: str, *, make_dir: bool = False) -> Case:
+    def make(work: Path):
+        path = work / "bad.yaml"
+        if make_dir:
+            path.mkdir()
+        elif content is not None:
+            path.write_bytes(content.encode() if isinstance(content, str) else content)
+        return _task(tasks.render, out=str(work / "out"), config=str(path)), str(path)
+
+    return Case(make)
+
+
+# Meshes -------------------------------------------------------------------------------------------------
+
+_PLY_HEAD = (
+    "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+    "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+)
+
+
+def mesh(name: str, content: bytes | str | None, error=ValueError) -> Case:
+    def make(work: Path):
+        path = work / name
+        if content is not None:
+            path.write_bytes(content.encode() if isinstance(content, str) else content)
+        return (lambda: load_object_mesh(path)), str(path)
+
+    return Case(make, error)
+
+
+def _binary_ply_truncated(work: Path) -> bytes:
+    path = work / "full.ply"
+    write_ply(path, np.eye(3), np.array([[0, 1, 2]]))
+    data = path.read_bytes()
+    path.unlink()
+    return data[:-7]
+
+
+# Pickles ------------------------------------------------------------------------------------------------
+
+
+class _Reduce:
+    def __init__(self, func, *args):
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return self.func, self.args
+
+
+def _shared_nest(levels: int) -> bytes:
+    x: list = []
+    for _ in range(levels):
+        x = [x, x]
+    return pickle.dumps({"pose": x, "betas": [0.0] * 10, "trans": [0.0] * 3})
+
+
+def _object_state_bomb() -> bytes:
+    data = pickle.dumps(np.array([1, None, "x"], dtype=object), protocol=2)
+    i = data.index(b"K\x03\x85")  # the shape tuple (3,) → (10**10,)
+    return data[:i] + b"\x8a\x05" + (10**10).to_bytes(5, "little") + b"\x85" + data[i + 3 :]
+
+
+def _pickle_bytes(kind: str, work: Path) -> bytes:
+    marker = str(work.parent / "pwned")
+    payloads = {
+        "os_system": lambda: pickle.dumps(_Reduce(os.system, f"touch {marker}")),
+        "eval": lambda: pickle.dumps(_Reduce(eval, f"open({marker!r}, 'w')")),
+        "subprocess": lambda: pickle.dumps(_Reduce(subprocess.call, ["touch", marker])),
+        "torch_global": lambda: b"\x80\x02ctorch._utils\n_rebuild_tensor_v2\n)R.",
+        "persistent_id": lambda: b"\x80\x02X\x01\x00\x00\x00aQ.",
+        "ndarray_bomb": lambda: pickle.dumps(_Reduce(np.ndarray, (10**10,))),
+        "ndarray_2d_bomb": lambda: pickle.dumps(_Reduce(np.ndarray, (10**5, 10**5))),
+        "object_state_bomb": _object_state_bomb,
+        "shared_nest": lambda: _shared_nest(30),
+        "deep_list": lambda: b"\x80\x02" + b"]" * 100_000 + b"a" * 99_999 + b".",
+        "deep_key": lambda: b"\x80\x02}K\x00" + b"\x85" * 100_000 + b"K\x01s.",
+        "self_list": lambda: b"\x80\x02]q\x00h\x00a.",  # a list that contains itself
+        "zlib_codec": lambda: b"\x80\x02c_codecs\nencode\nX\x03\x00\x00\x00abcX\x04\x00\x00\x00zlib\x86R.",
+        "reconstruct_other": lambda: (
+            b"\x80\x02cnumpy.core.multiarray\n_reconstruct\ncollections\nOrderedDict\nK\x00\x85C\x01b\x87R."
+        ),
+        "truncated": lambda: pickle.dumps({"pose": np.zeros(156)})[:-20],
+        "empty": lambda: b"",
+        "text": lambda: b"this is not a pickle\n",
+    }
+    return payloads[kind]()
+
+
+def pkl(kind: str, error=ValueError) -> Case:
+    def make(work: Path):
+        path = work / f"{kind}.pkl"
+        path.write_bytes(_pickle_bytes(kind, work))
+        return (lambda: safe_load_pickle(path)), str(path)
+
+    return Case(make, error)
+
+
+def _missing_pickle(work: Path):
+    path = work / "absent.pkl"
+    return (lambda: safe_load_pickle(path)), str(path)
+
+
+# OpenPose ---------------------------------------------------------------------------------------------
+
+
+def openpose(content: bytes | str, *, big: int = 0) -> Case:
+    def make(work: Path):
+        path = work / "k1.color.json"
+        with path.open("wb") as f:
+            f.write(content.encode() if isinstance(content, str) else content)
+            if big:
+                f.write(b" " * big)
+        return (lambda: read_openpose(path)), str(path)
+
+    return Case(make, ValueError)
+
+
+def _kp(values) -> str:
+    return json.dumps({"version": 1.3, "people": [{"pose_keypoints_2d": values}]})
+
+
+# BEHAVE / InterCap / EPro-PnP --------------------------------------------------------------------------
+
+SEQ, FRAME = "Date03_Sub03_chairwood_sit", "t0003.000"
+
+
+def behave_fit(content: bytes | Callable[[Path], bytes], error=ValueError) -> Case:
+    def make(work: Path):
+        root = work / "behave"
+        path = root / "sequences" / SEQ / FRAME / "person" / "fit02" / "person_fit.pkl"
+        path.parent.mkdir(parents=True)
+        path.write_bytes(content(work) if callable(content) else content)
+        return (lambda: BehaveDataset(root).read_smplh_fit(SEQ, FRAME)), str(path)
+
+    return Case(make, error)
+
+
+def behave_root(kind: str, error=FileNotFoundError) -> Case:
+    def make(work: Path):
+        root = work / "behave"
+        if kind == "file":
+            root.write_text("not a folder")
+        elif kind == "no_sequences":
+            root.mkdir()
+        elif kind.startswith("split:"):
+            (root / "sequences").mkdir(parents=True)
+            (root / "split.json").write_text(kind.removeprefix("split:"))
+            return (lambda: BehaveDataset(root).split()), str(root / "split.json")
+        return (lambda: BehaveDataset(root).sequences()), str(root)
+
+    return Case(make, error)
+
+
+def _npz_claiming(shape) -> bytes:
+    import io
+    import zipfile
+
+    head = io.BytesIO()
+    np.lib.format.write_array_header_1_0(head, {"descr": "<f8", "fortran_order": False, "shape": shape})
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        z.writestr("frame_times.npy", head.getvalue() + b"\0" * 16)
+    return buf.getvalue()
+
+
+def behave_npz(content: bytes, error=ValueError) -> Case:
+    def make(work: Path):
+        from hoi.datasets.behave import read_30fps_params
+
+        root = work / "behave"
+        path = root / "behave-30fps-params-v1" / SEQ / "smpl_fit_all.npz"
+        path.parent.mkdir(parents=True)
+        path.write_bytes(content)
+        (path.parent / "object_fit_all.npz").write_bytes(content)
+        return (lambda: read_30fps_params(root, SEQ)), str(path)
+
+    return Case(make, error)
+
+
+def intercap_res(content: bytes | Callable[[Path], bytes], error=ValueError) -> Case:
+    def make(work: Path):
+        root = work / "intercap"
+        path = root / "Res" / "01" / "01" / "Seg_0" / "res_1.pkl"
+        path.parent.mkdir(parents=True)
+        path.write_bytes(content(work) if callable(content) else content)
+        return (lambda: InterCapDataset(root).read_smplx_fits("01_01_0")), str(path)
+
+    return Case(make, error)
+
+
+def epropnp(content: bytes | Callable[[Path], bytes], error=ValueError) -> Case:
+    def make(work: Path):
+        path = work / "k1.obj_coor.pkl"
+        path.write_bytes(content(work) if callable(content) else content)
+        return (lambda: read_epropnp(path)), str(path)
+
+    return Case(make, error)
+
+
+# Suite datasets: manifests, instance.json, latent ---------------------------------------------------------
+
+
+def _instance_json(key: str = "inst0") -> dict:
+    pose = np.broadcast_to(np.eye(3), (22, 3, 3)).tolist()
+    instance = {
+        "instance_id": key,
+        "body_model": "anny",
+        "shape": [0.5] * 6,
+        "pose": pose,
+        "t_hoi": [0.0, 0.9, 0.0],
+        "object_name": "boxmedium",
+        "R_rel": np.eye(3).tolist(),
+        "t_rel": [0.0, 0.0, 0.4],
+    }
+    return {"format_version": 2, "instance": instance, "gates": {}, "views": ["k00"]}
+
+
+def write_dataset(root: Path, lines: list[str], *, records: dict[str, object] | None = None) -> Path:
+    """A suite dataset by hand: ``manifest.jsonl`` from ``lines``, and ``<key>/instance.json`` per record
+    (a dict is written as JSON, a str or bytes verbatim)."""
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "manifest.jsonl").write_text("".join(line + "\n" for line in lines))
+    for key, rec in (records if records is not None else {"inst0": _instance_json()}).items():
+        (root / key).mkdir(parents=True, exist_ok=True)
+        body = json.dumps(rec) if isinstance(rec, dict) else rec
+        (root / key / "instance.json").write_bytes(body.encode() if isinstance(body, str) else body)
+    return root
+
+
+def manifest(lines: list[str], names: str = "manifest.jsonl", *, records=None, read: str = "ids") -> Case:
+    """A dataset read through ``invoke latent`` (in-process): the manifest/instance error must surface."""
+
+    def make(work: Path):
+        ds = write_dataset(work / "ds", lines, records=records)
+        return _task(tasks.latent, dataset=str(ds), out=str(work / "latent.safetensors")), names
+
+    return Case(make)
+
+
+def _line(key) -> str:
+    return json.dumps({"instance_id": key, "views": 1})
+
+
+def latent_flags(names: str, **flags) -> Case:
+    def make(work: Path):
+        kw = dict(flags)
+        if "dataset" not in kw:
+            kw.setdefault("dataset", str(write_dataset(work / "ds", [_line("inst0")])))
+        for k, v in list(kw.items()):
+            if isinstance(v, str) and "{work}" in v:
+                kw[k] = v.format(work=work)
+        if kw.get("out") == "{dir}":
+            (work / "outdir").mkdir()
+            kw["out"] = str(work / "outdir")
+        return _task(tasks.latent, **kw), names
+
+    return Case(make)
+
+
+def latent_file(content: bytes | Callable[[Path], bytes]) -> Case:
+    def make(work: Path):
+        path = work / "space.safetensors"
+        if content is not None:
+            path.write_bytes(content(work) if callable(content) else content)
+        return (lambda: LatentSpace.load(path)), str(path)
+
+    return Case(make, ValueError)
+
+
+def _safetensors(header: dict, tensors: dict[str, np.ndarray] | None = None) -> bytes:
+    from safetensors.numpy import save
+
+    return save(tensors or {"mean": np.zeros(3)}, metadata=header)
+
+
+# Output / root clashes ---------------------------------------------------------------------------------
+
+
+def clash(kind: str) -> Case:
+    def make(work: Path):
+        ds = write_dataset(work / "ds", [_line("inst0")])
+        (work / "sentinel").mkdir()
+        (work / "sentinel" / "keep.txt").write_text("keep")
+        flags = {"source": "dataset", "root": str(ds), **TINY_FLAGS}
+        out = {
+            "equal": ds,
+            "inside": ds / "sub",
+            "parent": work,
+            "file": work / "sentinel" / "keep.txt",
+            "dot": Path("."),
+        }.get(kind)
+        if kind == "root_missing":
+            flags["root"], out = str(work / "absent"), work / "out"
+        if kind == "no_root":
+            flags.pop("root")
+            out = work / "out"
+        return _task(tasks.render, out=str(out), **flags), "out" if kind not in (
+            "root_missing",
+            "no_root",
+        ) else "root"
+
+    return Case(make)
+
+
+TINY_FLAGS = {"instances": "1", "views": "1", "resolution": "32,24", "contact_sheet": "false"}
+
+
+def traversal(key: str, *, in_instance: bool = False) -> Case:
+    """A crafted dataset whose id escapes ``--out``: a sentinel folder beside ``--out`` must survive."""
+
+    def make(work: Path):
+        rec = _instance_json("inst0" if not in_instance else key)
+        folder = "inst0"
+        ds = write_dataset(work / "ds", [_line("inst0" if in_instance else key)], records={folder: rec})
+        (work / "victim").mkdir()
+        (work / "victim" / "keep.txt").write_text("keep")
+        flags = {"source": "dataset", "root": str(ds), "layout": "both", **TINY_FLAGS}
+        return _task(tasks.render, out=str(work / "victim" / "out"), **flags), "instance_id"
+
+    return Case(make)
+
+
+# Resume with other settings (a tiny real render, copied per case) -----------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory) -> Path:
+    from hoi.config import load_config
+    from render.pipeline import RenderConfig, render_dataset
+
+    out = tmp_path_factory.mktemp("rendered") / "run"
+    render_dataset(load_config(RenderConfig, None, [f"out={out}", *TINY]), progress=False)
+    return out
+
+
+RESUME = "resume"  # marker: the case needs the rendered fixture copied to work/run
+
+
+def resume(names: str, *sets: str, corrupt: str | None = None, **flags) -> Case:
+    def make(work: Path):
+        run = work / "run"
+        if corrupt:
+            (run / corrupt).write_text("{not json")
+        return _task(tasks.render, out=str(run), set_=list(sets), **{**TINY_FLAGS, **flags}), names
+
+    return Case(make, RESUME)
+
+
+# --- the catalogue ------------------------------------------------------------------------------------------
+
+CASES: dict[str, Case] = {
+    # flags and ranges
+    "flag-instances-0": render_flags("instances", instances=0),
+    "flag-instances-neg": render_flags("instances", instances=-1),
+    "flag-instances-float": render_flags("instances", instances=1.5),
+    "flag-instances-text": render_flags("instances", instances="many"),
+    "flag-views-0": render_flags("views", views=0),
+    "flag-views-101": render_flags("views", views=101),
+    "flag-workers-0": render_flags("workers", workers=0),
+    "flag-workers-neg": render_flags("workers", workers=-1),
+    "flag-seed-neg": render_flags("seed", seed=-1),
+    "flag-seed-2^32": render_flags("seed", seed=2**32),
+    "flag-resolution-huge": render_flags("resolution", resolution="100000,100000"),
+    "flag-resolution-tiny": render_flags("resolution", resolution="8,8"),
+    "flag-resolution-one": render_flags("resolution", resolution="64"),
+    "flag-resolution-three": render_flags("resolution", resolution="64,48,3"),
+    "flag-resolution-text": render_flags("resolution", resolution="a,b"),
+    "flag-ratio-1.5": render_flags("min_visible_ratio", min_visible_ratio=1.5),
+    "flag-ratio-neg": render_flags("min_visible_ratio", min_visible_ratio=-0.1),
+    "flag-ratio-nan": render_flags("min_visible_ratio", min_visible_ratio=".nan"),
+    "flag-redraws-neg": render_flags("view_redraws", view_redraws=-1),
+    "flag-spp-0": render_flags("pathtrace_spp", pathtrace_spp=0),
+    "flag-shard-I=N": render_flags("shard", shard="2/2"),
+    "flag-shard-neg": render_flags("shard", shard="-1/2"),
+    "flag-shard-N=0": render_flags("shard", shard="1/0"),
+    "flag-shard-text": render_flags("shard", shard="x"),
+    "flag-source": render_flags("source", source="bogus"),
+    "flag-renderer": render_flags("renderer", renderer="bogus"),
+    "flag-body": render_flags("body", body="bogus"),
+    "flag-layout": render_flags("layout", layout="bogus"),
+    "flag-color-format": render_flags("color_format", color_format="gif"),
+    "flag-exr": render_flags("exr_compression", exr_compression="lzma"),
+    "flag-bool": render_flags("contact_sheet", contact_sheet="maybe"),
+    "flag-gender": render_flags("gender", gender="other"),
+    "flag-out-empty": Case(lambda w: (_task(tasks.render, out=""), "out")),
+    "set-fill-reversed": render_set("cameras.fill", "cameras.fill=[0.9,0.4]"),
+    "set-fill-zero": render_set("cameras.fill", "cameras.fill=[0,0.5]"),
+    "set-elevation": render_set("cameras.elevation_deg", "cameras.elevation_deg=[-95,0]"),
+    "set-roll-90": render_set("cameras.roll_deg", "cameras.roll_deg=90"),
+    "set-max-tries-0": render_set("cameras.max_tries", "cameras.max_tries=0"),
+    "set-temperature": render_set("appearance.temperature_k", "appearance.temperature_k=[100,200]"),
+    "set-bald-prob": render_set("appearance.bald_prob", "appearance.bald_prob=2"),
+    "set-lights": render_set("appearance.n_point_lights", "appearance.n_point_lights=[0,5]"),
+    "set-age": render_set("synthetic.age_range", "synthetic.age_range=[0.5,1.5]"),
+    "set-max-draws": render_set("synthetic.max_draws", "synthetic.max_draws=0"),
+    "set-pose-noise": render_set("synthetic.pose_noise", "synthetic.pose_noise=-1"),
+    "set-objects-unknown": render_set("synthetic.objects", "synthetic.objects=[nosuch]"),
+    "set-objects-empty": render_set("synthetic.objects", "synthetic.objects=[]"),
+    "set-interactions-unknown": render_set("synthetic.interactions", "synthetic.interactions=[bogus]"),
+    "set-no-equals": render_set("views", "views"),
+    "set-no-key": render_set("=3", "=3"),
+    "set-bad-yaml": render_set("views", "views=[1,"),
+    "set-unknown": render_set("nokey", "nokey=1"),
+    "set-unknown-nested": render_set("cameras.nokey", "cameras.nokey=1"),
+    "set-section-scalar": render_set("cameras", "cameras=3"),
+    "set-readme-example-bad": render_set("min_visible_ratio", "cameras.fill=[0.5,0.7],min_visible_ratio=1.4"),
+    "set-repeated-bad": render_set("views", "cameras.fill=[0.5,0.7]", "views=0"),
+    # YAML config files
+    "yaml-missing": render_yaml(None, ""),
+    "yaml-not-utf8": render_yaml("views: 3\nsplit: caf\xe9\n".encode("latin-1"), ""),
+    "yaml-syntax": render_yaml("views: [1, 2\n", ""),
+    "yaml-top-list": render_yaml("- 1\n- 2\n", ""),
+    "yaml-unknown-key": render_yaml("viewz: 3\n", ""),
+    "yaml-wrong-type": render_yaml("views: many\n", ""),
+    "yaml-section-scalar": render_yaml("cameras: 3\n", ""),
+    "yaml-range": render_yaml("instances: 0\n", ""),
+    "yaml-deep": render_yaml("[" * 20_000 + "]" * 20_000, ""),
+    "yaml-huge": render_yaml("split: " + "x" * (2 << 20) + "\n", ""),
+    "yaml-binary": render_yaml(b"\x00\x01\x02\xff\xfe", ""),
+    "yaml-directory": render_yaml(None, "", make_dir=True),
+    "yaml-tabs": render_yaml("cameras:\n\tfill: [0.4, 0.8]\n", ""),
+    # meshes
+    "mesh-missing": mesh("absent.ply", None, FileNotFoundError),
+    "mesh-empty": mesh("empty.ply", b""),
+    "mesh-garbage": mesh("garbage.ply", b"\x00\xff" * 64),
+    "mesh-face-too-big": mesh("big.ply", _PLY_HEAD + "0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n"),
+    "mesh-face-negative": mesh("neg.ply", _PLY_HEAD + "0 0 0\n1 0 0\n0 1 0\n3 0 1 -1\n"),
+    "mesh-obj-2d-vertex": mesh("short.obj", "v 0 0 0\nv 1 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 3 4\n"),
+    "mesh-obj-face-range": mesh("range.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n"),
+    "mesh-obj-no-faces": mesh("points.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n"),
+    "mesh-nan-vertex": mesh("nan.ply", _PLY_HEAD + "0 0 0\nnan 0 0\n0 1 0\n3 0 1 2\n"),
+    "mesh-ply-truncated": Case(
+        lambda w: (
+            (lambda p: (p.write_bytes(_binary_ply_truncated(w)), lambda: load_object_mesh(p))[1])(
+                w / "t.ply"
+            ),
+            str(w / "t.ply"),
+        ),
+        ValueError,
+    ),
+    "mesh-obj-text": mesh("text.obj", "hello world\nthis is no mesh\n"),
+    # pickles: code execution, bombs, depth, garbage
+    "pkl-os-system": pkl("os_system", UnsafePickleError),
+    "pkl-eval": pkl("eval", UnsafePickleError),
+    "pkl-subprocess": pkl("subprocess", UnsafePickleError),
+    "pkl-torch-global": pkl("torch_global", UnsafePickleError),
+    "pkl-persistent-id": pkl("persistent_id", UnsafePickleError),
+    "pkl-ndarray-bomb": pkl("ndarray_bomb", FileLimitError),
+    "pkl-ndarray-2d-bomb": pkl("ndarray_2d_bomb", FileLimitError),
+    "pkl-object-state-bomb": pkl("object_state_bomb", FileLimitError),
+    "pkl-shared-nest-bomb": pkl("shared_nest", FileLimitError),
+    "pkl-deep-list": pkl("deep_list", FileLimitError),
+    "pkl-deep-key": pkl("deep_key", FileLimitError),
+    "pkl-self-reference": pkl("self_list", FileLimitError),
+    "pkl-zlib-codec": pkl("zlib_codec", UnsafePickleError),
+    "pkl-reconstruct-other": pkl("reconstruct_other", UnsafePickleError),
+    "pkl-truncated": pkl("truncated"),
+    "pkl-empty": pkl("empty"),
+    "pkl-text": pkl("text"),
+    "pkl-missing": Case(_missing_pickle, FileNotFoundError),
+    # OpenPose JSON
+    "openpose-not-json": openpose("{people: oops"),
+    "openpose-deep": openpose("[" * 100_000 + "]" * 100_000),
+    "openpose-people-not-list": openpose('{"people": 3}'),
+    "openpose-74-numbers": openpose(_kp([1.0] * 74)),
+    "openpose-strings": openpose(_kp(["a"] * 75)),
+    "openpose-nan": openpose(_kp([1.0] * 74 + [float("nan")])),
+    "openpose-not-utf8": openpose(b'{"people": [], "x": "\xff\xfe"}'),
+    "openpose-top-list": openpose("[1, 2, 3]"),
+    "openpose-person-not-dict": openpose('{"people": [5]}'),
+    "openpose-huge": openpose('{"people": []}', big=17 << 20),
+    "openpose-nested-keypoints": openpose(_kp([[1.0, 2.0, 3.0]] * 25)),
+    # BEHAVE / InterCap / EPro-PnP roots and files
+    "behave-root-missing": behave_root("missing"),
+    "behave-root-file": behave_root("file"),
+    "behave-no-sequences": behave_root("no_sequences"),
+    "behave-split-not-json": behave_root("split:{train: [", ValueError),
+    "behave-split-deep": behave_root("split:" + "[" * 50_000 + "]" * 50_000, ValueError),
+    "behave-split-wrong-type": behave_root('split:{"train": 3, "test": []}', ValueError),
+    "behave-fit-code": behave_fit(lambda w: _pickle_bytes("os_system", w), UnsafePickleError),
+    "behave-fit-bomb": behave_fit(_shared_nest(30), FileLimitError),
+    "behave-fit-ndarray-bomb": behave_fit(lambda w: _pickle_bytes("ndarray_bomb", w), FileLimitError),
+    "behave-fit-wrong-size": behave_fit(
+        pickle.dumps({"pose": np.zeros(150), "betas": np.zeros(10), "trans": [0] * 3})
+    ),
+    "behave-fit-not-dict": behave_fit(pickle.dumps([1, 2, 3])),
+    "behave-fit-missing-key": behave_fit(pickle.dumps({"pose": np.zeros(156)})),
+    "behave-fit-nan": behave_fit(
+        pickle.dumps({"pose": np.full(156, np.nan), "betas": np.zeros(10), "trans": [0] * 3})
+    ),
+    "behave-fit-truncated": behave_fit(lambda w: _pickle_bytes("truncated", w)),
+    "behave-npz-claims-80GiB": behave_npz(_npz_claiming((10**10,)), FileLimitError),
+    "behave-npz-garbage": behave_npz(b"PK\x03\x04 not really a zip"),
+    "intercap-root-missing": Case(
+        lambda w: ((lambda: InterCapDataset(w / "absent")), str(w / "absent")), FileNotFoundError
+    ),
+    "intercap-res-code": intercap_res(lambda w: _pickle_bytes("subprocess", w), UnsafePickleError),
+    "intercap-res-bomb": intercap_res(lambda w: _pickle_bytes("shared_nest", w), FileLimitError),
+    "intercap-res-not-list": intercap_res(pickle.dumps({"a": 1})),
+    "intercap-res-deep": intercap_res(lambda w: _pickle_bytes("deep_list", w), FileLimitError),
+    "epropnp-wrong-shape": epropnp(
+        pickle.dumps({"x3d": np.zeros((10, 2)), "x2d": np.zeros((10, 2)), "w2d": np.zeros((10, 2))})
+    ),
+    "epropnp-bomb": epropnp(lambda w: _pickle_bytes("object_state_bomb", w), FileLimitError),
+    "epropnp-code": epropnp(lambda w: _pickle_bytes("eval", w), UnsafePickleError),
+    # manifests (ids, shapes, missing files), read through `invoke latent`
+    "manifest-id-dot": manifest([_line(".")]),
+    "manifest-id-dotdot": manifest([_line("..")]),
+    "manifest-id-absolute": manifest([_line("/tmp/elsewhere")]),
+    "manifest-id-parent": manifest([_line("../x")]),
+    "manifest-id-nested": manifest([_line("a/b")]),
+    "manifest-id-empty": manifest([_line("")]),
+    "manifest-id-hidden": manifest([_line(".hidden")]),
+    "manifest-id-int": manifest(['{"instance_id": 5}']),
+    "manifest-line-list": manifest(["[1, 2, 3]"]),
+    "manifest-no-id": manifest(['{"views": 1}']),
+    "manifest-not-json": manifest(["{oops", _line("inst0")]),
+    "manifest-duplicate": manifest([_line("inst0"), _line("inst0")]),
+    "manifest-deep-line": manifest(["[" * 50_000 + "]" * 50_000, _line("inst0")]),
+    "manifest-missing": Case(
+        lambda w: (_task(tasks.latent, dataset=str(w), out=str(w / "l.safetensors")), "manifest.jsonl")
+    ),
+    "instance-json-missing": manifest([_line("inst0")], "instance.json", records={}),
+    "instance-json-truncated": manifest(
+        [_line("inst0")], "instance.json", records={"inst0": json.dumps(_instance_json())[:-40]}
+    ),
+    "instance-json-not-utf8": manifest(
+        [_line("inst0")], "instance.json", records={"inst0": b'{"a": "\xff"}'}
+    ),
+    "instance-json-id-differs": manifest(
+        [_line("inst0")], "instance.json", records={"inst0": _instance_json("other")}
+    ),
+    "instance-json-id-traversal": manifest(
+        [_line("inst0")], "instance.json", records={"inst0": _instance_json("../../elsewhere/x_1_2")}
+    ),
+    "instance-json-pose-shape": manifest(
+        [_line("inst0")],
+        "pose",
+        records={
+            "inst0": {**_instance_json(), "instance": {**_instance_json()["instance"], "pose": [[1, 0]]}}
+        },
+    ),
+    "instance-json-object-traversal": manifest(
+        [_line("inst0")],
+        "object_name",
+        records={
+            "inst0": {
+                **_instance_json(),
+                "instance": {**_instance_json()["instance"], "object_name": "../../x"},
+            }
+        },
+    ),
+    "instance-json-no-instance": manifest(
+        [_line("inst0")], "instance.json", records={"inst0": {"views": []}}
+    ),
+    # latent task and latent files
+    "latent-k-0": latent_flags("build.k", k=0),
+    "latent-out-dir": latent_flags("out", out="{dir}"),
+    "latent-out-suffix": latent_flags("out", out="{work}/space.pt"),
+    "latent-out-empty": latent_flags("out", out=""),
+    "latent-out-under-file": latent_flags("out", out="{work}/ds/manifest.jsonl/space.safetensors"),
+    "latent-dataset-missing": latent_flags("absent", dataset="{work}/absent", out="{work}/l.safetensors"),
+    "latent-set-max-instances": latent_flags(
+        "build.max_instances", set_=["build.max_instances=0"], out="{work}/l.safetensors"
+    ),
+    "latent-set-anchors": latent_flags(
+        "build.anchors.object_count", set_=["build.anchors.object_count=0"], out="{work}/l.safetensors"
+    ),
+    "latent-file-missing": latent_file(None),
+    "latent-file-garbage": latent_file(b"\x00" * 64),
+    "latent-file-truncated": latent_file(lambda w: _safetensors({"format": "x"})[:-5]),
+    "latent-file-wrong-format": latent_file(lambda w: _safetensors({"format": "something-else"})),
+    "latent-file-missing-tensor": latent_file(
+        lambda w: _safetensors({"format": "stackflow-suite/latent-space", "format_version": "1"})
+    ),
+    # merge
+    "merge-out-empty": Case(lambda w: (_task(tasks.merge, out=""), "out")),
+    "merge-out-missing": Case(lambda w: (_task(tasks.merge, out=str(w / "absent")), str(w / "absent"))),
+    "merge-no-shards": Case(lambda w: (_task(tasks.merge, out=str(w)), str(w))),
+    "merge-corrupt-shard": Case(
+        lambda w: (
+            (w / "manifest.shard000-of-002.jsonl").write_text(_line("a") + "\n{oops\n" + _line("b") + "\n"),
+            (_task(tasks.merge, out=str(w)), "manifest.shard000-of-002.jsonl:2"),
+        )[1]
+    ),
+    "merge-shards-disagree": Case(
+        lambda w: (
+            (w / "manifest.shard000-of-002.jsonl").write_text(
+                json.dumps({"instance_id": "a", "views": 1}) + "\n"
+            ),
+            (w / "manifest.shard001-of-002.jsonl").write_text(
+                json.dumps({"instance_id": "a", "views": 2}) + "\n"
+            ),
+            (_task(tasks.merge, out=str(w)), "manifest.shard001-of-002.jsonl"),
+        )[2]
+    ),
+    # --out / --root clashes
+    "clash-out-equals-root": clash("equal"),
+    "clash-out-inside-root": clash("inside"),
+    "clash-out-holds-root": clash("parent"),
+    "clash-out-is-file": clash("file"),
+    "clash-out-dot": clash("dot"),
+    "clash-root-missing": clash("root_missing"),
+    "clash-no-root": clash("no_root"),
+    # traversal: every id form leaves a sentinel beside --out untouched
+    "traversal-dot": traversal("."),
+    "traversal-dotdot": traversal(".."),
+    "traversal-absolute": traversal("/tmp/stackflow-victim"),
+    "traversal-parent-dir": traversal("../../victim"),
+    "traversal-sibling": traversal("../keep.txt"),
+    "traversal-official-layout": traversal("../../../../elsewhere/x_1_2", in_instance=True),
+    # resume with other settings
+    "resume-seed": resume("seed", seed="7"),
+    "resume-resolution": resume("resolution", resolution="48,32"),
+    "resume-views": resume("views", views="2"),
+    "resume-appearance": resume("appearance.bald_prob", "appearance.bald_prob=0.9"),
+    "resume-cameras": resume("cameras.fill", "cameras.fill=[0.3,0.6]"),
+    "resume-ratio": resume("min_visible_ratio", min_visible_ratio="0.2"),
+    "resume-layout": resume("layout", layout="official"),
+    "resume-run-json-corrupt": resume("run.json", corrupt="run.json"),
+}
+
+RESULTS: dict[str, bool] = {}
+
+
+# --- the runner ---------------------------------------------------------------------------------------------
+
+
+def _snapshot(root: Path) -> dict[str, tuple]:
+    out = {}
+    for p in sorted(root.rglob("*")):
+        st = p.lstat()
+        out[str(p.relative_to(root))] = (p.is_dir(), st.st_size if not p.is_dir() else 0, st.st_mtime_ns)
+    return out
+
+
+def _message(err: BaseException) -> str:
+    return err.message if isinstance(err, invoke.Exit) else str(err)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_bad_input(name, tmp_path, request, monkeypatch):
+    case = CASES[name]
+    monkeypatch.chdir(tmp_path)  # a relative path that escapes would land here, inside the snapshot
+    monkeypatch.delenv("STACKFLOW_DEBUG", raising=False)
+    work = tmp_path / "work"
+    work.mkdir()
+    if case.error == RESUME:
+        shutil.copytree(request.getfixturevalue("rendered"), work / "run")
+    RESULTS[name] = False
+    call, names = case.make(work)
+    before = _snapshot(tmp_path)
+    expected = invoke.Exit if case.error in (TASK, RESUME) else case.error
+    with pytest.raises(expected) as info:
+        call()
+    err = info.value
+    msg = _message(err)
+    if isinstance(err, invoke.Exit):
+        assert err.code == 2, msg
+        assert msg.startswith("error: ") and "internal error" not in msg, msg
+    assert "\n" not in msg.strip(), f"not one line: {msg!r}"
+    assert names in msg, f"{names!r} not named in: {msg}"
+    after = _snapshot(tmp_path)
+    assert after == before, f"files changed: {sorted(set(after) ^ set(before)) or 'contents'}"
+    assert not (tmp_path.parent / "pwned").exists() and not Path("/tmp/stackflow-victim").exists()
+    RESULTS[name] = True
+
+
+# --- real `invoke` subprocesses: exit status, one stderr line, --debug traceback ---------------------------
+
+
+@pytest.fixture(scope="module")
+def cli(tmp_path_factory):
+    """Run a few `invoke` commands concurrently (each costs seconds of imports); results by name."""
+    work = tmp_path_factory.mktemp("cli")
+    (work / "dir").mkdir()
+    env = {k: v for k, v in os.environ.items() if k != "STACKFLOW_DEBUG"}
+    inv = str(ROOT / ".venv" / "bin" / "invoke")
+    if not Path(inv).exists():
+        inv = shutil.which("invoke") or "invoke"
+    commands = {
+        "plain": ([inv, "render", "--instances", "0", "--out", str(work / "out")], env),
+        "debug": ([inv, "render", "--instances", "0", "--out", str(work / "out"), "--debug"], env),
+    }
+    procs = {
+        k: subprocess.Popen(cmd, cwd=ROOT, env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for k, (cmd, e) in commands.items()
+    }
+    results = {k: (p.wait(timeout=300), *p.communicate()) for k, p in procs.items()}
+    return work, results
+
+
+def test_cli_one_line_and_status_2(cli):
+    work, results = cli
+    rc, _, err = results["plain"]
+    RESULTS["cli-render-subprocess"] = False
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert rc == 2, (rc, err)
+    assert len(lines) == 1 and lines[0].startswith("error: instances: 0 is out of range"), err
+    assert "Traceback" not in err and not (work / "out").exists()
+    RESULTS["cli-render-subprocess"] = True
+
+
+def test_cli_debug_shows_the_traceback(cli):
+    rc, _, err = cli[1]["debug"]
+    assert rc != 0 and "Traceback (most recent call last)" in err and "ConfigError" in err, err
+
+
+def test_debug_flag_and_env_reraise_in_process(tmp_path, monkeypatch):
+    with pytest.raises(ConfigError, match="instances"):
+        tasks.render(invoke.Context(), instances="0", out=str(tmp_path / "o"), debug=True)
+    monkeypatch.setenv("STACKFLOW_DEBUG", "1")
+    with pytest.raises(ValueError, match="is a folder"):
+        tasks.latent(invoke.Context(), out=str(tmp_path))
+    monkeypatch.setenv("STACKFLOW_DEBUG", "0")
+    with pytest.raises(invoke.Exit):
+        tasks.latent(invoke.Context(), out=str(tmp_path))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_help_is_derived_from_the_config():
+    from hoi.config import scalar_fields
+    from render.pipeline import RenderConfig
+
+    helps = {a.name: a.help for a in tasks.render.get_arguments()}
+    assert set(scalar_fields(RenderConfig)) | {"config", "set_", "debug"} == set(helps)
+    assert "int in [1, 100]" in helps["views"] and "default 12" in helps["views"]
+    assert "worker processes" in helps["workers"]
+
+
+def test_good_flags_still_render(tmp_path, capsys):
+    """The derived flags reach the config: W x H and I/N shorthands, booleans, repeated --set."""
+    import yaml
+
+    out = tmp_path / "o u t"
+    flags = dict(instances="1", views="1", resolution="32x24", contact_sheet="false", shard="0/1", seed="3")
+    tasks.render(
+        invoke.Context(), out=str(out), set_=["cameras.fill=[0.5,0.7],min_visible_ratio=0.2"], **flags
+    )
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert (cfg["resolution"], cfg["seed"], cfg["contact_sheet"]) == ([32, 24], 3, False)
+    assert (cfg["cameras"]["fill"], cfg["min_visible_ratio"]) == ([0.5, 0.7], 0.2)
+    assert "render summary" in capsys.readouterr().out
+
+
+# --- kills: SIGKILL mid-render leaves no half-written instance; the resume finishes -------------------------
+
+
+def test_kill_leaves_nothing_half_written_and_resumes(tmp_path):
+    from hoi.config import load_config
+    from hoi.datasets.suite import SuiteDataset
+    from render.pipeline import RenderConfig, render_dataset
+
+    RESULTS["kill-mid-render"] = False
+    work = tmp_path / "work"
+    work.mkdir()
+    out = work / "out"
+    sets = [f"out={out}", "instances=3", *TINY[1:]]
+    script = (
+        "from hoi.config import load_config; from render.pipeline import RenderConfig, render_dataset; "
+        f"render_dataset(load_config(RenderConfig, None, {sets!r}), progress=False)"
+    )
+    with open(tmp_path / "stderr.txt", "w") as log:
+        proc = subprocess.Popen([sys.executable, "-c", script], cwd=work, env=os.environ.copy(), stderr=log)
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            if any(p.is_dir() for p in out.glob(".*tmp*")):  # an instance is being written
+                break
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGKILL)
+        code = proc.wait()
+    assert code == -signal.SIGKILL, (
+        f"the render ended before the kill: {(tmp_path / 'stderr.txt').read_text()}"
+    )
+    assert {p.name for p in work.iterdir()} <= {"out"}, "something written outside --out"
+    # Every visible entry is complete (a folder that is listed or not yet listed, with its instance.json);
+    # the rest are hidden temporaries. Manifest lines all parse except perhaps a torn last one.
+    for p in out.iterdir():
+        assert p.name.startswith(".") or p.is_file() or (p / "instance.json").is_file(), f"half-written {p}"
+    lines = (out / "manifest.jsonl").read_text().splitlines() if (out / "manifest.jsonl").is_file() else []
+    for n, line in enumerate(lines, 1):
+        try:
+            key = json.loads(line)["instance_id"]
+        except json.JSONDecodeError:
+            assert n == len(lines), f"manifest line {n} is torn but not the last"
+            continue
+        assert (out / key / "instance.json").is_file(), f"manifest lists {key} but its folder is incomplete"
+    render_dataset(load_config(RenderConfig, None, sets), progress=False)
+    assert len(SuiteDataset(out).instance_ids()) == 3
+    assert not [p for p in out.iterdir() if p.is_dir() and p.name.startswith(".")], "stale temporary folder"
+    RESULTS["kill-mid-render"] = True
+
+
+def test_zz_score(capsys):
+    """Print the catalogue's score (runs last: test order is file order)."""
+    if len(RESULTS) < 100:
+        pytest.skip("the score needs the whole catalogue (run the file, not a selection)")
+    passed = sum(RESULTS.values())
+    with capsys.disabled():
+        print(
+            f"\nSCORE: {passed} of {len(RESULTS)} bad inputs answered with a one-line error and nothing left"
+        )
+    failed = sorted(k for k, ok in RESULTS.items() if not ok)
+    assert len(RESULTS) >= 100 and not failed, failed

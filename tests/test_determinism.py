@@ -1,0 +1,116 @@
+"""Renders are bit-exact: the same config gives the same bytes, colour included, while the CPU is loaded.
+
+The raster renderer once bound the point lights to the shader's light slots in the iteration order of
+pyrender's address-hashed node sets, so the order (hence the float summation order of the lights, hence
+the last bit of some pixels) changed with the heap layout, which changes with thread timing under load.
+The dataset test renders scenes with three point lights (six possible orders) on 32 views with one and
+with two workers, and compares every file, colour included; such a bug changed a colour file in most
+runs. The heap-layout test makes the same bug fail every time: it shifts the heap between re-renders of
+one scene with eight lights.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from hoi.config import load_config
+from render.cameras import look_at
+from render.pipeline import RenderConfig, render_dataset
+from render.raster import RasterRenderer
+from render.scene import Camera, Light, MeshLayer, Scene
+
+SETTINGS = [
+    "instances=4",
+    "views=8",
+    "resolution=[256,192]",
+    "seed=5",
+    "contact_sheet=false",
+    "appearance.n_point_lights=[3,3]",
+]
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and not p.name.startswith("config")
+    }
+
+
+@pytest.fixture
+def busy_cpu():
+    """A helper process spinning on one core for the duration of the test."""
+    proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        yield proc
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_renders_under_load_are_byte_identical(busy_cpu, tmp_path):
+    runs = []
+    for name, workers in (("a", 1), ("b", 2)):
+        out = tmp_path / name
+        cfg = load_config(RenderConfig, None, [f"out={out}", f"workers={workers}", *SETTINGS])
+        summary = render_dataset(cfg, progress=False)
+        assert busy_cpu.poll() is None, "the load helper died: the test would not be under load"
+        runs.append(_files(out))
+    a, b = runs
+    colour = [k for k in a if k.endswith("_color.jpg")]
+    assert len(colour) == summary["views"] >= 30
+    assert a.keys() == b.keys()
+    assert [k for k in colour if a[k] != b[k]] == []
+    assert [k for k in a if a[k] != b[k]] == []
+
+
+class _Blob:
+    """Node-sized garbage: allocating a few of these moves where pyrender's next nodes land in memory."""
+
+    def __init__(self, k: int):
+        self.k = k
+
+
+def test_raster_colour_does_not_depend_on_the_heap_layout():
+    """One scene with 4 directional and 4 point lights, rendered again after shifting the heap each time.
+
+    Address-hashed node sets gave the lights a different shader order for different heap layouts; at this
+    size a different order changes a few pixels by one level in practically every render.
+    """
+    W, H = 640, 480
+    K = np.array([[560.0, 0.0, 319.5], [0.0, 560.0, 239.5], [0.0, 0.0, 1.0]])
+    R, t = look_at(np.array([0.4, 1.6, 2.6]), np.array([0.0, 0.4, 0.0]))
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.4)
+    person = MeshLayer(
+        "person", ball.vertices + [0.0, 0.8, 0.0], ball.faces, np.full((len(ball.vertices), 3), 0.6)
+    )
+    box = trimesh.creation.box((0.5, 0.4, 0.5))
+    obj = MeshLayer("object", box.vertices + [0.5, 0.2, 0.3], box.faces, np.full((8, 3), 0.4), box.vertices)
+    rng = np.random.default_rng(0)
+    lights = tuple(
+        Light(
+            "directional",
+            tuple(rng.uniform(0.5, 1.0, 3)),
+            float(rng.uniform(0.3, 1.0)),
+            direction=(x, -1.0, z),
+        )
+        for x, z in rng.uniform(-1, 1, (4, 2))
+    ) + tuple(
+        Light("point", tuple(rng.uniform(0.5, 1.0, 3)), float(rng.uniform(5, 20)), position=(x, 2.0, z))
+        for x, z in rng.uniform(-2, 2, (4, 2))
+    )
+    scene = Scene(Camera(K, R, t, W, H), person, obj, lights, floor_y=0.0, ambient=(0.1, 0.1, 0.1))
+    keep = []
+    with RasterRenderer(width=W, height=H) as renderer:
+        first = renderer.render(scene).color
+        changed = []
+        for k in range(10):
+            keep.append([_Blob(k) for _ in range(k + 1)])
+            changed.append(int((renderer.render(scene).color != first).any(-1).sum()))
+    assert changed == [0] * 10, f"pixels changed per re-render: {changed}"

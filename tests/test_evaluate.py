@@ -1,0 +1,145 @@
+"""The evaluator (train/evaluate.py): GT meshes and metrics against independent computations, per-sample
+JSONL and its resume, the summary tables, the recipes end to end, loading a run's checkpoint."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from eval_fixtures import make_tiny_setup
+from scipy.spatial.distance import cdist
+
+from hoi.metrics import sample_surface
+from train.evaluate import (
+    SAMPLES_FILE,
+    SUMMARY_FILE,
+    EvalConfig,
+    evaluate,
+    evaluate_main,
+    postopt_config,
+    suite_samples,
+    summarise,
+)
+from train.observations import SimulationConfig
+
+FAST = dict(crop_size=64, chamfer_samples=1500, batch_size=3)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    return make_tiny_setup(tmp_path_factory.mktemp("evaluate"))
+
+
+class _GTModel(torch.nn.Module):
+    """Predicts the GT of each sample (looked up by its crop centre): the evaluator must score it ≈ 0."""
+
+    def __init__(self, model, samples):
+        super().__init__()
+        self.body, self.object_names = model.body, model.object_names
+        self.gt = {tuple(s.inputs["box_center"].tolist()): s for s in samples}
+
+    def predict(self, batch):
+        rows = [self.gt[tuple(c.tolist())] for c in batch["box_center"]]
+        f = lambda a: torch.tensor(np.stack(a), dtype=torch.float32)  # noqa: E731
+        out = {"vertices": f([s.gt_human for s in rows])}
+        poses = [s.instance.object_pose() for s in rows]
+        out["R_obj"], out["t_obj"] = f([p[0] for p in poses]), f([p[1] for p in poses])
+        return out
+
+
+def test_gt_prediction_scores_near_zero_and_metric_is_brute_force(setup, tmp_path):
+    cfg = EvalConfig(recipe="none", **{**FAST, "chamfer_samples": 10_000})
+    samples = list(suite_samples(setup["dataset"], setup["model"].body, setup["model"].object_names, cfg))
+    assert len(samples) == 4 and samples[0].sample_id.endswith("/k00")
+    s = samples[0]
+    # GT meshes: the body posed by the camera-frame instance, the template under the GT pose.
+    from hoi.instance import pose_body
+
+    np.testing.assert_allclose(s.gt_human, pose_body(setup["model"].body, s.instance).vertices)
+    R, t = s.instance.object_pose()
+    np.testing.assert_allclose(s.gt_object, s.object_vertices @ R.T + t)
+    summary = evaluate(_GTModel(setup["model"], samples), None, cfg, samples=samples, out=tmp_path)
+    rows = [json.loads(x) for x in (tmp_path / SAMPLES_FILE).read_text().splitlines()]
+    assert len(rows) == 4 and summary["samples"] == 4
+    for r in rows:  # identical meshes: only the sampling floor remains (≈ 1.5 cm on a body at 10k points)
+        for align in ("hoi", "none"):
+            assert r["init"][align]["human"] < 2.0 and r["init"][align]["object"] < 1.2, r
+    # The Chamfer value against a brute-force (dense distance matrix) computation on the same samples.
+    from train.evaluate import _chamfer
+
+    faces = setup["model"].body.faces.numpy()
+    shifted = s.gt_object + np.array([0.03, 0.0, 0.0])
+    got = _chamfer(s.gt_human, shifted, s, faces, replace(cfg, chamfer_samples=800))["none"]["object"]
+    a = sample_surface(shifted, s.object_faces, 800, 7 + 2)
+    b = sample_surface(s.gt_object, s.object_faces, 800, 7 + 3)
+    d = cdist(a, b)
+    assert got == pytest.approx(100 * (d.min(axis=1).mean() + d.min(axis=0).mean()), rel=1e-9)
+
+
+def test_summary_tables():
+    def row(sid, obj, vis, h, o):
+        c = {"hoi": {"human": h, "object": o}, "none": {"human": 2 * h, "object": 2 * o}}
+        return {"sample_id": sid, "object": obj, "visible_ratio": vis, "init": c,
+                "seconds": {"inference": 0.1, "postopt": 1.0, "silhouette": 0.0}}  # fmt: skip
+
+    rows = [row("a", "box", 0.9, 1.0, 4.0), row("b", "box", 0.1, 3.0, 8.0), row("c", "ball", 0.5, 5.0, 6.0)]
+    s = summarise(rows, 0.3)
+    assert s["all"]["init"]["hoi"]["human"]["mean"] == pytest.approx(3.0)
+    assert s["all"]["init"]["hoi"]["human"]["std"] == pytest.approx(np.std([1.0, 3.0, 5.0]))
+    assert s["visible>0.3"]["init"]["none"]["object"]["mean"] == pytest.approx(10.0)
+    assert s["per_object"]["box"]["init"]["hoi"]["object"]["mean"] == pytest.approx(6.0)
+    assert s["seconds_per_image"]["postopt"] == pytest.approx(1.0)
+
+
+def test_evaluate_recipe_resumes(setup, tmp_path):
+    """A paper-recipe run (short schedule) writes one row per sample with both stages; a killed run (torn
+    last line) resumes: finished rows are kept as they are and only the missing samples are computed."""
+    pcfg = replace(postopt_config("paper"), stages=1, steps=3)
+    cfg = EvalConfig(recipe="paper", postopt=pcfg, simulation=SimulationConfig(seed=2), **FAST)
+    summary = evaluate(setup["model"], setup["data"], cfg, out=tmp_path)
+    lines = (tmp_path / SAMPLES_FILE).read_text().splitlines()
+    assert len(lines) == 4
+    first = json.loads(lines[0])
+    assert set(first) >= {"init", "post", "seconds", "visible_ratio", "object"}
+    assert first["postopt_steps"] == 3 and first["seconds"]["postopt"] > 0
+    assert summary["all"]["post"]["hoi"]["object"]["n"] == 4
+    assert json.loads((tmp_path / SUMMARY_FILE).read_text())["samples"] == 4
+    # Kill mid-write: two rows and half of the third remain.
+    (tmp_path / SAMPLES_FILE).write_text(lines[0] + "\n" + lines[1] + "\n" + lines[2][:20])
+    again = evaluate(setup["model"], setup["data"], cfg, out=tmp_path)
+    lines2 = (tmp_path / SAMPLES_FILE).read_text().splitlines()
+    assert len(lines2) == 4 and lines2[:2] == lines[:2]
+    assert [json.loads(x)["sample_id"] for x in lines2] == [json.loads(x)["sample_id"] for x in lines]
+    assert again["samples"] == 4
+    with pytest.raises(ValueError, match="other settings"):
+        evaluate(setup["model"], setup["data"], replace(cfg, recipe="none"), out=tmp_path)
+
+
+def test_wrong_object_name_is_reported(setup):
+    cfg = EvalConfig(recipe="none", **FAST)
+    with pytest.raises(KeyError, match="is not in the model's"):
+        next(suite_samples(setup["dataset"], setup["model"].body, ("chairwood",), cfg))
+
+
+def test_evaluate_main_loads_a_run(setup, tmp_path):
+    from hoi.config import save_config
+    from train.cli import TrainRunConfig
+    from train.trainer import CHECKPOINT_FORMAT, save_checkpoint
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    cfg = TrainRunConfig(model=setup["model_cfg"], latent=setup["latent"], body="anny")
+    cfg = replace(cfg, data=replace(cfg.data, crop=replace(cfg.data.crop, size=64)))
+    save_config(cfg, run / "config.yaml")
+    save_checkpoint(
+        run / "checkpoints" / "last.pt",
+        {"format_version": CHECKPOINT_FORMAT, "model": setup["model"].state_dict()},
+    )
+    summary = evaluate_main(run / "checkpoints" / "last.pt", f"suite:{setup['data']}", recipe="none", limit=2)
+    assert summary["samples"] == 2
+    assert (run / "eval" / "none" / SAMPLES_FILE).is_file()
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        evaluate_main(run / "missing.pt", setup["data"], recipe="none")

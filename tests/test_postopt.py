@@ -1,0 +1,164 @@
+"""Post-optimisation (train/postopt.py): each recipe recovers a perturbed GT; the offset term alone pulls a
+displaced object back; the silhouette lowers the mask error and its gradient reaches body and object; the
+adaptive λ_coor is bounded on the reference EPro-PnP pickles; configs; early stop; shared human.
+
+The network is untrained, so its posterior terms pull towards an arbitrary mode: they are off (weight 0)
+in the recovery tests (the flows are still used: the paper recipe's body is f_θ(z_θ | c))."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from conftest import REFERENCE_DEMO, needs_reference_demo
+from eval_fixtures import make_tiny_setup, perturbed_init
+
+from hoi.metrics import hoi_chamfer
+from train.evaluate import EvalConfig, _collate, postopt_config, suite_samples
+from train.observations import SimulationConfig
+from train.postopt import PostOptConfig, coor_weights, lambda_coor_exp, postoptimise
+
+NO_POSTERIOR = dict(w_theta_post=0.0, w_gamma_post=0.0, early_stop_patience=1000)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    s = make_tiny_setup(tmp_path_factory.mktemp("postopt"))
+    # 192×144 renders with f ≈ 92 px: one pixel is ≈ 3 cm at 3 m, so the keypoints are noise-free here and
+    # the grid has 1 mm of coordinate noise and no outliers (the noise model is tested in test_observations).
+    sim = SimulationConfig(seed=1, keypoint_noise_px=0.0, coord_noise_m=0.001, outlier_fraction=0.0)
+    cfg = EvalConfig(crop_size=64, simulation=sim)
+    s["samples"] = list(suite_samples(s["dataset"], s["model"].body, s["model"].object_names, cfg))[:2]
+    s["batch"], s["obs"] = _collate(s["samples"], "cpu")
+    s["start"] = perturbed_init(s["samples"], s["model"])
+    return s
+
+
+def _chamfer(setup, params) -> np.ndarray:
+    """(B, 2) unaligned human and object Chamfer (cm) against the GT meshes."""
+    out = []
+    faces = setup["model"].body.faces.numpy()
+    for i, s in enumerate(setup["samples"]):
+        R, t = params["R_obj"][i].double().numpy(), params["t_obj"][i].double().numpy()
+        c = hoi_chamfer(params["vertices"][i].double().numpy(), s.object_vertices @ R.T + t, s.gt_human,
+                        s.gt_object, faces, s.object_faces, alignment="none", samples=2000)  # fmt: skip
+        out.append((c.human_cm, c.object_cm))
+    return np.array(out)
+
+
+def _initial_params(setup):
+    """The perturbed start as geometry (a 0-step run)."""
+    cfg = PostOptConfig(stages=1, steps=1, lr=1e-12, **NO_POSTERIOR)
+    return postoptimise(setup["model"], setup["batch"], setup["obs"], cfg, init=setup["start"]["init"]).params
+
+
+@pytest.mark.parametrize("recipe", ["paper", "release"])
+def test_recipe_lowers_chamfer_from_perturbed_gt(setup, recipe):
+    base = postopt_config(recipe)
+    cfg = replace(base, stages=2, steps=30, lr=0.01, w_keypoints=1.0, **NO_POSTERIOR)
+    before = _chamfer(setup, _initial_params(setup))
+    res = postoptimise(setup["model"], setup["batch"], setup["obs"], cfg, init=setup["start"]["init"])
+    after = _chamfer(setup, res.params)
+    assert res.steps == 60 and len(res.history) == 60
+    # The object moved 5 cm and turned 10°, the body 3.6 cm: both errors drop clearly, per sample.
+    assert (after[:, 1] < 0.7 * before[:, 1]).all(), (before, after)
+    assert (after[:, 0] < 0.8 * before[:, 0]).all(), (before, after)
+    assert res.history[-1]["total"] < res.history[0]["total"]
+
+
+def test_offset_term_alone_pulls_object_back(setup):
+    """Only L_HO-offset, body and z_γ fixed: the object goes back to where the decoded offsets put it."""
+    cfg = PostOptConfig(stages=1, steps=60, lr=0.01, w_keypoints=0, w_coor=0, w_offset=1.0,
+                        fixed=("z_theta", "z_gamma", "t_hoi"), **NO_POSTERIOR)  # fmt: skip
+    init, gt = setup["start"]["init"], setup["start"]["gt"]
+    res = postoptimise(setup["model"], setup["batch"], setup["obs"], cfg, init=init)
+    err0 = (init["t_rel"] - gt["t_rel"]).norm(dim=1)
+    err1 = (res.params["t_rel"] - gt["t_rel"]).norm(dim=1)
+    assert (err0 > 0.045).all() and (err1 < 0.3 * err0).all(), (err0, err1)
+    # The body did not move (its variables were fixed).
+    torch.testing.assert_close(res.params["t_hoi"], init["t_hoi"])
+
+
+def test_silhouette_lowers_mask_error_and_reaches_body_and_object(setup):
+    from train.postopt import _Problem, _Silhouette
+
+    model, batch, obs = setup["model"], setup["batch"].copy(), setup["obs"]
+    sub = [0]
+    batch = {k: v[sub] for k, v in batch.items()}
+    obs = obs.select(sub)
+    init = {k: v[sub] for k, v in setup["start"]["init"].items()}
+    meshes = {s.object_name: (s.object_vertices, s.object_faces) for s in setup["samples"]}
+    cfg = PostOptConfig(recipe="release", stages=1, steps=12, lr=0.01, w_keypoints=0, w_coor=0, w_offset=0,
+                        silhouette=True, w_silhouette=1.0, silhouette_steps=12, silhouette_resolution=48,
+                        silhouette_spp=4, **NO_POSTERIOR)  # fmt: skip
+    # One forward + backward by hand: the mask error's gradient reaches the object pose and the body.
+    problem = _Problem(model, batch, init, obs, cfg)
+    sil = _Silhouette(model, obs, problem.labels, meshes, cfg)
+    loss, _ = sil(problem.geometry(), 0)
+    loss.sum().backward()
+    for name in ("t_rel", "R_rel", "pose6d", "t_hoi"):
+        assert problem.vars[name].grad.abs().sum() > 0, name
+    res = postoptimise(model, batch, obs, cfg, init=init, object_meshes=meshes)
+    first = np.mean([h["silhouette"] for h in res.history[:2]])
+    last = np.mean([h["silhouette"] for h in res.history[-2:]])
+    assert last < 0.8 * first, (first, last)
+    assert res.seconds_silhouette > 0
+
+
+def test_silhouette_needs_masks(setup):
+    obs = replace(setup["obs"], person_mask=None)
+    cfg = PostOptConfig(stages=1, steps=1, silhouette=True)
+    with pytest.raises(ValueError, match="person_mask and object_mask"):
+        postoptimise(setup["model"], setup["batch"], obs, cfg, init=setup["start"]["init"])
+
+
+def test_early_stop_on_converged_loss(setup):
+    """All weights 0: the loss is constant, so each stage stops after `patience` steps."""
+    cfg = PostOptConfig(stages=2, steps=100, w_offset=0, w_keypoints=0, w_coor=0, w_theta_post=0,
+                        w_gamma_post=0, early_stop_patience=5)  # fmt: skip
+    res = postoptimise(setup["model"], setup["batch"], setup["obs"], cfg, init=setup["start"]["init"])
+    assert res.steps == 2 * 6
+
+
+def test_multi_object_shares_one_human(setup):
+    cfg = replace(postopt_config("release"), stages=1, steps=5, multi_object=True, **NO_POSTERIOR)
+    res = postoptimise(setup["model"], setup["batch"], setup["obs"], cfg, init=setup["start"]["init"])
+    v = res.params["vertices"]
+    torch.testing.assert_close(v[0], v[1])
+    assert not torch.allclose(res.params["t_rel"][0], res.params["t_rel"][1])
+
+
+@needs_reference_demo
+def test_lambda_coor_is_bounded_on_reference_pickles():
+    from train.observations import real_observations
+
+    folder = REFERENCE_DEMO / "multi_objects"
+    w = torch.cat([
+        real_observations(np.eye(3), correspondences=folder / f"3_4_keyboard_typing_026_3.object_coor.{o}.pkl").w2d
+        for o in ("keyboard", "stool", "tablesmall")
+    ])  # fmt: skip
+    lam = lambda_coor_exp(w)
+    assert (lam > 50).all() and lam.max() > 1e4  # spec §7.2's warning holds: 10²–10⁵
+    # The default: a per-sample rescale of w2d to mean 1, so the term's overall weight is 1 on every file
+    # (the relative trust of the cells is kept).
+    normalised = coor_weights(w, PostOptConfig())
+    torch.testing.assert_close(normalised, w / w.mean(dim=(1, 2), keepdim=True))
+    torch.testing.assert_close(normalised.mean(dim=(1, 2)), torch.ones(3))
+    clamped = coor_weights(w, PostOptConfig(coor_weighting="exp_clamped", lambda_max=10.0))
+    assert (clamped <= 10.0 * w * (1 + 1e-6)).all()
+    # [exp]'s formula as written: the overall weight λ·mean(w) reaches the hundreds on these files.
+    exploded = coor_weights(w, PostOptConfig(coor_weighting="exp")).mean(dim=(1, 2))
+    assert exploded.max() > 100
+
+
+def test_configs_load_and_check():
+    paper, release = postopt_config("paper"), postopt_config("release")
+    assert (paper.lr, paper.steps, paper.decay) == (0.01, 300, 1.0)
+    assert (release.lr, release.steps, release.decay, release.w_coor) == (0.04, 150, 10.0, 10.0)
+    assert postopt_config("paper", silhouette=True).silhouette
+    with pytest.raises(ValueError, match="fixed"):
+        PostOptConfig(fixed=("nope",))
+    with pytest.raises(FileNotFoundError, match="recipe 'dense'"):
+        postopt_config("dense")

@@ -1,0 +1,519 @@
+"""``invoke demo``: the main job end to end on the embedded stand-in for BEHAVE (issue 10).
+
+The paper trains on real captures (BEHAVE: four fixed Kinects) plus free-viewport renders of the same
+instances. The demo rebuilds that structure from synthetic instances only:
+
+* **captured** sets: the fixed 4-camera rig (:mod:`render.rig`), path-traced, so these images look unlike
+  the raster augmentation, as real photos do. Train instances have ids ``0 … n_train-1`` and seed
+  ``train_seed``; test instances ids from ``test_first_instance`` on and seed ``test_seed`` (no id, no
+  per-instance seed and no camera draw in common);
+* **augmented** set: free-viewport raster renders (``--source dataset``) of the captured TRAIN folder only.
+
+Stages (:data:`STAGES`), each skipped when its marker ``OUT/stages/<name>.json`` exists, and each resumable
+inside (the renderer skips finished instances, the trainer resumes from ``last.pt``, the evaluator from
+``samples.jsonl``), so a re-run after a kill continues where it stopped:
+
+1. ``render_train``, ``render_test``, ``render_augmented``;
+2. ``latent``: the latent spaces from the captured train instances (ids recorded in ``OUT/latent.json``);
+3. ``train_captured``, ``train_augmented``: two models, same steps, captured only vs captured + augmented
+   (the release's per-sample replacement, ``aug_ratio``);
+4. ``evaluate``: both models on the captured test set with simulated observations, per recipe
+   (:data:`RECIPES`);
+5. ``report``: ``OUT/report.html`` (the evaluator's report, summary on top) and ``OUT/results.json``.
+
+``OUT/demo_config.json`` records the settings; a re-run with other settings stops, naming the keys.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+from hoi.config import Check, ConfigError, NonNegativeInt, PositiveInt, Seed, config_to_dict, load_config
+from hoi.io.atomic import atomic_write_json
+
+__all__ = [
+    "COMPARISONS",
+    "RECIPES",
+    "STAGES",
+    "DemoConfig",
+    "demo_paths",
+    "load_demo_config",
+    "run_demo",
+]
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "demo"
+
+# name -> (evaluator recipe, silhouette, post-optimisation overrides). Keypoints (L_J) stay on in every
+# optimised recipe; "offset only" drops L_coor, "2D–3D only" drops L_HO-offset (the paper's Table 4).
+RECIPES: dict[str, tuple[str, bool, tuple[str, ...]]] = {
+    "none": ("none", False, ()),
+    "offset_only": ("paper", False, ("w_coor=0",)),
+    "2d3d_only": ("paper", False, ("w_offset=0",)),
+    "paper": ("paper", False, ()),
+    "paper_silhouette": ("paper", True, ()),
+    "release": ("release", False, ()),
+}
+MODELS = ("captured", "augmented")  # captured only (baseline) vs captured + augmented (ours)
+# The recipes each model is evaluated with: the baseline model only needs the paper recipe (Table 5).
+MODEL_RECIPES = {"captured": ("paper",), "augmented": tuple(RECIPES)}
+# name -> (metric part, (baseline model, recipe), (ours model, recipe)); lower is better.
+COMPARISONS: dict[str, tuple[str, tuple[str, str], tuple[str, str]]] = {
+    "postopt_vs_none_smpl": ("human", ("augmented", "none"), ("augmented", "paper")),
+    "postopt_vs_none_object": ("object", ("augmented", "none"), ("augmented", "paper")),
+    "both_vs_offset_only": ("object", ("augmented", "offset_only"), ("augmented", "paper")),
+    "both_vs_2d3d_only": ("object", ("augmented", "2d3d_only"), ("augmented", "paper")),
+    "augmented_vs_real_only_smpl": ("human", ("captured", "paper"), ("augmented", "paper")),
+    "augmented_vs_real_only_object": ("object", ("captured", "paper"), ("augmented", "paper")),
+    "silhouette_vs_paper_object": ("object", ("augmented", "paper"), ("augmented", "paper_silhouette")),
+}
+STAGES = (
+    "render_train",
+    "render_test",
+    "render_augmented",
+    "latent",
+    "train_captured",
+    "train_augmented",
+    "evaluate",
+    "report",
+)
+
+
+def _side_ok(r) -> bool:
+    return len(r) == 2 and all(16 <= int(x) <= 4096 for x in r)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Sizes of the demo (``configs/demo/full.yaml``, ``configs/demo/quick.yaml``)."""
+
+    out: Path = Path("runs/demo")
+    body: str = "anny"
+    # captured sets: the fixed rig, path-traced
+    train_instances: PositiveInt = 48
+    test_instances: PositiveInt = 12
+    train_seed: Seed = 1
+    test_seed: Seed = 2
+    test_first_instance: NonNegativeInt = 500_000  # test ids start here; train ids are 0 … n_train-1
+    # objects of both captured sets (render.synthetic); few, so each gets enough train instances
+    objects: tuple[str, ...] = ("boxsmall", "basketball", "chair")
+    resolution: Annotated[tuple[int, int], Check(_side_ok, "two sides in 16..4096")] = (512, 384)
+    pathtrace_spp: PositiveInt = 16
+    # augmented set: free-viewport raster renders of the captured train instances
+    aug_views: PositiveInt = 12
+    aug_seed: Seed = 3
+    render_workers: PositiveInt = 2
+    latent_k: PositiveInt = 32
+    # training: the same steps for both models (the base run config, then these, then train_overrides)
+    train_config: Path = CONFIG_DIR / "train.yaml"
+    train_steps: PositiveInt = 600
+    aug_ratio: float = 0.5
+    train_overrides: tuple[str, ...] = ()
+    # evaluation on the captured test set
+    eval_limit: PositiveInt | None = None  # test views per recipe; None = all
+    eval_batch: PositiveInt = 8
+    postopt_steps: PositiveInt = 100  # per stage, every optimised recipe
+    postopt_overrides: tuple[str, ...] = ()
+    chamfer_samples: PositiveInt = 5000
+    progress: bool = True
+
+
+def load_demo_config(quick: bool = False, overrides=(), path: str | Path | None = None) -> DemoConfig:
+    """``configs/demo/quick.yaml`` or ``full.yaml`` (or ``path``), then ``key=value`` overrides."""
+    path = path if path is not None else CONFIG_DIR / ("quick.yaml" if quick else "full.yaml")
+    return load_config(DemoConfig, path, overrides)
+
+
+def demo_paths(cfg: DemoConfig) -> dict[str, Path]:
+    """Every folder and file the stages write, under ``cfg.out``."""
+    out = Path(cfg.out)
+    return {
+        "out": out,
+        "stages": out / "stages",
+        "captured_train": out / "data" / "captured_train",
+        "captured_test": out / "data" / "captured_test",
+        "augmented": out / "data" / "augmented",
+        "latent": out / "latent.safetensors",
+        "latent_record": out / "latent.json",
+        "runs": out / "train",
+        "eval": out / "eval",
+        "report": out / "report.html",
+        "results": out / "results.json",
+    }
+
+
+def _say(msg: str) -> None:
+    print(f"[demo {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+# --- stage 1: data ----------------------------------------------------------------------------------------
+
+
+def _render_config(cfg: DemoConfig, which: str):
+    """The RenderConfig of ``which`` = captured_train | captured_test | augmented."""
+    from render.pipeline import RenderConfig
+
+    p = demo_paths(cfg)
+    common = [
+        f"out={p[which]}",
+        f"body={cfg.body}",
+        f"workers={cfg.render_workers}",
+        f"resolution={list(cfg.resolution)}",
+    ]
+    if which == "augmented":  # free viewport, raster, 12 views of the captured TRAIN instances only
+        over = ["source=dataset", f"root={p['captured_train']}", "renderer=raster", f"views={cfg.aug_views}",
+                f"seed={cfg.aug_seed}", "cameras.mode=free"]  # fmt: skip
+    else:
+        test = which == "captured_test"
+        over = ["source=synthetic", "renderer=pathtrace", f"pathtrace_spp={cfg.pathtrace_spp}", "views=4",
+                "cameras.mode=rig", f"seed={cfg.test_seed if test else cfg.train_seed}",
+                f"instances={cfg.test_instances if test else cfg.train_instances}",
+                f"first_instance={cfg.test_first_instance if test else 0}",
+                f"synthetic.objects={list(cfg.objects)}"]  # fmt: skip
+    return load_config(RenderConfig, None, [*common, *over])
+
+
+def _render(cfg: DemoConfig, which: str, split: str) -> dict:
+    """Render (or resume) one set, then its ``split.json``: every instance in ``split``, so the trainer's
+    and the latent fit's split of it is the demo's, not a seeded coin."""
+    from hoi.datasets.suite import SuiteDataset
+    from render.pipeline import render_dataset
+
+    rcfg = _render_config(cfg, which)
+    summary = render_dataset(rcfg, progress=cfg.progress)
+    ids = SuiteDataset(rcfg.out).instance_ids()
+    atomic_write_json(Path(rcfg.out) / "split.json", {"train": ids if split == "train" else [],
+                                                      "test": ids if split == "test" else []})  # fmt: skip
+    if summary.get("warning"):
+        _say(f"{which}: {summary['warning']}")
+    keep = ("instances", "views", "dropped_views", "seconds", "images_per_s", "objects")
+    return {k: summary[k] for k in keep if k in summary} | {"instance_ids": ids, "seed": rcfg.seed}
+
+
+def stage_render_train(cfg: DemoConfig) -> dict:
+    return _render(cfg, "captured_train", "train")
+
+
+def stage_render_test(cfg: DemoConfig) -> dict:
+    return _render(cfg, "captured_test", "test")
+
+
+def stage_render_augmented(cfg: DemoConfig) -> dict:
+    return _render(cfg, "augmented", "train")
+
+
+# --- stage 2: latent spaces -----------------------------------------------------------------------------
+
+
+def train_instance_ids(folder: str | Path) -> list[str]:
+    """The ``train`` ids of a demo set's ``split.json`` (finished instances only)."""
+    from hoi.datasets.suite import SuiteDataset
+
+    folder = Path(folder)
+    split = json.loads((folder / "split.json").read_text(encoding="utf-8"))
+    done = set(SuiteDataset(folder).instance_ids())
+    return sorted(k for k in split["train"] if k in done)
+
+
+def stage_latent(cfg: DemoConfig) -> dict:
+    """Fit the per-object latent spaces on the captured TRAIN instances; record the ids used."""
+    from hoi.body import build_body_model
+    from hoi.datasets.suite import SuiteDataset
+    from hoi.instance import default_gender
+    from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
+
+    p = demo_paths(cfg)
+    ds = SuiteDataset(p["captured_train"])
+    ids = train_instance_ids(p["captured_train"])
+    instances = [ds.instance(k) for k in ids]
+    body = build_body_model(cfg.body, gender=default_gender(cfg.body))
+    templates = ds.templates().subset(i.object_name for i in instances)
+    space, report = build_latent_space(instances, body, templates, LatentBuildConfig(k=cfg.latent_k))
+    save_latent(space, p["latent"])
+    record = {"source": str(p["captured_train"]), "instance_ids": ids, "report": report}
+    atomic_write_json(p["latent_record"], record)
+    return {"instances": len(ids), "objects": list(space.object_names), "report": report}
+
+
+# --- stage 3: training ----------------------------------------------------------------------------------
+
+
+def train_data_specs(cfg: DemoConfig, name: str) -> list[str]:
+    """The trainer's ``--data`` of model ``name``: the captured train set, plus the augmented set for ours."""
+    p = demo_paths(cfg)
+    data = [f"real=suite:{p['captured_train']}"]
+    if name == "augmented":
+        data.append(f"augmented=suite:{p['augmented']}")
+    return data
+
+
+def _train(cfg: DemoConfig, name: str) -> dict:
+    from train.cli import train_main
+    from train.run_dir import RunDir
+
+    p = demo_paths(cfg)
+    run = p["runs"] / name
+    data = train_data_specs(cfg, name)
+    overrides = [
+        f"latent={p['latent']}",
+        f"body={cfg.body}",
+        f"trainer.max_steps={cfg.train_steps}",
+        "trainer.max_epochs=100000",  # the step count decides, equal for both models
+        f"data.aug_ratio={cfg.aug_ratio}",
+        f"trainer.progress={str(cfg.progress).lower()}",
+        *cfg.train_overrides,
+    ]
+    resume = RunDir(run).last_checkpoint.is_file()
+    if resume:
+        _say(f"train {name}: resuming from {RunDir(run).last_checkpoint}")
+    result = train_main(cfg.train_config, data=data, out=run, resume=resume, overrides=overrides)
+    return {
+        "run": str(run),
+        "steps": result.global_step,
+        "epochs": result.epoch,
+        "stopped_by": result.stopped_by,
+        "last_losses": result.last_losses,
+        "data": data,
+    }
+
+
+def stage_train_captured(cfg: DemoConfig) -> dict:
+    return _train(cfg, "captured")
+
+
+def stage_train_augmented(cfg: DemoConfig) -> dict:
+    return _train(cfg, "augmented")
+
+
+# --- stage 4: evaluation --------------------------------------------------------------------------------
+
+
+def _metric(summary: dict, part: str) -> float | None:
+    """Mean HOI-aligned Chamfer (cm) of ``part`` over all test views: the optimised result, else the mode."""
+    table = summary["all"]
+    stage = table.get("post") or table["init"]
+    return stage["hoi"][part]["mean"]
+
+
+def stage_evaluate(cfg: DemoConfig) -> dict:
+    """Each model on the captured test set, simulated observations, one folder per (model, recipe)."""
+    from hoi.datasets.suite import SuiteDataset
+    from train.evaluate import EvalConfig, evaluate, load_model, postopt_config
+
+    p = demo_paths(cfg)
+    out: dict = {}
+    test_objects = {e.get("object") for e in SuiteDataset(p["captured_test"]).entries.values()}
+    for name in MODELS:
+        model, run_cfg = load_model(p["runs"] / name / "checkpoints" / "last.pt")
+        if test_objects - set(model.object_names):
+            raise ValueError(
+                f"{p['captured_test']}: test objects {sorted(test_objects - set(model.object_names))} have no "
+                f"training instance (the latent space has {list(model.object_names)}); raise train_instances"
+            )
+        crop = run_cfg.data.crop
+        for recipe_name in MODEL_RECIPES[name]:
+            recipe, silhouette, extra = RECIPES[recipe_name]
+            pcfg = None
+            if recipe != "none":
+                steps = [f"steps={cfg.postopt_steps}", *extra, *cfg.postopt_overrides]
+                pcfg = postopt_config(recipe, silhouette, steps)
+            ecfg = EvalConfig(
+                recipe=recipe, silhouette=silhouette, observations="simulated", postopt=pcfg,
+                batch_size=cfg.eval_batch, limit=cfg.eval_limit, crop_size=crop.size, crop_padding=crop.padding,
+                release_normalisation=crop.release_normalisation, chamfer_samples=cfg.chamfer_samples,
+            )  # fmt: skip
+            _say(f"evaluate {name} / {recipe_name}")
+            t0 = time.perf_counter()
+            summary = evaluate(model, p["captured_test"], ecfg, out=p["eval"] / name / recipe_name)
+            out[f"{name}/{recipe_name}"] = {
+                "samples": summary["samples"],
+                "human_cm": _metric(summary, "human"),
+                "object_cm": _metric(summary, "object"),
+                "seconds": time.perf_counter() - t0,
+            }
+    return out
+
+
+# --- stage 5: report ------------------------------------------------------------------------------------
+
+
+def comparisons(evaluations: dict) -> list[dict]:
+    """The issue's comparisons from the ``evaluate`` stage's record; ``holds`` = ours < baseline."""
+    rows = []
+    for name, (part, base, ours) in COMPARISONS.items():
+        b = evaluations.get("/".join(base), {}).get(f"{part}_cm")
+        o = evaluations.get("/".join(ours), {}).get(f"{part}_cm")
+        holds = b is not None and o is not None and o < b
+        rows.append({"name": name, "metric": f"{part} Chamfer, HOI aligned, cm ({'/'.join(ours)} vs "
+                     f"{'/'.join(base)})", "baseline": b, "ours": o, "holds": bool(holds)})  # fmt: skip
+    return rows
+
+
+def _report_samples(rows_path: Path) -> list[dict]:
+    """The evaluator's per-sample rows as the report's records (METRICS keys, cm)."""
+    out = []
+    if not rows_path.is_file():
+        return out
+    for line in rows_path.read_text(encoding="utf-8").splitlines():
+        if not line.strip():
+            continue
+        r = json.loads(line)
+        res = r.get("post") or r["init"]
+        out.append({
+            "sample_id": r["sample_id"], "object": r["object"], "visible_ratio": r["visible_ratio"],
+            "body_cm_aligned": res["hoi"]["human"], "object_cm_aligned": res["hoi"]["object"],
+            "body_cm": res["none"]["human"], "object_cm": res["none"]["object"],
+        })  # fmt: skip
+    return out
+
+
+def stage_report(cfg: DemoConfig, records: dict, wall_s: float) -> dict:
+    from train.report import ReportTable, curves_from_jsonl, write_report
+
+    p = demo_paths(cfg)
+    evaluations = records.get("evaluate", {})
+    comp = comparisons(evaluations)
+    table = ReportTable(
+        title="Findings (mean HOI-aligned Chamfer on the captured test set, cm; lower is better)",
+        columns=("comparison", "baseline", "ours", "holds"),
+        rows=[(c["name"], c["baseline"], c["ours"], c["holds"]) for c in comp],
+    )
+    recipes = ReportTable(
+        title="Every (model, recipe)",
+        columns=("model", "recipe", "views", "SMPL", "Object", "s"),
+        rows=[
+            (*k.split("/"), v["samples"], v["human_cm"], v["object_cm"], v["seconds"])
+            for k, v in evaluations.items()
+        ],
+    )
+    held = sum(c["holds"] for c in comp)
+    notes = [
+        f"{held} of {len(comp)} comparisons hold. Captured train: {records['render_train']['instances']} "
+        f"instances × 4 rig views (path-traced); test: {records['render_test']['instances']} unseen instances "
+        f"(seed {cfg.test_seed}, ids from {cfg.test_first_instance}); augmented: "
+        f"{records['render_augmented']['views']} raster views of the train instances. Both models trained "
+        f"{cfg.train_steps} steps.",
+    ]
+    log = p["runs"] / "augmented" / "log.jsonl"
+    curves = curves_from_jsonl(log) if log.is_file() else None
+    samples = _report_samples(p["eval"] / "augmented" / "paper" / "samples.jsonl")
+    html, md = write_report(p["out"], title="StackFLOW demo", tables=[table, recipes], samples=samples,
+                            curves=curves, notes=notes)  # fmt: skip
+    return {"report": str(html), "report_md": str(md), "comparisons": comp}
+
+
+# --- the run ----------------------------------------------------------------------------------------------
+
+
+def _peak_rss_mb() -> float:
+    """Largest resident set of this process or any finished child (Linux: ru_maxrss in KiB)."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(own, kids) / 1024.0
+
+
+def _check_settings(cfg: DemoConfig, path: Path) -> None:
+    """A folder started with other settings is not continued (its stages would mix two configs)."""
+    want = json.loads(json.dumps(config_to_dict(cfg), default=str))
+    want.pop("progress", None)
+    if path.is_file():
+        have = json.loads(path.read_text(encoding="utf-8"))
+        diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+        if diff:
+            raise ConfigError(
+                f"{path}: {cfg.out} holds a demo run with other settings ({', '.join(diff)}); "
+                "use another out= or delete the folder"
+            )
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(path, want)
+
+
+STAGE_FUNCTIONS: dict[str, Callable[[DemoConfig], dict]] = {
+    "render_train": stage_render_train,
+    "render_test": stage_render_test,
+    "render_augmented": stage_render_augmented,
+    "latent": stage_latent,
+    "train_captured": stage_train_captured,
+    "train_augmented": stage_train_augmented,
+    "evaluate": stage_evaluate,
+}
+
+
+def run_demo(cfg: DemoConfig, *, stages: tuple[str, ...] = STAGES) -> dict:
+    """Run (or resume) the demo's ``stages`` (all by default, in order); returns ``results.json``'s content
+    (with the stages' records) when the report stage ran, else the stages' records."""
+    unknown = set(stages) - set(STAGES)
+    if unknown:
+        raise ValueError(f"stages: unknown {sorted(unknown)}; choose from {list(STAGES)}")
+    p = demo_paths(cfg)
+    _check_settings(cfg, p["out"] / "demo_config.json")
+    p["stages"].mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    records: dict = {}
+    timings: dict = {}
+    for i, name in enumerate(STAGES):
+        marker = p["stages"] / f"{name}.json"
+        if marker.is_file():
+            rec = json.loads(marker.read_text(encoding="utf-8"))
+            records[name], timings[name] = rec["result"], rec["seconds"]
+            if name in stages:
+                _say(f"stage {i + 1}/{len(STAGES)} {name}: done already ({rec['seconds']:.0f} s), skipped")
+            continue
+        if name not in stages:
+            continue
+        _say(f"stage {i + 1}/{len(STAGES)} {name} …")
+        t0 = time.perf_counter()
+        if name == "report":
+            wall = sum(timings.values()) + (time.perf_counter() - t0)
+            result = stage_report(cfg, records, wall)
+        else:
+            result = STAGE_FUNCTIONS[name](cfg)
+        seconds = time.perf_counter() - t0
+        records[name], timings[name] = result, seconds
+        atomic_write_json(marker, {"result": result, "seconds": seconds, "peak_rss_mb": _peak_rss_mb()})
+        _say(f"stage {name}: {seconds:.1f} s, peak RSS {_peak_rss_mb():.0f} MB")
+    if "report" not in records:
+        return {"stages": records, "stage_seconds": timings}
+    results = {
+        "comparisons": records["report"]["comparisons"],
+        "wall_s": sum(timings.values()),  # every stage's own time, over resumed runs too
+        "peak_rss_mb": max(
+            [_peak_rss_mb()]
+            + [json.loads((p["stages"] / f"{n}.json").read_text())["peak_rss_mb"] for n in timings]
+        ),
+        "stage_seconds": timings,
+        "this_run_s": time.perf_counter() - t_start,
+    }
+    atomic_write_json(p["results"], results)
+    _print_table(results)
+    return results
+
+
+def _print_table(results: dict) -> None:
+    print(f"{'comparison':34s} {'baseline':>9s} {'ours':>9s}  holds")
+    for c in results["comparisons"]:
+        fmt = lambda x: "–" if x is None else f"{x:9.2f}"  # noqa: E731
+        print(
+            f"{c['name']:34s} {fmt(c['baseline']):>9s} {fmt(c['ours']):>9s}  {'yes' if c['holds'] else 'NO'}"
+        )
+    print(f"wall {results['wall_s']:.0f} s, peak RSS {results['peak_rss_mb']:.0f} MB")
+
+
+def main(argv=None) -> int:
+    """``python -m train.demo [--quick] [key=value …]``."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    quick = "--quick" in args
+    cfg = load_demo_config(quick, [a for a in args if a != "--quick"])
+    run_demo(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

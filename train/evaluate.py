@@ -1,0 +1,428 @@
+"""The evaluator (spec §8): inference, optional post-optimisation, Chamfer metrics, per-sample JSONL.
+
+``evaluate(model, data, observations, cfg, out=DIR)`` runs, for every sample of a rendered suite dataset
+(or of a list of prepared :class:`EvalSample`), in batches:
+
+1. inference: the network mode and the closed-form object pose (:meth:`train.stackflow.StackFlow.predict`);
+2. post-optimisation (``cfg.recipe`` = ``paper`` | ``release``; ``none`` skips it) against the
+   observations (:mod:`train.observations`: simulated for rendered sets, or real files);
+3. metrics: Chamfer in cm for the body and the object, HOI-aligned and not (:func:`hoi.metrics.hoi_chamfer`),
+   for the mode (``init``) and the optimised result (``post``).
+
+Each sample's row is appended to ``DIR/samples.jsonl`` and fsynced, so an interrupted run resumes where it
+stopped (rows already there are skipped). ``DIR/summary.json`` holds mean ± std over all samples and over
+those with visible ratio > ``visible_threshold``, per object, and the seconds per image of inference,
+post-optimisation and its silhouette renders. GT meshes of a suite dataset: the body model posed with the
+GT camera-frame instance and the dataset's own template under the GT object pose.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from hoi.io.atomic import atomic_write_json
+from hoi.metrics import hoi_chamfer
+from train.observations import Observations, SimulationConfig, real_observations, simulated_observations
+from train.postopt import PostOptConfig, postoptimise
+
+__all__ = [
+    "EvalConfig",
+    "EvalSample",
+    "evaluate",
+    "evaluate_main",
+    "load_model",
+    "postopt_config",
+    "suite_samples",
+    "summarise",
+]
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "eval"
+SAMPLES_FILE = "samples.jsonl"
+SUMMARY_FILE = "summary.json"
+CONFIG_FILE = "eval_config.json"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation settings. ``postopt`` None = ``configs/eval/<recipe>.yaml`` (with ``silhouette`` applied)."""
+
+    recipe: Literal["paper", "release", "none"] = "paper"
+    silhouette: bool = False
+    observations: Literal["simulated", "real"] = "simulated"
+    simulation: SimulationConfig = field(default_factory=SimulationConfig)
+    postopt: PostOptConfig | None = None
+    batch_size: int = 8
+    limit: int | None = None
+    crop_size: int = 256  # the network's input side (the training crop.size)
+    crop_padding: float = 1.2
+    release_normalisation: bool = False
+    chamfer_samples: int = 10_000
+    chamfer_seed: int = 7
+    visible_threshold: float = 0.3
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.recipe not in ("paper", "release", "none"):
+            raise ValueError(f"eval.recipe must be paper, release or none, got {self.recipe!r}")
+        if self.observations not in ("simulated", "real"):
+            raise ValueError(f"eval.observations must be simulated or real, got {self.observations!r}")
+        if self.batch_size < 1 or (self.limit is not None and self.limit < 1):
+            raise ValueError("eval.batch_size and eval.limit must be ≥ 1")
+
+
+def postopt_config(recipe: str, silhouette: bool = False, overrides=()) -> PostOptConfig:
+    """The recipe's YAML (``configs/eval/<recipe>.yaml``) + ``key=value`` overrides."""
+    from hoi.config import load_config
+
+    path = CONFIG_DIR / f"{recipe}.yaml"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no post-optimisation config for recipe {recipe!r}")
+    return load_config(PostOptConfig, path, [f"silhouette={str(silhouette).lower()}", *overrides])
+
+
+@dataclass(frozen=True, eq=False)
+class EvalSample:
+    """One image to evaluate: network input (unbatched tensors), observations, GT meshes (camera frame)."""
+
+    sample_id: str
+    object_name: str
+    inputs: dict
+    observations: Observations
+    gt_human: np.ndarray  # (Vh, 3)
+    gt_object: np.ndarray  # (Vo, 3)
+    object_vertices: np.ndarray  # (Vo, 3) centred template
+    object_faces: np.ndarray  # (Fo, 3)
+    visible_ratio: float
+    instance: object = None  # the GT HOIInstance, camera frame (None for real images)
+
+
+def _crop_input(image: np.ndarray, box, K: np.ndarray, cfg: EvalConfig) -> dict:
+    from train.crop import box_center_size, crop_affine, normalise, warp_image
+
+    center, size = box_center_size(box, cfg.crop_padding)
+    A = crop_affine(center, size, 0.0, cfg.crop_size)
+    x = normalise(warp_image(image, A, cfg.crop_size), release=cfg.release_normalisation)
+    f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
+    return {
+        "image": torch.from_numpy(x),
+        "box_size": f32(size),
+        "box_center": f32(center),
+        "focal": f32([K[0, 0], K[1, 1]]),
+        "principal": f32([K[0, 2], K[1, 2]]),
+    }
+
+
+def suite_samples(dataset, body, object_names, cfg: EvalConfig, *, skip=frozenset()):
+    """Yield :class:`EvalSample` for every view of a :class:`hoi.datasets.suite.SuiteDataset`.
+
+    Sample id ``<instance>/k<view>``. ``real`` observations read ``k<view>_keypoints.json`` (OpenPose) and
+    ``k<view>_epropnp.pkl`` next to the view when present, and the rendered masks as they are.
+    """
+    from hoi.datasets.masks import read_image
+    from hoi.instance import pose_body
+
+    templates = dataset.templates()
+    count = 0
+    for key in dataset.instance_ids():
+        for view in dataset.views(key):
+            if cfg.limit is not None and count >= cfg.limit:
+                return
+            count += 1
+            sid = f"{key}/k{view:02d}"
+            if sid in skip:
+                continue
+            ann = dataset.view(key, view)
+            inst = ann.instance
+            if inst.object_name not in object_names:
+                raise KeyError(
+                    f"{dataset.root}/{key}: object {inst.object_name!r} is not in the model's {list(object_names)}"
+                )
+            tpl = templates.get(inst.object_name)
+            image = read_image(dataset.view_path(key, view, "color"))
+            inputs = _crop_input(image, ann.hoi_box, ann.K, cfg)
+            inputs["object_label"] = torch.tensor(list(object_names).index(inst.object_name))
+            if cfg.observations == "simulated":
+                obs = simulated_observations(dataset, key, view, cfg.simulation, tpl.vertices)
+            else:
+                folder = dataset.view_path(key, view, "params").parent
+                kp, pkl = folder / f"k{view:02d}_keypoints.json", folder / f"k{view:02d}_epropnp.pkl"
+                obs = real_observations(
+                    ann.K,
+                    keypoints=kp if kp.is_file() else None,
+                    correspondences=pkl if pkl.is_file() else None,
+                    person_mask=dataset.view_path(key, view, "person_mask"),
+                    object_mask=dataset.view_path(key, view, "object_mask"),
+                    image_size=(ann.width, ann.height),
+                )
+            R_obj, t_obj = inst.object_pose()
+            yield EvalSample(
+                sample_id=sid,
+                object_name=inst.object_name,
+                inputs=inputs,
+                observations=obs,
+                gt_human=pose_body(body, inst).vertices,
+                gt_object=tpl.vertices @ R_obj.T + t_obj,
+                object_vertices=tpl.vertices,
+                object_faces=tpl.faces,
+                visible_ratio=float(ann.visible_ratio),
+                instance=inst,
+            )
+
+
+def _collate(samples: list[EvalSample], device) -> tuple[dict, Observations]:
+    batch = {k: torch.stack([s.inputs[k] for s in samples]).to(device) for k in samples[0].inputs}
+    return batch, Observations.stack([s.observations for s in samples]).to(device)
+
+
+def _chamfer(rec_h, rec_o, s: EvalSample, body_faces, cfg: EvalConfig) -> dict:
+    out = {}
+    for align in ("hoi", "none"):
+        r = hoi_chamfer(
+            rec_h, rec_o, s.gt_human, s.gt_object, body_faces, s.object_faces,
+            alignment=align, samples=cfg.chamfer_samples, seed=cfg.chamfer_seed,
+        )  # fmt: skip
+        out[align] = {"human": r.human_cm, "object": r.object_cm}
+    return out
+
+
+def _object_vertices(params: dict, i: int, s: EvalSample) -> np.ndarray:
+    R = params["R_obj"][i].double().cpu().numpy()
+    t = params["t_obj"][i].double().cpu().numpy()
+    return s.object_vertices @ R.T + t
+
+
+def _read_done(path: Path) -> dict[str, dict]:
+    """Rows already written; a torn last line (a killed run) is dropped."""
+    done: dict[str, dict] = {}
+    if not path.is_file():
+        return done
+    lines = path.read_text(encoding="utf-8").splitlines()
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            if number == len(lines):
+                break
+            raise ValueError(f"{path}:{number}: not a JSON line") from None
+        done[row["sample_id"]] = row
+    return done
+
+
+def _append(path: Path, row: dict) -> None:
+    with path.open("a", encoding="utf-8") as f:
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _truncate_torn_tail(path: Path) -> None:
+    if path.is_file():
+        data = path.read_bytes()
+        if data and not data.endswith(b"\n"):
+            path.write_bytes(data[: data.rfind(b"\n") + 1])
+
+
+def _check_same_settings(out: Path, cfg: EvalConfig, pcfg: PostOptConfig | None) -> None:
+    """``OUT/eval_config.json`` records the settings; resuming with others would mix two evaluations."""
+    from hoi.config import config_to_dict
+
+    settings = json.loads(json.dumps(config_to_dict(replace(cfg, postopt=pcfg, limit=None)), default=str))
+    path = out / CONFIG_FILE
+    if path.is_file() and (out / SAMPLES_FILE).is_file():
+        before = json.loads(path.read_text(encoding="utf-8"))
+        if before != settings:
+            keys = sorted(k for k in set(before) | set(settings) if before.get(k) != settings.get(k))
+            raise ValueError(
+                f"{out}: holds an evaluation with other settings ({', '.join(keys)} differ); "
+                f"use another --out or delete {out / SAMPLES_FILE}"
+            )
+    atomic_write_json(path, settings)
+
+
+def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, samples=None) -> dict:
+    """Evaluate ``model`` on ``data`` (a suite dataset folder or :class:`SuiteDataset`), or on ``samples``
+    (an iterable of :class:`EvalSample`, ``data`` then ignored). Returns the summary (see module docstring);
+    with ``out``, writes ``samples.jsonl`` (resumable) and ``summary.json``.
+    """
+    from hoi.datasets.suite import SuiteDataset
+
+    device = torch.device(cfg.device)
+    model.to(device).eval()
+    pcfg = None
+    if cfg.recipe != "none":
+        pcfg = cfg.postopt if cfg.postopt is not None else postopt_config(cfg.recipe, cfg.silhouette)
+        pcfg = replace(pcfg, recipe=cfg.recipe, silhouette=cfg.silhouette or pcfg.silhouette)
+    rows_path = None
+    done: dict[str, dict] = {}
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        rows_path = out / SAMPLES_FILE
+        _check_same_settings(out, cfg, pcfg)
+        _truncate_torn_tail(rows_path)
+        done = _read_done(rows_path)
+    if samples is None:
+        ds = data if isinstance(data, SuiteDataset) else SuiteDataset(data)
+        samples = suite_samples(ds, model.body, model.object_names, cfg, skip=frozenset(done))
+    body_faces = model.body.faces.cpu().numpy()
+    rows = list(done.values())
+    pending: list[EvalSample] = []
+
+    def flush():
+        for row in _run_batch(model, pending, pcfg, body_faces, cfg, device):
+            rows.append(row)
+            if rows_path is not None:
+                _append(rows_path, row)
+        pending.clear()
+
+    for s in samples:
+        if s.sample_id in done:
+            continue
+        pending.append(s)
+        if len(pending) == cfg.batch_size:
+            flush()
+    if pending:
+        flush()
+    summary = summarise(rows, cfg.visible_threshold)
+    summary["recipe"] = cfg.recipe
+    summary["silhouette"] = bool(pcfg.silhouette) if pcfg is not None else False
+    if out is not None:
+        atomic_write_json(out / SUMMARY_FILE, summary)
+    return summary
+
+
+def _run_batch(model, samples: list[EvalSample], pcfg, body_faces, cfg: EvalConfig, device) -> list[dict]:
+    B = len(samples)
+    batch, obs = _collate(samples, device)
+    t0 = time.perf_counter()
+    pred = model.predict(batch)
+    t_inf = (time.perf_counter() - t0) / B
+    stages = {"init": pred}
+    t_post = t_sil = 0.0
+    steps = 0
+    if pcfg is not None:
+        meshes = {s.object_name: (s.object_vertices, s.object_faces) for s in samples}
+        res = postoptimise(model, batch, obs, pcfg, init=pred, object_meshes=meshes)
+        stages["post"] = res.params
+        t_post, t_sil, steps = res.seconds / B, res.seconds_silhouette / B, res.steps
+    rows = []
+    for i, s in enumerate(samples):
+        row = {
+            "sample_id": s.sample_id,
+            "object": s.object_name,
+            "visible_ratio": s.visible_ratio,
+            "seconds": {"inference": t_inf, "postopt": t_post, "silhouette": t_sil},
+            "postopt_steps": steps,
+            "batch_size": B,
+        }
+        for name, p in stages.items():
+            rec_h = p["vertices"][i].double().cpu().numpy()
+            row[name] = _chamfer(rec_h, _object_vertices(p, i, s), s, body_faces, cfg)
+        rows.append(row)
+    return rows
+
+
+def _stats(values: list[float]) -> dict:
+    a = np.asarray(values, dtype=np.float64)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(a.mean()), "std": float(a.std()), "n": int(a.size)}
+
+
+def _table(rows: list[dict]) -> dict:
+    out: dict = {}
+    for stage in ("init", "post"):
+        if not rows or stage not in rows[0]:
+            continue
+        out[stage] = {
+            align: {part: _stats([r[stage][align][part] for r in rows]) for part in ("human", "object")}
+            for align in ("hoi", "none")
+        }
+    return out
+
+
+def summarise(rows: list[dict], visible_threshold: float = 0.3) -> dict:
+    """mean ± std (cm) for all rows and those with visible ratio > threshold, overall and per object."""
+    by_object: dict[str, list[dict]] = defaultdict(list)
+    for r in rows:
+        by_object[r["object"]].append(r)
+    visible = [r for r in rows if r["visible_ratio"] > visible_threshold]
+    sec = {k: _stats([r["seconds"][k] for r in rows]) for k in ("inference", "postopt", "silhouette")}
+    return {
+        "samples": len(rows),
+        "all": _table(rows),
+        f"visible>{visible_threshold:g}": _table(visible),
+        "per_object": {name: _table(rs) for name, rs in sorted(by_object.items())},
+        "seconds_per_image": {k: v["mean"] for k, v in sec.items()},
+    }
+
+
+# --- command entry ----------------------------------------------------------------------------------------
+
+
+def load_model(checkpoint: str | Path, device: str = "cpu"):
+    """(StackFlow, run config) from a trainer checkpoint: the run's ``config.yaml`` is looked up next to the
+    checkpoint or one or two folders above it."""
+    from hoi.instance import default_gender
+    from train.cli import load_run_config
+    from train.stackflow import StackFlow
+    from train.trainer import load_checkpoint
+
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise FileNotFoundError(f"--checkpoint {checkpoint} does not exist")
+    candidates = [checkpoint.parent / "config.yaml", checkpoint.parent.parent / "config.yaml",
+                  checkpoint.parent.parent.parent / "config.yaml"]  # fmt: skip
+    config = next((p for p in candidates if p.is_file()), None)
+    if config is None:
+        raise FileNotFoundError(f"{checkpoint}: no run config.yaml found in {[str(p) for p in candidates]}")
+    cfg = load_run_config(config)
+    model = StackFlow.from_config(
+        cfg.model, cfg.losses, cfg.latent, cfg.body, cfg.body_model_dir, body_gender=default_gender(cfg.body)
+    )
+    state = load_checkpoint(checkpoint, map_location=device)
+    if "model" not in state:
+        raise ValueError(f"{checkpoint}: field 'model' (the state dict) is missing")
+    model.load_state_dict(state["model"])
+    return model.to(device).eval(), cfg
+
+
+def evaluate_main(
+    checkpoint: str | Path,
+    data: str | Path,
+    recipe: str = "paper",
+    silhouette: bool = False,
+    observations: str = "simulated",
+    limit: int | None = None,
+    out: str | Path | None = None,
+    *,
+    overrides=(),
+    device: str = "cpu",
+) -> dict:
+    """``invoke evaluate``: load the checkpoint, evaluate on a suite dataset (``suite:PATH`` or PATH), write
+    ``OUT/samples.jsonl`` and ``OUT/summary.json`` (default ``<run>/eval/<recipe>``). ``overrides`` are
+    ``key=value`` settings of the recipe's post-optimisation YAML."""
+    path = Path(str(data).removeprefix("suite:"))
+    model, run_cfg = load_model(checkpoint, device)
+    crop = run_cfg.data.crop
+    pcfg = postopt_config(recipe, silhouette, overrides) if recipe != "none" else None
+    cfg = EvalConfig(
+        recipe=recipe, silhouette=silhouette, observations=observations, postopt=pcfg, limit=limit,
+        crop_size=crop.size, crop_padding=crop.padding, release_normalisation=crop.release_normalisation,
+        device=device,
+    )  # fmt: skip
+    if out is None:
+        out = Path(checkpoint).resolve().parent.parent / "eval" / (recipe + ("_sil" if silhouette else ""))
+    return evaluate(model, path, cfg, out=out)

@@ -1,0 +1,379 @@
+"""StackFLOW's training losses (spec §6.2), as pure functions of (prediction, target).
+
+Every release-code term is here with the release weight as its default (:class:`LossConfig`, one YAML key
+per weight, named as in [rel] ``Model.loss_weights``), plus two options:
+
+* ``offset_loss``: ``release_l1`` = mean |x̂ − x| over the m·n·3 dense offsets (L1 does not factor, so
+  the offsets are materialised, ``offset_chunk`` samples at a time); ``paper_l2`` = the paper's squared L2,
+  in the exact factored form of :func:`hoi.offsets.offset_loss`, divided by m·n·3 so that it is the mean
+  squared offset error and the same weight means the same thing for both;
+* ``loss_gamma_expectation``: the paper's λ_exp E[‖γ_k − γ_gt‖₁] over the flow samples (off in [rel]).
+
+:func:`stackflow_terms` evaluates the body model on the mode and the samples (one batched call), decodes
+the offsets, solves the closed-form Kabsch (:mod:`hoi.object_pose`) and returns the unweighted terms;
+:func:`weigh` applies the weights and the ``trans_begin_epoch`` rule. Gradients flow through the body
+model, the Kabsch SVD and the reparameterised flow samples.
+
+Frames: ``pose`` (B, 22, 3, 3) with [0] the global orientation in the camera frame; 3-D joints root-relative
+in camera orientation; 2-D targets crop-normalised (``/S − 0.5``); object poses ``R_rel, t_rel`` relative
+to the pelvis frame (spec §1).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from hoi.body.base import BodyModel
+from hoi.latent import LatentSpace
+from hoi.object_pose import object_pose_from_anchors
+from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
+from hoi.rotations import rot6d_to_matrix
+from train.camera import RELEASE_CROP_SIZE, pelvis_from_cam, project_local
+
+__all__ = [
+    "BodyEval",
+    "LossConfig",
+    "evaluate_body",
+    "gt_latent_targets",
+    "keypoint_reprojection",
+    "l1_mean",
+    "l1_sum",
+    "mse_sum",
+    "object_keypoints_2d",
+    "object_pose",
+    "offset_l1",
+    "offset_l2",
+    "orthonormality_6d",
+    "stackflow_terms",
+    "weigh",
+]
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss weights (defaults = [rel] ``Model.loss_weights``) and the loss options."""
+
+    loss_beta: float = 0.005
+    loss_global_orient: float = 0.01
+    loss_body_pose: float = 0.05
+    loss_pose_6d: float = 0.1
+    loss_trans: float = 0.1  # only for epoch > trans_begin_epoch
+    loss_joint_3d: float = 0.05
+    loss_joint_2d: float = 0.01
+    loss_gamma: float = 0.1
+    loss_offset: float = 0.01
+    object_reproj_loss: float = 0.01
+    loss_theta_nll: float = 0.001
+    loss_gamma_nll: float = 0.001
+    loss_joint_2d_sample: float = 0.01
+    loss_pose_6d_samples: float = 0.1
+    object_sample_reproj_loss: float = 0.01
+    loss_gamma_expectation: float = 0.0  # the paper's λ_exp; [rel] has no such term
+    trans_begin_epoch: int = 30
+    num_samples: int = 2  # K flow samples per image ([rel] train.num_samples)
+    theta_noise: float = 1e-3  # std of the noise added to θ_gt in the NLL
+    gamma_noise: float = 1e-2  # std of the noise added to γ_gt in the NLL
+    offset_loss: Literal["release_l1", "paper_l2"] = "release_l1"
+    offset_chunk: int = 8  # samples per dense-offset chunk of the L1 offset loss
+    # The 2-D losses' local camera (spec §5.3): "release" uses the fixed virtual crop of 256 px, whose depth
+    # is the true depth × box_size/256 (fine for BEHAVE's ~900 px boxes); "box" uses the crop's own box
+    # size, i.e. the true depth, which small renders need (a 60 px box at "release" is 4× too shallow).
+    local_camera: Literal["release", "box"] = "release"
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, float) and not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{f.name} must be a finite number ≥ 0, got {v}")
+        if self.num_samples < 0:
+            raise ValueError(f"num_samples must be ≥ 0, got {self.num_samples}")
+        if self.offset_chunk < 1:
+            raise ValueError(f"offset_chunk must be ≥ 1, got {self.offset_chunk}")
+
+    def weights(self) -> dict[str, float]:
+        """Term name → weight, for every term (the names :func:`stackflow_terms` returns)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name.startswith(_TERM_PREFIXES)}
+
+
+_TERM_PREFIXES = ("loss_", "object_")
+
+# --- elementary terms ---------------------------------------------------------------------------------
+
+
+def mse_sum(pred: Tensor, target: Tensor) -> Tensor:
+    """Σ (pred − target)² / B ("sum/b"): (B, ...) → scalar."""
+    return (pred - target).square().sum() / pred.shape[0]
+
+
+def l1_sum(pred: Tensor, target: Tensor) -> Tensor:
+    """Σ |pred − target| / B: (B, ...) → scalar."""
+    return (pred - target).abs().sum() / pred.shape[0]
+
+
+def l1_mean(pred: Tensor, target: Tensor) -> Tensor:
+    """mean |pred − target| over all elements → scalar."""
+    return (pred - target).abs().mean()
+
+
+def orthonormality_6d(rot6d: Tensor) -> Tensor:
+    """Mean (AᵀA − I₂)² with A (3 × 2) = the two 3-vectors of each rot6d as columns: (..., 6) → scalar."""
+    a = rot6d.reshape(*rot6d.shape[:-1], 2, 3)
+    gram = a @ a.transpose(-1, -2)  # (..., 2, 2) = AᵀA
+    eye = torch.eye(2, dtype=gram.dtype, device=gram.device)
+    return (gram - eye).square().mean()
+
+
+def offset_l1(y_hat: Tensor, y: Tensor, m: int, *, chunk: int = 8) -> Tensor:
+    """Release offset loss: mean |d̂_ij − d_ij| over the B·m·n·3 dense offsets.
+
+    y_hat, y: (B, m + n, 3) anchors whose offsets ``o_j − h_i`` are the decoded and the GT offsets. The
+    offsets are linear in the anchors, so the residual is materialised once, ``chunk`` samples at a time
+    (peak O(chunk·m·n) memory).
+    """
+    r = y_hat - y
+    B, mn = r.shape[0], m * (r.shape[1] - m) * 3
+    total = r.new_zeros(())
+    for s in range(0, B, chunk):
+        total = total + materialise_offsets(r[s : s + chunk], m).abs().sum()
+    return total / (B * mn)
+
+
+def offset_l2(y_hat: Tensor, y: Tensor, m: int) -> Tensor:
+    """Paper offset loss in factored form, ``Σ_ij ‖d̂_ij − d_ij‖²`` / (B·m·n·3), O(m + n) per sample."""
+    B, n = y.shape[0], y.shape[1] - m
+    return offset_loss(y, y_hat, m).sum() / (B * m * n * 3)
+
+
+def keypoint_reprojection(points_2d: Tensor, target_2d: Tensor, weights: Tensor) -> Tensor:
+    """Σ w_k |p_k − p̂_k|₁ / (2 Σ w_k): each weight counts for both coordinates.
+
+    points_2d, target_2d (B, N, 2), weights (B, N) → scalar (0 when every weight is 0).
+    """
+    num = (weights[..., None] * (points_2d - target_2d).abs()).sum()
+    return num / (2.0 * weights.sum()).clamp_min(1e-9)
+
+
+# --- body, latent and object geometry -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BodyEval:
+    """The body model on one prediction (B bodies).
+
+    rotmats (B, 22, 3, 3); joints (B, 22, 3) root-relative, camera orientation; vertices (B, V, 3)
+    root-relative, camera orientation, or None when only the anchors were posed; anchors (B, m, 3) body
+    anchors in the pelvis frame (identity global orientation, pelvis at the origin), as
+    :func:`hoi.latent_build.anchors_of`.
+    """
+
+    rotmats: Tensor
+    joints: Tensor
+    vertices: Tensor | None
+    anchors: Tensor
+
+
+def evaluate_body(
+    body: BodyModel,
+    pose: Tensor,
+    shape: Tensor,
+    anchor_idx: Tensor,
+    *,
+    mesh: bool = True,
+    shape_index: Tensor | None = None,
+) -> BodyEval:
+    """Pose the body once: pose (B, 22, 3, 3) or rot6d (B, 132), shape (B, shape_dim), or (S, shape_dim)
+    distinct shapes with ``shape_index`` (B,) the row of each body (the body model's ``shape_index``).
+
+    The pelvis-frame anchors come from the same call: ``v − J0 = R0 (v_local − J0)``, so
+    ``h = R0ᵀ (v − J0)`` needs no second body evaluation. ``mesh=False`` skins only the m anchor
+    vertices (``vertex_ids``; the losses read nothing else) and leaves ``vertices`` None. A non-finite
+    input returns NaN outputs (the body model would raise), so the caller's terms turn non-finite and can
+    be reported by name.
+    """
+    rotmats = rot6d_to_matrix(pose.reshape(-1, 22, 6)) if pose.shape[-1] == 132 else pose
+    B = rotmats.shape[0]
+    if not (torch.isfinite(rotmats).all() and torch.isfinite(shape).all()):
+        nan = rotmats.new_full((), math.nan)
+        V, m = body.num_vertices, anchor_idx.shape[0]
+        return BodyEval(
+            rotmats, nan.expand(B, 22, 3), nan.expand(B, V, 3) if mesh else None, nan.expand(B, m, 3)
+        )
+    out = body(rotmats, shape, vertex_ids=None if mesh else anchor_idx, shape_index=shape_index)
+    dtype = rotmats.dtype
+    root = out.joints[:, :1]
+    joints = (out.joints - root).to(dtype)
+    vertices = (out.vertices - root).to(dtype)
+    anchors = (vertices[:, anchor_idx] if mesh else vertices) @ rotmats[:, 0]  # row-vector form of R0ᵀ x
+    return BodyEval(rotmats, joints, vertices if mesh else None, anchors)
+
+
+def gt_latent_targets(
+    body: BodyModel,
+    latent: LatentSpace,
+    pose: Tensor,
+    shape: Tensor,
+    R_rel: Tensor,
+    t_rel: Tensor,
+    labels: Tensor,
+) -> tuple[Tensor, Tensor]:
+    """GT latent γ_gt (B, k) and GT anchors y_gt (B, m + n, 3) (spec §6.2 ``loss_gamma``).
+
+    h from the GT body (identity orientation, pelvis at the origin), ``o = R_rel q + t_rel`` with q the
+    centred-template object anchors, ``γ = encode(h, o)``; ``D y_gt`` are the exact GT offsets.
+    """
+    with torch.no_grad():
+        h = evaluate_body(body, pose, shape, latent.body_anchor_indices, mesh=False).anchors
+        q = latent.object_anchors[labels].to(h.dtype)
+        o = torch.einsum("bij,bnj->bni", R_rel.to(h.dtype), q) + t_rel.to(h.dtype)[:, None]
+        return latent.encode(h, o, labels), stack_anchors(h, o)
+
+
+def object_pose(latent: LatentSpace, gamma: Tensor, labels: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+    """Closed-form (R_rel (B, 3, 3), t_rel (B, 3)) from γ (B, k) and the body anchors h (B, m, 3) (spec §4).
+
+    Non-finite inputs give NaN outputs instead of an SVD error.
+    """
+    y_hat = latent.decode(gamma, labels)
+    q = latent.object_anchors[labels].to(gamma.dtype)
+    if not (torch.isfinite(y_hat).all() and torch.isfinite(h).all()):
+        B = gamma.shape[0]
+        nan = gamma.new_full((), math.nan)
+        return nan.expand(B, 3, 3), nan.expand(B, 3)
+    return object_pose_from_anchors(h, y_hat, q)
+
+
+def object_keypoints_2d(
+    R_glob: Tensor,
+    R_rel: Tensor,
+    t_rel: Tensor,
+    kpts_3d: Tensor,
+    cam: Tensor,
+    focal: Tensor,
+    *,
+    crop_size: float | Tensor = RELEASE_CROP_SIZE,
+) -> Tensor:
+    """Object keypoints (B, N, 3) in the centred template → crop-normalised 2-D (B, N, 2).
+
+    The keypoints go to the pelvis frame (``R_rel q + t_rel``), are turned by the global orientation R_glob
+    (B, 3, 3) into camera orientation and projected with the local camera of ``cam`` (B, 3).
+    """
+    p = torch.einsum("bij,bnj->bni", R_rel, kpts_3d) + t_rel[:, None]
+    return project_local(torch.einsum("bij,bnj->bni", R_glob, p), cam, focal, crop_size=crop_size)
+
+
+# --- the full set ----------------------------------------------------------------------------------------
+
+
+def stackflow_terms(
+    pred: dict[str, Tensor],
+    target: dict[str, Tensor],
+    *,
+    body: BodyModel,
+    latent: LatentSpace,
+    cfg: LossConfig,
+) -> dict[str, Tensor]:
+    """Unweighted terms (scalars) by their [rel] names.
+
+    pred: ``shape`` (B, S), ``cam`` (B, 3), ``theta`` (B, 132) mode, ``gamma`` (B, k) mode; optionally
+    ``theta_samples`` (K, B, 132), ``gamma_samples`` (K, B, k) and the per-sample ``theta_nll``,
+    ``gamma_nll`` (B,). target: the training batch (``pose``, ``shape``, ``joints_3d``, ``joints_2d``,
+    ``t_hoi``, ``box_center``, ``box_size``, ``focal``, ``principal``, ``object_label``, ``object_kpts_3d``,
+    ``object_kpts_2d``, ``object_kpts_weight``) plus ``gamma`` (B, k) and ``anchors`` (B, m + n, 3) from
+    :func:`gt_latent_targets`. Terms whose weight is 0 are skipped, except the translation term.
+    """
+    w = cfg.weights()
+    shape, cam, theta, gamma = pred["shape"], pred["cam"], pred["theta"], pred["gamma"]
+    B = theta.shape[0]
+    labels = target["object_label"]
+    focal = target["focal"]
+    crop = target["box_size"] if cfg.local_camera == "box" else RELEASE_CROP_SIZE
+    samples = "theta_samples" in pred and pred["theta_samples"].shape[0] > 0
+    K = pred["theta_samples"].shape[0] if samples else 0
+    terms: dict[str, Tensor] = {}
+
+    if "theta_nll" in pred:
+        terms["loss_theta_nll"] = pred["theta_nll"].mean()
+        terms["loss_gamma_nll"] = pred["gamma_nll"].mean()
+
+    # One body evaluation for the mode and the K samples (β̂ shared: its shape part is computed once),
+    # skinning only the anchors.
+    thetas = (
+        theta if not samples else torch.cat([theta[None], pred["theta_samples"]]).reshape((K + 1) * B, -1)
+    )
+    shape_index = torch.arange(B, device=shape.device).repeat(K + 1)
+    ev = evaluate_body(body, thetas, shape, latent.body_anchor_indices, mesh=False, shape_index=shape_index)
+    R = ev.rotmats.reshape(K + 1, B, 22, 3, 3)
+    joints = ev.joints.reshape(K + 1, B, 22, 3)
+    h = ev.anchors.reshape(K + 1, B, -1, 3)
+
+    terms["loss_beta"] = mse_sum(shape, target["shape"])
+    terms["loss_global_orient"] = mse_sum(R[0, :, 0], target["pose"][:, 0])
+    terms["loss_body_pose"] = mse_sum(R[0, :, 1:], target["pose"][:, 1:])
+    terms["loss_pose_6d"] = orthonormality_6d(theta.reshape(B, 22, 6))
+    t_hoi = pelvis_from_cam(cam, target["box_center"], target["box_size"], focal, target["principal"])
+    terms["loss_trans"] = l1_mean(t_hoi, target["t_hoi"])
+    terms["loss_joint_3d"] = l1_sum(joints[0], target["joints_3d"])
+    terms["loss_joint_2d"] = l1_sum(project_local(joints[0], cam, focal, crop_size=crop), target["joints_2d"])
+    terms["loss_gamma"] = l1_mean(gamma, target["gamma"])
+
+    if w["loss_offset"] > 0:
+        y_hat = latent.decode(gamma, labels)
+        if cfg.offset_loss == "release_l1":
+            terms["loss_offset"] = offset_l1(y_hat, target["anchors"], latent.m, chunk=cfg.offset_chunk)
+        else:
+            terms["loss_offset"] = offset_l2(y_hat, target["anchors"], latent.m)
+
+    kp3, kp2, kpw = target["object_kpts_3d"], target["object_kpts_2d"], target["object_kpts_weight"]
+    if w["object_reproj_loss"] > 0:
+        R_rel, t_rel = object_pose(latent, gamma, labels, h[0])
+        terms["object_reproj_loss"] = keypoint_reprojection(
+            object_keypoints_2d(R[0, :, 0], R_rel, t_rel, kp3, cam, focal, crop_size=crop), kp2, kpw
+        )
+
+    if samples:
+        rep = lambda x: x.repeat(K, *([1] * (x.dim() - 1)))  # noqa: E731  (K·B, ...) sample-major
+        cam_k, focal_k = rep(cam), rep(focal)
+        crop_k = rep(crop) if isinstance(crop, Tensor) else crop
+        terms["loss_joint_2d_sample"] = l1_mean(
+            project_local(joints[1:].reshape(K * B, 22, 3), cam_k, focal_k, crop_size=crop_k),
+            rep(target["joints_2d"]),
+        )
+        terms["loss_pose_6d_samples"] = orthonormality_6d(pred["theta_samples"].reshape(K, B, 22, 6))
+        gamma_k = pred["gamma_samples"].reshape(K * B, -1)
+        if w["object_sample_reproj_loss"] > 0:
+            R_rel, t_rel = object_pose(latent, gamma_k, rep(labels), h[1:].reshape(K * B, -1, 3))
+            pts = object_keypoints_2d(
+                R[1:, :, 0].reshape(K * B, 3, 3), R_rel, t_rel, rep(kp3), cam_k, focal_k, crop_size=crop_k
+            )
+            terms["object_sample_reproj_loss"] = keypoint_reprojection(pts, rep(kp2), rep(kpw))
+        if w["loss_gamma_expectation"] > 0:
+            terms["loss_gamma_expectation"] = l1_mean(gamma_k, rep(target["gamma"]))
+    return terms
+
+
+def weigh(terms: dict[str, Tensor], cfg: LossConfig, *, epoch: int) -> dict[str, Tensor]:
+    """Weighted terms by name, ``total`` (their sum) and the unweighted values under ``raw/<name>``.
+
+    ``loss_trans`` counts only for ``epoch > trans_begin_epoch`` (its weighted value is 0 before, not
+    part of the graph). A trainer checks the non-``raw/`` keys for finiteness and names the bad one.
+    """
+    weights = cfg.weights()
+    out: dict[str, Tensor] = {}
+    total = None
+    for name, value in terms.items():
+        wt = weights[name]
+        if name == "loss_trans" and epoch <= cfg.trans_begin_epoch:
+            wt = 0.0
+        if wt == 0.0:
+            out[name] = torch.zeros_like(value.detach())  # not 0·value: that is NaN for an infinite value
+        else:
+            out[name] = wt * value
+            total = out[name] if total is None else total + out[name]
+        out[f"raw/{name}"] = value.detach()
+    out["total"] = total if total is not None else torch.zeros_like(next(iter(terms.values())))
+    return out

@@ -1,0 +1,498 @@
+"""Post-optimisation of a StackFLOW prediction against image observations (spec §7), batched over images.
+
+Two recipes, chosen by :attr:`PostOptConfig.recipe`:
+
+* ``paper`` (spec §7.2, [exp] ``joint_optimize_hoi.py``): variables z_θ (132), z_γ (k), the camera pelvis
+  ``t_hoi``, ``R_rel`` (6D) and ``t_rel``; θ = f_θ(z_θ | c) and γ = f_γ(z_γ | c + Wθ + E). Terms:
+  ``offset`` L_HO-offset between the actual anchors of the current body + object and the decoded anchors of
+  γ, in the factored form (:func:`hoi.offsets.offset_loss`; no 3·m·n tensor), reported as the RMS offset
+  error in metres so its scale is that of [exp]'s L1 mean; ``keypoints`` confidence-weighted L1 in pixels
+  of the BODY_25 keypoints projected with the full K; ``coor`` the 2D–3D correspondence L1 in pixels with
+  the adaptive weight (:func:`coor_weights`); ``theta_post`` mean z_θ², ``gamma_post`` mean z_γ². Weights
+  are divided by ``1 + decay·it`` in stage ``it`` (decay 1 = [exp]).
+* ``release`` (spec §7.1, [rel] ``optimization.py``): explicit 6D body pose and global orientation,
+  ``t_hoi``, ``R_rel`` (6D), ``t_rel``; the posterior terms take z through the *inverse* flows
+  (z_θ = f_θ⁻¹(θ | c), z_γ = f_γ⁻¹(PCA-encode(current offsets) | …)); raw w2d; decay 10; Adam 4e-2, 2×150.
+
+Option ``silhouette``: the differentiable Mitsuba silhouette (:mod:`render.silhouette`) of the current
+human and object meshes against the person and (visible) object masks, mean squared error over the two
+channels, in the last ``silhouette_steps`` steps. The masks and the camera are cropped to the masks' HOI
+box (K adjusted), so a ``silhouette_resolution``² render covers the region of interest. Its gradient
+reaches the body (through the vertices) and the object pose.
+
+Option ``multi_object`` (spec §11): the batch is one image with one element per object; one shared human
+(element 0's variables broadcast to every element) and one (R_rel, t_rel) per element.
+
+The network is in eval mode, its features are computed once and detached, and its parameters are frozen
+for the duration (restored afterwards). Early stop: a stage ends when the total loss changed by less than
+``early_stop_rtol`` (relative) over ``early_stop_patience`` steps; the silhouette window is always run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from hoi.body.base import BodyOutput
+from hoi.body.body25 import body25
+from hoi.offsets import offset_loss, stack_anchors
+from hoi.rotations import matrix_to_rot6d, rot6d_to_matrix
+from train.losses import evaluate_body
+from train.observations import Observations
+
+__all__ = [
+    "PostOptConfig",
+    "PostOptResult",
+    "coor_weights",
+    "crop_camera",
+    "lambda_coor_exp",
+    "postoptimise",
+]
+
+Recipe = Literal["paper", "release"]
+CoorWeighting = Literal["normalised", "exp_clamped", "exp", "raw"]
+VARIABLES = ("z_theta", "z_gamma", "pose6d", "t_hoi", "R_rel", "t_rel")
+
+
+@dataclass(frozen=True)
+class PostOptConfig:
+    """Every weight, learning rate, step count and stage of the post-optimisation (``configs/eval/*.yaml``).
+
+    The defaults are the ``paper`` recipe; ``configs/eval/release.yaml`` holds the release values.
+    """
+
+    recipe: Recipe = "paper"
+    lr: float = 0.01  # [exp] Adam lr; [rel] 4e-2
+    stages: int = 2
+    steps: int = 300  # per stage; [rel] 150
+    decay: float = 1.0  # stage weight = w / (1 + decay · it): [exp] 1, [rel] 10
+    w_offset: float = 1.0  # λ_HO-offset (paper recipe only: the release has no explicit offset term)
+    w_keypoints: float = 0.1  # λ_J
+    w_coor: float = 1.0  # [exp] 1 (× λ_coor); [rel] 10 on raw w2d
+    w_theta_post: float = 0.1  # [paper] λ^θ_post ([exp] had 1)
+    w_gamma_post: float = 1.0  # [paper] λ^γ_post ([exp] had 0.1)
+    coor_weighting: CoorWeighting = "normalised"
+    lambda_k1: float = 15.0  # λ_coor = exp((Σw − k1) / k2), spec §7.2
+    lambda_k2: float = 10.0
+    lambda_max: float = 10.0  # exp_clamped: λ_coor ≤ this
+    fixed: tuple[str, ...] = ()  # variables kept at their initial value (ablations, tests)
+    early_stop_rtol: float = 1e-4
+    early_stop_patience: int = 20
+    silhouette: bool = False
+    w_silhouette: float = 10.0
+    silhouette_resolution: int = 128
+    silhouette_spp: int = 8
+    silhouette_steps: int = 30  # the last N steps of the last stage (all of it if shorter)
+    silhouette_padding: float = 1.1  # crop side = padding · max side of the masks' HOI box
+    multi_object: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.recipe not in ("paper", "release"):
+            raise ValueError(f"postopt.recipe must be 'paper' or 'release', got {self.recipe!r}")
+        if self.coor_weighting not in ("normalised", "exp_clamped", "exp", "raw"):
+            raise ValueError(f"postopt.coor_weighting: unknown {self.coor_weighting!r}")
+        for key in ("stages", "steps", "silhouette_resolution", "silhouette_spp", "early_stop_patience"):
+            if not isinstance(getattr(self, key), int) or getattr(self, key) < 1:
+                raise ValueError(f"postopt.{key} must be an int ≥ 1, got {getattr(self, key)!r}")
+        for key in ("lr", "lambda_k2", "lambda_max", "silhouette_padding"):
+            if not getattr(self, key) > 0:
+                raise ValueError(f"postopt.{key} must be > 0, got {getattr(self, key)}")
+        for key in ("decay", "w_offset", "w_keypoints", "w_coor", "w_theta_post", "w_gamma_post",
+                    "w_silhouette", "early_stop_rtol"):  # fmt: skip
+            if not getattr(self, key) >= 0:
+                raise ValueError(f"postopt.{key} must be ≥ 0, got {getattr(self, key)}")
+        bad = set(self.fixed) - set(VARIABLES)
+        if bad:
+            raise ValueError(f"postopt.fixed: unknown variables {sorted(bad)}; expected some of {VARIABLES}")
+        if not (isinstance(self.silhouette_steps, int) and self.silhouette_steps >= 0):
+            raise ValueError(f"postopt.silhouette_steps must be an int ≥ 0, got {self.silhouette_steps!r}")
+
+
+@dataclass
+class PostOptResult:
+    """Optimised parameters (the keys of :meth:`train.stackflow.StackFlow.predict`), per-step term means,
+    steps run and timings (seconds for the whole batch)."""
+
+    params: dict[str, Tensor]
+    history: list[dict[str, float]] = field(default_factory=list)
+    steps: int = 0
+    seconds: float = 0.0
+    seconds_silhouette: float = 0.0  # time the silhouette term added, forward + backward
+
+
+# --- the adaptive 2D–3D weight ------------------------------------------------------------------------
+
+
+def lambda_coor_exp(w2d: Tensor, k1: float = 15.0, k2: float = 10.0) -> Tensor:
+    """[exp]'s λ_coor = exp((Σ w2d − k1) / k2) per sample: w2d (B, N, 2) → (B,)."""
+    return torch.exp((w2d.sum(dim=(1, 2)) - k1) / k2)
+
+
+def coor_weights(w2d: Tensor, cfg: PostOptConfig) -> Tensor:
+    """Effective per-axis weights (B, N, 2) of the 2D–3D term.
+
+    * ``exp``: ``λ_coor · w2d`` as in [exp]. On the released EPro-PnP outputs Σw2d ≈ 60–135, so λ_coor is
+      10²–10⁵ (spec §7.2): the term then swamps every other one and Adam's first steps throw the object.
+    * ``exp_clamped``: the same with λ_coor ≤ ``lambda_max``.
+    * ``normalised`` (default): ``w2d / mean(w2d)`` per sample, so the term is the w2d-weighted mean pixel
+      error, whatever EPro-PnP's global scale. This keeps what the weights say (which cells to trust,
+      relative to each other) and drops the one thing that explodes (their absolute scale), so the term's
+      weight means the same on real and simulated correspondences. The effective mean weight is 1.
+    * ``raw``: w2d as given ([rel]).
+    """
+    if cfg.coor_weighting == "raw":
+        return w2d
+    if cfg.coor_weighting == "normalised":
+        return w2d / w2d.mean(dim=(1, 2), keepdim=True).clamp_min(1e-12)
+    lam = lambda_coor_exp(w2d, cfg.lambda_k1, cfg.lambda_k2)
+    if cfg.coor_weighting == "exp_clamped":
+        lam = lam.clamp(max=cfg.lambda_max)
+    return lam[:, None, None] * w2d
+
+
+# --- geometry ---------------------------------------------------------------------------------------------
+
+
+def _project(points: Tensor, K: Tensor) -> Tensor:
+    """(B, N, 3) camera → (B, N, 2) pixels; depth clamped at 1 cm so a point behind the camera stays finite."""
+    uvw = points @ K.transpose(-1, -2)
+    return uvw[..., :2] / uvw[..., 2:3].clamp_min(1e-2)
+
+
+def crop_camera(box, K: np.ndarray, resolution: int, padding: float) -> tuple[np.ndarray, np.ndarray]:
+    """Square crop around an xyxy box: (K' (3, 3) of the crop, A (2, 3) affine image px → crop px).
+
+    Side ``s = padding · max(w, h)``; the crop covers ``[x0, x0 + s]`` in continuous pixel coordinates
+    (pixel centres at integers), so crop pixel j has its centre at ``x0 − 0.5 + (j + 0.5) s / R``.
+    """
+    x1, y1, x2, y2 = (float(v) for v in box)
+    s = padding * max(x2 - x1 + 1, y2 - y1 + 1)
+    x0, y0 = (x1 + x2) / 2 - s / 2, (y1 + y2) / 2 - s / 2
+    a = resolution / s
+    A = np.array([[a, 0.0, -(x0 - 0.5) * a - 0.5], [0.0, a, -(y0 - 0.5) * a - 0.5]])
+    Kc = np.asarray(K, dtype=np.float64).copy()
+    Kc[0] = a * Kc[0]
+    Kc[1] = a * Kc[1]
+    Kc[0, 2] += A[0, 2]
+    Kc[1, 2] += A[1, 2]
+    return Kc, A
+
+
+def _mask_targets(obs: Observations, cfg: PostOptConfig) -> tuple[Tensor, Tensor]:
+    """(B, 3, 3) crop intrinsics and (B, 2, R, R) cropped (person, object) masks for the silhouette term."""
+    import cv2
+
+    from hoi.datasets.masks import mask_bbox
+
+    if obs.person_mask is None or obs.object_mask is None:
+        raise ValueError("postopt.silhouette needs person_mask and object_mask observations; one is missing")
+    R = cfg.silhouette_resolution
+    Ks, targets = [], []
+    for b in range(len(obs)):
+        person = obs.person_mask[b].cpu().numpy()
+        obj = obs.object_mask[b].cpu().numpy()
+        union = (person > 0.5) | (obj > 0.5)
+        if not union.any():
+            raise ValueError(f"postopt.silhouette: sample {b} has empty person and object masks")
+        box = mask_bbox(union)
+        Kc, _ = crop_camera(box, obs.K[b].cpu().numpy(), R, cfg.silhouette_padding)
+        # Warp bilinearly at f·R (f ≥ crop side / R), then area-average down: the target is the covered
+        # fraction of each crop pixel, as the box-filtered render is.
+        f = max(1, int(np.ceil(cfg.silhouette_padding * (max(box[2] - box[0], box[3] - box[1]) + 1) / R)))
+        _, Af = crop_camera(box, obs.K[b].cpu().numpy(), R * f, cfg.silhouette_padding)
+        warp = [
+            cv2.resize(
+                cv2.warpAffine(m.astype(np.float32), Af, (R * f, R * f)), (R, R), interpolation=cv2.INTER_AREA
+            )
+            for m in (person, obj)
+        ]
+        Ks.append(Kc)
+        targets.append(np.stack(warp))
+    dev = obs.K.device
+    return torch.as_tensor(np.stack(Ks), dtype=torch.float32, device=dev), torch.as_tensor(
+        np.stack(targets), dtype=torch.float32, device=dev
+    )
+
+
+# --- the optimisation -------------------------------------------------------------------------------------
+
+
+class _Problem:
+    """The variables of one recipe and the forward pass from them to the geometry the terms need."""
+
+    def __init__(self, model, batch: dict, init: dict, obs: Observations, cfg: PostOptConfig) -> None:
+        self.model, self.cfg, self.obs = model, cfg, obs
+        net = model.net
+        self.labels = batch["object_label"]
+        with torch.no_grad():
+            self.c = net.features(batch["image"]).float().detach()
+        self.shape = init["shape"].detach().float()
+        self.B = self.shape.shape[0]
+        theta0 = (
+            init["theta"].detach().float()
+            if "theta" in init
+            else matrix_to_rot6d(init["pose"]).reshape(self.B, 132)
+        )
+        self.n_body = 1 if cfg.multi_object else self.B
+        self.q = model.latent_object_anchors[self.labels].float()
+        v: dict[str, Tensor] = {}
+        with torch.no_grad():
+            if cfg.recipe == "paper":
+                z_theta, _ = net.pose_flow.to_noise(theta0[: self.n_body], self.c[: self.n_body])
+                v["z_theta"] = z_theta
+                if "gamma" in init:
+                    gamma0 = init["gamma"].detach().float()
+                else:  # the offsets of the initial body and object
+                    h = evaluate_body(
+                        model.body, theta0, self.shape, model.latent_body_anchor_indices
+                    ).anchors
+                    o = (
+                        torch.einsum("bij,bnj->bni", init["R_rel"].float(), self.q)
+                        + init["t_rel"].float()[:, None]
+                    )
+                    gamma0 = model.latent.encode(h.double(), o.double(), self.labels).float()
+                ctx = net.offset_context(self.c, self._expand(theta0[: self.n_body]), self.labels)
+                v["z_gamma"], _ = net.offset_flow.to_noise(gamma0, ctx)
+            else:
+                v["pose6d"] = theta0[: self.n_body].clone()
+            v["t_hoi"] = init["t_hoi"].detach().float()[: self.n_body].clone()
+            v["R_rel"] = matrix_to_rot6d(init["R_rel"].detach().float()).clone()
+            v["t_rel"] = init["t_rel"].detach().float().clone()
+        self.vars = {k: t.requires_grad_(k not in cfg.fixed) for k, t in v.items()}
+
+    def _expand(self, t: Tensor) -> Tensor:
+        return t.expand(self.B, *t.shape[1:]) if t.shape[0] != self.B else t
+
+    def parameters(self) -> list[Tensor]:
+        return [t for t in self.vars.values() if t.requires_grad]
+
+    def geometry(self) -> dict[str, Tensor]:
+        """The current body, object and offsets (camera frame, metres)."""
+        model, net, v = self.model, self.model.net, self.vars
+        if self.cfg.recipe == "paper":
+            theta = self._expand(net.pose_flow.from_noise(v["z_theta"], self.c[: self.n_body]))
+            gamma = net.offset_flow.from_noise(v["z_gamma"], net.offset_context(self.c, theta, self.labels))
+        else:
+            theta, gamma = self._expand(v["pose6d"]), None
+        ev = evaluate_body(model.body, theta, self.shape, model.latent_body_anchor_indices)
+        t_hoi = self._expand(v["t_hoi"])
+        R_hoi = ev.rotmats[:, 0]
+        R_rel = rot6d_to_matrix(v["R_rel"])
+        t_rel = v["t_rel"]
+        o = torch.einsum("bij,bnj->bni", R_rel, self.q) + t_rel[:, None]
+        g = {
+            "theta": theta,
+            "gamma": gamma,
+            "pose": ev.rotmats,
+            "anchors": stack_anchors(ev.anchors, o),
+            "vertices": ev.vertices + t_hoi[:, None],
+            "joints": ev.joints + t_hoi[:, None],
+            "t_hoi": t_hoi,
+            "R_rel": R_rel,
+            "t_rel": t_rel,
+            "R_obj": R_hoi @ R_rel,
+            "t_obj": torch.einsum("bij,bj->bi", R_hoi, t_rel) + t_hoi,
+        }
+        return g
+
+    def terms(self, g: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Unweighted per-sample terms (B,) of the recipe."""
+        model, net, obs, cfg = self.model, self.model.net, self.obs, self.cfg
+        zero = g["t_hoi"].new_zeros(self.B)
+        out: dict[str, Tensor] = {}
+        if obs.keypoints is not None and cfg.w_keypoints > 0:
+            kp = body25(model.body, BodyOutput(vertices=g["vertices"], joints=g["joints"]))
+            conf = obs.keypoints[..., 2:]
+            out["keypoints"] = (conf * (_project(kp, obs.K) - obs.keypoints[..., :2]).abs()).mean(dim=(1, 2))
+        if obs.x2d is not None and cfg.w_coor > 0:
+            p = torch.einsum("bij,bnj->bni", g["R_obj"], obs.x3d) + g["t_obj"][:, None]
+            w = coor_weights(obs.w2d, cfg)
+            out["coor"] = (w * (_project(p, obs.K) - obs.x2d).abs()).mean(dim=(1, 2))
+        m = model.latent.m
+        if cfg.recipe == "paper":
+            if cfg.w_offset > 0:
+                y_hat = model.latent.decode(g["gamma"], self.labels)
+                sq = offset_loss(g["anchors"], y_hat.to(g["anchors"].dtype), m)
+                out["offset"] = torch.sqrt(sq.clamp_min(0) / (m * model.latent.n) + 1e-12)
+            out["theta_post"] = self._expand(self.vars["z_theta"]).square().mean(dim=1)
+            out["gamma_post"] = self.vars["z_gamma"].square().mean(dim=1)
+        else:
+            if cfg.w_theta_post > 0:
+                z, _ = net.pose_flow.to_noise(g["theta"], self.c)
+                out["theta_post"] = z.square().mean(dim=1)
+            if cfg.w_gamma_post > 0:
+                h, o = g["anchors"][:, :m], g["anchors"][:, m:]
+                gamma = model.latent.encode(h, o, self.labels).float()
+                z, _ = net.offset_flow.to_noise(gamma, net.offset_context(self.c, g["theta"], self.labels))
+                out["gamma_post"] = z.square().mean(dim=1)
+        return {k: (v if v is not None else zero) for k, v in out.items()}
+
+
+class _Silhouette:
+    """The silhouette term: one renderer per object (the object's faces fix its Mitsuba scene)."""
+
+    def __init__(self, model, obs: Observations, labels: Tensor, object_meshes: dict, cfg: PostOptConfig):
+        from render.silhouette import SilhouetteConfig, SilhouetteRenderer
+
+        self.K, self.target = _mask_targets(obs, cfg)
+        res = cfg.silhouette_resolution
+        sil_cfg = SilhouetteConfig(width=res, height=res, spp=cfg.silhouette_spp, seed=cfg.seed)
+        body_faces = model.body.faces.cpu().numpy()
+        self.groups: dict[int, tuple[Tensor, object, Tensor]] = {}
+        for lab in sorted(set(labels.tolist())):
+            name = model.object_names[lab]
+            if name not in object_meshes:
+                raise KeyError(
+                    f"postopt.silhouette: no mesh for object {name!r}; have {sorted(object_meshes)}"
+                )
+            verts, faces = object_meshes[name]
+            idx = torch.nonzero(labels == lab).flatten()
+            renderer = SilhouetteRenderer(body_faces, np.asarray(faces), sil_cfg)
+            self.groups[lab] = (idx, renderer, torch.as_tensor(np.asarray(verts), dtype=torch.float32))
+        self.seconds = 0.0
+
+    def __call__(self, g: dict[str, Tensor], step: int) -> tuple[Tensor, Tensor]:
+        """Per-sample mean squared mask error (B,) and the rendered masks (B, 2, R, R)."""
+        t0 = time.perf_counter()
+        B = g["vertices"].shape[0]
+        images = [None] * B
+        dev = g["vertices"].device
+        eye, zero = torch.eye(3, device=dev), torch.zeros(3, device=dev)
+        for idx, renderer, T in self.groups.values():
+            T = T.to(dev)
+            vo = torch.einsum("bij,vj->bvi", g["R_obj"][idx], T) + g["t_obj"][idx, None]
+            img = renderer(
+                g["vertices"][idx].float(), vo.float(), self.K[idx], eye, zero, seed=step % (2**31)
+            )
+            for k, i in enumerate(idx.tolist()):
+                images[i] = img[k]
+        rendered = torch.stack(images)
+        self.seconds += time.perf_counter() - t0
+        return (rendered - self.target).square().mean(dim=(1, 2, 3)), rendered
+
+
+def _weights(cfg: PostOptConfig, stage: int) -> dict[str, float]:
+    f = 1.0 / (1.0 + cfg.decay * stage)
+    return {
+        "offset": cfg.w_offset * f,
+        "keypoints": cfg.w_keypoints * f,
+        "coor": cfg.w_coor * f,
+        "theta_post": cfg.w_theta_post * f,
+        "gamma_post": cfg.w_gamma_post * f,
+        "silhouette": cfg.w_silhouette * f,
+    }
+
+
+def postoptimise(
+    model,
+    batch: dict,
+    obs: Observations,
+    cfg: PostOptConfig,
+    *,
+    init: dict[str, Tensor] | None = None,
+    object_meshes: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> PostOptResult:
+    """Optimise one batch.
+
+    Args:
+        model: a :class:`train.stackflow.StackFlow` (or anything with ``net``, ``body``, ``latent`` and the
+            ``latent_*`` buffers).
+        batch: the network input (``image``, ``object_label``; see :meth:`StackFlow.predict`).
+        obs: the observations of the same B images (:mod:`train.observations`).
+        init: the start (``shape``, ``theta`` (B, 132) or ``pose``, ``t_hoi``, ``R_rel``, ``t_rel``,
+            optionally ``gamma``); None = the network mode (``model.predict(batch)``).
+        object_meshes: name → (centred template vertices (V, 3), faces (F, 3)); needed by ``silhouette``.
+    Returns:
+        :class:`PostOptResult`; ``params`` has the keys of ``predict`` (detached).
+    """
+    if len(obs) != batch["object_label"].shape[0]:
+        raise ValueError(f"observations hold {len(obs)} samples, the batch {batch['object_label'].shape[0]}")
+    t_start = time.perf_counter()
+    was_training = model.training
+    flags = [p.requires_grad for p in model.parameters()]
+    model.eval()
+    model.requires_grad_(False)
+    try:
+        if init is None:
+            init = model.predict(batch)
+        problem = _Problem(model, batch, init, obs, cfg)
+        sil = _Silhouette(model, obs, problem.labels, object_meshes or {}, cfg) if cfg.silhouette else None
+        result = _run(problem, sil, cfg)
+    finally:
+        for p, f in zip(model.parameters(), flags):
+            p.requires_grad_(f)
+        model.train(was_training)
+    result.seconds = time.perf_counter() - t_start
+    result.seconds_silhouette = _silhouette_seconds(result.history, sil)
+    return result
+
+
+def _silhouette_seconds(history: list[dict], sil: _Silhouette | None) -> float:
+    """Time the silhouette term added, forward + backward: its steps' time minus that of as many plain
+    steps (median), or the forward renders alone when every step had the term."""
+    if sil is None:
+        return 0.0
+    with_sil = [h["seconds"] for h in history if "silhouette" in h]
+    plain = [h["seconds"] for h in history if "silhouette" not in h]
+    if not plain:
+        return sil.seconds
+    return max(sil.seconds, sum(with_sil) - len(with_sil) * float(np.median(plain)))
+
+
+def _run(problem: _Problem, sil: _Silhouette | None, cfg: PostOptConfig) -> PostOptResult:
+    params = problem.parameters()
+    opt = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999)) if params else None
+    history: list[dict[str, float]] = []
+    total_steps = 0
+    for stage in range(cfg.stages):
+        w = _weights(cfg, stage)
+        last = stage == cfg.stages - 1
+        sil_start = max(0, cfg.steps - cfg.silhouette_steps) if (sil is not None and last) else cfg.steps
+        recent: list[float] = []
+        step = 0
+        while step < cfg.steps and opt is not None:
+            t_step = time.perf_counter()
+            g = problem.geometry()
+            terms = problem.terms(g)
+            if step >= sil_start:
+                terms["silhouette"], _ = sil(g, total_steps)
+            total = sum(w[k] * v for k, v in terms.items()).mean()
+            if not torch.isfinite(total):
+                bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
+                raise FloatingPointError(
+                    f"postopt: non-finite loss at stage {stage} step {step} (terms {bad})"
+                )
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            opt.step()
+            rec = {k: float(v.detach().mean()) for k, v in terms.items()}
+            rec.update(total=float(total.detach()), stage=stage, step=step)
+            rec["seconds"] = time.perf_counter() - t_step
+            history.append(rec)
+            total_steps += 1
+            step += 1
+            recent.append(rec["total"])
+            if step < sil_start and _converged(recent, cfg):
+                if sil_start >= cfg.steps:
+                    break
+                step, recent = sil_start, []  # skip to the silhouette window
+    with torch.no_grad():
+        g = problem.geometry()
+    params_out = {k: v.detach() for k, v in g.items() if k not in ("anchors",) and v is not None}
+    params_out["shape"] = problem.shape
+    return PostOptResult(params=params_out, history=history, steps=total_steps)
+
+
+def _converged(recent: list[float], cfg: PostOptConfig) -> bool:
+    n = cfg.early_stop_patience
+    if len(recent) <= n:
+        return False
+    old, new = recent[-n - 1], recent[-1]
+    return abs(old - new) <= cfg.early_stop_rtol * max(abs(old), 1e-12) or not math.isfinite(new)

@@ -1,0 +1,335 @@
+"""The ``wds:PATH_OR_PATTERN`` training source: WebDataset shards written by ``--layout webdataset`` or
+``invoke convert`` (:mod:`render.webdataset_io`).
+
+``PATH_OR_PATTERN`` is the shard folder (with ``index.json``), its ``index.json``, one ``.tar``, or a
+pattern of shards in one folder (braces ``shard-{000000..000009}.tar`` and/or a glob ``shard-*.tar``).
+
+* :func:`wds_samples` reads the views' ``params.json`` members (a pass over the tar headers that skips
+  the image data) and gives the same :class:`train.sources.Sample` list as the folder layout: the same
+  sample ids (``<dataset>/<id>/kVV``, the dataset's folder name from the index), split and filter. A
+  sample's paths name the member inside its shard (``…/shard-000000.tar/<id>_k00.color.jpg``).
+* :func:`read_image` reads such a member by random access (the tar is uncompressed), so the ordinary
+  map-style :class:`train.data.TrainDataset` trains on shards as it does on folders.
+* :class:`WdsStreamDataset` streams instead: the shards are dealt to DDP ranks and then to loader workers
+  (shard ``i`` of the epoch's seeded shard order goes to rank ``i % world_size``), the samples pass a
+  seeded shuffle buffer, and each becomes the batch dict of :class:`TrainDataset`, computed exactly as
+  for the same sample there (its crop seed comes from (seed, epoch, its position in the sample list,
+  sample id)). :func:`build_wds_loader` wraps it in a DataLoader.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import tarfile
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from hoi.instance import sample_seed
+from train.data import DataConfig, TrainDataset, _worker_init
+from train.sources import Sample
+
+__all__ = ["WdsStreamDataset", "build_wds_loader", "read_image", "resolve_shards", "wds_samples"]
+
+
+# --- shards ----------------------------------------------------------------------------------------------------
+
+
+def resolve_shards(spec: str, pattern: str) -> tuple[Path, dict, list[Path]]:
+    """``(shard folder, its index, the selected shard paths in index order)``; errors name the spec."""
+    from braceexpand import braceexpand
+
+    from render.webdataset_io import INDEX_FILE, read_index
+
+    p = Path(pattern).expanduser()
+    if p.is_dir() or p.name == INDEX_FILE:
+        root = p if p.is_dir() else p.parent
+        index = read_index(root)
+        chosen = [root / s["name"] for s in index["shards"]]
+    else:
+        found = sorted({Path(f) for pat in braceexpand(str(p)) for f in (glob.glob(pat) or [pat])})
+        missing = [f for f in found if not f.is_file()]
+        if missing:
+            raise FileNotFoundError(f"data source {spec!r}: shard {missing[0]} does not exist")
+        roots = {f.parent.resolve() for f in found}
+        if len(roots) != 1:
+            raise ValueError(
+                f"data source {spec!r}: the shards lie in several folders {sorted(map(str, roots))}"
+            )
+        root = found[0].parent
+        index = read_index(root)
+        listed = {s["name"] for s in index["shards"]}
+        extra = [f.name for f in found if f.name not in listed]
+        if extra:
+            raise ValueError(
+                f"data source {spec!r}: {root / extra[0]} is not a finished shard of {root / INDEX_FILE}"
+            )
+        names = {f.name for f in found}
+        chosen = [root / s["name"] for s in index["shards"] if s["name"] in names]
+    if not chosen:
+        raise ValueError(f"data source {spec!r}: no shards selected")
+    for f in chosen:
+        if not f.is_file():
+            raise FileNotFoundError(
+                f"data source {spec!r}: shard {f} (listed in {root / INDEX_FILE}) is missing"
+            )
+    return root, index, chosen
+
+
+def _params_members(shard: Path) -> list[tuple[str, dict]]:
+    """``(member name, parsed JSON)`` of a shard's ``.params.json`` members (other data is skipped)."""
+    out = []
+    try:
+        with tarfile.open(shard, mode="r:") as tar:
+            for info in tar:
+                if info.isreg() and info.name.endswith(".params.json"):
+                    try:
+                        out.append((info.name, json.loads(tar.extractfile(info).read())))
+                    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+                        raise ValueError(f"{shard}: member {info.name}: unreadable JSON ({err})") from None
+    except (tarfile.TarError, EOFError) as err:
+        raise ValueError(f"{shard}: not a readable tar shard ({err})") from None
+    return out
+
+
+def wds_samples(spec: str, pattern: str, role, split: str, seed: int, test_fraction: float):
+    """``(samples, templates, notes)`` of a ``wds:`` source, like the folder layout's (module docstring)."""
+    from hoi.datasets.suite import params_from_json
+    from hoi.templates import TemplateLibrary
+    from render.webdataset_io import member_to_file
+    from train.sources import _suite_split
+
+    root, index, shards = resolve_shards(spec, pattern)
+    dataset = str(index.get("dataset") or root.name)
+    views = []  # (instance, view, shard, key, annotation)
+    for shard in shards:
+        for member, params in _params_members(shard):
+            inst, fname = member_to_file(member, where=str(shard))
+            where = f"{shard}:{member}"
+            views.append(
+                (
+                    inst,
+                    int(fname[1:].split("_")[0]),
+                    shard,
+                    member.partition(".")[0],
+                    params_from_json(params, where=where),
+                )
+            )
+    ids = sorted({v[0] for v in views})
+    chosen, note = _suite_split(root, ids, split, seed, test_fraction)
+    color = {}
+    samples = []
+    for inst, v, shard, key, ann in sorted(views, key=lambda t: (t[0], t[1])):
+        if inst not in chosen:
+            continue
+        if shard not in color:
+            color[shard] = _color_ext(shard)
+        samples.append(
+            Sample(
+                source=spec,
+                role=role,
+                instance_id=inst,
+                view=v,
+                sample_id=f"{dataset}/{inst}/k{v:02d}",
+                image_path=shard / f"{key}.color.{color[shard].get(key, 'jpg')}",
+                person_mask_path=shard / f"{key}.person_mask.png",
+                object_mask_path=shard / f"{key}.object_mask_full.png",
+                instance=ann.instance,
+                K=np.asarray(ann.K, dtype=np.float64),
+                width=int(ann.width),
+                height=int(ann.height),
+                visible_ratio=float(ann.visible_ratio),
+                hoi_box=None if ann.hoi_box is None else tuple(float(b) for b in ann.hoi_box),
+                body_key=f"{spec}|{inst}",
+            )
+        )
+    templates = TemplateLibrary.load(root)
+    return samples, templates, [note, f"{len(shards)} WebDataset shard(s) of {root}"]
+
+
+def _color_ext(shard: Path) -> dict[str, str]:
+    """key → colour extension (jpg / png) of a shard's colour members."""
+    return {
+        name.partition(".")[0]: name.rsplit(".", 1)[1]
+        for name in _members(shard)
+        if name.partition(".")[2].startswith("color.")
+    }
+
+
+# --- random access ------------------------------------------------------------------------------------------------
+
+_MEMBERS: dict[str, dict[str, tuple[int, int]]] = {}  # per process: shard → member → (data offset, size)
+
+
+def _members(shard: Path) -> dict[str, tuple[int, int]]:
+    key = str(shard)
+    if key not in _MEMBERS:
+        try:
+            with tarfile.open(shard, mode="r:") as tar:
+                _MEMBERS[key] = {i.name: (i.offset_data, i.size) for i in tar if i.isreg()}
+        except (tarfile.TarError, EOFError, OSError) as err:
+            raise ValueError(f"{shard}: not a readable tar shard ({err})") from None
+    return _MEMBERS[key]
+
+
+def member_bytes(path: Path) -> bytes | None:
+    """The bytes of ``…/shard.tar/member`` (None when ``path`` is not inside a ``.tar`` file)."""
+    shard = Path(path).parent
+    if shard.suffix != ".tar" or not shard.is_file():
+        return None
+    where = _members(shard).get(Path(path).name)
+    if where is None:
+        raise ValueError(f"{shard}: no member {Path(path).name!r}")
+    with open(shard, "rb") as fh:
+        fh.seek(where[0])
+        return fh.read(where[1])
+
+
+def read_image(path, flags: int):
+    """``cv2.imread`` for a file or a shard member (``…/shard-000000.tar/<key>.color.jpg``)."""
+    import cv2
+
+    data = member_bytes(Path(path))
+    if data is None:
+        return cv2.imread(str(path), flags)
+    return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+
+
+# --- streaming ----------------------------------------------------------------------------------------------------
+
+
+class WdsStreamDataset(TrainDataset, torch.utils.data.IterableDataset):
+    """A :class:`TrainDataset` over ``wds:`` sources that streams its shards (module docstring).
+
+    Every source must be ``wds:``. The stream is the sources' samples (no replacement mix: each sample
+    once per epoch, ``aug_ratio`` is not applied). ``rank`` / ``world_size``: this DDP process.
+    """
+
+    def __init__(
+        self,
+        cfg: DataConfig,
+        object_names,
+        *,
+        split: Literal["train", "test"] = "train",
+        body=None,
+        train: bool | None = None,
+        epoch: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        shuffle_buffer: int = 1000,
+    ):
+        specs = [*cfg.real, *cfg.augmented]
+        if not specs or any(not s.startswith("wds:") for s in specs):
+            raise ValueError(f"data: WdsStreamDataset streams wds: sources only, got {specs}")
+        super().__init__(cfg, object_names, split=split, body=body, train=train, epoch=epoch)
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} must be in [0, world_size={world_size})")
+        self.rank, self.world_size, self.shuffle_buffer = int(rank), int(world_size), int(shuffle_buffer)
+        self.rule = "stream (every sample once per epoch)"
+        self._where = {
+            (str(s.image_path.parent), s.image_path.name.partition(".")[0]): i
+            for i, s in enumerate(self.samples)
+        }
+        self._shards = list(dict.fromkeys(str(s.image_path.parent) for s in self.samples))
+        self._per_shard = {sh: 0 for sh in self._shards}
+        for shard, _ in self._where:
+            self._per_shard[shard] += 1
+        if len(self._shards) < self.world_size:
+            raise ValueError(
+                f"data: {len(self._shards)} shard(s) hold samples for {world_size} ranks; every rank needs "
+                "one: convert with a smaller shard_size"
+            )
+        self._current: dict | None = None
+
+    def shards(self) -> list[str]:
+        """This rank's shards this epoch: the seeded epoch order (training) dealt round robin."""
+        order = list(self._shards)
+        if self.train:
+            rng = np.random.default_rng(sample_seed(self.cfg.seed, "wds-shards", self.epoch))
+            order = [order[i] for i in rng.permutation(len(order))]
+        return order[self.rank :: self.world_size]
+
+    def __len__(self) -> int:
+        return sum(self._per_shard[s] for s in self.shards())
+
+    def pick(self, index: int) -> Sample:
+        return self.samples[index]
+
+    def _read(self, sample: Sample):
+        import cv2
+
+        if self._current is None:  # random access (e.g. dataset[i] outside the stream)
+            return super()._read(sample)
+        cur = self._current
+        ext = sample.image_path.name.partition(".")[2]
+        bgr = cv2.imdecode(np.frombuffer(cur[ext], dtype=np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None or bgr.shape[:2] != (sample.height, sample.width):
+            raise ValueError(
+                f"{sample.image_path}: unreadable or wrongly sized image (sample {sample.sample_id})"
+            )
+        person = full = None
+        if sample.hoi_box is None or self._backgrounds is not None:
+            person, full = (
+                cv2.imdecode(np.frombuffer(cur[k], dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
+                for k in ("person_mask.png", "object_mask_full.png")
+            )
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), person, full
+
+    def __iter__(self):
+        import webdataset as wds
+
+        info = torch.utils.data.get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
+        mine = self.shards()[wid::nw]
+        stages = [wds.SimpleShardList(mine), wds.tarfile_to_samples()]
+        if self.train and self.shuffle_buffer > 1:
+            seed = sample_seed(self.cfg.seed, "wds-shuffle", self.epoch, self.rank, wid) % 2**32
+            stages.append(wds.shuffle(self.shuffle_buffer, initial=min(100, self.shuffle_buffer), seed=seed))
+        for item in wds.DataPipeline(*stages):
+            index = self._where.get((item["__url__"], item["__key__"]))
+            if index is None:  # an instance.json member, or a view filtered out / of the other split
+                continue
+            self._current = item
+            try:
+                yield self[index]
+            finally:
+                self._current = None
+
+
+def build_wds_loader(
+    cfg: DataConfig,
+    object_names,
+    *,
+    batch_size: int = 32,
+    split: Literal["train", "test"] = "train",
+    body=None,
+    rank: int = 0,
+    world_size: int = 1,
+    epoch: int = 0,
+    drop_last: bool | None = None,
+    timeout: float = 0,
+    shuffle_buffer: int = 1000,
+) -> torch.utils.data.DataLoader:
+    """A DataLoader streaming ``wds:`` sources (:class:`WdsStreamDataset`), ``cfg.num_workers`` workers."""
+    ds = WdsStreamDataset(
+        cfg,
+        object_names,
+        split=split,
+        body=body,
+        epoch=epoch,
+        rank=rank,
+        world_size=world_size,
+        shuffle_buffer=shuffle_buffer,
+    )
+    train = split == "train"
+    return torch.utils.data.DataLoader(
+        ds,
+        batch_size=batch_size,
+        num_workers=cfg.num_workers,
+        drop_last=train if drop_last is None else drop_last,
+        worker_init_fn=_worker_init if cfg.num_workers else None,
+        timeout=timeout if cfg.num_workers else 0,
+    )
