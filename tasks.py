@@ -243,6 +243,20 @@ def render(c, cfg: RenderConfig):
     _print_summary("render", render_dataset(cfg))
 
 
+@task(
+    help={
+        "src": "a folder dataset (manifest.jsonl) or a WebDataset folder (index.json)",
+        "out": "the converted dataset (a new folder)",
+        "shard_size": "instances per tar shard when converting to WebDataset (default 256)",
+    }
+)
+def convert(c, src, out, shard_size=256):
+    """Convert a rendered dataset between the folder layout and WebDataset tar shards (either direction)."""
+    from render.webdataset_io import convert as convert_dataset
+
+    print(f"wrote {convert_dataset(src, out, shard_size=int(shard_size))}")
+
+
 @task(help={"out": "folder whose manifest.shard*.jsonl files are joined into manifest.jsonl"})
 def merge(c, out):
     """Join shard manifests written by `invoke render --shard I/N`."""
@@ -318,7 +332,7 @@ def pca(c, cfg):
     help={
         "config": "YAML train config (configs/train/NAME.yaml: behave, behave_aug, intercap, cpu_small, cpu_tiny)",
         "data": "a source [real=|augmented=]kind:PATH (behave:, intercap:, suite:, official-aug:); repeatable",
-        "out": "run folder (default: the config's out, else runs/train/<config name>)",
+        "out": "run folder (default: the config's out, else out/train/<config name>)",
         "resume": "continue the run in --out exactly where it stopped",
         "set_": "key=value override of any TrainRunConfig field (e.g. trainer.max_epochs=3); repeatable",
     },
@@ -331,6 +345,131 @@ def train(c, config=None, data=None, out=None, resume=False, set_=None):
 
     sets = split_overrides(set_ or [])
     train_main(config, data or [], out, resume, sets, argv=sys.argv)
+
+
+@task(
+    help={
+        "checkpoint": "a training checkpoint (RUN_DIR/checkpoints/best.pt or last.pt)",
+        "data": "the test set: suite:DIR (a dataset written by `invoke render`)",
+        "recipe": "post-optimisation: paper (spec §7.2) | release (spec §7.1) | none (network mode only)",
+        "silhouette": "add the Mitsuba silhouette term in the late stage",
+        "observations": "simulated (from the rendered ground truth, seeded) | real (files beside the images)",
+        "limit": "evaluate at most this many samples",
+        "out": "output folder (default RUN_DIR/eval/<recipe>[_sil])",
+        "device": "cpu | cuda",
+        "set_": "key=value override of the recipe's post-optimisation YAML (configs/eval/); repeatable",
+    },
+    iterable=["set_"],
+)
+def evaluate(
+    c,
+    checkpoint,
+    data,
+    recipe="paper",
+    silhouette=False,
+    observations="simulated",
+    limit=None,
+    out=None,
+    device="cpu",
+    set_=None,
+):
+    """Evaluate a checkpoint: inference, post-optimisation, Chamfer (cm) per sample and summary tables."""
+    from hoi.config import split_overrides
+    from train.evaluate import evaluate_main, format_summary
+
+    summary = evaluate_main(
+        checkpoint,
+        data,
+        recipe=recipe,
+        silhouette=silhouette,
+        observations=observations,
+        limit=int(limit) if limit is not None else None,
+        out=out,
+        overrides=split_overrides(set_ or []),
+        device=device,
+    )
+    print(
+        f"\n== evaluate: {summary['samples']} samples, recipe {recipe}{' + silhouette' if silhouette else ''} =="
+    )
+    print(format_summary(summary))
+
+
+@task(
+    help={
+        "checkpoint": "a training checkpoint (RUN_DIR/checkpoints/best.pt or last.pt)",
+        "image": "the photo (JPEG/PNG)",
+        "object_": "the object category, one of the model's latent space",
+        "template": "the object's mesh (PLY/OBJ) the latent space was built on (default: the procedural one)",
+        "person_mask": "person mask (8-bit, > 127 = person); crops the photo and feeds the silhouette term",
+        "object_mask": "visible-object mask (8-bit)",
+        "keypoints": "OpenPose BODY_25 JSON, or 'detect' (the default: run the offline detector)",
+        "correspondences": "EPro-PnP pickle {x3d, x2d, w2d} of the object",
+        "out": "output folder (default out/reconstruct/<image stem>)",
+        "recipe": "post-optimisation: paper | release | none",
+        "silhouette": "add the silhouette term (needs both masks)",
+        "intrinsics": "fx,fy,cx,cy in pixels (default: BEHAVE's Kinect intrinsics scaled to the image)",
+        "device": "cpu | cuda",
+        "set_": "key=value override of the recipe's post-optimisation YAML (configs/eval/); repeatable",
+    },
+    iterable=["set_"],
+)
+def reconstruct(
+    c,
+    checkpoint,
+    image,
+    object_,
+    template=None,
+    person_mask=None,
+    object_mask=None,
+    keypoints=None,
+    correspondences=None,
+    out=None,
+    recipe="paper",
+    silhouette=False,
+    intrinsics=None,
+    device="cpu",
+    set_=None,
+):
+    """Reconstruct one photo: keypoints (given or detected), crop, inference, post-optimisation; writes the
+    meshes (PLY, GLB), overlay.png, result.json and report.html."""
+    from hoi.config import split_overrides
+    from train.reconstruct import format_result, reconstruct_main
+
+    if intrinsics is not None:
+        intrinsics = tuple(float(v) for v in str(intrinsics).split(","))
+        if len(intrinsics) != 4:
+            raise ValueError(f"--intrinsics: expected fx,fy,cx,cy, got {len(intrinsics)} numbers")
+    out = out or str(Path("out") / "reconstruct" / Path(image).stem)
+    result = reconstruct_main(
+        checkpoint, image, object_, person_mask=person_mask, object_mask=object_mask, keypoints=keypoints,
+        correspondences=correspondences, out=out, recipe=recipe, silhouette=silhouette, template=template,
+        intrinsics=intrinsics, overrides=split_overrides(set_ or []), device=device,
+    )  # fmt: skip
+    print(format_result(result))
+    print(f"wrote {out}/report.html")
+
+
+@task(
+    help={
+        "checkpoint": "a training checkpoint (RUN_DIR/checkpoints/best.pt or last.pt)",
+        "data": "the test set: suite:DIR (a dataset written by `invoke render`)",
+        "limit": "evaluate at most this many samples per row",
+        "out": "output folder (default RUN_DIR/eval/ablation)",
+        "observations": "simulated | real",
+        "device": "cpu | cuda",
+        "set_": "key=value override applied to every row's post-optimisation YAML; repeatable",
+    },
+    iterable=["set_"],
+)
+def ablate(c, checkpoint, data, limit=None, out=None, observations="simulated", device="cpu", set_=None):
+    """Post-optimisation ablation (paper Table 4 rows + silhouette + release): ablation.md/.json, report.html."""
+    from hoi.config import split_overrides
+    from train.ablate import ablate_main
+
+    ablate_main(
+        checkpoint, data, int(limit) if limit is not None else None, out, observations=observations,
+        overrides=split_overrides(set_ or []), device=device,
+    )  # fmt: skip
 
 
 @task(

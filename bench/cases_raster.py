@@ -168,8 +168,8 @@ def bench_raster_breakdown(resolution: int, *, views: int = 24) -> dict:
 
     Full renders and raw passes alternate view by view in one process, so ``efficiency`` (raw pass seconds
     ÷ full render seconds, i.e. full images/s ÷ raw passes/s) is immune to the machine's drift. The pass
-    figures time pyrender's calls: ``shadow_maps`` (the 2048² depth pass of each directional light),
-    ``colour`` (the MSAA forward pass and read-back),
+    figures time pyrender's calls: ``shadow_maps`` (the 2048² depth pass of each directional light, run
+    once per instance: the views share their lights), ``colour`` (the MSAA forward pass and read-back),
     ``labels`` and ``amodal`` (the flat segmentation passes); ``other`` is the rest (scene set-up, object
     coordinates, compositing).
     """
@@ -207,6 +207,7 @@ def bench_raster_breakdown(resolution: int, *, views: int = 24) -> dict:
     try:
         with RasterRenderer(width=width, height=height) as renderer:
             renderer.render(scenes[0])  # warm-up: shader compilation, buffers
+            renderer._lights = None  # so that the first timed view renders its shadow map again
             spent["shadow_maps"] = 0.0
             full = raw = 0.0
             for scene in scenes:

@@ -19,6 +19,21 @@ def case_raster(resolution: int, workers: int, views: int) -> dict:
     return {"ours_s": r["ours_s"], "images_per_s": r["images_per_s"], "workers": workers, "views": views}
 
 
+def case_raster_raw(resolution: int, views: int) -> dict:
+    """One plain pyrender colour + depth pass per view on the ``case_raster`` scenes: the unit of work."""
+    from bench.cases_raster import bench_raw_passes
+
+    r = bench_raw_passes(resolution, views=views)
+    return {"ours_s": r["ours_s"], "passes_per_s": r["passes_per_s"], "views": views}
+
+
+def case_raster_breakdown(resolution: int, views: int) -> dict:
+    """Seconds per pass of one ``RasterRenderer.render``, and raw passes interleaved in the same process."""
+    from bench.cases_raster import bench_raster_breakdown
+
+    return {**bench_raster_breakdown(resolution, views=views), "views": views}
+
+
 def case_pipeline_overhead(instances: int, views: int, resolution: int, repeats: int = 7) -> dict:
     """Full raster pipeline with writing (ours) vs raw renderer calls on the same scenes (baseline).
 
@@ -82,6 +97,14 @@ def run_render(*, quick: bool = False) -> dict:
     res["raster_256_w1"] = run_isolated("bench.render:case_raster", 256, 1, views)
     res["raster_256_w2"] = run_isolated("bench.render:case_raster", 256, 2, views)
     res["raster_512_w1"] = run_isolated("bench.render:case_raster", 512, 1, views)
+    res["raster_raw_256"] = run_isolated("bench.render:case_raster_raw", 256, views)
+    res["raster_256_w1_breakdown"] = run_isolated("bench.render:case_raster_breakdown", 256, views)
+    # Images per second of the full renderer over plain colour + depth passes per second (issue 11 §3: goal
+    # >= 0.5). The breakdown case's `efficiency` is the same ratio from interleaved timings in one process.
+    res["raster_efficiency"] = {
+        "efficiency": res["raster_256_w1"]["images_per_s"] / res["raster_raw_256"]["passes_per_s"],
+        "note": "raster_256_w1 images/s / raster_raw_256 passes/s",
+    }
     res["pipeline_overhead"] = run_isolated(
         "bench.render:case_pipeline_overhead", 2 if quick else 4, 3 if quick else 12, 256
     )

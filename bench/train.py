@@ -136,7 +136,7 @@ def case_loader(folder: str, quick: bool) -> dict:
     from torch.utils.data import DataLoader
 
     from train.cli import build_run
-    from train.data import _worker_init
+    from train.data import worker_init
 
     cfg = _run_config(folder)
     _, train_set, _, _ = build_run(cfg)
@@ -149,7 +149,7 @@ def case_loader(folder: str, quick: bool) -> dict:
         train_set,
         batch_sampler=batches,
         num_workers=workers,
-        worker_init_fn=_worker_init if workers else None,
+        worker_init_fn=worker_init if workers else None,
         generator=torch.Generator().manual_seed(0),
     )
     # Timed from the iterator's creation: the workers' start-up counts (a lower bound on the steady state;

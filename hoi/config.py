@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -159,6 +160,10 @@ def _fail(where: str, what: str) -> ConfigError:
     return err
 
 
+# PyYAML follows YAML 1.1, where ``1e-4`` (no dot) is a string; a float field takes it as the number it means.
+_FLOAT_TEXT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
 def _coerce(tp: Any, value: Any, where: str) -> Any:
     origin = get_origin(tp)
     if tp is Any:
@@ -219,6 +224,8 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
             raise _fail(where, f"expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str) and _FLOAT_TEXT.fullmatch(value.strip()):
+            return float(value)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise _fail(where, f"expected a number, got {value!r}")
         return float(value)

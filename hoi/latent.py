@@ -218,8 +218,10 @@ class LatentSpace:
     # --- persistence: safetensors, no pickle -------------------------------------------------------------
 
     def save(self, path: str | Path) -> None:
-        """Write one ``.safetensors`` file atomically."""
+        """Write one ``.safetensors`` file atomically (:func:`hoi.io.atomic.atomic_path`)."""
         from safetensors.torch import save_file
+
+        from hoi.io.atomic import atomic_path
 
         path = Path(path)
         tensors = {
@@ -238,9 +240,8 @@ class LatentSpace:
             "meta": json.dumps(self.meta),
         }
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        save_file(tensors, str(tmp), metadata=header)
-        tmp.replace(path)
+        with atomic_path(path) as tmp:  # fsynced, renamed; a failure leaves no temporary file
+            save_file(tensors, str(tmp), metadata=header)
 
     @classmethod
     def load(cls, path: str | Path) -> LatentSpace:

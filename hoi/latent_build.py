@@ -163,12 +163,8 @@ def latent_from_dataset(
 
 def save_latent(space: LatentSpace, path: str | Path) -> Path:
     """Write ``space`` to ``path`` atomically (flushed, then renamed; a failure leaves no temporary file)."""
-    from hoi.io.atomic import atomic_path
-
     path = Path(path)
     if path.is_dir():
         raise IsADirectoryError(f"{path}: is a folder; name the .safetensors file to write")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        space.save(tmp)
+    space.save(path)  # LatentSpace.save is itself atomic
     return path

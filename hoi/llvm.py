@@ -2,7 +2,8 @@
 
 Dr.Jit reads ``DRJIT_LIBLLVM_PATH`` when it is first imported. LLVM 15 and older crash on
 Mitsuba's kernels ("Cannot select fminimum"), so we look for 16+ ourselves and set the variable.
-Nothing here imports Dr.Jit.
+Nothing here imports Dr.Jit; :mod:`render.mitsuba_util` calls :func:`configure_drjit_llvm` just before
+it first imports Mitsuba, so only the path tracer and the silhouette need libLLVM.
 """
 
 from __future__ import annotations

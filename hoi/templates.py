@@ -55,7 +55,8 @@ class TemplateRecord:
     def load(self) -> ObjectTemplate:
         if self.kind == "procedural":
             return make_default_object(self.name)
-        assert self.path is not None
+        if self.path is None:  # not an assert: a record built by hand must fail clearly under python -O too
+            raise ValueError(f"template {self.name!r}: a 'mesh' record needs a path")
         if self.sha256 is not None and self.path.is_file() and _sha256(self.path) != self.sha256:
             raise ValueError(
                 f"{self.path}: template {self.name!r} differs from the file recorded with the dataset "

@@ -120,7 +120,7 @@ class RenderConfig:
     background_dir: Path | None = None  # folder of background images; default: procedural backgrounds
     floor: bool = True  # draw a floor plane under the person
     pathtrace_spp: Annotated[int, Range(1, 65536)] = 64  # samples per pixel (pathtrace renderer)
-    contact_sheet: bool = True  # write contact_sheet.jpg: sample views with their masks
+    contact_sheet: bool = True  # write contact_sheet.png: sample views with their masks
     synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
     cameras: ViewSamplerConfig = field(default_factory=ViewSamplerConfig)
     appearance: AppearanceConfig = field(default_factory=AppearanceConfig)
@@ -368,7 +368,9 @@ class InstanceRenderer:
 
     def _render(self, scene: Scene, seed: int) -> RenderOutput:
         # The path tracer samples with the view's recorded seed (mod 2³¹, Mitsuba's range).
-        result = self.renderer.render(scene, seed=seed % 2**31)
+        if hasattr(self.renderer, "seed"):
+            self.renderer.seed = seed % (2**31)
+        result = self.renderer.render(scene)
         if self.scene_log is not None:
             self.scene_log.append(scene)
         return result

@@ -33,7 +33,8 @@ Conventions
   so a pixel near a rounding boundary changed by one level from run to run. Every node here is a
   :class:`_Node`, hashed by its insertion rank, so the order depends only on the scene.
 * Only directional lights cast shadows (one 2048² shadow map each; pyrender's cube-map point-light
-  shadows cost six extra passes per light). The shadow map covers the scene's bounding box, floor
+  shadows cost six extra passes per light). A renderer keeps each map while the lights, meshes and floor
+  stay the same, so the views of one instance share one shadow pass per light. The shadow map covers the scene's bounding box, floor
   included, so ``floor_half_extent`` trades floor coverage for shadow sharpness.
 """
 
@@ -159,6 +160,39 @@ def _gl_light(light: Light) -> tuple[pyrender.Light, np.ndarray]:
     return pyrender.DirectionalLight(color=color, intensity=float(light.intensity)), pose
 
 
+def _light_key(light: Light) -> tuple:
+    """A hashable, exactly comparable summary of a light (its fields as Python floats)."""
+
+    def floats(v):
+        return None if v is None else tuple(float(x) for x in np.ravel(v))
+
+    return (
+        light.kind,
+        floats(light.color),
+        float(light.intensity),
+        floats(light.position),
+        floats(light.direction),
+    )
+
+
+class _ShadowCachingRenderer(pyrender.Renderer):
+    """pyrender's renderer, skipping the shadow pass of a light whose shadow map is current.
+
+    pyrender renders every shadow map on every colour pass. :meth:`RasterRenderer._gl_lights` keeps the
+    light objects (and so their maps) while a map stays valid and empties ``fresh_shadows`` when it does
+    not; each map rendered joins the set. (A subclass set on pyrender's instance rather than a closure:
+    a closure over the renderer would be a reference cycle, and pyrender's ``__del__``, run later by the
+    cyclic collector, would free GL names in whichever context is current then.)
+    """
+
+    fresh_shadows: set
+
+    def _shadow_mapping_pass(self, scene, light_node, flags):
+        if light_node.light not in self.fresh_shadows:
+            super()._shadow_mapping_pass(scene, light_node, flags)
+            self.fresh_shadows.add(light_node.light)
+
+
 def _camera_pose(camera: Camera) -> np.ndarray:
     """OpenGL camera-to-world pose: inverse extrinsics times diag(1, −1, −1, 1)."""
     extr = np.eye(4)
@@ -224,12 +258,17 @@ class RasterRenderer:
         self.shadows = bool(shadows)
         self._gl: pyrender.OffscreenRenderer | None = pyrender.OffscreenRenderer(self.width, self.height)
         self._meshes: dict[str, tuple[object, pyrender.Mesh]] = {}  # slot → (layer or floor key, GL mesh)
+        self._lights: tuple | None = None  # (lights and floor key, person layer, object layer, GL lights)
+        self._fresh_shadows: set = set()  # GL lights whose shadow map is current (see _gl_lights)
+        self._gl._renderer.__class__ = _ShadowCachingRenderer
+        self._gl._renderer.fresh_shadows = self._fresh_shadows
 
     # -- lifetime -------------------------------------------------------------------------------------
     def close(self) -> None:
         """Free the GL context (idempotent). Other renderers in the process keep working."""
         gl, self._gl = self._gl, None
-        self._meshes = {}
+        self._meshes, self._lights = {}, None
+        self._fresh_shadows.clear()
         if gl is not None:
             _release(gl)
 
@@ -246,7 +285,7 @@ class RasterRenderer:
         self.close()
 
     # -- rendering ------------------------------------------------------------------------------------
-    def render(self, scene: Scene, *, seed: int = 0) -> RenderOutput:
+    def render(self, scene: Scene, *, seed: int | None = None) -> RenderOutput:
         """Render one view; see :class:`render.scene.RenderOutput` for the arrays. ``seed`` is unused
         (rasterisation draws nothing at random); it is there for the :class:`render.scene.Renderer` protocol.
 
@@ -329,6 +368,7 @@ class RasterRenderer:
             [np.asarray(layer.vertices, dtype=np.float64) for layer in (scene.person, scene.object)]
         )
         z = scene.camera.to_camera(hoi)[:, 2]
+        key = None
         if scene.floor_y is not None:
             lo, hi = hoi.min(0), hoi.max(0)
             key = (float(scene.floor_y), *(0.5 * (lo + hi))[[0, 2]].tolist(), tuple(scene.floor_color))
@@ -339,14 +379,28 @@ class RasterRenderer:
             )
             _add(gl_scene, mesh=floor)
             z = np.concatenate([z, scene.camera.to_camera(corners)[:, 2]])
-        for light in scene.lights:
-            gl_light, pose = _gl_light(light)
+        for gl_light, pose in self._gl_lights(scene, key):
             _add(gl_scene, light=gl_light, matrix=pose)
         z_front = z[z > 1e-6]
         # A near plane at half the closest depth keeps 24-bit depth precise (error ∝ z² / near).
         near = float(np.clip(0.5 * z_front.min(), 1e-3, 1.0)) if z_front.size else 0.05
         far = float(max(1.5 * z.max(), near * 10.0) + 1.0)
         return gl_scene, nodes[0], nodes[1], near, far
+
+    def _gl_lights(self, scene: Scene, floor_key) -> list[tuple[pyrender.Light, np.ndarray]]:
+        """pyrender lights and node poses for ``scene.lights``.
+
+        A directional light's shadow map depends on the light, the meshes and the floor, not on the camera.
+        While those stay the same (the views of one instance), the same light objects come back, and with
+        them their shadow maps: the 2048² shadow passes run once per instance instead of once per view,
+        and every view gets the bytes a fresh render would give.
+        """
+        key = (tuple(_light_key(light) for light in scene.lights), floor_key)
+        hit = self._lights
+        if hit is None or hit[0] != key or hit[1] is not scene.person or hit[2] is not scene.object:
+            self._fresh_shadows.clear()
+            hit = self._lights = (key, scene.person, scene.object, [_gl_light(x) for x in scene.lights])
+        return hit[3]
 
     def _cached(self, slot: str, key, make):
         """The mesh made for ``key`` last time in this slot (layers compared by identity), else ``make()``."""

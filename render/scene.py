@@ -223,11 +223,11 @@ class RenderOutput:
 class Renderer(Protocol):
     """What the pipeline needs of a renderer: one view per call, and a way to free its resources.
 
-    ``seed`` drives any sampling (the path tracer's); a deterministic renderer ignores it. Equal scenes
-    and seeds give equal bytes.
+    ``seed`` drives any sampling (the path tracer's; None: the renderer's own default seed); a
+    deterministic renderer ignores it. Equal scenes and seeds give equal bytes.
     """
 
-    def render(self, scene: Scene, *, seed: int = 0) -> RenderOutput: ...
+    def render(self, scene: Scene, *, seed: int | None = None) -> RenderOutput: ...
 
     def close(self) -> None: ...
 

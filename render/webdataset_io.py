@@ -55,6 +55,7 @@ from hoi.io.atomic import atomic_path, atomic_write_json, atomic_write_text, fsy
 __all__ = [
     "INDEX_FILE",
     "WDS_FORMAT",
+    "convert",
     "convert_from_webdataset",
     "convert_to_webdataset",
     "instance_members",
@@ -330,6 +331,18 @@ def convert_from_webdataset(src: str | Path, out: str | Path) -> Path:
     return out
 
 
+def convert(src: str | Path, out: str | Path, *, shard_size: int = 256) -> str:
+    """``invoke convert SRC OUT``: a folder dataset → shards, or shards (``SRC/index.json``) → a folder.
+    Returns a one-line report."""
+    src = Path(src)
+    if (src / INDEX_FILE).is_file():
+        back = convert_from_webdataset(src, out)
+        return f"wrote the folder layout of {src} to {back}"
+    index = convert_to_webdataset(src, out, shard_size)
+    c = index["counts"]
+    return f"wrote {c['shards']} shard(s), {c['instances']} instances, {c['samples']} samples to {out}"
+
+
 # --- render --------------------------------------------------------------------------------------------------
 
 
@@ -364,7 +377,8 @@ def render_webdataset(cfg, *, progress: bool = True) -> dict:
     groups = {j: keys[j * N : (j + 1) * N] for j in range((len(keys) + N - 1) // N) if j % sn == si}
     staging = out / STAGING
     suffix = "" if sn == 1 else f".shard{si:03d}-of-{sn:03d}"
-    started = any(out.glob("shard-*.tar")) or staging.is_dir()
+    # A folder-layout run in --out counts too: its settings then refuse this layout, naming it.
+    started = any(out.glob("shard-*.tar")) or staging.is_dir() or (out / MANIFEST).is_file()
     run_fp = P._check_resume(out, cfg, suffix, started)
     templates = source.templates()
     if cfg.source != "synthetic":

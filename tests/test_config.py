@@ -63,6 +63,17 @@ def test_defaults_file_and_overrides(tmp_path):
     assert config_to_dict(cfg)["resolution"] == [64, 48]
 
 
+def test_exponent_floats_without_a_dot(tmp_path):
+    # YAML 1.1 (PyYAML) reads 3e-4 as a string; a float field takes it as the number (trainer.lr=3e-4).
+    assert load_config(Outer, None, ["scale=3e-4"]).scale == 3e-4
+    f = tmp_path / "c.yaml"
+    f.write_text("scale: -1E5\n")
+    assert load_config(Outer, f).scale == -1e5
+    with pytest.raises(ConfigError, match="expected a number"):
+        load_config(Outer, None, ["scale=3e"])
+    assert load_config(Outer, None, ["name=1e-4"]).name == "1e-4"  # a string field keeps the text
+
+
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [

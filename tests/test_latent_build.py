@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -94,7 +96,7 @@ def test_adding_an_object_leaves_the_others_unchanged(body):
     assert not np.array_equal(a.object_anchor_indices[0].numpy(), a.object_anchor_indices[1].numpy())
 
 
-def test_metadata_is_the_whole_config_and_saving_is_atomic(body, tmp_path):
+def test_metadata_is_the_whole_config_and_saving_is_atomic(body, tmp_path, monkeypatch):
     from hoi.config import config_from_dict
     from hoi.latent_build import save_latent
 
@@ -110,3 +112,15 @@ def test_metadata_is_the_whole_config_and_saving_is_atomic(body, tmp_path):
         save_latent(space, tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sub"]
     assert sorted(p.name for p in (tmp_path / "sub").iterdir()) == ["latent.safetensors"]
+    # A write that fails half-way leaves the old file intact and no temporary file behind.
+    import safetensors.torch
+
+    def half_write(tensors, filename, metadata=None):
+        Path(filename).write_bytes(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(safetensors.torch, "save_file", half_write)
+    with pytest.raises(OSError, match="disk full"):
+        save_latent(space, path)
+    assert sorted(p.name for p in (tmp_path / "sub").iterdir()) == ["latent.safetensors"]
+    assert LatentSpace.load(path).object_names == space.object_names

@@ -379,3 +379,52 @@ def test_box_local_camera_is_exact_for_small_boxes(body, world):
     for name in names:
         assert exact[name].item() < 2e-5, (name, exact[name].item())
         assert release[name].item() > 100 * max(exact[name].item(), 1e-6), name
+
+
+def test_default_weights_are_the_release_table():
+    """Spec §6.2's weight column ([rel] ``Model.loss_weights``), typed in from the spec, not from the code."""
+    spec = {
+        "loss_beta": 0.005,
+        "loss_global_orient": 0.01,
+        "loss_body_pose": 0.05,
+        "loss_pose_6d": 0.1,
+        "loss_trans": 0.1,
+        "loss_joint_3d": 0.05,
+        "loss_joint_2d": 0.01,
+        "loss_gamma": 0.1,
+        "loss_offset": 0.01,
+        "object_reproj_loss": 0.01,
+        "loss_theta_nll": 0.001,
+        "loss_gamma_nll": 0.001,
+        "loss_joint_2d_sample": 0.01,
+        "loss_pose_6d_samples": 0.1,
+        "object_sample_reproj_loss": 0.01,
+        "loss_gamma_expectation": 0.0,  # the paper's term; [rel] has none
+    }
+    cfg = LossConfig()
+    assert cfg.weights() == spec
+    assert (cfg.trans_begin_epoch, cfg.num_samples, cfg.theta_noise, cfg.gamma_noise) == (30, 2, 1e-3, 1e-2)
+
+
+def test_sample_terms_are_the_mode_terms_averaged_over_samples(body, world):
+    """Each of K distinct samples, scored alone as a mode, gives the sample terms' parts: catches a K/B mix-up
+    in the batched (K·B) evaluation, which identical samples would hide."""
+    batch = _batch(body, world)
+    latent, cfg = world["latent"], LossConfig()
+    pred, target = _gt_prediction(body, latent, batch, K=2)
+    g = torch.Generator().manual_seed(5)
+    thetas = [pred["theta"] + 0.05 * torch.randn(pred["theta"].shape, generator=g) for _ in range(3)]
+    gammas = [pred["gamma"] + 0.05 * torch.randn(pred["gamma"].shape, generator=g) for _ in range(3)]
+    sampled = {**pred, "theta_samples": torch.stack(thetas), "gamma_samples": torch.stack(gammas)}
+    terms = stackflow_terms(sampled, target, body=body, latent=latent, cfg=cfg)
+    alone = [
+        stackflow_terms({**pred, "theta": t, "gamma": y}, target, body=body, latent=latent, cfg=cfg)
+        for t, y in zip(thetas, gammas, strict=True)
+    ]
+    j2d = np.mean([a["loss_joint_2d"].item() / (22 * 2) for a in alone])  # sum/B → mean over B·22·2
+    assert terms["loss_joint_2d_sample"].item() == pytest.approx(j2d, rel=1e-5)
+    reproj = np.mean([a["object_reproj_loss"].item() for a in alone])  # equal weights in every sample
+    assert terms["object_sample_reproj_loss"].item() == pytest.approx(reproj, rel=1e-5)
+    orth = np.mean([a["loss_pose_6d"].item() for a in alone])
+    assert terms["loss_pose_6d_samples"].item() == pytest.approx(orth, rel=1e-5)
+    assert terms["loss_joint_2d_sample"].item() > 1e-3 and terms["object_sample_reproj_loss"].item() > 1e-4

@@ -81,6 +81,28 @@ def test_offset_term_alone_pulls_object_back(setup):
     torch.testing.assert_close(res.params["t_hoi"], init["t_hoi"])
 
 
+def test_offset_forms_agree_with_brute_force(setup):
+    """The factored term is the RMS of the m·n offset differences, the dense one their mean |·| ([exp])."""
+    from hoi.offsets import materialise_offsets
+    from train.postopt import _Problem
+
+    model, init = setup["model"], setup["start"]["init"]
+    values = {}
+    for form in ("factored", "dense_l1"):
+        problem = _Problem(model, setup["batch"], init, setup["obs"], PostOptConfig(offset_form=form))
+        g = problem.geometry()
+        values[form] = problem.terms(g)["offset"]
+    m = model.latent.m
+    d = materialise_offsets(g["anchors"], m) - materialise_offsets(
+        model.latent.decode(g["gamma"], problem.labels).float(), m
+    )
+    torch.testing.assert_close(
+        values["factored"], d.square().sum(-1).mean(dim=(1, 2)).sqrt(), rtol=1e-4, atol=1e-6
+    )
+    torch.testing.assert_close(values["dense_l1"], d.abs().mean(dim=(1, 2, 3)), rtol=1e-4, atol=1e-6)
+    assert (values["factored"] > 0.02).all()  # the displaced object
+
+
 def test_silhouette_lowers_mask_error_and_reaches_body_and_object(setup):
     from train.postopt import _Problem, _Silhouette
 
@@ -162,3 +184,34 @@ def test_configs_load_and_check():
         PostOptConfig(fixed=("nope",))
     with pytest.raises(FileNotFoundError, match="recipe 'dense'"):
         postopt_config("dense")
+
+
+@needs_reference_demo
+def test_real_demo_inputs_through_the_paper_recipe(setup):
+    """The reference photo's OpenPose keypoints, EPro-PnP keyboard pickle and masks drive the paper recipe:
+    every term stays finite and the data terms drop (the object label is a stand-in: the tiny latent space
+    knows only the rendered boxes; x3d carries the keyboard's own template coordinates)."""
+    from hoi.datasets.masks import mask_bbox, read_image
+    from train.evaluate import _crop_input
+    from train.observations import real_observations
+
+    demo = REFERENCE_DEMO / "multi_objects" / "3_4_keyboard_typing_026_3"
+    K = np.array([[979.7844, 0, 1018.952], [0, 979.840, 779.486], [0, 0, 1]])
+    obs = real_observations(
+        K,
+        keypoints=f"{demo}.color_keypoints.json",
+        correspondences=f"{demo}.object_coor.keyboard.pkl",
+        person_mask=f"{demo}.person_mask.jpg",
+        object_mask=f"{demo}.object_mask.keyboard.jpg",
+        image=f"{demo}.color.jpg",
+    )
+    union = (obs.person_mask[0] > 0.5) | (obs.object_mask[0] > 0.5)
+    inputs = _crop_input(
+        read_image(f"{demo}.color.jpg"), mask_bbox(union.numpy()), K, EvalConfig(crop_size=64)
+    )
+    batch = {k: v[None] for k, v in inputs.items()} | {"object_label": torch.tensor([0])}
+    cfg = replace(postopt_config("paper"), stages=2, steps=15, lr=0.02, **NO_POSTERIOR)
+    res = postoptimise(setup["model"], batch, obs, cfg)
+    first, last = res.history[0], res.history[-1]
+    assert all(np.isfinite(v) for h in res.history for v in h.values())
+    assert last["keypoints"] < first["keypoints"] and last["coor"] < first["coor"]

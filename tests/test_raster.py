@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pyrender
 import pytest
 import trimesh
 
@@ -290,3 +291,32 @@ def test_input_errors(renderer):
     bad = MeshLayer("person", scene.person.vertices, scene.person.faces + 10_000)
     with pytest.raises(ValueError, match=r"Scene\.person\.faces"):
         renderer.render(Scene(camera=scene.camera, person=bad, object=scene.object))
+
+
+def test_shadow_maps_reused_across_views_give_fresh_bytes(monkeypatch):
+    """One renderer keeps each light's shadow map while the lights, layers and floor stay the same; every
+    view must equal a render by a fresh renderer, also after the lights or the person change."""
+    from dataclasses import replace
+
+    key = Light("directional", intensity=3.0, direction=(0.4, -1.0, -0.3))
+    base = _two_body_scene(
+        floor_y=0.0, lights=(key, Light("point", intensity=20.0, position=(1.0, 2.0, 1.0)))
+    )
+    views = [
+        replace(base, camera=_camera(eye)) for eye in ([0.3, 1.4, 3.2], [-1.5, 1.8, 2.5], [2.0, 1.0, 2.0])
+    ]
+    relit = replace(views[1], lights=(replace(key, direction=(-0.6, -1.0, 0.2)),))
+    moved = replace(views[2], person=replace(base.person, vertices=base.person.vertices + [0.0, 0.0, 0.3]))
+    sequence = [*views, relit, moved, views[0]]
+    calls = []
+    shadow_pass = pyrender.Renderer._shadow_mapping_pass
+    monkeypatch.setattr(
+        pyrender.Renderer, "_shadow_mapping_pass", lambda *a: (calls.append(1), shadow_pass(*a))
+    )
+    with RasterRenderer(width=W, height=H) as reused:
+        outs = [reused.render(s) for s in sequence]
+    assert len(calls) == 4  # the first view, the new light, the moved person, the first view's light again
+    for k, (scene, out) in enumerate(zip(sequence, outs, strict=True)):
+        with RasterRenderer(width=W, height=H) as fresh:
+            assert np.array_equal(out.color, fresh.render(scene).color), f"view {k}"
+    assert not np.array_equal(outs[1].color, outs[3].color)  # the relit view's shadow moved

@@ -279,6 +279,8 @@ def test_official_layout_reader(tmp_path):
     assert ds.items() == [(key, 3)]
     with pytest.raises(ValueError, match="pass body="):
         ds.view(key, 3)  # smplx transl semantics need J0
+    with pytest.raises(ValueError, match="field 'body_model' is 'smplh'"):
+        OfficialAugDataset(root, body=body).view(key, 3)  # an anny J0 for an SMPL-H file: refused
     params["body_model"] = "anny"  # the reader follows the file's body model (SMPL-H files need model files)
     _write_official(ds.root / key, params, person, obj)
     a = OfficialAugDataset(root, body=body).view(key, 3)

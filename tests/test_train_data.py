@@ -482,10 +482,10 @@ def test_intercap_source_on_the_fixture(tmp_path):
 
 
 def test_cli_source_roles():
-    assert sources_from_cli(["suite:out/a"]) == {"real": ("suite:out/a",), "augmented": ()}
-    assert sources_from_cli(["behave:/B", "suite:out/a", "official-aug:/B"]) == {
+    assert sources_from_cli(["suite:out/a"]) == {"real": (), "augmented": ("suite:out/a",)}
+    assert sources_from_cli(["behave:/B", "suite:out/a", "official-aug:/B", "wds:out/s"]) == {
         "real": ("behave:/B",),
-        "augmented": ("official-aug:/B", "suite:out/a"),
+        "augmented": ("suite:out/a", "official-aug:/B", "wds:out/s"),
     }
     assert sources_from_cli(["real=suite:/x=y", "augmented=suite:out/b"]) == {
         "real": ("suite:/x=y",),

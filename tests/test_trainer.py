@@ -137,6 +137,8 @@ def test_tiny_run_lowers_the_loss_and_fills_the_run_folder(tmp_path):
     ]
     vals = [r for r in read_log(run) if r["kind"] == "val"]
     assert len(vals) == 6 and {"val/total", "val/mse", "val/metric/err"} <= set(vals[-1]["metrics"])
+    # validation weighs the losses as the epoch it follows did (loss_trans switches on in step)
+    assert [v["metrics"]["val/raw/epoch"] for v in vals] == [0, 1, 2, 3, 4, 5]
     # the run folder
     rd = RunDir(run)
     for path in (

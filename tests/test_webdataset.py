@@ -97,6 +97,23 @@ def test_resume_redoes_only_an_unfinished_shard(runs, tmp_path):
         render_dataset(_cfg(out, "layout=webdataset", "shard_size=3"), progress=False)
 
 
+def test_resume_packs_instances_a_killed_run_had_staged(runs, tmp_path):
+    """A driver killed after rendering an instance but before packing its shard: the staged instance
+    (published folder + staging manifest line) is packed without rendering it again."""
+    folder, shards = runs
+    out = tmp_path / "shards"
+    shutil.copytree(shards, out)
+    for name in ("shard-000001.tar", "shard-000001.json"):
+        (out / name).unlink()
+    shutil.copytree(folder / "000002", out / ".staging" / "000002")
+    line = next(ln for ln in (folder / "manifest.jsonl").read_text().splitlines() if '"000002"' in ln)
+    (out / ".staging" / "manifest.jsonl").write_text(line + "\n")
+    summary = render_dataset(_cfg(out, "layout=webdataset", "shard_size=2"), progress=False)
+    assert (summary["new_instances"], summary["new_shards"], summary["instances"]) == (0, 1, 3)
+    assert (out / "shard-000001.tar").read_bytes() == (shards / "shard-000001.tar").read_bytes()
+    assert not (out / ".staging").exists()
+
+
 def _same(x: dict, y: dict) -> bool:
     return x.keys() == y.keys() and all(
         torch.equal(x[k], y[k]) if torch.is_tensor(x[k]) else x[k] == y[k] for k in x
@@ -128,8 +145,9 @@ def test_wds_source_gives_the_folder_batches(runs):
         ]
         for r in (0, 1)
     ]
-    assert not set(ranks[0]) & set(ranks[1]) and sorted(ranks[0] + ranks[1]) == sorted(ref)
-    assert {len(r) for r in ranks} == {2, 4}  # whole shards (instances of 2 views) go to a rank
+    assert not set(ranks[0]) & set(ranks[1]) and len(ranks[0]) == len(ranks[1]) == 2  # equal steps for DDP
+    # Whole shards (one instance each here) go to a rank: no instance is seen by both.
+    assert not {i.split("/")[1] for i in ranks[0]} & {i.split("/")[1] for i in ranks[1]}
     cfg = DataConfig(real=(f"wds:{conv}",), test_fraction=0.0, num_workers=2)
     loader = build_wds_loader(cfg, OBJECTS, batch_size=2, drop_last=False)
     ids = [i for batch in loader for i in batch["sample_id"]]

@@ -10,7 +10,7 @@ A run config (:class:`TrainRunConfig`) is read from YAML, then ``key=value`` ove
 (``trainer.lr=3e-4``, ``model.backbone=resnet18``, ``data.crop.size=128``). An unknown key fails at once,
 naming the file and the key. ``--data`` replaces the config's sources: each entry is ``kind:PATH`` or
 ``ROLE=kind:PATH`` (ROLE ``real`` or ``augmented``); without a role, ``behave``/``intercap`` are real and
-``suite``/``official-aug`` augmented.
+the rendered kinds (``suite``, ``wds``, ``official-aug``) augmented (:func:`train.data.sources_from_cli`).
 """
 
 from __future__ import annotations
@@ -45,7 +45,6 @@ __all__ = [
 ]
 
 DEFAULT_RUNS = Path("out/train")  # RUN = out/train/<config name> unless --out or out= says otherwise
-_REAL_KINDS = ("behave", "intercap")
 
 
 @dataclass(frozen=True)
@@ -63,18 +62,15 @@ class TrainRunConfig:
 
 
 def parse_data_specs(specs: Sequence[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """``[ROLE=]kind:PATH`` entries → (real, augmented) source lists."""
-    real: list[str] = []
-    aug: list[str] = []
-    for spec in specs:
-        role, sep, rest = spec.partition("=")
-        if sep and role in ("real", "augmented"):
-            (real if role == "real" else aug).append(rest)
-        elif sep and ":" not in role:
-            raise ConfigError(f"--data {spec!r}: role {role!r} must be 'real' or 'augmented'")
-        else:
-            (real if spec.split(":", 1)[0] in _REAL_KINDS else aug).append(spec)
-    return tuple(real), tuple(aug)
+    """``[ROLE=]kind:PATH`` entries → (real, augmented) source lists, by the data module's rule
+    (:func:`train.data.sources_from_cli`); a bad role or kind is a :class:`ConfigError`."""
+    from train.data import sources_from_cli
+
+    try:
+        roles = sources_from_cli(specs)
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
+    return roles["real"], roles["augmented"]
 
 
 def load_run_config(
@@ -137,7 +133,7 @@ def chamfer_metrics(dataset, *, samples: int = 2000, seed: int = 7):
     from hoi.metrics import hoi_chamfer
     from hoi.objects import make_default_object
 
-    libraries = [lib for lib in getattr(dataset, "_templates", {}).values() if lib is not None]
+    libraries = [lib for lib in getattr(dataset, "template_libraries", {}).values() if lib is not None]
     cache: dict = {}
 
     def template(name: str):
@@ -203,7 +199,7 @@ def train_main(
     if run is None:
         run = DEFAULT_RUNS / (Path(config_path).stem if config_path is not None else "default")
     cfg = replace(cfg, out=run)
-    from train.data import _worker_init
+    from train.data import worker_init
 
     model, train_set, val_set, mix = build_run(cfg)
     trainer = Trainer(
@@ -216,7 +212,7 @@ def train_main(
         mix=mix,
         argv=list(argv) if argv is not None else None,
         num_workers=cfg.data.num_workers,
-        worker_init_fn=_worker_init if cfg.data.num_workers else None,
+        worker_init_fn=worker_init if cfg.data.num_workers else None,
         metrics_fn=chamfer_metrics(val_set)
         if val_set is not None and cfg.trainer.val_metric_samples
         else None,

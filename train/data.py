@@ -61,6 +61,7 @@ __all__ = [
     "object_keypoints",
     "select_alpha_views",
     "sources_from_cli",
+    "worker_init",
 ]
 
 KEYPOINTS_FILE = Path(__file__).resolve().parents[1] / "assets" / "object_keypoints.json"
@@ -98,32 +99,24 @@ class DataConfig:
 
 
 def sources_from_cli(specs) -> dict[str, tuple[str, ...]]:
-    """``--data`` entries → ``{"real": (...), "augmented": (...)}`` for :class:`DataConfig`.
+    """``--data`` entries → ``{"real": (...), "augmented": (...)}`` for :class:`DataConfig`, in order.
 
-    An entry is ``[real=|augmented=]kind:PATH``. Without a prefix: ``behave``/``intercap`` are real,
-    ``official-aug`` augmented, and ``suite`` augmented when a real source is given, else real (the
-    embedded default trains on one rendered set).
+    An entry is ``[real=|augmented=]kind:PATH``. Without a prefix, ``behave``/``intercap`` are real and
+    every other kind (``suite``, ``wds``, ``official-aug``: rendered data) augmented, as the shipped
+    configs file them; a rendered set alone is then the whole epoch ("augmented only").
     """
     from train.sources import KINDS
 
-    real, aug, suites = [], [], []
+    roles: dict[str, list[str]] = {"real": [], "augmented": []}
     for spec in specs:
         role, _, rest = spec.partition("=") if spec.split(":", 1)[0].count("=") else ("", "", spec)
         kind = rest.split(":", 1)[0]
-        if role and role not in ("real", "augmented"):
+        if role and role not in roles:
             raise ValueError(f"--data {spec!r}: role {role!r} must be 'real' or 'augmented'")
         if kind not in KINDS:
             raise ValueError(f"--data {spec!r}: unknown kind {kind!r}; choose from {list(KINDS)}")
-        if role:
-            (real if role == "real" else aug).append(rest)
-        elif kind in ("behave", "intercap"):
-            real.append(rest)
-        elif kind == "official-aug":
-            aug.append(rest)
-        else:
-            suites.append(rest)
-    (aug if real else real).extend(suites)
-    return {"real": tuple(real), "augmented": tuple(aug)}
+        roles[role or ("real" if kind in ("behave", "intercap") else "augmented")].append(rest)
+    return {"real": tuple(roles["real"]), "augmented": tuple(roles["augmented"])}
 
 
 # --- object keypoints ------------------------------------------------------------------------------------
@@ -279,7 +272,8 @@ class TrainDataset(torch.utils.data.Dataset):
         self.body_model = body.name  # the model itself is not kept: workers and pickles stay light
         self.shape_dim = int(self.samples[0].instance.shape.shape[0])
         self.joints = _local_joints(body, self.samples)
-        self._templates = {src.spec: src.templates for src in self.sources}
+        # source spec → its template library (None: procedural objects); read by the Chamfer metrics too
+        self.template_libraries = {src.spec: src.templates for src in self.sources}
         self._keypoints: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
         self._backgrounds = None
         if cfg.background_dir is not None:
@@ -363,11 +357,11 @@ class TrainDataset(torch.utils.data.Dataset):
     def keypoints(self, sample: Sample) -> tuple[np.ndarray, np.ndarray]:
         key = (sample.source, sample.instance.object_name)
         if key not in self._keypoints:
-            lib = self._templates.get(sample.source)
+            lib = self.template_libraries.get(sample.source)
             if lib is None:
                 from hoi.templates import TemplateLibrary
 
-                lib = self._templates[sample.source] = TemplateLibrary()
+                lib = self.template_libraries[sample.source] = TemplateLibrary()
             tpl = lib.get(sample.instance.object_name)
             self._keypoints[key] = object_keypoints(
                 tpl, fallback=self.cfg.fallback_keypoints, seed=self.cfg.seed
@@ -468,7 +462,8 @@ def _project(K: np.ndarray, points: np.ndarray) -> np.ndarray:
 # --- the loader ------------------------------------------------------------------------------------------------
 
 
-def _worker_init(_: int) -> None:
+def worker_init(_: int) -> None:
+    """DataLoader ``worker_init_fn``: one torch and one cv2 thread per worker process."""
     import cv2
 
     torch.set_num_threads(1)  # the workers share the cores with the train step
@@ -519,7 +514,7 @@ def build_loader(
         sampler=sampler,
         num_workers=cfg.num_workers,
         drop_last=train if drop_last is None else drop_last,
-        worker_init_fn=_worker_init if cfg.num_workers else None,
+        worker_init_fn=worker_init if cfg.num_workers else None,
         generator=g,
         persistent_workers=False,
         timeout=timeout if cfg.num_workers else 0,  # > 0: a stalled worker raises instead of hanging

@@ -27,6 +27,7 @@ inside (the renderer skips finished instances, the trainer resumes from ``last.p
 from __future__ import annotations
 
 import json
+import os
 import resource
 import sys
 import time
@@ -96,8 +97,8 @@ class DemoConfig:
     out: Path = Path("runs/demo")
     body: str = "anny"
     # captured sets: the fixed rig, path-traced
-    train_instances: PositiveInt = 48
-    test_instances: PositiveInt = 12
+    train_instances: PositiveInt = 40
+    test_instances: PositiveInt = 4
     train_seed: Seed = 1
     test_seed: Seed = 2
     test_first_instance: NonNegativeInt = 500_000  # test ids start here; train ids are 0 … n_train-1
@@ -112,14 +113,18 @@ class DemoConfig:
     latent_k: PositiveInt = 32
     # training: the same steps for both models (the base run config, then these, then train_overrides)
     train_config: Path = CONFIG_DIR / "train.yaml"
-    train_steps: PositiveInt = 600
+    train_steps: PositiveInt = 400
     aug_ratio: float = 0.5
     train_overrides: tuple[str, ...] = ()
     # evaluation on the captured test set
     eval_limit: PositiveInt | None = None  # test views per recipe; None = all
-    eval_batch: PositiveInt = 8
-    postopt_steps: PositiveInt = 100  # per stage, every optimised recipe
-    postopt_overrides: tuple[str, ...] = ()
+    eval_batch: PositiveInt = 16
+    postopt_steps: PositiveInt = 30  # per stage, every optimised recipe
+    postopt_overrides: tuple[str, ...] = (
+        "silhouette_steps=10",
+        "silhouette_resolution=64",
+        "silhouette_spp=4",
+    )
     chamfer_samples: PositiveInt = 5000
     progress: bool = True
 
@@ -272,6 +277,10 @@ def _train(cfg: DemoConfig, name: str) -> dict:
     resume = RunDir(run).last_checkpoint.is_file()
     if resume:
         _say(f"train {name}: resuming from {RunDir(run).last_checkpoint}")
+    elif run.exists():  # killed before its first checkpoint: nothing to continue, start it again
+        import shutil
+
+        shutil.rmtree(run)
     result = train_main(cfg.train_config, data=data, out=run, resume=resume, overrides=overrides)
     return {
         "run": str(run),
@@ -418,6 +427,12 @@ def _peak_rss_mb() -> float:
     return max(own, kids) / 1024.0
 
 
+def _cpu_s() -> float:
+    """CPU seconds (user + system) of this process and its finished children: a load-independent cost."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def _check_settings(cfg: DemoConfig, path: Path) -> None:
     """A folder started with other settings is not continued (its stages would mix two configs)."""
     want = json.loads(json.dumps(config_to_dict(cfg), default=str))
@@ -469,16 +484,20 @@ def run_demo(cfg: DemoConfig, *, stages: tuple[str, ...] = STAGES) -> dict:
         if name not in stages:
             continue
         _say(f"stage {i + 1}/{len(STAGES)} {name} …")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_s()
         if name == "report":
             wall = sum(timings.values()) + (time.perf_counter() - t0)
             result = stage_report(cfg, records, wall)
         else:
             result = STAGE_FUNCTIONS[name](cfg)
-        seconds = time.perf_counter() - t0
+        seconds, cpu = time.perf_counter() - t0, _cpu_s() - c0
         records[name], timings[name] = result, seconds
-        atomic_write_json(marker, {"result": result, "seconds": seconds, "peak_rss_mb": _peak_rss_mb()})
-        _say(f"stage {name}: {seconds:.1f} s, peak RSS {_peak_rss_mb():.0f} MB")
+        rec = {"result": result, "seconds": seconds, "cpu_s": cpu, "peak_rss_mb": _peak_rss_mb()}
+        atomic_write_json(marker, rec)
+        load = os.getloadavg()[0]
+        _say(
+            f"stage {name}: {seconds:.1f} s wall, {cpu:.1f} s CPU, load {load:.1f}, peak RSS {_peak_rss_mb():.0f} MB"
+        )
     if "report" not in records:
         return {"stages": records, "stage_seconds": timings}
     results = {
@@ -489,6 +508,7 @@ def run_demo(cfg: DemoConfig, *, stages: tuple[str, ...] = STAGES) -> dict:
             + [json.loads((p["stages"] / f"{n}.json").read_text())["peak_rss_mb"] for n in timings]
         ),
         "stage_seconds": timings,
+        "stage_cpu_s": {n: json.loads((p["stages"] / f"{n}.json").read_text()).get("cpu_s") for n in timings},
         "this_run_s": time.perf_counter() - t_start,
     }
     atomic_write_json(p["results"], results)

@@ -49,6 +49,7 @@ CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "eval"
 SAMPLES_FILE = "samples.jsonl"
 SUMMARY_FILE = "summary.json"
 CONFIG_FILE = "eval_config.json"
+MESH_DIR = "meshes"  # per-sample predicted meshes (final stage), for the report's overlays
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,7 @@ class EvalConfig:
     chamfer_seed: int = 7
     visible_threshold: float = 0.3
     device: str = "cpu"
+    save_meshes: bool = True  # OUT/meshes/<sample>.npz for the report's overlays (~0.16 MB each with anny)
 
     def __post_init__(self) -> None:
         if self.recipe not in ("paper", "release", "none"):
@@ -103,6 +105,7 @@ class EvalSample:
     object_faces: np.ndarray  # (Fo, 3)
     visible_ratio: float
     instance: object = None  # the GT HOIInstance, camera frame (None for real images)
+    image_path: str | None = None  # the full input image (the report draws overlays on it)
 
 
 def _crop_input(image: np.ndarray, box, K: np.ndarray, cfg: EvalConfig) -> dict:
@@ -175,6 +178,7 @@ def suite_samples(dataset, body, object_names, cfg: EvalConfig, *, skip=frozense
                 object_faces=tpl.faces,
                 visible_ratio=float(ann.visible_ratio),
                 instance=inst,
+                image_path=str(dataset.view_path(key, view, "color")),
             )
 
 
@@ -279,8 +283,10 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
     rows = list(done.values())
     pending: list[EvalSample] = []
 
+    mesh_dir = out / MESH_DIR if out is not None and cfg.save_meshes else None
+
     def flush():
-        for row in _run_batch(model, pending, pcfg, body_faces, cfg, device):
+        for row in _run_batch(model, pending, pcfg, body_faces, cfg, device, mesh_dir):
             rows.append(row)
             if rows_path is not None:
                 _append(rows_path, row)
@@ -302,7 +308,36 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
     return summary
 
 
-def _run_batch(model, samples: list[EvalSample], pcfg, body_faces, cfg: EvalConfig, device) -> list[dict]:
+def mesh_file(mesh_dir: Path, sample_id: str) -> Path:
+    """``meshes/<sample id with / as __>.npz``: one sample's predicted meshes (see :func:`_save_meshes`)."""
+    return Path(mesh_dir) / (sample_id.replace("/", "__") + ".npz")
+
+
+def _save_meshes(mesh_dir: Path, s: EvalSample, human, obj, body_faces, K) -> None:
+    """The final stage's meshes (camera frame, float32), the object faces, K and the input image path:
+    what the report needs to draw the sample without the model (~0.1–0.2 MB per sample, compressed)."""
+    import io
+
+    from hoi.io.atomic import atomic_write_bytes
+
+    mesh_dir.mkdir(parents=True, exist_ok=True)
+    faces = mesh_dir / "body_faces.npy"
+    if not faces.is_file():
+        buf = io.BytesIO()
+        np.save(buf, np.asarray(body_faces, dtype=np.int32))
+        atomic_write_bytes(faces, buf.getvalue())
+    buf = io.BytesIO()
+    np.savez_compressed(
+        buf, human=np.asarray(human, np.float32), object=np.asarray(obj, np.float32),
+        object_faces=np.asarray(s.object_faces, np.int32), K=np.asarray(K, np.float64),
+        image=np.array(s.image_path or ""),
+    )  # fmt: skip
+    atomic_write_bytes(mesh_file(mesh_dir, s.sample_id), buf.getvalue())
+
+
+def _run_batch(
+    model, samples: list[EvalSample], pcfg, body_faces, cfg: EvalConfig, device, mesh_dir=None
+) -> list[dict]:
     B = len(samples)
     batch, obs = _collate(samples, device)
     t0 = time.perf_counter()
@@ -328,7 +363,10 @@ def _run_batch(model, samples: list[EvalSample], pcfg, body_faces, cfg: EvalConf
         }
         for name, p in stages.items():
             rec_h = p["vertices"][i].double().cpu().numpy()
-            row[name] = _chamfer(rec_h, _object_vertices(p, i, s), s, body_faces, cfg)
+            rec_o = _object_vertices(p, i, s)
+            row[name] = _chamfer(rec_h, rec_o, s, body_faces, cfg)
+        if mesh_dir is not None:  # the last stage's (post if run, else init) rec_h, rec_o
+            _save_meshes(mesh_dir, s, rec_h, rec_o, body_faces, obs.K[i].cpu().numpy())
         rows.append(row)
     return rows
 
@@ -425,4 +463,35 @@ def evaluate_main(
     )  # fmt: skip
     if out is None:
         out = Path(checkpoint).resolve().parent.parent / "eval" / (recipe + ("_sil" if silhouette else ""))
-    return evaluate(model, path, cfg, out=out)
+    summary = evaluate(model, path, cfg, out=out)
+    from train.eval_report import write_eval_report
+
+    write_eval_report(out, run_dir=Path(checkpoint).resolve().parent.parent)
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    """The summary as the official README lays it out: SMPL / object Chamfer (cm, mean ± std), HOI-aligned
+    and without alignment, for all samples and for visible ratio > 0.3, at the network mode and after
+    post-optimisation; then seconds per image."""
+
+    def cell(stats: dict) -> str:
+        return f"{stats['mean']:6.2f} ± {stats['std']:5.2f}" if stats.get("n") else "      –       "
+
+    lines = [
+        f"{'visible':<12}{'stage':<7}{'HOI aligned SMPL':>18}{'object':>16}{'w/o aligned SMPL':>20}{'object':>16}"
+    ]
+    for subset in ("all", "visible>0.3"):
+        for stage in ("init", "post"):
+            block = summary.get(subset, {}).get(stage)
+            if not block:
+                continue
+            hoi, raw = block["hoi"], block["none"]
+            name = "optim" if stage == "post" else "mode"
+            lines.append(
+                f"{subset:<12}{name:<7}{cell(hoi['human']):>18}{cell(hoi['object']):>16}"
+                f"{cell(raw['human']):>20}{cell(raw['object']):>16}"
+            )
+    sec = summary.get("seconds_per_image", {})
+    lines.append("seconds per image: " + ", ".join(f"{k} {v:.3g}" for k, v in sec.items()))
+    return "\n".join(lines)

@@ -336,23 +336,56 @@ def stackflow_terms(
         )
 
     if samples:
-        rep = lambda x: x.repeat(K, *([1] * (x.dim() - 1)))  # noqa: E731  (K·B, ...) sample-major
-        cam_k, focal_k = rep(cam), rep(focal)
-        crop_k = rep(crop) if isinstance(crop, Tensor) else crop
-        terms["loss_joint_2d_sample"] = l1_mean(
-            project_local(joints[1:].reshape(K * B, 22, 3), cam_k, focal_k, crop_size=crop_k),
+        terms |= _sample_terms(pred, target, R[1:], joints[1:], h[1:], latent=latent, cfg=cfg, crop=crop)
+    return terms
+
+
+def _sample_terms(
+    pred: dict[str, Tensor],
+    target: dict[str, Tensor],
+    R: Tensor,
+    joints: Tensor,
+    h: Tensor,
+    *,
+    latent: LatentSpace,
+    cfg: LossConfig,
+    crop: float | Tensor,
+) -> dict[str, Tensor]:
+    """The terms on the K flow samples (θ_k, γ_k), sharing the mode's β̂ and camera.
+
+    R (K, B, 22, 3, 3), joints (K, B, 22, 3) root-relative in camera orientation and h (K, B, m, 3)
+    pelvis-frame body anchors of the sampled bodies; ``crop`` the local camera's S (a number or (B,)).
+    """
+    w = cfg.weights()
+    K, B = joints.shape[:2]
+    rep = lambda x: x.repeat(K, *([1] * (x.dim() - 1)))  # noqa: E731  (K·B, ...) sample-major
+    cam_k, focal_k = rep(pred["cam"]), rep(target["focal"])
+    crop_k = rep(crop) if isinstance(crop, Tensor) else crop
+    terms = {
+        "loss_joint_2d_sample": l1_mean(
+            project_local(joints.reshape(K * B, 22, 3), cam_k, focal_k, crop_size=crop_k),
             rep(target["joints_2d"]),
+        ),
+        "loss_pose_6d_samples": orthonormality_6d(pred["theta_samples"].reshape(K, B, 22, 6)),
+    }
+    gamma_k = pred["gamma_samples"].reshape(K * B, -1)
+    if w["object_sample_reproj_loss"] > 0:
+        labels = rep(target["object_label"])
+        R_rel, t_rel = object_pose(latent, gamma_k, labels, h.reshape(K * B, -1, 3))
+        pts = object_keypoints_2d(
+            R[:, :, 0].reshape(K * B, 3, 3),
+            R_rel,
+            t_rel,
+            rep(target["object_kpts_3d"]),
+            cam_k,
+            focal_k,
+            crop_size=crop_k,
         )
-        terms["loss_pose_6d_samples"] = orthonormality_6d(pred["theta_samples"].reshape(K, B, 22, 6))
-        gamma_k = pred["gamma_samples"].reshape(K * B, -1)
-        if w["object_sample_reproj_loss"] > 0:
-            R_rel, t_rel = object_pose(latent, gamma_k, rep(labels), h[1:].reshape(K * B, -1, 3))
-            pts = object_keypoints_2d(
-                R[1:, :, 0].reshape(K * B, 3, 3), R_rel, t_rel, rep(kp3), cam_k, focal_k, crop_size=crop_k
-            )
-            terms["object_sample_reproj_loss"] = keypoint_reprojection(pts, rep(kp2), rep(kpw))
-        if w["loss_gamma_expectation"] > 0:
-            terms["loss_gamma_expectation"] = l1_mean(gamma_k, rep(target["gamma"]))
+        terms["object_sample_reproj_loss"] = keypoint_reprojection(
+            pts, rep(target["object_kpts_2d"]), rep(target["object_kpts_weight"])
+        )
+    if w["loss_gamma_expectation"] > 0:
+        terms["loss_gamma_expectation"] = l1_mean(gamma_k, rep(target["gamma"]))
     return terms
 
 

@@ -78,10 +78,10 @@ def read_instances(root: Path) -> dict[str, HOIInstance]:
 
 def split_ids(root: Path, ids: list[str], *, seed: int, test_fraction: float) -> tuple[list, list, str]:
     """(train ids, held-out ids, how) by the trainer's rule (:mod:`train.sources`), both sorted."""
-    from train.sources import _suite_split
+    from train.sources import suite_split
 
-    train, _ = _suite_split(root, ids, "train", seed, test_fraction)
-    test, note = _suite_split(root, ids, "test", seed, test_fraction)
+    train, _ = suite_split(root, ids, "train", seed, test_fraction)
+    test, note = suite_split(root, ids, "test", seed, test_fraction)
     known = set(ids)
     train, test = train & known, test & known
     if train & test:

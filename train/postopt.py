@@ -6,7 +6,8 @@ Two recipes, chosen by :attr:`PostOptConfig.recipe`:
   ``t_hoi``, ``R_rel`` (6D) and ``t_rel``; θ = f_θ(z_θ | c) and γ = f_γ(z_γ | c + Wθ + E). Terms:
   ``offset`` L_HO-offset between the actual anchors of the current body + object and the decoded anchors of
   γ, in the factored form (:func:`hoi.offsets.offset_loss`; no 3·m·n tensor), reported as the RMS offset
-  error in metres so its scale is that of [exp]'s L1 mean; ``keypoints`` confidence-weighted L1 in pixels
+  error in metres so its scale is that of [exp]'s L1 mean (``offset_form: dense_l1`` = [exp]'s own mean
+  L1 over the materialised 3·m·n offsets, for comparison and benchmarks); ``keypoints`` confidence-weighted L1 in pixels
   of the BODY_25 keypoints projected with the full K; ``coor`` the 2D–3D correspondence L1 in pixels with
   the adaptive weight (:func:`coor_weights`); ``theta_post`` mean z_θ², ``gamma_post`` mean z_γ². Weights
   are divided by ``1 + decay·it`` in stage ``it`` (decay 1 = [exp]).
@@ -41,7 +42,7 @@ from torch import Tensor
 
 from hoi.body.base import BodyOutput
 from hoi.body.body25 import body25
-from hoi.offsets import offset_loss, stack_anchors
+from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
 from hoi.rotations import matrix_to_rot6d, rot6d_to_matrix
 from train.losses import evaluate_body
 from train.observations import Observations
@@ -73,6 +74,7 @@ class PostOptConfig:
     steps: int = 300  # per stage; [rel] 150
     decay: float = 1.0  # stage weight = w / (1 + decay · it): [exp] 1, [rel] 10
     w_offset: float = 1.0  # λ_HO-offset (paper recipe only: the release has no explicit offset term)
+    offset_form: Literal["factored", "dense_l1"] = "factored"  # dense_l1: [exp]'s materialised 3·m·n L1
     w_keypoints: float = 0.1  # λ_J
     w_coor: float = 1.0  # [exp] 1 (× λ_coor); [rel] 10 on raw w2d
     w_theta_post: float = 0.1  # [paper] λ^θ_post ([exp] had 1)
@@ -96,6 +98,10 @@ class PostOptConfig:
     def __post_init__(self) -> None:
         if self.recipe not in ("paper", "release"):
             raise ValueError(f"postopt.recipe must be 'paper' or 'release', got {self.recipe!r}")
+        if self.offset_form not in ("factored", "dense_l1"):
+            raise ValueError(
+                f"postopt.offset_form must be 'factored' or 'dense_l1', got {self.offset_form!r}"
+            )
         if self.coor_weighting not in ("normalised", "exp_clamped", "exp", "raw"):
             raise ValueError(f"postopt.coor_weighting: unknown {self.coor_weighting!r}")
         for key in ("stages", "steps", "silhouette_resolution", "silhouette_spp", "early_stop_patience"):
@@ -319,8 +325,13 @@ class _Problem:
         if cfg.recipe == "paper":
             if cfg.w_offset > 0:
                 y_hat = model.latent.decode(g["gamma"], self.labels)
-                sq = offset_loss(g["anchors"], y_hat.to(g["anchors"].dtype), m)
-                out["offset"] = torch.sqrt(sq.clamp_min(0) / (m * model.latent.n) + 1e-12)
+                y_hat = y_hat.to(g["anchors"].dtype)
+                if cfg.offset_form == "dense_l1":  # the official form: all m·n offsets, mean |Δ| (benchmarks)
+                    d = materialise_offsets(g["anchors"], m) - materialise_offsets(y_hat, m)
+                    out["offset"] = d.abs().mean(dim=(1, 2, 3))
+                else:
+                    sq = offset_loss(g["anchors"], y_hat, m)
+                    out["offset"] = torch.sqrt(sq.clamp_min(0) / (m * model.latent.n) + 1e-12)
             out["theta_post"] = self._expand(self.vars["z_theta"]).square().mean(dim=1)
             out["gamma_post"] = self.vars["z_gamma"].square().mean(dim=1)
         else:

@@ -33,7 +33,7 @@ import numpy as np
 
 from hoi.instance import HOIInstance, sample_seed
 
-__all__ = ["KINDS", "Sample", "Source", "load_source", "parse_source"]
+__all__ = ["KINDS", "Sample", "Source", "load_source", "parse_source", "suite_split"]
 
 KINDS = ("suite", "official-aug", "behave", "intercap", "wds")
 Role = Literal["real", "augmented"]
@@ -162,7 +162,12 @@ def load_source(
 # --- suite ---------------------------------------------------------------------------------------------
 
 
-def _suite_split(path: Path, ids: list[str], split: str, seed: int, test_fraction: float) -> tuple[set, str]:
+def suite_split(path: Path, ids: list[str], split: str, seed: int, test_fraction: float) -> tuple[set, str]:
+    """(the ids of ``split``, how it was chosen) for a suite dataset at ``path`` with instances ``ids``.
+
+    ``path/split.json`` when present; otherwise a per-instance coin from (seed, id) with probability
+    ``test_fraction`` of ``test``. The one rule the trainer, ``invoke pca`` and the shard reader share.
+    """
     split_file = path / "split.json"
     if split_file.is_file():
         try:
@@ -181,35 +186,61 @@ def _suite_split(path: Path, ids: list[str], split: str, seed: int, test_fractio
     return chosen, f"seeded split by instance (seed {seed}, test_fraction {test_fraction})"
 
 
+def _view_sample(
+    spec: str,
+    role: Role,
+    key: str,
+    view: int,
+    ann,
+    *,
+    sample_id: str,
+    image: Path,
+    person_mask: Path,
+    object_mask: Path,
+) -> Sample:
+    """A :class:`Sample` from one suite-contract view (:class:`hoi.datasets.suite.ViewAnnotation`, camera
+    frame); ``object_mask`` is the amodal mask at full resolution."""
+    return Sample(
+        source=spec,
+        role=role,
+        instance_id=key,
+        view=view,
+        sample_id=sample_id,
+        image_path=image,
+        person_mask_path=person_mask,
+        object_mask_path=object_mask,
+        instance=ann.instance,
+        K=np.asarray(ann.K, dtype=np.float64),
+        width=int(ann.width),
+        height=int(ann.height),
+        visible_ratio=float(ann.visible_ratio),
+        hoi_box=None if ann.hoi_box is None else tuple(float(b) for b in ann.hoi_box),
+        body_key=f"{spec}|{key}",
+    )
+
+
 def _suite(spec, path, role, split, seed, test_fraction):
     from hoi.datasets.suite import SuiteDataset
 
     ds = SuiteDataset(path)
     ids = ds.instance_ids()
-    chosen, note = _suite_split(path, ids, split, seed, test_fraction)
+    chosen, note = suite_split(path, ids, split, seed, test_fraction)
     samples = []
     for key in ids:
         if key not in chosen:
             continue
         for v in ds.views(key):
-            ann = ds.view(key, v)
             samples.append(
-                Sample(
-                    source=spec,
-                    role=role,
-                    instance_id=key,
-                    view=v,
+                _view_sample(
+                    spec,
+                    role,
+                    key,
+                    v,
+                    ds.view(key, v),
                     sample_id=f"{path.name}/{key}/k{v:02d}",
-                    image_path=ds.view_path(key, v, "color"),
-                    person_mask_path=ds.view_path(key, v, "person_mask"),
-                    object_mask_path=ds.view_path(key, v, "object_mask_full"),
-                    instance=ann.instance,
-                    K=np.asarray(ann.K, dtype=np.float64),
-                    width=int(ann.width),
-                    height=int(ann.height),
-                    visible_ratio=float(ann.visible_ratio),
-                    hoi_box=None if ann.hoi_box is None else tuple(float(b) for b in ann.hoi_box),
-                    body_key=f"{spec}|{key}",
+                    image=ds.view_path(key, v, "color"),
+                    person_mask=ds.view_path(key, v, "person_mask"),
+                    object_mask=ds.view_path(key, v, "object_mask_full"),
                 )
             )
     try:
@@ -229,25 +260,18 @@ def _official(spec, path, role, split, body):
     samples = []
     if split == "train":  # augmented data is training data only
         for key, v in ds.items():
-            ann = ds.view(key, v)
             person, obj = ds.mask_paths(key, v)
             samples.append(
-                Sample(
-                    source=spec,
-                    role=role,
-                    instance_id=key,
-                    view=v,
+                _view_sample(
+                    spec,
+                    role,
+                    key,
+                    v,
+                    ds.view(key, v),
                     sample_id=f"{key}/k{v:02d}",
-                    image_path=ds.image_path(key, v),
-                    person_mask_path=person,
-                    object_mask_path=obj,
-                    instance=ann.instance,
-                    K=np.asarray(ann.K, dtype=np.float64),
-                    width=int(ann.width),
-                    height=int(ann.height),
-                    visible_ratio=float(ann.visible_ratio),
-                    hoi_box=None if ann.hoi_box is None else tuple(float(b) for b in ann.hoi_box),
-                    body_key=f"{spec}|{key}",
+                    image=ds.image_path(key, v),
+                    person_mask=person,
+                    object_mask=obj,
                 )
             )
     return samples, None, ["official augmented layout: visible ratio estimated from the masks"]

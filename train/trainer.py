@@ -825,12 +825,15 @@ class Trainer:
         counts: dict[str, float] = {}
         max_batches = math.ceil(cfg.val_batches / self.world_size)
         metric_budget = math.ceil(cfg.val_metric_samples / self.world_size)
+        # The loss weights of the epoch just trained: at an epoch boundary self.epoch already counts it, and
+        # an epoch-dependent weight (loss_trans after trans_begin_epoch) must switch on in step with training.
+        loss_epoch = self.epoch - 1 if self.epoch > 0 and self.batch_in_epoch == 0 else self.epoch
         for i, batch in enumerate(loader):
             if i >= max_batches:
                 break
             batch = _to_device(batch, self.device)
             n = _batch_size(batch)
-            losses = self.model.training_losses(batch, epoch=self.epoch, generator=gen)
+            losses = self.model.training_losses(batch, epoch=loss_epoch, generator=gen)
             for k, v in losses.items():
                 if isinstance(v, Tensor) and v.numel() == 1:
                     sums[k] = sums.get(k, 0.0) + float(v) * n

@@ -14,7 +14,9 @@ pattern of shards in one folder (braces ``shard-{000000..000009}.tar`` and/or a 
   (shard ``i`` of the epoch's seeded shard order goes to rank ``i % world_size``), the samples pass a
   seeded shuffle buffer, and each becomes the batch dict of :class:`TrainDataset`, computed exactly as
   for the same sample there (its crop seed comes from (seed, epoch, its position in the sample list,
-  sample id)). :func:`build_wds_loader` wraps it in a DataLoader.
+  sample id)). With several ranks each loader worker yields the same number of samples (the smallest
+  share; the rest of a larger share waits for another epoch's shard order), so every rank runs the same
+  number of steps. :func:`build_wds_loader` wraps it in a DataLoader.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import numpy as np
 import torch
 
 from hoi.instance import sample_seed
-from train.data import DataConfig, TrainDataset, _worker_init
+from train.data import DataConfig, TrainDataset, worker_init
 from train.sources import Sample
 
 __all__ = ["WdsStreamDataset", "build_wds_loader", "read_image", "resolve_shards", "wds_samples"]
@@ -100,7 +102,7 @@ def wds_samples(spec: str, pattern: str, role, split: str, seed: int, test_fract
     from hoi.datasets.suite import params_from_json
     from hoi.templates import TemplateLibrary
     from render.webdataset_io import member_to_file
-    from train.sources import _suite_split
+    from train.sources import suite_split
 
     root, index, shards = resolve_shards(spec, pattern)
     dataset = str(index.get("dataset") or root.name)
@@ -119,7 +121,7 @@ def wds_samples(spec: str, pattern: str, role, split: str, seed: int, test_fract
                 )
             )
     ids = sorted({v[0] for v in views})
-    chosen, note = _suite_split(root, ids, split, seed, test_fraction)
+    chosen, note = suite_split(root, ids, split, seed, test_fraction)
     color = {}
     samples = []
     for inst, v, shard, key, ann in sorted(views, key=lambda t: (t[0], t[1])):
@@ -243,16 +245,38 @@ class WdsStreamDataset(TrainDataset, torch.utils.data.IterableDataset):
                 "one: convert with a smaller shard_size"
             )
         self._current: dict | None = None
+        self.loader_workers = 0  # the DataLoader's num_workers (build_wds_loader sets it), for __len__
 
-    def shards(self) -> list[str]:
-        """This rank's shards this epoch: the seeded epoch order (training) dealt round robin."""
+    def shards(self, rank: int | None = None) -> list[str]:
+        """A rank's shards this epoch (default: this one's): the seeded epoch order dealt round robin."""
         order = list(self._shards)
         if self.train:
             rng = np.random.default_rng(sample_seed(self.cfg.seed, "wds-shards", self.epoch))
             order = [order[i] for i in rng.permutation(len(order))]
-        return order[self.rank :: self.world_size]
+        return order[(self.rank if rank is None else rank) :: self.world_size]
+
+    def per_worker_cap(self, num_workers: int) -> int | None:
+        """With several ranks, the samples each loader worker yields: the smallest share of any (rank,
+        worker), so that every rank runs the same number of steps (DDP waits for all); None for one rank."""
+        if self.world_size == 1:
+            return None
+        nw = max(1, num_workers)
+        shares = [
+            sum(self._per_shard[s] for s in self.shards(r)[w::nw])
+            for r in range(self.world_size)
+            for w in range(nw)
+        ]
+        if min(shares) == 0:
+            raise ValueError(
+                f"data: {len(self._shards)} shard(s) for {self.world_size} ranks × {nw} loader workers; every "
+                "worker needs one: convert with a smaller shard_size or use fewer workers"
+            )
+        return min(shares)
 
     def __len__(self) -> int:
+        cap = self.per_worker_cap(self.loader_workers)
+        if cap is not None:
+            return cap * max(1, self.loader_workers)
         return sum(self._per_shard[s] for s in self.shards())
 
     def pick(self, index: int) -> Sample:
@@ -283,20 +307,24 @@ class WdsStreamDataset(TrainDataset, torch.utils.data.IterableDataset):
 
         info = torch.utils.data.get_worker_info()
         wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
-        mine = self.shards()[wid::nw]
+        mine, cap = self.shards()[wid::nw], self.per_worker_cap(nw)
         stages = [wds.SimpleShardList(mine), wds.tarfile_to_samples()]
         if self.train and self.shuffle_buffer > 1:
             seed = sample_seed(self.cfg.seed, "wds-shuffle", self.epoch, self.rank, wid) % 2**32
             stages.append(wds.shuffle(self.shuffle_buffer, initial=min(100, self.shuffle_buffer), seed=seed))
+        given = 0
         for item in wds.DataPipeline(*stages):
             index = self._where.get((item["__url__"], item["__key__"]))
             if index is None:  # an instance.json member, or a view filtered out / of the other split
                 continue
+            if cap is not None and given == cap:
+                break
             self._current = item
             try:
                 yield self[index]
             finally:
                 self._current = None
+            given += 1
 
 
 def build_wds_loader(
@@ -324,12 +352,13 @@ def build_wds_loader(
         world_size=world_size,
         shuffle_buffer=shuffle_buffer,
     )
+    ds.loader_workers = cfg.num_workers
     train = split == "train"
     return torch.utils.data.DataLoader(
         ds,
         batch_size=batch_size,
         num_workers=cfg.num_workers,
         drop_last=train if drop_last is None else drop_last,
-        worker_init_fn=_worker_init if cfg.num_workers else None,
+        worker_init_fn=worker_init if cfg.num_workers else None,
         timeout=timeout if cfg.num_workers else 0,
     )

@@ -31,6 +31,7 @@ trainer:
   drop_lr_at: null
   seed: 7
   log_every: 5
+  checkpoint_every: 5         # epochs; the last epoch always writes (a kill loses at most 5 epochs)
   val_every: 0
   val_batches: 1
   val_metric_samples: 0

@@ -28,6 +28,8 @@ losses:
   offset_loss: release_l1
   local_camera: box  # small renders: the release 256 px virtual crop would distort the 2-D terms
 trainer:
+  # best.pt by the validation object Chamfer (cm, network mode): val/total jumps when loss_trans switches on.
+  best_metric: val/metric/chamfer_object_cm
   lr: 1.0e-4
   weight_decay: 1.0e-4
   grad_clip: 10.0

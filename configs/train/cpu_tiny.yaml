@@ -21,6 +21,8 @@ losses:
   num_samples: 1
   local_camera: box
 trainer:
+  # best.pt by the validation object Chamfer (cm, network mode): val/total jumps when loss_trans switches on.
+  best_metric: val/metric/chamfer_object_cm
   lr: 1.0e-3
   batch_size: 4
   max_epochs: 3

@@ -57,6 +57,8 @@ losses:
   num_samples: 2
   offset_loss: release_l1
 trainer:
+  # best.pt by the validation object Chamfer (cm, network mode): val/total jumps when loss_trans switches on.
+  best_metric: val/metric/chamfer_object_cm
   lr: 1.0e-4
   weight_decay: 1.0e-4
   grad_clip: 10.0

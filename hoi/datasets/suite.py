@@ -57,6 +57,7 @@ __all__ = [
     "read_manifest",
     "shard_manifest_name",
     "validate_instance_id",
+    "validate_object_name",
     "view_file",
     "view_index",
     "view_name",
@@ -93,6 +94,17 @@ def validate_instance_id(key, *, where: str) -> str:
             "no leading dot, no path separator)"
         )
     return key
+
+
+def validate_object_name(name, *, where: str) -> str:
+    """``name`` if it is a plain name like an instance id (object names become template file names),
+    else ValueError naming ``where`` and the field ``object_name``."""
+    if not isinstance(name, str) or not name or not _ID.fullmatch(name) or name.startswith("."):
+        raise ValueError(
+            f"{where}: field 'object_name' {name!r} is not a plain name (letters, digits, '_', '-', '.'; "
+            "no leading dot, no path separator)"
+        )
+    return name
 
 
 def inside(root: str | Path, path: str | Path, *, what: str = "path") -> Path:
@@ -229,6 +241,7 @@ def read_instance_json(path: str | Path, *, key: str | None = None) -> tuple[HOI
     if not isinstance(data.get("instance"), dict):
         raise ValueError(f"{path}: field 'instance' is missing or not an object")
     validate_instance_id(data["instance"].get("instance_id"), where=f"{path}: instance")
+    validate_object_name(data["instance"].get("object_name"), where=f"{path}: instance")
     inst = HOIInstance.from_json(data["instance"], where=str(path))
     if key is not None and inst.instance_id != key:
         raise ValueError(f"{path}: instance_id {inst.instance_id!r} differs from its manifest id {key!r}")
@@ -545,11 +558,14 @@ class OfficialAugDataset:
         folder = self._folder(key)
         return folder / f"{view_name(view)}_person_mask.jpg", folder / f"{view_name(view)}_object_mask.jpg"
 
-    def view(self, key: str, view: int) -> ViewAnnotation:
+    def view_instance(self, key: str, view: int) -> HOIInstance:
+        """The HOI of one view's ``params.json``, in the render camera's frame (the layout's own frame).
+
+        ``transl`` is smplx's (pelvis = J0(β) + transl) unless the file says ``transl_is_pelvis``; J0 then
+        needs ``body=`` of the file's ``body_model``.
+        """
         import torch
 
-        from hoi.datasets.camera import KINECT
-        from hoi.datasets.masks import read_mask
         from hoi.rotations import axis_angle_to_matrix
 
         path = self._folder(key) / f"{view_name(view)}_params.json"
@@ -568,6 +584,10 @@ class OfficialAugDataset:
             t_hoi = transl
         elif self.body is None:
             raise ValueError(f"{path}: 'transl' is smplx's (pelvis = J0 + transl); pass body= to read it")
+        elif self.body.name != body_model:  # J0 depends on the model: another body's would shift the pelvis
+            raise ValueError(
+                f"{path}: field 'body_model' is {body_model!r}, but the body passed is {self.body.name!r}"
+            )
         else:
             with torch.no_grad():
                 j0 = self.body.rest_pelvis(torch.tensor(betas[None], dtype=self.body.dtype))[0].double()
@@ -576,8 +596,8 @@ class OfficialAugDataset:
         t_obj = _arr(ort, "T", (3,), f"{path}: object_RT")
         R_rel, t_rel = relative_object_pose(pose[0], t_hoi, R_obj, t_obj)
         seq = key.split("/")[0]
-        name = d.get("object_name") or _object_from_sequence(seq)
-        inst = HOIInstance(
+        name = validate_object_name(d.get("object_name") or _object_from_sequence(seq), where=str(path))
+        return HOIInstance(
             instance_id=f"{key.replace('/', '_')}_{view_name(view)}",
             body_model=body_model,
             shape=betas,
@@ -589,6 +609,14 @@ class OfficialAugDataset:
             gender=default_gender("smplh"),
             source="official_aug",
         )
+
+    def view(self, key: str, view: int) -> ViewAnnotation:
+        import torch
+
+        from hoi.datasets.camera import KINECT
+        from hoi.datasets.masks import read_mask
+
+        inst = self.view_instance(key, view)
         person_path, object_path = self.mask_paths(key, view)
         person, obj = read_mask(person_path), read_mask(object_path)
         if person.shape != obj.shape:
@@ -597,7 +625,7 @@ class OfficialAugDataset:
         K = KINECT.scaled(W, H).K
         j2d = np.full((22, 2), np.nan)
         k2d = np.full((25, 2), np.nan)
-        if self.body is not None and self.body.name == body_model:
+        if self.body is not None and self.body.name == inst.body_model:
             from hoi.body import body25
 
             posed = pose_body(self.body, inst)

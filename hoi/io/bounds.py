@@ -26,6 +26,7 @@ __all__ = [
     "Limits",
     "check_tree",
     "loads_json",
+    "read_bounded",
     "read_json",
 ]
 
@@ -121,15 +122,23 @@ def _leaf_bytes(node: Any, limits: Limits, source: str) -> int:
     return node.nbytes
 
 
-def read_json(path: str | Path, limits: Limits = JSON_LIMITS) -> Any:
-    """Parse a JSON file under ``limits``; errors (missing, too large, not UTF-8, not JSON, too deep) name it."""
+def read_bounded(path: str | Path, limits: Limits, *, what: str) -> bytes:
+    """The bytes of ``path``, refused before reading when missing (FileNotFoundError) or larger than
+    ``limits.max_file_bytes`` (:class:`FileLimitError`); ``what`` names the format in the messages."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: file does not exist")
+        raise FileNotFoundError(f"{what} {path} does not exist")
     size = path.stat().st_size
     if size > limits.max_file_bytes:
-        raise FileLimitError(f"{path}: {_gib(size)} exceeds the {_gib(limits.max_file_bytes)} limit for JSON")
-    return loads_json(path.read_bytes(), limits, source=str(path))
+        raise FileLimitError(
+            f"{path}: {_gib(size)} exceeds the {_gib(limits.max_file_bytes)} limit for {what}"
+        )
+    return path.read_bytes()
+
+
+def read_json(path: str | Path, limits: Limits = JSON_LIMITS) -> Any:
+    """Parse a JSON file under ``limits``; errors (missing, too large, not UTF-8, not JSON, too deep) name it."""
+    return loads_json(read_bounded(path, limits, what="JSON file"), limits, source=str(path))
 
 
 def loads_json(data: bytes | str, limits: Limits = JSON_LIMITS, *, source: str = "<json>") -> Any:

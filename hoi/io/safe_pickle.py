@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from hoi.io.bounds import PICKLE_LIMITS, FileLimitError, Limits, check_tree
+from hoi.io.bounds import PICKLE_LIMITS, FileLimitError, Limits, check_tree, read_bounded
 
 __all__ = [
     "ALLOWED_GLOBALS",
@@ -229,20 +229,11 @@ def _load(data: bytes, source: str, encoding: str, limits: Limits) -> Any:
 def safe_loads_pickle(data: bytes, *, source: str = "<bytes>", limits: Limits = PICKLE_LIMITS) -> Any:
     """Unpickle ``data`` with the allowlist and ``limits``; see :func:`safe_load_pickle` for the errors."""
     try:
-        return _load(data, source, "ASCII", limits)
-    except UnicodeDecodeError:
-        # Python-2 pickle: its ``str`` holds raw bytes (numpy buffers); latin1 maps them 1:1.
-        pass
-    except (UnsafePickleError, FileLimitError):
-        raise
-    except RecursionError:
-        raise FileLimitError(f"{source}: nested too deeply (more than {limits.max_depth} levels)") from None
-    except MemoryError:
-        raise FileLimitError(f"{source}: unpickling ran out of memory; refusing it (crafted file?)") from None
-    except _CORRUPT as err:
-        raise ValueError(f"{source}: corrupt or truncated pickle ({type(err).__name__}: {err})") from err
-    try:
-        return _load(data, source, "latin1", limits)
+        try:
+            return _load(data, source, "ASCII", limits)
+        except UnicodeDecodeError:
+            # Python-2 pickle: its ``str`` holds raw bytes (numpy buffers); latin1 maps them 1:1.
+            return _load(data, source, "latin1", limits)
     except (UnsafePickleError, FileLimitError):
         raise
     except RecursionError:
@@ -261,10 +252,4 @@ def safe_load_pickle(path: str | Path, *, limits: Limits = PICKLE_LIMITS) -> Any
     ValueError) naming the file for one beyond ``limits`` (size, depth, elements, array bytes), and
     ValueError naming the file for a truncated or corrupt stream.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"pickle {path} does not exist")
-    size = path.stat().st_size
-    if size > limits.max_file_bytes:
-        raise FileLimitError(f"{path}: {size / 2**30:.3g} GiB exceeds the pickle size limit")
-    return safe_loads_pickle(path.read_bytes(), source=str(path), limits=limits)
+    return safe_loads_pickle(read_bounded(path, limits, what="pickle"), source=str(path), limits=limits)

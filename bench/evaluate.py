@@ -1,0 +1,309 @@
+"""Evaluate suite (``invoke bench --suite evaluate``): the post-optimisation's speed, as ratios (issue 9).
+
+Inputs are synthetic and seeded, written once by :func:`case_prepare`: a StackFLOW with the release's
+network sizes (ResNet-50, flows 1024 × 4 × 2; random weights) on the anny body and a latent space of the
+main layout (704 body × 64 object anchors, k = 32) fitted on random instances of two procedural objects;
+a batch of images (noise: only the timing matters) with GT-derived observations at 512 × 384 — BODY_25
+keypoints, a 64 × 64 EPro-PnP-like correspondence grid, person and object masks — and the start of the
+optimisation (the GT with the object moved by 5 cm and turned by 10°). Every case runs in its own process:
+
+* ``postopt_paper_b32``: ``s_per_image`` of the paper recipe, 150 steps (one stage, no early stop), batch
+  32; ``floor_s`` = 150 forward + backward passes of the body model alone at batch 32, per image;
+  ``floor_ratio`` = s_per_image / floor_s (target ≤ 1.5);
+* ``postopt_paper_b1``: the same at batch 1; ``speedup`` = its s_per_image / b32's (target ≥ 8);
+* ``postopt_dense_baseline``: ``offset_form=dense_l1`` (the materialised 3·m·n offsets of the official
+  code), batch 1, as ``baseline_s``; ``speedup`` = baseline_s / b32's s_per_image (target ≥ 20);
+* ``postopt_paper_sil_b32``: the b32 run with the silhouette at 128² in the last 30 steps;
+  ``sil_ratio`` = its s_per_image / b32's (target ≤ 4).
+
+Each time is the best of two runs (the machine may be shared). Quick mode (checks that it runs; figures
+not comparable): 12 steps, batch 4, ResNet-18, silhouette 64² in
+the last 3 steps. ``BENCH_DEVICE=cuda`` runs the cases on the GPU.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bench.harness import machine_load, run_isolated
+
+__all__ = ["run_evaluate"]
+
+FULL = {
+    "steps": 150,
+    "batch": 32,
+    "sil_steps": 30,
+    "sil_res": 128,
+    "backbone": "resnet50",
+    "crop": 256,
+    "repeats": 2,
+}
+QUICK = {
+    "steps": 12,
+    "batch": 4,
+    "sil_steps": 3,
+    "sil_res": 64,
+    "backbone": "resnet18",
+    "crop": 128,
+    "repeats": 2,
+}
+WIDTH, HEIGHT = 512, 384
+OBJECTS = ("boxmedium", "stool")
+
+
+def _sizes(quick: bool) -> dict:
+    return QUICK if quick else FULL
+
+
+def _device() -> torch.device:
+    return torch.device(os.environ.get("BENCH_DEVICE", "cpu"))
+
+
+def _instances(body, count: int, seed: int = 3):
+    from hoi.instance import HOIInstance
+    from hoi.rotations import axis_angle_to_matrix
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(count):
+        pose = axis_angle_to_matrix(torch.tensor(0.15 * rng.normal(size=(22, 3)))).numpy()
+        pose[0] = axis_angle_to_matrix(torch.tensor([np.pi, 0.0, 0.0] + 0.1 * rng.normal(size=3))).numpy()
+        out.append(
+            HOIInstance(
+                instance_id=f"b{i}",
+                body_model=body.name,
+                shape=0.5 * rng.normal(size=body.shape_dim),
+                pose=pose,
+                t_hoi=np.array([0.0, 0.1, 3.0]) + 0.1 * rng.normal(size=3),
+                object_name=OBJECTS[i % len(OBJECTS)],
+                R_rel=axis_angle_to_matrix(torch.tensor(rng.normal(size=3))).numpy(),
+                t_rel=np.array([0.0, -0.2, 0.4]) + 0.05 * rng.normal(size=3),
+            )
+        )
+    return out
+
+
+def _templates() -> dict:
+    from hoi.objects import make_default_object
+
+    return {n: make_default_object(n) for n in OBJECTS}
+
+
+def case_prepare(folder: str, quick: bool) -> dict:
+    """Latent space, model weights and one batch (inputs, observations, start) into ``folder``."""
+    from hoi.body import build_body_model
+    from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
+
+    t0 = time.perf_counter()
+    torch.manual_seed(0)
+    body = build_body_model("anny")
+    templates = _templates()
+    space, _ = build_latent_space(_instances(body, 80), body, templates, LatentBuildConfig(k=32))
+    save_latent(space, Path(folder) / "latent.safetensors")
+    model = _model(folder, quick)
+    torch.save(model.state_dict(), Path(folder) / "model.pt")
+    torch.save(_batch(model, templates, _sizes(quick)["batch"], quick), Path(folder) / "batch.pt")
+    return {"prepare_s": time.perf_counter() - t0}
+
+
+def _model(folder: str, quick: bool):
+    from train.losses import LossConfig
+    from train.model import ModelConfig
+    from train.stackflow import StackFlow
+
+    cfg = ModelConfig(backbone=_sizes(quick)["backbone"])
+    torch.manual_seed(0)
+    return StackFlow.from_config(cfg, LossConfig(), Path(folder) / "latent.safetensors", "anny").eval()
+
+
+def _batch(model, templates, B: int, quick: bool) -> dict:
+    """Inputs, observations (as tensors) and the perturbed start for B images."""
+    import cv2
+
+    from hoi.body.base import BodyOutput
+    from hoi.body.body25 import body25
+    from hoi.rotations import axis_angle_to_matrix, matrix_to_rot6d
+    from train.losses import evaluate_body, gt_latent_targets
+
+    rng = np.random.default_rng(5)
+    inst = _instances(model.body, B, seed=11)
+    K = np.array([[490.0, 0.0, WIDTH / 2], [0.0, 490.0, HEIGHT / 2], [0.0, 0.0, 1.0]])
+    f = lambda key: torch.tensor(np.stack([getattr(i, key) for i in inst]), dtype=torch.float32)  # noqa: E731
+    pose, shape, R_rel, t_rel, t_hoi = f("pose"), f("shape"), f("R_rel"), f("t_rel"), f("t_hoi")
+    labels = torch.tensor([model.object_names.index(i.object_name) for i in inst])
+    with torch.no_grad():
+        ev = evaluate_body(model.body, pose, shape, model.latent_body_anchor_indices)
+        verts, joints = ev.vertices + t_hoi[:, None], ev.joints + t_hoi[:, None]
+        kp3 = body25(model.body, BodyOutput(vertices=verts, joints=joints))
+        gamma, _ = gt_latent_targets(model.body, model.latent, pose, shape, R_rel, t_rel, labels)
+    Kt = torch.tensor(K, dtype=torch.float32)
+    proj = lambda p: (p @ Kt.T)[..., :2] / (p @ Kt.T)[..., 2:]  # noqa: E731
+    noise = torch.tensor(rng.normal(size=(B, 25, 2)), dtype=torch.float32)
+    keypoints = torch.cat([proj(kp3) + noise, torch.ones(B, 25, 1)], dim=-1)
+    x3d, x2d, person, obj = [], [], [], []
+    for b, i in enumerate(inst):
+        tpl = templates[i.object_name]
+        R_obj, t_obj = i.object_pose()
+        pts = tpl.vertices[rng.integers(0, len(tpl.vertices), 64 * 64)]
+        x3d.append(pts)
+        cam = pts @ R_obj.T + t_obj
+        x2d.append(proj(torch.tensor(cam, dtype=torch.float32)).numpy() + rng.normal(size=(4096, 2)))
+        masks = []
+        for v in (verts[b].numpy(), tpl.vertices @ R_obj.T + t_obj):
+            uv = proj(torch.tensor(v, dtype=torch.float32)).numpy().astype(np.int32)
+            m = np.zeros((HEIGHT, WIDTH), np.uint8)
+            cv2.fillConvexPoly(m, cv2.convexHull(uv), 1)
+            masks.append(m.astype(np.float32))
+        person.append(masks[0])
+        obj.append(masks[1] * (1 - masks[0]))
+    S = _sizes(quick)["crop"]
+    turn = axis_angle_to_matrix(torch.tensor([0.0, float(np.deg2rad(10.0)), 0.0])).float()
+    return {
+        "inputs": {
+            "image": torch.randn(B, 3, S, S, generator=torch.Generator().manual_seed(1)),
+            "object_label": labels,
+            "box_center": torch.tensor([[WIDTH / 2, HEIGHT / 2]] * B),
+            "box_size": torch.full((B,), 300.0),
+            "focal": torch.tensor([[490.0, 490.0]] * B),
+            "principal": torch.tensor([[WIDTH / 2, HEIGHT / 2]] * B),
+        },
+        "obs": {
+            "K": Kt.expand(B, 3, 3).clone(),
+            "keypoints": keypoints,
+            "x3d": torch.tensor(np.stack(x3d), dtype=torch.float32),
+            "x2d": torch.tensor(np.stack(x2d), dtype=torch.float32),
+            "w2d": torch.full((B, 4096, 2), 0.015),
+            "person_mask": torch.tensor(np.stack(person)),
+            "object_mask": torch.tensor(np.stack(obj)),
+        },
+        "init": {
+            "shape": shape,
+            "theta": matrix_to_rot6d(pose).reshape(B, 132),
+            "gamma": gamma.float(),
+            "t_hoi": t_hoi,
+            "R_rel": R_rel @ turn,
+            "t_rel": t_rel + torch.tensor([0.05, 0.0, 0.0]),
+        },
+    }
+
+
+def _load(folder: str, quick: bool, B: int):
+    from train.observations import Observations
+
+    dev = _device()
+    model = _model(folder, quick)
+    model.load_state_dict(torch.load(Path(folder) / "model.pt", weights_only=True))
+    data = torch.load(Path(folder) / "batch.pt", weights_only=True)
+    cut = lambda d: {k: v[:B].to(dev) for k, v in d.items()}  # noqa: E731
+    obs = Observations(**cut(data["obs"]))
+    meshes = {n: (t.vertices, t.faces) for n, t in _templates().items()}
+    return model.to(dev), cut(data["inputs"]), obs, cut(data["init"]), meshes
+
+
+def _sync() -> None:
+    if _device().type == "cuda":
+        torch.cuda.synchronize()
+
+
+def case_postopt(folder: str, quick: bool, batch: int, offset_form: str, silhouette: bool) -> dict:
+    """The best of ``repeats`` timed post-optimisations (after a 2-step warm-up): s_per_image, steps run."""
+    from dataclasses import replace
+
+    from train.evaluate import postopt_config
+    from train.postopt import postoptimise
+
+    z = _sizes(quick)
+    model, inputs, obs, init, meshes = _load(folder, quick, batch)
+    cfg = postopt_config("paper", silhouette)
+    cfg = replace(
+        cfg, stages=1, steps=z["steps"], early_stop_rtol=0.0, offset_form=offset_form,
+        silhouette_steps=z["sil_steps"], silhouette_resolution=z["sil_res"],
+    )  # fmt: skip
+    postoptimise(
+        model, inputs, obs, replace(cfg, steps=2, silhouette_steps=1), init=init, object_meshes=meshes
+    )
+    seconds, res = float("inf"), None
+    for _ in range(z["repeats"]):  # the best run: the machine may be shared
+        _sync()
+        t0 = time.perf_counter()
+        res = postoptimise(model, inputs, obs, cfg, init=init, object_meshes=meshes)
+        _sync()
+        seconds = min(seconds, time.perf_counter() - t0)
+    return {
+        "s_per_image": seconds / batch,
+        "batch": batch,
+        "steps": res.steps,
+        "silhouette_s_per_image": res.seconds_silhouette / batch,
+    }
+
+
+def case_floor(folder: str, quick: bool) -> dict:
+    """``steps`` forward + backward passes of the body model alone (the mesh and the anchors) at the batch."""
+    from train.losses import evaluate_body
+
+    z = _sizes(quick)
+    model, _, _, init, _ = _load(folder, quick, z["batch"])
+    theta = init["theta"].clone().requires_grad_(True)
+
+    def step():
+        ev = evaluate_body(model.body, theta, init["shape"], model.latent_body_anchor_indices)
+        (ev.vertices.square().mean() + ev.anchors.square().mean()).backward()
+
+    step()
+    best = float("inf")
+    for _ in range(z["repeats"]):
+        _sync()
+        t0 = time.perf_counter()
+        for _ in range(z["steps"]):
+            step()
+        _sync()
+        best = min(best, time.perf_counter() - t0)
+    return {"s_per_image": best / z["batch"], "batch": z["batch"], "steps": z["steps"]}
+
+
+def run_evaluate(quick: bool = False) -> dict:
+    """All evaluate cases; returns {case: entry} in the core suite's shape."""
+    z = _sizes(quick)
+    B = z["batch"]
+    load = machine_load()
+    with tempfile.TemporaryDirectory(prefix="bench-evaluate-") as tmp:
+        prep = run_isolated("bench.evaluate:case_prepare", tmp, quick)
+        floor = run_isolated("bench.evaluate:case_floor", tmp, quick)
+        b32 = run_isolated("bench.evaluate:case_postopt", tmp, quick, B, "factored", False)
+        b1 = run_isolated("bench.evaluate:case_postopt", tmp, quick, 1, "factored", False)
+        dense = run_isolated("bench.evaluate:case_postopt", tmp, quick, 1, "dense_l1", False)
+        sil = run_isolated("bench.evaluate:case_postopt", tmp, quick, B, "factored", True)
+    ours = b32["s_per_image"]
+    note = (
+        f"{'quick: ' if quick else ''}{z['steps']} steps, batch {B}, {z['backbone']}, device "
+        f"{os.environ.get('BENCH_DEVICE', 'cpu')}, 1-min load {load:.1f} on {os.cpu_count()} CPUs; "
+        f"prepared in {prep['prepare_s']:.0f} s"
+    )
+    return {
+        "postopt_paper_b32": {
+            **b32, "ours_s": ours, "floor_s": floor["s_per_image"],
+            "floor_ratio": ours / floor["s_per_image"], "note": note,
+        },
+        "postopt_paper_b1": {**b1, "ours_s": b1["s_per_image"], "speedup": b1["s_per_image"] / ours},
+        "postopt_dense_baseline": {
+            **dense, "baseline_s": dense["s_per_image"], "ours_s": ours,
+            "speedup": dense["s_per_image"] / ours,
+        },
+        "postopt_paper_sil_b32": {
+            **sil, "ours_s": sil["s_per_image"], "sil_ratio": sil["s_per_image"] / ours,
+            "silhouette_res": z["sil_res"], "silhouette_steps": z["sil_steps"],
+        },
+    }  # fmt: skip
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(json.dumps(run_evaluate(quick="--quick" in sys.argv), indent=2))

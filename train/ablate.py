@@ -1,0 +1,137 @@
+"""``invoke ablate``: the post-optimisation ablation (paper Table 4) plus the silhouette and release rows.
+
+Rows, each one :func:`train.evaluate.evaluate` run on the same samples into ``out/<row>/``:
+
+=================  ==========================================================================
+``none``           no post-optimisation (the network mode)
+``offset``         paper recipe with ``w_coor=0`` (L_HO-offset, keypoints and posteriors)
+``coor``           paper recipe with ``w_offset=0`` (L_2D–3D, keypoints and posteriors)
+``both``           the paper recipe as configured (``configs/eval/paper.yaml``)
+``both_silhouette`` the paper recipe + the silhouette term in the late stage
+``release``        the release recipe (``configs/eval/release.yaml``)
+=================  ==========================================================================
+
+Weights are switched off through :func:`train.evaluate.postopt_config` overrides (the YAML keys), and the
+caller's ``overrides`` apply to every row (e.g. ``steps=50``). The table (Chamfer cm, mean ± std, SMPL /
+object, HOI-aligned and not, all samples and visible ratio > 0.3, and seconds per image) is written as
+``ablation.md``, ``ablation.json`` and ``report.html`` / ``report.md`` in ``out``, and returned.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+__all__ = ["ROWS", "ablate", "ablate_main", "ablation_table", "format_ablation"]
+
+# name → (label, recipe, silhouette, overrides of the recipe's YAML)
+ROWS: dict[str, tuple[str, str, bool, tuple[str, ...]]] = {
+    "none": ("no optimisation", "none", False, ()),
+    "offset": ("L_offset only", "paper", False, ("w_coor=0",)),
+    "coor": ("L_2D-3D only", "paper", False, ("w_offset=0",)),
+    "both": ("both (paper)", "paper", False, ()),
+    "both_silhouette": ("both + silhouette", "paper", True, ()),
+    "release": ("release recipe", "release", False, ()),
+}
+_CELLS = (("hoi", "human"), ("hoi", "object"), ("none", "human"), ("none", "object"))
+
+
+def _cell(block: dict | None, align: str, part: str):
+    stats = (block or {}).get(align, {}).get(part, {})
+    return (stats["mean"], stats["std"]) if stats.get("n") else None
+
+
+def ablation_table(results: dict[str, dict], threshold: float = 0.3):
+    """A :class:`train.report.ReportTable` of the rows' summaries (the last stage of each)."""
+    from train.report import ReportTable
+
+    columns = ["row", "visible"] + [
+        (("HOI aligned" if a == "hoi" else "w/o aligned"), "SMPL" if p == "human" else "Object")
+        for a, p in _CELLS
+    ]
+    columns.append("s / image")
+    rows = []
+    for name, summary in results.items():
+        stage = "post" if ROWS[name][1] != "none" else "init"
+        sec = summary.get("seconds_per_image", {})
+        total = sum(v for v in (sec.get("inference"), sec.get("postopt")) if v is not None)
+        for subset, visible in (("all", False), (f"visible>{threshold:g}", True)):
+            block = summary.get(subset, {}).get(stage)
+            rows.append([ROWS[name][0], visible, *(_cell(block, a, p) for a, p in _CELLS), total])
+    return ReportTable(
+        "Post-optimisation ablation",
+        columns,
+        rows,
+        f"Chamfer distance, cm, mean ± std; visible √ = visible ratio > {threshold:g}; seconds per image = "
+        "inference + post-optimisation.",
+    )
+
+
+def format_ablation(table) -> str:
+    """The table as Markdown (the printed form)."""
+    from train.report import _table_md
+
+    return _table_md(table)
+
+
+def _check_rows(rows) -> None:
+    unknown = [r for r in rows if r not in ROWS]
+    if unknown:
+        raise ValueError(f"ablate: unknown rows {unknown}; expected some of {list(ROWS)}")
+
+
+def ablate(model, data, cfg, out: str | Path, *, overrides=(), rows=tuple(ROWS)) -> dict[str, dict]:
+    """Run the ``rows`` (names of :data:`ROWS`) with the base :class:`train.evaluate.EvalConfig` ``cfg``
+    on ``data`` (a suite dataset); write the table files into ``out``; returns {row: summary}."""
+    from hoi.io.atomic import atomic_write_json, atomic_write_text
+    from train.evaluate import evaluate, postopt_config
+    from train.report import write_report
+
+    _check_rows(rows)
+    out = Path(out)
+    results: dict[str, dict] = {}
+    for name in rows:
+        _, recipe, silhouette, extra = ROWS[name]
+        pcfg = postopt_config(recipe, silhouette, [*overrides, *extra]) if recipe != "none" else None
+        row_cfg = replace(cfg, recipe=recipe, silhouette=silhouette, postopt=pcfg, save_meshes=False)
+        results[name] = evaluate(model, data, row_cfg, out=out / name)
+    table = ablation_table(results, cfg.visible_threshold)
+    text = format_ablation(table)
+    atomic_write_text(out / "ablation.md", text)
+    atomic_write_json(
+        out / "ablation.json",
+        {"rows": {n: {"label": ROWS[n][0], "summary": s} for n, s in results.items()},
+         "overrides": list(overrides)},
+    )  # fmt: skip
+    write_report(out, title="Post-optimisation ablation", tables=[table], samples=[])
+    return results
+
+
+def ablate_main(
+    checkpoint: str | Path,
+    data: str | Path,
+    limit: int | None = None,
+    out: str | Path | None = None,
+    *,
+    observations: str = "simulated",
+    overrides=(),
+    rows=tuple(ROWS),
+    device: str = "cpu",
+) -> dict[str, dict]:
+    """``invoke ablate``: load the checkpoint and run :func:`ablate` on a suite dataset (``suite:PATH`` or
+    PATH); ``out`` defaults to ``<run>/eval/ablation``. Prints the table."""
+    from train.evaluate import EvalConfig, load_model
+
+    _check_rows(rows)
+    model, run_cfg = load_model(checkpoint, device)
+    crop = run_cfg.data.crop
+    cfg = EvalConfig(
+        recipe="none", observations=observations, limit=limit, crop_size=crop.size, crop_padding=crop.padding,
+        release_normalisation=crop.release_normalisation, device=device,
+    )  # fmt: skip
+    if out is None:
+        out = Path(checkpoint).resolve().parent.parent / "eval" / "ablation"
+    path = Path(str(data).removeprefix("suite:"))
+    results = ablate(model, path, cfg, out, overrides=overrides, rows=rows)
+    print(format_ablation(ablation_table(results, cfg.visible_threshold)))
+    return results
