@@ -487,16 +487,21 @@ def keypoints(c, images, out, pattern="*.jpg"):
     print(f"wrote {len(written)} keypoint files to {out}")
 
 
-@task(help={"out": "output folder (default out/demo)", "quick": "fewer, smaller views"})
-def demo(c, out="out/demo", quick=False):
-    """The main job on the embedded default: render a small synthetic HOI dataset with its contact sheet."""
-    from hoi.config import flag_overrides, load_config
-    from render.pipeline import render_dataset
+@task(
+    help={
+        "quick": "the smoke-test sizes (configs/demo/quick.yaml, about a minute): every stage runs, every file is written",
+        "out": "output folder (default runs/demo, or runs/demo-quick with --quick)",
+        "set_": "key=value override of any DemoConfig field (configs/demo/full.yaml); repeatable",
+    },
+    iterable=["set_"],
+)
+def demo(c, quick=False, out=None, set_=None):
+    """The main job, end to end on the embedded world: render captured (rig, path-traced) and augmented sets,
+    fit the latent space, train two models, evaluate every recipe, write runs/demo/report.html (resumable)."""
+    from hoi.config import split_overrides
+    from train.demo import load_demo_config, run_demo
 
-    sizes = ["instances=4", "views=4", "resolution=[256,192]"] if quick else ["instances=16", "views=12"]
-    overrides = [*flag_overrides(RenderConfig, {"out": out}), *sizes]
-    cfg = load_config(RenderConfig, ROOT / "configs" / "render.yaml", overrides)
-    summary = render_dataset(cfg)
-    _print_summary("demo", summary)
-    latent(c, dataset=out, out=str(Path(out) / "latent.safetensors"))
-    print(f"\nLook at {summary.get('contact_sheet')} for sample views with their masks.")
+    overrides = split_overrides(set_ or [])
+    if out is not None:
+        overrides.append(f"out={out}")
+    run_demo(load_demo_config(quick, overrides))

@@ -16,9 +16,19 @@ optimisation (the GT with the object moved by 5 cm and turned by 10°). Every ca
 * ``postopt_paper_sil_b32``: the b32 run with the silhouette at 128² in the last 30 steps;
   ``sil_ratio`` = its s_per_image / b32's (target ≤ 4).
 
-Each time is the best of two runs (the machine may be shared). Quick mode (checks that it runs; figures
-not comparable): 12 steps, batch 4, ResNet-18, silhouette 64² in
-the last 3 steps. ``BENCH_DEVICE=cuda`` runs the cases on the GPU.
+Protocol: every case runs in one fresh process with one torch thread (``torch.set_num_threads(1)``), after
+a 2-step warm-up of each; the cases are interleaved (floor, b32, b1, dense, sil, then again) ``repeats``
+times and each keeps its best run, so a load spike hits one run of every case rather than one case. Each
+run is timed both as process CPU time (``time.process_time``, the primary figure: it is what a busy,
+shared machine distorts least) and wall time; the ratios are given for both (``*_wall``). The start of
+every post-optimisation carries the backbone's features (``init["features"]``, computed untimed, as the
+inference that gives the start has them), so the times are of the post-optimisation alone. The Mitsuba
+renderer keeps its own threads: the silhouette case's CPU time counts them all.
+
+Modes: ``full`` (above); ``medium``: 30 steps, batch 32, ResNet-50, the silhouette at 128² in the last 6
+steps (the same 1/5 of the run as 30 of 150); ``quick`` (checks that it runs; figures not comparable):
+12 steps, batch 4, ResNet-18, silhouette 64² in the last 3 steps. ``BENCH_DEVICE=cuda`` runs the cases
+on the GPU (then wall time is the figure).
 """
 
 from __future__ import annotations
@@ -53,12 +63,15 @@ QUICK = {
     "crop": 128,
     "repeats": 2,
 }
+MEDIUM = {**FULL, "steps": 30, "sil_steps": 6}
 WIDTH, HEIGHT = 512, 384
 OBJECTS = ("boxmedium", "stool")
 
 
-def _sizes(quick: bool) -> dict:
-    return QUICK if quick else FULL
+def _sizes(mode: bool | str) -> dict:
+    """The sizes of a mode: ``quick``, ``medium`` or ``full`` (True = quick, False = full)."""
+    mode = {True: "quick", False: "full"}.get(mode, mode)
+    return {"quick": QUICK, "medium": MEDIUM, "full": FULL}[mode]
 
 
 def _device() -> torch.device:
@@ -211,8 +224,17 @@ def _sync() -> None:
         torch.cuda.synchronize()
 
 
-def case_postopt(folder: str, quick: bool, batch: int, offset_form: str, silhouette: bool) -> dict:
-    """The best of ``repeats`` timed post-optimisations (after a 2-step warm-up): s_per_image, steps run."""
+def _timed(fn) -> tuple[float, float]:
+    """(CPU seconds of this process, wall seconds) of one call."""
+    _sync()
+    c0, w0 = time.process_time(), time.perf_counter()
+    fn()
+    _sync()
+    return time.process_time() - c0, time.perf_counter() - w0
+
+
+def _postopt_case(folder: str, quick, batch: int, offset_form: str, silhouette: bool):
+    """(run(steps) -> PostOptResult, batch) for one post-optimisation case; the features are precomputed."""
     from dataclasses import replace
 
     from train.evaluate import postopt_config
@@ -220,30 +242,22 @@ def case_postopt(folder: str, quick: bool, batch: int, offset_form: str, silhoue
 
     z = _sizes(quick)
     model, inputs, obs, init, meshes = _load(folder, quick, batch)
+    with torch.no_grad():  # the inference's part, not the post-optimisation's
+        init = {**init, "features": model.net.features(inputs["image"])}
     cfg = postopt_config("paper", silhouette)
     cfg = replace(
         cfg, stages=1, steps=z["steps"], early_stop_rtol=0.0, offset_form=offset_form,
         silhouette_steps=z["sil_steps"], silhouette_resolution=z["sil_res"],
     )  # fmt: skip
-    postoptimise(
-        model, inputs, obs, replace(cfg, steps=2, silhouette_steps=1), init=init, object_meshes=meshes
-    )
-    seconds, res = float("inf"), None
-    for _ in range(z["repeats"]):  # the best run: the machine may be shared
-        _sync()
-        t0 = time.perf_counter()
-        res = postoptimise(model, inputs, obs, cfg, init=init, object_meshes=meshes)
-        _sync()
-        seconds = min(seconds, time.perf_counter() - t0)
-    return {
-        "s_per_image": seconds / batch,
-        "batch": batch,
-        "steps": res.steps,
-        "silhouette_s_per_image": res.seconds_silhouette / batch,
-    }
+
+    def run(steps: int | None = None):
+        c = cfg if steps is None else replace(cfg, steps=steps, silhouette_steps=min(1, cfg.silhouette_steps))
+        return postoptimise(model, inputs, obs, c, init=init, object_meshes=meshes)
+
+    return run
 
 
-def case_floor(folder: str, quick: bool) -> dict:
+def _floor_case(folder: str, quick):
     """``steps`` forward + backward passes of the body model alone (the mesh and the anchors) at the batch."""
     from train.losses import evaluate_body
 
@@ -255,48 +269,83 @@ def case_floor(folder: str, quick: bool) -> dict:
         ev = evaluate_body(model.body, theta, init["shape"], model.latent_body_anchor_indices)
         (ev.vertices.square().mean() + ev.anchors.square().mean()).backward()
 
-    step()
-    best = float("inf")
-    for _ in range(z["repeats"]):
-        _sync()
-        t0 = time.perf_counter()
-        for _ in range(z["steps"]):
+    def run(steps: int | None = None):
+        for _ in range(z["steps"] if steps is None else steps):
             step()
-        _sync()
-        best = min(best, time.perf_counter() - t0)
-    return {"s_per_image": best / z["batch"], "batch": z["batch"], "steps": z["steps"]}
+
+    return run
 
 
-def run_evaluate(quick: bool = False) -> dict:
-    """All evaluate cases; returns {case: entry} in the core suite's shape."""
+def case_rounds(folder: str, quick, threads: int = 1) -> dict:
+    """Every timed case, interleaved ``repeats`` times in this process; the best CPU and wall time of each."""
+    torch.set_num_threads(threads)
     z = _sizes(quick)
+    B = z["batch"]
+    cases = {
+        "floor": _floor_case(folder, quick),
+        "b32": _postopt_case(folder, quick, B, "factored", False),
+        "b1": _postopt_case(folder, quick, 1, "factored", False),
+        "dense": _postopt_case(folder, quick, 1, "dense_l1", False),
+        "sil": _postopt_case(folder, quick, B, "factored", True),
+    }
+    for run in cases.values():  # warm-up: allocator, lazy imports, the renderer's first scene
+        run(2)
+    best = {name: [float("inf"), float("inf")] for name in cases}
+    last: dict = {}
+    for _ in range(z["repeats"]):
+        for name, run in cases.items():
+            out = []
+            cpu, wall = _timed(lambda: out.append(run()))  # noqa: B023
+            best[name] = [min(best[name][0], cpu), min(best[name][1], wall)]
+            last[name] = out[0]
+    batch = {"floor": B, "b32": B, "b1": 1, "dense": 1, "sil": B}
+    res = {}
+    for name in cases:
+        entry = {"s_per_image": best[name][0] / batch[name], "wall_s_per_image": best[name][1] / batch[name]}
+        entry.update(batch=batch[name], steps=z["steps"])
+        if last[name] is not None:
+            entry["steps"] = last[name].steps
+            entry["silhouette_s_per_image"] = last[name].seconds_silhouette / batch[name]
+        res[name] = entry
+    return res
+
+
+def run_evaluate(quick: bool = False, mode: str | None = None) -> dict:
+    """All evaluate cases; returns {case: entry} in the core suite's shape. ``mode`` (quick, medium, full)
+    overrides ``quick``."""
+    mode = mode or ("quick" if quick else "full")
+    z = _sizes(mode)
     B = z["batch"]
     load = machine_load()
     with tempfile.TemporaryDirectory(prefix="bench-evaluate-") as tmp:
-        prep = run_isolated("bench.evaluate:case_prepare", tmp, quick)
-        floor = run_isolated("bench.evaluate:case_floor", tmp, quick)
-        b32 = run_isolated("bench.evaluate:case_postopt", tmp, quick, B, "factored", False)
-        b1 = run_isolated("bench.evaluate:case_postopt", tmp, quick, 1, "factored", False)
-        dense = run_isolated("bench.evaluate:case_postopt", tmp, quick, 1, "dense_l1", False)
-        sil = run_isolated("bench.evaluate:case_postopt", tmp, quick, B, "factored", True)
-    ours = b32["s_per_image"]
+        prep = run_isolated("bench.evaluate:case_prepare", tmp, mode)
+        r = run_isolated("bench.evaluate:case_rounds", tmp, mode)
+    load_after = machine_load()
+    floor, b32, b1, dense, sil = (r[k] for k in ("floor", "b32", "b1", "dense", "sil"))
+    ours, ours_w = b32["s_per_image"], b32["wall_s_per_image"]
     note = (
-        f"{'quick: ' if quick else ''}{z['steps']} steps, batch {B}, {z['backbone']}, device "
-        f"{os.environ.get('BENCH_DEVICE', 'cpu')}, 1-min load {load:.1f} on {os.cpu_count()} CPUs; "
-        f"prepared in {prep['prepare_s']:.0f} s"
+        f"{mode}: {z['steps']} steps, batch {B}, {z['backbone']}, device "
+        f"{os.environ.get('BENCH_DEVICE', 'cpu')}, 1 thread, CPU time (wall in *_wall), best of "
+        f"{z['repeats']} interleaved; 1-min load {load:.1f} before, {load_after:.1f} after, on "
+        f"{os.cpu_count()} CPUs; prepared in {prep['prepare_s']:.0f} s"
     )
     return {
         "postopt_paper_b32": {
             **b32, "ours_s": ours, "floor_s": floor["s_per_image"],
-            "floor_ratio": ours / floor["s_per_image"], "note": note,
+            "floor_ratio": ours / floor["s_per_image"],
+            "floor_ratio_wall": ours_w / floor["wall_s_per_image"], "note": note,
         },
-        "postopt_paper_b1": {**b1, "ours_s": b1["s_per_image"], "speedup": b1["s_per_image"] / ours},
+        "postopt_paper_b1": {
+            **b1, "ours_s": b1["s_per_image"], "speedup": b1["s_per_image"] / ours,
+            "speedup_wall": b1["wall_s_per_image"] / ours_w,
+        },
         "postopt_dense_baseline": {
             **dense, "baseline_s": dense["s_per_image"], "ours_s": ours,
-            "speedup": dense["s_per_image"] / ours,
+            "speedup": dense["s_per_image"] / ours, "speedup_wall": dense["wall_s_per_image"] / ours_w,
         },
         "postopt_paper_sil_b32": {
             **sil, "ours_s": sil["s_per_image"], "sil_ratio": sil["s_per_image"] / ours,
+            "sil_ratio_wall": sil["wall_s_per_image"] / ours_w,
             "silhouette_res": z["sil_res"], "silhouette_steps": z["sil_steps"],
         },
     }  # fmt: skip
@@ -306,4 +355,5 @@ if __name__ == "__main__":
     import json
     import sys
 
-    print(json.dumps(run_evaluate(quick="--quick" in sys.argv), indent=2))
+    mode = next((m for m in ("quick", "medium", "full") if f"--{m}" in sys.argv), "full")
+    print(json.dumps(run_evaluate(mode=mode), indent=2))

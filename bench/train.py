@@ -8,11 +8,13 @@ the latent space fitted on it (:func:`train.pca.run_pca`); every case then runs 
   AdamW) = ``ours_s``, against the raw backbone (the same torchvision ResNet, same batch and resolution:
   forward, a scalar of the features, backward, AdamW) = ``baseline_s``; ``overhead = ours_s / baseline_s − 1``
   (target ≤ 0.30). ``model_s`` is the model's own step without the trainer (losses, backward, AdamW), so
-  ``trainer_overhead = ours_s / model_s − 1`` is the trainer's share. They are timed in turn and the
-  medians compared, so load on the machine hits all three.
+  ``trainer_overhead = ours_s / model_s − 1`` is the trainer's share. Protocol: one thread, CPU time of the
+  process (``time.process_time``), the three interleaved, best of N (3 quick, 5 full), so that other load
+  on the machine barely moves the ratio; ``*_wall_s`` / ``overhead_wall`` are the medians of a wall-clock
+  pass at the default thread count, and ``images_per_s`` (what the loader must sustain) comes from it.
 * ``loader``: ``images_per_s`` of the training DataLoader (``data.num_workers`` processes, worker start-up
-  included) on 512×384 renders, and ``ratio`` = that over what ``train_step`` consumes (``batch / ours_s``;
-  target ≥ 2).
+  included) on 512×384 renders, and ``ratio`` = that over what ``train_step`` consumes (its wall-clock
+  ``images_per_s``; target ≥ 2).
 * ``fwd``: ``s_per_image`` of ``StackFlow.predict`` (the mode, no post-optimisation), eval mode, no grad.
 """
 
@@ -106,29 +108,54 @@ def case_train_step(folder: str, quick: bool) -> dict:
 
     ours()  # warm-up: ActNorm's data-dependent initialisation, allocator, kernels
     baseline()
-    repeats = 2 if quick else 3
-    t_ours, t_base, t_model = [], [], []
-    for _ in range(repeats):
-        for fn, out in ((ours, t_ours), (baseline, t_base), (model_only, t_model)):
-            t0 = time.perf_counter()
-            fn()
-            out.append(time.perf_counter() - t0)
-    o, b, m = statistics.median(t_ours), statistics.median(t_base), statistics.median(t_model)
+    model_only()
+    fns = {"ours": ours, "baseline": baseline, "model": model_only}
+    threads = torch.get_num_threads()
+    # The fair comparison: one thread, CPU time of this process (time.process_time), the three interleaved,
+    # best of N. One thread and CPU time make the ratio insensitive to what else runs on the machine (other
+    # processes only steal wall time); interleaving exposes all three to the same cache and allocator state;
+    # the minimum is the least disturbed run.
+    torch.set_num_threads(1)
+    try:
+        cpu = _interleaved(fns, 3 if quick else 5, time.process_time)
+    finally:
+        torch.set_num_threads(threads)
+    # Wall clock at the default thread count, for the throughput the loader must sustain (median).
+    wall = _interleaved(fns, 2 if quick else 3, time.perf_counter)
+    o, b, m = (min(cpu[k]) for k in ("ours", "baseline", "model"))
+    ow, bw = (statistics.median(wall[k]) for k in ("ours", "baseline"))
     return {
         "ours_s": o,
         "baseline_s": b,
         "overhead": o / b - 1.0,
         "model_s": m,
         "trainer_overhead": o / m - 1.0,
+        "protocol": "1 thread, time.process_time, interleaved, best of N",
         "batch": int(image.shape[0]),
         "resolution": int(image.shape[-1]),
         "backbone": cfg.model.backbone,
-        "images_per_s": image.shape[0] / o,
-        "ours_runs": t_ours,
-        "baseline_runs": t_base,
-        "model_runs": t_model,
-        "threads": torch.get_num_threads(),
+        "ours_runs": cpu["ours"],
+        "baseline_runs": cpu["baseline"],
+        "model_runs": cpu["model"],
+        "ours_wall_s": ow,
+        "baseline_wall_s": bw,
+        "overhead_wall": ow / bw - 1.0,
+        "images_per_s": image.shape[0] / ow,
+        "ours_wall_runs": wall["ours"],
+        "baseline_wall_runs": wall["baseline"],
+        "threads": threads,
     }
+
+
+def _interleaved(fns: dict, repeats: int, clock) -> dict[str, list[float]]:
+    """``repeats`` rounds, each timing every function once in turn with ``clock``: {name: [seconds]}."""
+    runs: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = clock()
+            fn()
+            runs[name].append(clock() - t0)
+    return runs
 
 
 def case_loader(folder: str, quick: bool) -> dict:
@@ -183,12 +210,13 @@ def run_train(quick: bool = False) -> dict:
         step = run_isolated("bench.train:case_train_step", tmp, quick)
         loader = run_isolated("bench.train:case_loader", tmp, quick)
         fwd = run_isolated("bench.train:case_fwd", tmp, quick)
-    consumed = step["batch"] / step["ours_s"]
+    consumed = step["images_per_s"]  # wall clock at the default thread count
     loader["consumed_images_per_s"] = consumed
     loader["ratio"] = loader["images_per_s"] / consumed
     step["note"] = (
         "cpu_small.yaml; baseline = the raw backbone's forward + backward + AdamW at the same batch and "
-        f"resolution; set prepared in {prep['prepare_s']:.0f} s"
+        "resolution; overhead from one-thread CPU time (best of N, interleaved), overhead_wall from the "
+        f"median wall clock at {step['threads']} threads; set prepared in {prep['prepare_s']:.0f} s"
     )
     return {"train_step": step, "loader": loader, "fwd": fwd}
 

@@ -9,9 +9,10 @@ line twice), shows progress and builds the summary.
 Guarantees, as for the local pipeline: the same bytes (the renderer is the same code with one torch
 thread per process; each instance's randomness comes from (seed, instance id)); an actor process that
 dies is restarted and its calls retried (``max_restarts`` / ``max_task_retries``), and the instance's
-temporary folder is cleared by the retry; a killed driver resumes from the manifest. An instance that
-raises is reported with its key (``{key: "ErrorType: message"}``) and the others go on; the run then
-raises :class:`InstanceFailures` after the manifest and summary are written.
+temporary folder is cleared by the retry; an actor past its restarts gets no more calls, and what is
+left when every actor is gone is reported as failed; a killed driver resumes from the manifest. An
+instance that raises is reported with its key (``{key: "ErrorType: message"}``) and the others go on;
+the run then raises :class:`InstanceFailures` after the manifest and summary are written.
 
 ``ray_address``: None starts a local cluster (or uses the one this process already started with
 ``ray.init``), ``auto`` joins the cluster of this node (``ray start --head`` / ``--address``), and
@@ -30,6 +31,9 @@ __all__ = ["InstanceFailures", "RenderActor", "render_on_ray", "start_actors"]
 MAX_RESTARTS = 4  # actor process deaths survived (per actor)
 MAX_TASK_RETRIES = 3  # retries of one call after its actor died
 IN_FLIGHT = 2  # calls queued per actor: the next instance starts while the driver records the last
+ACTOR_PROBE_S = (
+    120  # how long a failed actor may take to restart (it rebuilds its renderer) before it counts as gone
+)
 
 
 class InstanceFailures(RuntimeError):
@@ -102,10 +106,19 @@ def render_on_ray(
     started = _connect(cfg.ray_address)
     actors = start_actors(cfg, factory=factory)
     queue, pending, failed = deque(keys), {}, {}
+    dead: set[int] = set()  # actors past their restarts: a call to one fails at once, so none is sent
 
     def submit(i: int) -> None:
         key = queue.popleft()
         pending[actors[i].render.remote(key, str(out_dir))] = (key, i)
+
+    def alive(i: int) -> bool:
+        """After a failed call: whether actor ``i`` came back (it may have restarts left) or is gone."""
+        try:
+            ray.get(actors[i].pid.remote(), timeout=ACTOR_PROBE_S)
+            return True
+        except RayError:
+            return False
 
     try:
         for _ in range(IN_FLIGHT):
@@ -117,14 +130,18 @@ def render_on_ray(
             key, i = pending.pop(ref)
             try:
                 status, _, value = ray.get(ref)
-            except RayError as err:  # the actor died more often than it may be restarted
+            except RayError as err:  # the call's retries ran out: its actor kept dying (or is gone)
                 status, value = "error", f"{type(err).__name__}: {str(err).splitlines()[0]}"
+                if not alive(i):
+                    dead.add(i)
             if status == "ok":
                 on_entry(value)
             else:
                 failed[key] = value
-            if queue:
+            if queue and i not in dead:
                 submit(i)
+        for key in queue:  # every actor is gone: the rest is reported, not silently dropped
+            failed[key] = f"RayActorError: no render actor left (each died more than {MAX_RESTARTS} times)"
     finally:
         for actor in actors:
             ray.kill(actor, no_restart=True)

@@ -273,8 +273,8 @@ def _copy_side_files(src: Path, out: Path) -> None:
 def convert_to_webdataset(src: str | Path, out: str | Path, shard_size: int = 256) -> dict:
     """A folder dataset (``invoke render`` layout) → tar shards of ``shard_size`` instances in ``out``.
 
-    Instances go in manifest (sorted id) order; a finished shard of the same content is kept. Returns
-    the index."""
+    Instances go in manifest (sorted id) order. Every shard is rewritten (the tar bytes are deterministic,
+    so a rerun writes the same files) and shards past the new count are removed. Returns the index."""
     src, out = Path(src), Path(out)
     if shard_size < 1:
         raise ValueError(f"shard_size: must be >= 1, got {shard_size}")

@@ -165,3 +165,38 @@ def test_demo_refuses_a_folder_with_other_settings(demo_data):
 
     with pytest.raises(ConfigError, match="train_instances"):
         run_demo(replace(demo_data, train_instances=3), stages=())
+
+
+@pytest.mark.e2e
+def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path):
+    """`invoke demo --quick` end to end: every stage runs and every file is written (the comparisons are
+    not meaningful at this size, so only their presence and form are checked). `invoke test --fast` skips it."""
+    from train.demo import STAGES, load_demo_config, run_demo
+
+    out = tmp_path / "demo"
+    results = run_demo(load_demo_config(quick=True, overrides=[f"out={out}"]))
+    names = {
+        "postopt_vs_none_smpl",
+        "postopt_vs_none_object",
+        "both_vs_offset_only",
+        "both_vs_2d3d_only",
+        "augmented_vs_real_only_smpl",
+        "augmented_vs_real_only_object",
+        "silhouette_vs_paper_object",
+    }
+    assert {c["name"] for c in results["comparisons"]} == names
+    for c in results["comparisons"]:
+        assert set(c) >= {"name", "metric", "baseline", "ours", "holds"}
+        assert np.isfinite(c["baseline"]) and np.isfinite(c["ours"]), c
+        assert c["holds"] == (c["ours"] < c["baseline"])
+    on_disk = json.loads((out / "results.json").read_text())
+    assert on_disk["comparisons"] == results["comparisons"]
+    assert on_disk["wall_s"] > 0 and on_disk["peak_rss_mb"] > 0
+    for name in STAGES:
+        assert (out / "stages" / f"{name}.json").is_file(), name
+    html = (out / "report.html").read_text()
+    assert "<canvas" in html or "<img" in html
+    assert not any(s in html for s in ('src="http', "src='http", 'href="http'))
+    # A second run resumes: every stage is skipped and the results are the same.
+    again = run_demo(load_demo_config(quick=True, overrides=[f"out={out}"]))
+    assert again["comparisons"] == results["comparisons"]

@@ -92,6 +92,12 @@ def test_summary_tables():
     assert s["visible>0.3"]["init"]["none"]["object"]["mean"] == pytest.approx(10.0)
     assert s["per_object"]["box"]["init"]["hoi"]["object"]["mean"] == pytest.approx(6.0)
     assert s["seconds_per_image"]["postopt"] == pytest.approx(1.0)
+    # The printed table follows the threshold of the summary (one row per subset at the mode).
+    from train.evaluate import format_summary
+
+    lines = format_summary(summarise(rows, 0.5)).splitlines()
+    assert [line.split()[0] for line in lines[1:3]] == ["all", "visible>0.5"]
+    assert lines[2].split()[2] == "1.00"  # only sample a (ratio 0.9) is above 0.5
 
 
 def test_evaluate_recipe_resumes(setup, tmp_path):
@@ -113,6 +119,20 @@ def test_evaluate_recipe_resumes(setup, tmp_path):
     lines2 = (tmp_path / SAMPLES_FILE).read_text().splitlines()
     assert len(lines2) == 4 and lines2[:2] == lines[:2]
     assert [json.loads(x)["sample_id"] for x in lines2] == [json.loads(x)["sample_id"] for x in lines]
+    # The recomputed rows are those of the uninterrupted run although their batch differs (seeded
+    # per sample; 3 steps stay short of the batch-level early stop). Float noise only (seen: ≤ 3e-5):
+    # BLAS results and Adam's eps against the 1/B-scaled gradients depend on the batch size; another
+    # seed or sample would move a Chamfer value by percents.
+    for old, new in zip(lines[2:], lines2[2:], strict=True):
+        a, b = json.loads(old), json.loads(new)
+        for stage in ("init", "post"):
+            for align in ("hoi", "none"):
+                for part in ("human", "object"):
+                    assert b[stage][align][part] == pytest.approx(a[stage][align][part], rel=1e-3), (
+                        stage,
+                        a,
+                        b,
+                    )
     assert again["samples"] == 4
     with pytest.raises(ValueError, match="other settings"):
         evaluate(setup["model"], setup["data"], replace(cfg, recipe="none"), out=tmp_path)

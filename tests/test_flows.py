@@ -301,3 +301,40 @@ def test_nflows_state_dict_keys():
     assert sorted(renamed) == sorted(ours)
     with pytest.raises(KeyError, match="unexpected key"):
         from_nflows_state_dict({"_transform.other": torch.zeros(1)})
+
+
+@pytest.mark.parametrize(("d", "c"), CONFIGS, ids=IDS)
+def test_repeats_and_shared_factors_change_nothing(d, c):
+    """``from_noise(z, c, repeats=R)`` equals passing ``c.repeat(R, 1)``, and a train step's three calls
+    inside ``shared_factors`` give the same values and gradients as three independent calls."""
+    from train.flows import shared_factors
+
+    flow, x, ctx = _ready(d, c)
+    flow.eval()
+    R = 3
+    z = torch.randn(R * x.shape[0], d, generator=_gen(11), dtype=DT)
+    torch.testing.assert_close(flow.from_noise(z, ctx, repeats=R), flow.from_noise(z, ctx.repeat(R, 1)))
+
+    def step():
+        flow.zero_grad()
+        total = (
+            flow.log_prob(x, ctx).sum()
+            + flow.mode(ctx).square().sum()
+            + flow.from_noise(z, ctx, repeats=R).square().sum()
+        )
+        total.backward()
+        return total.detach(), [p.grad.clone() for p in flow.parameters()]
+
+    plain, plain_grads = step()
+    with shared_factors(flow):
+        shared, shared_grads = step()
+    torch.testing.assert_close(shared, plain, rtol=1e-12, atol=0)
+    for a, b in zip(shared_grads, plain_grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    # Outside the scope nothing stays cached: a parameter change is seen at once (a leaked cache of L, U or
+    # of the context projection would give the old mode back).
+    with torch.no_grad():
+        before = flow.mode(ctx)
+        for p in flow.parameters():
+            p.add_(0.05)
+        assert not torch.allclose(flow.mode(ctx), before, atol=1e-6)

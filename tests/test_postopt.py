@@ -144,12 +144,33 @@ def test_early_stop_on_converged_loss(setup):
     assert res.steps == 2 * 6
 
 
-def test_multi_object_shares_one_human(setup):
-    cfg = replace(postopt_config("release"), stages=1, steps=5, multi_object=True, **NO_POSTERIOR)
-    res = postoptimise(setup["model"], setup["batch"], setup["obs"], cfg, init=setup["start"]["init"])
+@pytest.mark.parametrize("recipe", ["paper", "release"])
+def test_multi_object_shares_one_human(setup, recipe):
+    """Spec §11: element 0's betas, pose and t_hoi are every element's; R_rel, t_rel stay per element.
+    The second element starts with another shape, pose and pelvis, which must not leak into the human."""
+    from hoi.rotations import axis_angle_to_matrix, matrix_to_rot6d
+
+    init = {k: v.clone() for k, v in setup["start"]["init"].items()}
+    init["shape"][1] += 0.5
+    bend = axis_angle_to_matrix(torch.tensor([0.0, 0.0, 0.3])).float()
+    init["theta"][1] = matrix_to_rot6d(bend @ rot6d_matrices(init["theta"][1])).reshape(132)
+    init["t_hoi"][1] += torch.tensor([0.2, 0.0, 0.0])
+    cfg = replace(postopt_config(recipe), stages=1, steps=5, multi_object=True, **NO_POSTERIOR)
+    res = postoptimise(setup["model"], setup["batch"], setup["obs"], cfg, init=init)
     v = res.params["vertices"]
     torch.testing.assert_close(v[0], v[1])
+    torch.testing.assert_close(res.params["shape"][1], init["shape"][0])
+    torch.testing.assert_close(res.params["t_hoi"][0], res.params["t_hoi"][1])
     assert not torch.allclose(res.params["t_rel"][0], res.params["t_rel"][1])
+    # After 5 small steps the shared body is still element 0's start, not element 1's.
+    assert (res.params["t_hoi"][0] - init["t_hoi"][0]).norm() < 0.05
+
+
+def rot6d_matrices(theta: torch.Tensor) -> torch.Tensor:
+    """(132,) rot6d → (22, 3, 3)."""
+    from hoi.rotations import rot6d_to_matrix
+
+    return rot6d_to_matrix(theta.reshape(22, 6))
 
 
 @needs_reference_demo
@@ -215,3 +236,83 @@ def test_real_demo_inputs_through_the_paper_recipe(setup):
     first, last = res.history[0], res.history[-1]
     assert all(np.isfinite(v) for h in res.history for v in h.values())
     assert last["keypoints"] < first["keypoints"] and last["coor"] < first["coor"]
+
+
+def test_silhouette_crop_camera_and_targets():
+    """The silhouette crop: K' is K followed by the image → crop affine, the masks' HOI box sits centred
+    in the crop at side R / padding, and the cropped targets keep each mask's area and centroid."""
+    from train.observations import Observations
+    from train.postopt import _mask_targets, crop_camera
+
+    K = np.array([[500.0, 0.0, 321.3], [0.0, 480.0, 239.7], [0.0, 0.0, 1.0]])
+    person = np.zeros((480, 640), np.float32)
+    person[100:220, 300:351] = 1.0
+    obj = np.zeros_like(person)
+    obj[200:240, 340:420] = 1.0
+    R, pad = 32, 1.25
+    obs = Observations(
+        K=torch.tensor(K, dtype=torch.float32)[None],
+        person_mask=torch.from_numpy(person)[None],
+        object_mask=torch.from_numpy(obj)[None],
+    )
+    Kc, target = _mask_targets(obs, PostOptConfig(silhouette_resolution=R, silhouette_padding=pad))
+    box = (300, 100, 419, 239)  # the union's inclusive box
+    Kc_ref, A = crop_camera(box, K, R, pad)
+    np.testing.assert_allclose(Kc[0].double().numpy(), Kc_ref, rtol=1e-6)
+    to_crop = lambda uv: uv @ A[:, :2].T + A[:, 2]  # noqa: E731
+    pts = np.array([[0.1, -0.2, 2.0], [-0.3, 0.25, 3.5]])
+    uv, uvc = pts @ K.T, pts @ Kc_ref.T
+    np.testing.assert_allclose(uvc[:, :2] / uvc[:, 2:], to_crop(uv[:, :2] / uv[:, 2:]), atol=1e-9)
+    # The box's outer pixel edges land symmetric about the crop centre, its longer side R / padding wide.
+    edges = to_crop(np.array([[299.5, 99.5], [419.5, 239.5]]))
+    np.testing.assert_allclose(edges.mean(axis=0), [(R - 1) / 2] * 2, atol=1e-9)
+    np.testing.assert_allclose(edges[1, 1] - edges[0, 1], R / pad)
+    px = pad * 140 / R  # image pixels per crop pixel
+    rows, cols = np.mgrid[0:R, 0:R]
+    for k, m in enumerate((person, obj)):
+        t = target[0, k].double().numpy()
+        assert t.min() >= 0 and t.max() <= 1 + 1e-6
+        # Area-preserving (a covered fraction per crop pixel); measured 0.05 % and 0.016 px: the residue of
+        # the bilinear warp at f·R before the area average.
+        np.testing.assert_allclose(t.sum() * px**2, m.sum(), rtol=3e-3)
+        ys, xs = np.nonzero(m)
+        centre = to_crop(np.array([xs.mean(), ys.mean()]))
+        np.testing.assert_allclose(
+            [(t * cols).sum() / t.sum(), (t * rows).sum() / t.sum()], centre, atol=0.03
+        )
+
+
+def test_fast_forms_match_the_plain_ones(setup):
+    """The post-optimisation's shortcuts against the plain computations they replace: the flows with their
+    context part split off (train.postopt._FrozenContextFlow) against ``from_noise`` with the full context,
+    and the steps that skin only the anchors + BODY_25 vertices against the full mesh (same terms)."""
+    from train.postopt import _Problem
+
+    model = setup["model"]
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            pr = _Problem(
+                model, setup["batch"], setup["start"]["init"], setup["obs"], postopt_config("paper")
+            )
+            assert pr.pose_flow.fast and pr.offset_flow.fast
+            g = torch.Generator().manual_seed(4)
+            z_t = pr.vars["z_theta"] + 0.5 * torch.randn(pr.vars["z_theta"].shape, generator=g)
+            z_g = pr.vars["z_gamma"] + 0.5 * torch.randn(pr.vars["z_gamma"].shape, generator=g)
+            net = model.net
+            theta = net.pose_flow.from_noise(z_t, pr.c)
+            gamma = net.offset_flow.from_noise(z_g, net.offset_context(pr.c, theta, pr.labels, pr.shape_ctx))
+            torch.testing.assert_close(pr.pose_flow.from_noise(z_t), theta, rtol=1e-4, atol=1e-5)
+            torch.testing.assert_close(pr.offset_flow.from_noise(z_g, theta), gamma, rtol=1e-4, atol=1e-4)
+            pr.vars["z_theta"].copy_(z_t)
+            pr.vars["z_gamma"].copy_(z_g)
+            full, sub = pr.geometry(full=True), pr.geometry(full=False)
+            assert sub["vertices"] is None and full["kp_vertices"] is None
+            torch.testing.assert_close(sub["anchors"], full["anchors"], rtol=1e-5, atol=1e-6)
+            t_full, t_sub = pr.terms(full), pr.terms(sub)
+            assert set(t_full) == set(t_sub) and "keypoints" in t_full
+            for key in t_full:
+                torch.testing.assert_close(t_sub[key], t_full[key], rtol=1e-4, atol=1e-5)
+    finally:
+        model.train(was_training)

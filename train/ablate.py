@@ -69,9 +69,9 @@ def ablation_table(results: dict[str, dict], threshold: float = 0.3):
 
 def format_ablation(table) -> str:
     """The table as Markdown (the printed form)."""
-    from train.report import _table_md
+    from train.report import table_md
 
-    return _table_md(table)
+    return table_md(table)
 
 
 def _check_rows(rows) -> None:

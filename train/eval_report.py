@@ -70,11 +70,11 @@ def eval_tables(rows: list[dict], *, model: str = "StackFLOW", threshold: float 
 
 
 def _load_rows(path: Path) -> list[dict]:
-    from train.evaluate import _read_done
+    from train.evaluate import read_rows
 
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no per-sample results (run `invoke evaluate` first)")
-    return list(_read_done(path).values())
+    return list(read_rows(path).values())
 
 
 def _overlays(eval_dir: Path, picks, max_side: int = 768) -> tuple[list[dict], dict]:
@@ -107,7 +107,8 @@ def _overlays(eval_dir: Path, picks, max_side: int = 768) -> tuple[list[dict], d
         scale = min(1.0, max_side / image.shape[0])
         if scale < 1.0:
             image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-            K = np.diag([scale, scale, 1.0]) @ K
+            # cv2.resize maps pixel centres x → (x + 0.5)·scale − 0.5.
+            K = np.array([[scale, 0, 0.5 * (scale - 1)], [0, scale, 0.5 * (scale - 1)], [0, 0, 1.0]]) @ K
         caption = f"{label}: {rec['sample_id']} ({rec['object']}), object {rec['object_cm_aligned']:.2f} cm"
         overlays.append({"label": caption, "image": overlay_panel(image, K, mesh_list)})
         meshes[f"{label}_human"] = mesh_list[0]

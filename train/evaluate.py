@@ -39,8 +39,11 @@ __all__ = [
     "EvalSample",
     "evaluate",
     "evaluate_main",
+    "format_summary",
     "load_model",
+    "mesh_file",
     "postopt_config",
+    "read_rows",
     "suite_samples",
     "summarise",
 ]
@@ -204,8 +207,9 @@ def _object_vertices(params: dict, i: int, s: EvalSample) -> np.ndarray:
     return s.object_vertices @ R.T + t
 
 
-def _read_done(path: Path) -> dict[str, dict]:
-    """Rows already written; a torn last line (a killed run) is dropped."""
+def read_rows(path: Path) -> dict[str, dict]:
+    """``samples.jsonl`` rows by sample id; a torn last line (a killed run) is dropped, a bad line elsewhere
+    raises ValueError naming ``file:line``."""
     done: dict[str, dict] = {}
     if not path.is_file():
         return done
@@ -231,10 +235,12 @@ def _append(path: Path, row: dict) -> None:
 
 
 def _truncate_torn_tail(path: Path) -> None:
+    """Cut a torn last line (a run killed mid-append) so that the next append starts a line. One
+    truncate call: rewriting the file instead would lose every row if this run were killed meanwhile."""
     if path.is_file():
         data = path.read_bytes()
         if data and not data.endswith(b"\n"):
-            path.write_bytes(data[: data.rfind(b"\n") + 1])
+            os.truncate(path, data.rfind(b"\n") + 1)
 
 
 def _check_same_settings(out: Path, cfg: EvalConfig, pcfg: PostOptConfig | None) -> None:
@@ -275,7 +281,7 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
         rows_path = out / SAMPLES_FILE
         _check_same_settings(out, cfg, pcfg)
         _truncate_torn_tail(rows_path)
-        done = _read_done(rows_path)
+        done = read_rows(rows_path)
     if samples is None:
         ds = data if isinstance(data, SuiteDataset) else SuiteDataset(data)
         samples = suite_samples(ds, model.body, model.object_names, cfg, skip=frozenset(done))
@@ -472,7 +478,7 @@ def evaluate_main(
 
 def format_summary(summary: dict) -> str:
     """The summary as the official README lays it out: SMPL / object Chamfer (cm, mean ± std), HOI-aligned
-    and without alignment, for all samples and for visible ratio > 0.3, at the network mode and after
+    and without alignment, for all samples and for visible ratio > the threshold (0.3), at the network mode and after
     post-optimisation; then seconds per image."""
 
     def cell(stats: dict) -> str:
@@ -481,7 +487,8 @@ def format_summary(summary: dict) -> str:
     lines = [
         f"{'visible':<12}{'stage':<7}{'HOI aligned SMPL':>18}{'object':>16}{'w/o aligned SMPL':>20}{'object':>16}"
     ]
-    for subset in ("all", "visible>0.3"):
+    subsets = ["all", *(k for k in summary if k.startswith("visible>"))]  # the threshold is a setting
+    for subset in subsets:
         for stage in ("init", "post"):
             block = summary.get(subset, {}).get(stage)
             if not block:

@@ -36,6 +36,7 @@ __all__ = [
     "LULinear",
     "ResidualNet",
     "from_nflows_state_dict",
+    "shared_factors",
 ]
 
 STD_MIN = 1e-3  # the fork's clamp of ActNorm's initial std
@@ -87,26 +88,61 @@ class LULinear(nn.Module):
         self.bias = nn.Parameter(torch.zeros(features))
         self.register_buffer("_lower_idx", torch.tril_indices(features, features, -1), persistent=False)
         self.register_buffer("_upper_idx", torch.triu_indices(features, features, 1), persistent=False)
+        self._shared: dict[str, Tensor] | None = None  # see shared_factors
 
     def upper_diag(self) -> Tensor:
         return F.softplus(self.unconstrained_upper_diag) + LU_EPS
 
-    def lower_upper(self) -> tuple[Tensor, Tensor]:
+    def _factors(self) -> dict[str, Tensor]:
+        """L, U (and lazily W = L U, log|det|), once per :func:`shared_factors` scope, else per call."""
+        cache = self._shared
+        if cache is not None and cache:
+            return cache
         eye = torch.eye(self.features, dtype=self.bias.dtype, device=self.bias.device)
         zeros = torch.zeros_like(eye)
         lower = eye + zeros.index_put(tuple(self._lower_idx), self.lower_entries)
         upper = torch.diag(self.upper_diag()) + zeros.index_put(tuple(self._upper_idx), self.upper_entries)
-        return lower, upper
+        factors = {"lower": lower, "upper": upper}
+        if cache is not None:
+            cache.update(factors)
+        return factors
+
+    def lower_upper(self) -> tuple[Tensor, Tensor]:
+        f = self._factors()
+        return f["lower"], f["upper"]
 
     def forward(self, x: Tensor, context: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        lower, upper = self.lower_upper()
-        return F.linear(x, lower @ upper, self.bias), self.upper_diag().log().sum()
+        f = self._factors()
+        if "weight" not in f:
+            f["weight"] = f["lower"] @ f["upper"]
+            f["logabsdet"] = self.upper_diag().log().sum()
+        return F.linear(x, f["weight"], self.bias), f["logabsdet"]
 
     def inverse(self, y: Tensor, context: Tensor | None = None) -> Tensor:
         lower, upper = self.lower_upper()
         # Row vectors: x Uᵀ Lᵀ = y − b, solved from the right with the two triangular factors.
         t = torch.linalg.solve_triangular(lower.T, y - self.bias, upper=True, left=False, unitriangular=True)
         return torch.linalg.solve_triangular(upper.T, t, upper=False, left=False)
+
+
+@contextlib.contextmanager
+def shared_factors(module: nn.Module):
+    """Within the block, each :class:`LULinear` in ``module`` builds its L, U and L U once (not per call),
+    and each coupling net projects a given context tensor once (``W_c context + b`` of its first layer).
+
+    A train step calls each flow three times (NLL, mode, samples) with the same parameters, the pose flow
+    with the same context c each time; the shared values are the same tensors (one autograd node each,
+    gradients accumulate through it). Scope it to one forward: the cached tensors belong to that forward's
+    graph, and a context must not be modified in place inside the scope.
+    """
+    layers = [m for m in module.modules() if isinstance(m, (LULinear, ResidualNet))]
+    for layer in layers:
+        layer._shared = {}
+    try:
+        yield
+    finally:
+        for layer in layers:
+            layer._shared = None
 
 
 class ResidualBlock(nn.Module):
@@ -156,12 +192,32 @@ class ResidualNet(nn.Module):
         bound = 0.01 / math.sqrt(hidden_features)
         nn.init.uniform_(self.final_layer.weight, -bound, bound)
         nn.init.uniform_(self.final_layer.bias, -bound, bound)
+        self._shared: dict[int, tuple[Tensor, Tensor]] | None = None  # see shared_factors
 
-    def forward(self, x: Tensor, context: Tensor) -> Tensor:
-        t = self.initial_layer(torch.cat([x, context], dim=1))
+    def forward(self, x: Tensor, context: Tensor, repeats: int = 1) -> Tensor:
+        """x (R·B, in), context (B, C) repeated R times sample-major (R = ``repeats``) → (R·B, out)."""
+        if repeats == 1 and self._shared is None:
+            t = self.initial_layer(torch.cat([x, context], dim=1))
+        else:
+            t = self._first_layer_split(x, context, repeats)
         for block in self.blocks:
             t = block(t)
         return self.final_layer(t)
+
+    def _first_layer_split(self, x: Tensor, context: Tensor, repeats: int) -> Tensor:
+        # The first layer is W_x x + (W_c context + b): the context part is computed on the B distinct rows,
+        # and once per shared_factors scope for a context tensor seen before (the pose flow's c).
+        d, layer = x.shape[1], self.initial_layer
+        hit = None if self._shared is None else self._shared.get(id(context))
+        if hit is not None and hit[0] is context:
+            u = hit[1]
+        else:
+            u = F.linear(context, layer.weight[:, d:], layer.bias)
+            if self._shared is not None:
+                self._shared[id(context)] = (context, u)  # the reference keeps id() unique
+        if repeats > 1:
+            u = u.repeat(repeats, 1)
+        return torch.addmm(u, x, layer.weight[:, :d].T)
 
 
 class AdditiveCoupling(nn.Module):
@@ -180,15 +236,15 @@ class AdditiveCoupling(nn.Module):
             **net_options,
         )
 
-    def _shift(self, x: Tensor, context: Tensor) -> Tensor:
-        return self.transform_net(x[:, self.identity_features], context)
+    def _shift(self, x: Tensor, context: Tensor, repeats: int = 1) -> Tensor:
+        return self.transform_net(x[:, self.identity_features], context, repeats)
 
     def forward(self, x: Tensor, context: Tensor) -> tuple[Tensor, Tensor]:
         y_t = x[:, self.transform_features] + self._shift(x, context)
         return x.index_copy(1, self.transform_features, y_t), x.new_zeros(())
 
-    def inverse(self, y: Tensor, context: Tensor) -> Tensor:
-        x_t = y[:, self.transform_features] - self._shift(y, context)
+    def inverse(self, y: Tensor, context: Tensor, repeats: int = 1) -> Tensor:
+        x_t = y[:, self.transform_features] - self._shift(y, context, repeats)
         return y.index_copy(1, self.transform_features, x_t)
 
 
@@ -235,13 +291,17 @@ class ConditionalGlow(nn.Module):
             transformed = ~transformed
         self.layers = nn.ModuleList(layers)
 
-    def _check(self, x: Tensor, context: Tensor, name: str) -> None:
+    def _check(self, x: Tensor, context: Tensor, name: str, repeats: int = 1) -> None:
         if x.ndim != 2 or x.shape[1] != self.features:
             raise ValueError(f"ConditionalGlow: {name} must be (B, {self.features}), got {tuple(x.shape)}")
-        if context.ndim != 2 or context.shape != (x.shape[0], self.context_features):
+        if repeats < 1 or x.shape[0] % repeats:
+            raise ValueError(f"ConditionalGlow: repeats={repeats} must be >= 1 and divide {name}'s rows")
+        rows = x.shape[0] // repeats
+        if context.ndim != 2 or context.shape != (rows, self.context_features):
             raise ValueError(
-                f"ConditionalGlow: context must be ({x.shape[0]}, {self.context_features}) to match {name} "
-                f"{tuple(x.shape)}, got {tuple(context.shape)}"
+                f"ConditionalGlow: context must be ({rows}, {self.context_features}) to match {name} "
+                f"{tuple(x.shape)}" + (f" with repeats={repeats}" if repeats > 1 else "") + f", got "
+                f"{tuple(context.shape)}"
             )
 
     @contextlib.contextmanager
@@ -263,13 +323,21 @@ class ConditionalGlow(nn.Module):
                 logabsdet = logabsdet + ld
         return x, logabsdet
 
-    def from_noise(self, z: Tensor, context: Tensor) -> Tensor:
-        """z (B, D), context (B, C) -> x (B, D); differentiable in z, context and the parameters."""
-        self._check(z, context, "z")
+    def from_noise(self, z: Tensor, context: Tensor, *, repeats: int = 1) -> Tensor:
+        """z (B, D), context (B, C) -> x (B, D); differentiable in z, context and the parameters.
+
+        ``repeats`` = R: z (R·B, D) holds R draws per context row, sample-major (row r·B + b has context b);
+        the same as ``from_noise(z, context.repeat(R, 1))``, with the context's share of each coupling net's
+        first layer computed once instead of R times.
+        """
+        self._check(z, context, "z", repeats)
         with self._own_precision(z) as cast:
             z, context = cast(z), cast(context)
             for layer in reversed(self.layers):
-                z = layer.inverse(z, context)
+                if isinstance(layer, AdditiveCoupling):
+                    z = layer.inverse(z, context, repeats)
+                else:
+                    z = layer.inverse(z, context)
         return z
 
     def log_prob(self, x: Tensor, context: Tensor) -> Tensor:

@@ -31,7 +31,7 @@ from torch import Tensor
 from hoi.body.base import BodyModel
 from hoi.latent import LatentSpace
 from hoi.object_pose import object_pose_from_anchors
-from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
+from hoi.offsets import offset_loss, stack_anchors
 from hoi.rotations import rot6d_to_matrix
 from train.camera import RELEASE_CROP_SIZE, pelvis_from_cam, project_local
 
@@ -79,7 +79,8 @@ class LossConfig:
     theta_noise: float = 1e-3  # std of the noise added to θ_gt in the NLL
     gamma_noise: float = 1e-2  # std of the noise added to γ_gt in the NLL
     offset_loss: Literal["release_l1", "paper_l2"] = "release_l1"
-    offset_chunk: int = 8  # samples per dense-offset chunk of the L1 offset loss
+    # samples per dense-offset chunk of the L1 offset loss; 2 keeps a chunk (~1 MB at 704 × 64) in cache
+    offset_chunk: int = 2
     # The 2-D losses' local camera (spec §5.3): "release" uses the fixed virtual crop of 256 px, whose depth
     # is the true depth × box_size/256 (fine for BEHAVE's ~900 px boxes); "box" uses the crop's own box
     # size, i.e. the true depth, which small renders need (a 60 px box at "release" is 4× too shallow).
@@ -128,19 +129,42 @@ def orthonormality_6d(rot6d: Tensor) -> Tensor:
     return (gram - eye).square().mean()
 
 
-def offset_l1(y_hat: Tensor, y: Tensor, m: int, *, chunk: int = 8) -> Tensor:
+def offset_l1(y_hat: Tensor, y: Tensor, m: int, *, chunk: int = 2) -> Tensor:
     """Release offset loss: mean |d̂_ij − d_ij| over the B·m·n·3 dense offsets.
 
     y_hat, y: (B, m + n, 3) anchors whose offsets ``o_j − h_i`` are the decoded and the GT offsets. The
-    offsets are linear in the anchors, so the residual is materialised once, ``chunk`` samples at a time
-    (peak O(chunk·m·n) memory).
+    offsets are linear in the anchors, so the residual of offset ij is ``r_o_j − r_h_i`` with ``r = ŷ − y``:
+    an (m, n) broadcast of two small tensors, ``chunk`` samples at a time (peak O(chunk·m·n) memory). The
+    gradient ``sign(r_o_j − r_h_i)`` summed over i (resp. −Σ_j) is reduced in the same pass, so the backward
+    keeps only a (B, m + n, 3) tensor instead of the dense residual.
     """
-    r = y_hat - y
-    B, mn = r.shape[0], m * (r.shape[1] - m) * 3
-    total = r.new_zeros(())
-    for s in range(0, B, chunk):
-        total = total + materialise_offsets(r[s : s + chunk], m).abs().sum()
-    return total / (B * mn)
+    B, mn = y.shape[0], m * (y.shape[1] - m) * 3
+    return _OffsetL1Sum.apply(y_hat - y, m, chunk) / (B * mn)
+
+
+class _OffsetL1Sum(torch.autograd.Function):
+    """Σ_b Σ_ij |r_o_j − r_h_i|₁ for r (B, m + n, 3); its gradient is computed in the forward pass."""
+
+    @staticmethod
+    def forward(ctx, r: Tensor, m: int, chunk: int) -> Tensor:
+        h, o = r[:, :m], r[:, m:]
+        total = r.new_zeros(())
+        grad = torch.empty_like(r)
+        for s in range(0, r.shape[0], chunk):
+            d = o[s : s + chunk, None] - h[s : s + chunk, :, None]  # (c, m, n, 3)
+            total += d.abs().sum()
+            d.sign_()  # ∂|d|/∂d, 0 at 0 as torch's abs
+            torch.sum(d, dim=1, out=grad[s : s + chunk, m:])
+            torch.sum(d, dim=2, out=grad[s : s + chunk, :m])
+        grad[:, :m].neg_()
+        ctx.save_for_backward(grad)
+        return total
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        (grad,) = ctx.saved_tensors
+        return grad * grad_out, None, None
 
 
 def offset_l2(y_hat: Tensor, y: Tensor, m: int) -> Tensor:

@@ -240,7 +240,7 @@ class StackFlowNet(nn.Module):
         lK = labels.unsqueeze(0).expand(K, B).reshape(K * B)
         sK = None if shape is None else shape.unsqueeze(0).expand(K, *shape.shape).reshape(K * B, -1)
         z = randn((K * B, POSE_DIM), generator, c)
-        theta = self.pose_flow.from_noise(z, cK)
+        theta = self.pose_flow.from_noise(z, c, repeats=K)  # = from_noise(z, cK), c's projection once
         z2 = randn((K * B, self.latent_dim), generator, c)
         gamma = self.offset_flow.from_noise(z2, self.offset_context(cK, theta, lK, sK))
         return theta.reshape(K, B, POSE_DIM), gamma.reshape(K, B, self.latent_dim)

@@ -24,9 +24,14 @@ reaches the body (through the vertices) and the object pose.
 Option ``multi_object`` (spec §11): the batch is one image with one element per object; one shared human
 (element 0's variables broadcast to every element) and one (R_rel, t_rel) per element.
 
-The network is in eval mode, its features are computed once and detached, and its parameters are frozen
-for the duration (restored afterwards). Early stop: a stage ends when the total loss changed by less than
+The network is in eval mode, its features are computed once (or taken from ``init["features"]``) and
+detached, and its parameters are frozen for the duration (restored afterwards). Per-run constants are
+built once: the latent mean and components of the batch's objects, each flow coupling's context term
+(:class:`_FrozenContextFlow`), and the vertex subset (body anchors + the BODY_25 regressor's vertices) that
+every step but the silhouette ones skins instead of the full mesh. Early stop: a stage ends when the total loss changed by less than
 ``early_stop_rtol`` (relative) over ``early_stop_patience`` steps; the silhouette window is always run.
+The test is on the batch's total, so once a stage stops early a sample's result depends on its batch
+mates (each sample's terms and gradients are otherwise its own).
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ import torch
 from torch import Tensor
 
 from hoi.body.base import BodyOutput
-from hoi.body.body25 import body25
+from hoi.body.body25 import body25, body25_vertex_ids
 from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
 from hoi.rotations import matrix_to_rot6d, rot6d_to_matrix
 from train.losses import evaluate_body
@@ -175,14 +180,16 @@ def _project(points: Tensor, K: Tensor) -> Tensor:
 def crop_camera(box, K: np.ndarray, resolution: int, padding: float) -> tuple[np.ndarray, np.ndarray]:
     """Square crop around an xyxy box: (K' (3, 3) of the crop, A (2, 3) affine image px → crop px).
 
-    Side ``s = padding · max(w, h)``; the crop covers ``[x0, x0 + s]`` in continuous pixel coordinates
-    (pixel centres at integers), so crop pixel j has its centre at ``x0 − 0.5 + (j + 0.5) s / R``.
+    Side ``s = padding · max(w, h)`` with ``w = x2 − x1 + 1`` (the box is inclusive, its pixels span
+    ``[x1 − 0.5, x2 + 0.5]``); the crop covers ``[x0, x0 + s]``, centred on the box, in OpenCV pixel
+    coordinates (pixel centres at integers, in the image and in the crop), so crop pixel j has its centre
+    at ``x0 + (j + 0.5) s / R``.
     """
     x1, y1, x2, y2 = (float(v) for v in box)
     s = padding * max(x2 - x1 + 1, y2 - y1 + 1)
     x0, y0 = (x1 + x2) / 2 - s / 2, (y1 + y2) / 2 - s / 2
     a = resolution / s
-    A = np.array([[a, 0.0, -(x0 - 0.5) * a - 0.5], [0.0, a, -(y0 - 0.5) * a - 0.5]])
+    A = np.array([[a, 0.0, -x0 * a - 0.5], [0.0, a, -y0 * a - 0.5]])
     Kc = np.asarray(K, dtype=np.float64).copy()
     Kc[0] = a * Kc[0]
     Kc[1] = a * Kc[1]
@@ -230,6 +237,87 @@ def _mask_targets(obs: Observations, cfg: PostOptConfig) -> tuple[Tensor, Tensor
 # --- the optimisation -------------------------------------------------------------------------------------
 
 
+class _FrozenContextFlow:
+    """``from_noise`` of a :class:`train.flows.ConditionalGlow` whose context is fixed for the whole run, up
+    to a linear term in θ: ``context = C₀ + θ W_θᵀ`` (the offset flow's ``c + W_θ θ + b_θ + E``; W_θ None =
+    the pose flow's constant ``c``).
+
+    Each coupling net's first layer is ``W_x x_I + W_c context + b``. Its context part is split off once:
+    ``u = C₀ W_cᵀ + b`` (B, H) and, for the θ term, ``M = W_c W_θ`` (H, 132), so a step multiplies θ by
+    the H × 132 matrix M instead of forming a C-wide context and feeding it through H × C weights. Equal to
+    ``flow.from_noise(z, context)`` up to float reassociation. :meth:`check` compares the two once and, if
+    the flow is not built the way this expects, falls back to the flow's own ``from_noise``.
+    """
+
+    def __init__(self, flow, context0: Tensor, pose_weight: Tensor | None = None) -> None:
+        self.flow, self.context0, self.pose_weight = flow, context0, pose_weight
+        self.fast = False
+        try:
+            self._build()
+        except (AttributeError, TypeError, ValueError, RuntimeError):  # not the expected architecture
+            self.fast = False
+
+    def _build(self) -> None:
+        from train.flows import ActNorm, AdditiveCoupling, LULinear
+
+        self.steps: list[tuple] = []
+        thetas = []
+        for layer in reversed(self.flow.layers):
+            if isinstance(layer, (ActNorm, LULinear)):
+                self.steps.append((layer, None))
+                continue
+            if not isinstance(layer, AdditiveCoupling):
+                raise TypeError(f"unexpected flow layer {type(layer).__name__}")
+            net = layer.transform_net
+            first = net.initial_layer
+            n_id = len(layer.identity_features)
+            W_x, W_c = first.weight[:, :n_id], first.weight[:, n_id:]
+            u = torch.addmm(first.bias, self.context0.to(W_c), W_c.T)  # (B, H)
+            if self.pose_weight is not None:
+                thetas.append(W_c @ self.pose_weight.to(W_c))  # (H, 132)
+            self.steps.append((layer, (W_x.T.contiguous(), u)))
+        self.theta_map = torch.cat(thetas).T.contiguous() if thetas else None  # (132, L·H)
+        self.fast = True
+
+    @torch.no_grad()
+    def check(self, z: Tensor, context: Tensor, theta: Tensor | None = None, rtol: float = 1e-4) -> None:
+        """Use the split form only if it reproduces ``flow.from_noise(z, context)`` on this start."""
+        if not self.fast:
+            return
+        ref = self.flow.from_noise(z, context)
+        try:
+            ours = self.from_noise(z, theta)
+            ok = ours.shape == ref.shape and bool(((ours - ref).abs() <= rtol * (1 + ref.abs())).all())
+        except (RuntimeError, TypeError, ValueError, AttributeError):
+            ok = False
+        self.fast = ok
+
+    def from_noise(self, z: Tensor, theta: Tensor | None = None) -> Tensor:
+        """z (B, D) → x (B, D); θ (B, 132) for a flow built with ``pose_weight``."""
+        if not self.fast:
+            ctx = self.context0 if theta is None else self.context0 + theta @ self.pose_weight.T
+            return self.flow.from_noise(z, ctx)
+        extra = None if theta is None else theta @ self.theta_map
+        k = 0
+        for layer, split in self.steps:
+            if split is None:
+                z = layer.inverse(z, None)
+                continue
+            W_xT, u = split
+            net = layer.transform_net
+            if extra is not None:
+                H = u.shape[1]
+                u = u + extra[:, k * H : (k + 1) * H]
+            k += 1
+            t = torch.addmm(u, z[:, layer.identity_features], W_xT)
+            for block in net.blocks:
+                t = block(t)
+            shift = net.final_layer(t)
+            tf = layer.transform_features
+            z = z.index_copy(1, tf, z[:, tf] - shift)
+        return z
+
+
 class _Problem:
     """The variables of one recipe and the forward pass from them to the geometry the terms need."""
 
@@ -237,8 +325,11 @@ class _Problem:
         self.model, self.cfg, self.obs = model, cfg, obs
         net = model.net
         self.labels = batch["object_label"]
-        with torch.no_grad():
-            self.c = net.features(batch["image"]).float().detach()
+        if "features" in init:  # the network's c from the prediction that gave the start: no second pass
+            self.c = init["features"].detach().float()
+        else:
+            with torch.no_grad():
+                self.c = net.features(batch["image"]).float().detach()
         self.shape = init["shape"].detach().float()
         self.B = self.shape.shape[0]
         theta0 = (
@@ -247,7 +338,18 @@ class _Problem:
             else matrix_to_rot6d(init["pose"]).reshape(self.B, 132)
         )
         self.n_body = 1 if cfg.multi_object else self.B
+        if cfg.multi_object:  # spec §11: element 0's betas and pose are every element's (one human)
+            self.shape = self.shape[:1].repeat(self.B, 1)
+            theta0 = theta0[:1].repeat(self.B, 1)
         self.q = model.latent_object_anchors[self.labels].float()
+        # Constant during the run (the shape is fixed, the network frozen): gathered once per batch.
+        self.m = model.latent.m
+        anchors = model.latent_body_anchor_indices
+        self.kp_ids = body25_vertex_ids(model.body)
+        # Non-silhouette steps skin only the anchors and the vertices BODY_25 reads, not the whole mesh.
+        self.vertex_ids = torch.cat([anchors.to(self.kp_ids), self.kp_ids])
+        self.latent_mean, self.latent_comps = model.latent._gather(self.labels, torch.float32)
+        self.shape_ctx = self.shape if net.shape_embedding is not None else None
         v: dict[str, Tensor] = {}
         with torch.no_grad():
             if cfg.recipe == "paper":
@@ -264,8 +366,16 @@ class _Problem:
                         + init["t_rel"].float()[:, None]
                     )
                     gamma0 = model.latent.encode(h.double(), o.double(), self.labels).float()
-                ctx = net.offset_context(self.c, self._expand(theta0[: self.n_body]), self.labels)
+                ctx = net.offset_context(
+                    self.c, self._expand(theta0[: self.n_body]), self.labels, self.shape_ctx
+                )
                 v["z_gamma"], _ = net.offset_flow.to_noise(gamma0, ctx)
+                self.pose_flow = _FrozenContextFlow(net.pose_flow, self.c[: self.n_body])
+                self.offset_flow = _FrozenContextFlow(
+                    net.offset_flow, self._offset_context_constant(), net.pose_embedding.weight
+                )
+                self.pose_flow.check(v["z_theta"], self.c[: self.n_body])
+                self.offset_flow.check(v["z_gamma"], ctx, self._expand(theta0[: self.n_body]))
             else:
                 v["pose6d"] = theta0[: self.n_body].clone()
             v["t_hoi"] = init["t_hoi"].detach().float()[: self.n_body].clone()
@@ -273,22 +383,39 @@ class _Problem:
             v["t_rel"] = init["t_rel"].detach().float().clone()
         self.vars = {k: t.requires_grad_(k not in cfg.fixed) for k, t in v.items()}
 
+    def _offset_context_constant(self) -> Tensor:
+        """(B, C) the θ-independent part of the offset flow's context, ``c + b_θ + E[obj] (+ W_β β)``."""
+        net = self.model.net
+        zero = self.c.new_zeros(self.B, net.pose_embedding.weight.shape[1])
+        return net.offset_context(self.c, zero, self.labels, self.shape_ctx)
+
     def _expand(self, t: Tensor) -> Tensor:
         return t.expand(self.B, *t.shape[1:]) if t.shape[0] != self.B else t
 
     def parameters(self) -> list[Tensor]:
         return [t for t in self.vars.values() if t.requires_grad]
 
-    def geometry(self) -> dict[str, Tensor]:
-        """The current body, object and offsets (camera frame, metres)."""
-        model, net, v = self.model, self.model.net, self.vars
+    def geometry(self, full: bool = True) -> dict[str, Tensor]:
+        """The current body, object and offsets (camera frame, metres).
+
+        ``full=False`` skins only the anchors and the BODY_25 vertices (``kp_vertices``; no ``vertices``):
+        everything but the silhouette and the final output reads nothing else.
+        """
+        model, v = self.model, self.vars
         if self.cfg.recipe == "paper":
-            theta = self._expand(net.pose_flow.from_noise(v["z_theta"], self.c[: self.n_body]))
-            gamma = net.offset_flow.from_noise(v["z_gamma"], net.offset_context(self.c, theta, self.labels))
+            theta = self._expand(self.pose_flow.from_noise(v["z_theta"]))
+            gamma = self.offset_flow.from_noise(v["z_gamma"], theta)
         else:
             theta, gamma = self._expand(v["pose6d"]), None
-        ev = evaluate_body(model.body, theta, self.shape, model.latent_body_anchor_indices)
         t_hoi = self._expand(v["t_hoi"])
+        if full:
+            ev = evaluate_body(model.body, theta, self.shape, model.latent_body_anchor_indices)
+            body_anchors, vertices, kp_vertices = ev.anchors, ev.vertices + t_hoi[:, None], None
+        else:
+            ev = evaluate_body(model.body, theta, self.shape, self.vertex_ids, mesh=False)
+            body_anchors, vertices = ev.anchors[:, : self.m], None
+            # evaluate_body gives R0ᵀ (v − J0) (row form v @ R0); back to camera axes for the keypoints.
+            kp_vertices = ev.anchors[:, self.m :] @ ev.rotmats[:, 0].transpose(1, 2) + t_hoi[:, None]
         R_hoi = ev.rotmats[:, 0]
         R_rel = rot6d_to_matrix(v["R_rel"])
         t_rel = v["t_rel"]
@@ -297,8 +424,9 @@ class _Problem:
             "theta": theta,
             "gamma": gamma,
             "pose": ev.rotmats,
-            "anchors": stack_anchors(ev.anchors, o),
-            "vertices": ev.vertices + t_hoi[:, None],
+            "anchors": stack_anchors(body_anchors, o),
+            "vertices": vertices,
+            "kp_vertices": kp_vertices,
             "joints": ev.joints + t_hoi[:, None],
             "t_hoi": t_hoi,
             "R_rel": R_rel,
@@ -314,7 +442,11 @@ class _Problem:
         zero = g["t_hoi"].new_zeros(self.B)
         out: dict[str, Tensor] = {}
         if obs.keypoints is not None and cfg.w_keypoints > 0:
-            kp = body25(model.body, BodyOutput(vertices=g["vertices"], joints=g["joints"]))
+            if g["kp_vertices"] is not None:
+                out_kp = BodyOutput(vertices=g["kp_vertices"], joints=g["joints"])
+                kp = body25(model.body, out_kp, vertex_ids=self.kp_ids)
+            else:
+                kp = body25(model.body, BodyOutput(vertices=g["vertices"], joints=g["joints"]))
             conf = obs.keypoints[..., 2:]
             out["keypoints"] = (conf * (_project(kp, obs.K) - obs.keypoints[..., :2]).abs()).mean(dim=(1, 2))
         if obs.x2d is not None and cfg.w_coor > 0:
@@ -324,7 +456,7 @@ class _Problem:
         m = model.latent.m
         if cfg.recipe == "paper":
             if cfg.w_offset > 0:
-                y_hat = model.latent.decode(g["gamma"], self.labels)
+                y_hat = self.latent_mean + torch.einsum("bk,bkac->bac", g["gamma"], self.latent_comps)
                 y_hat = y_hat.to(g["anchors"].dtype)
                 if cfg.offset_form == "dense_l1":  # the official form: all m·n offsets, mean |Δ| (benchmarks)
                     d = materialise_offsets(g["anchors"], m) - materialise_offsets(y_hat, m)
@@ -341,7 +473,8 @@ class _Problem:
             if cfg.w_gamma_post > 0:
                 h, o = g["anchors"][:, :m], g["anchors"][:, m:]
                 gamma = model.latent.encode(h, o, self.labels).float()
-                z, _ = net.offset_flow.to_noise(gamma, net.offset_context(self.c, g["theta"], self.labels))
+                ctx = net.offset_context(self.c, g["theta"], self.labels, self.shape_ctx)
+                z, _ = net.offset_flow.to_noise(gamma, ctx)
                 out["gamma_post"] = z.square().mean(dim=1)
         return {k: (v if v is not None else zero) for k, v in out.items()}
 
@@ -418,7 +551,8 @@ def postoptimise(
         batch: the network input (``image``, ``object_label``; see :meth:`StackFlow.predict`).
         obs: the observations of the same B images (:mod:`train.observations`).
         init: the start (``shape``, ``theta`` (B, 132) or ``pose``, ``t_hoi``, ``R_rel``, ``t_rel``,
-            optionally ``gamma``); None = the network mode (``model.predict(batch)``).
+            optionally ``gamma`` and ``features``, the backbone's c (B, C) for ``batch["image"]``, which
+            saves a second backbone pass); None = the network mode (``model.predict(batch)``).
         object_meshes: name → (centred template vertices (V, 3), faces (F, 3)); needed by ``silhouette``.
     Returns:
         :class:`PostOptResult`; ``params`` has the keys of ``predict`` (detached).
@@ -470,7 +604,7 @@ def _run(problem: _Problem, sil: _Silhouette | None, cfg: PostOptConfig) -> Post
         step = 0
         while step < cfg.steps and opt is not None:
             t_step = time.perf_counter()
-            g = problem.geometry()
+            g = problem.geometry(full=step >= sil_start)
             terms = problem.terms(g)
             if step >= sil_start:
                 terms["silhouette"], _ = sil(g, total_steps)
@@ -496,7 +630,9 @@ def _run(problem: _Problem, sil: _Silhouette | None, cfg: PostOptConfig) -> Post
                 step, recent = sil_start, []  # skip to the silhouette window
     with torch.no_grad():
         g = problem.geometry()
-    params_out = {k: v.detach() for k, v in g.items() if k not in ("anchors",) and v is not None}
+    params_out = {
+        k: v.detach() for k, v in g.items() if k not in ("anchors", "kp_vertices") and v is not None
+    }
     params_out["shape"] = problem.shape
     return PostOptResult(params=params_out, history=history, steps=total_steps)
 

@@ -158,6 +158,29 @@ def _network_input(rgb, box, K, label: int, run_cfg) -> dict:
     }
 
 
+def _observations(K, rgb, image, keypoints, correspondences, person_mask, object_mask):
+    """(:class:`train.observations.Observations` (B = 1), the detected (25, 3) keypoints or None)."""
+    from dataclasses import replace
+
+    from train.observations import real_observations
+
+    height, width = rgb.shape[:2]
+    detected = _detect(rgb, person_mask, image) if keypoints in (None, "detect") else None
+    # real_observations reads every file (keypoints, pickle, masks) and checks the sizes; detected
+    # keypoints are put in as an array afterwards.
+    obs = real_observations(
+        K,
+        keypoints=None if detected is not None else keypoints,
+        correspondences=correspondences,
+        person_mask=person_mask,
+        object_mask=object_mask,
+        image_size=(width, height),
+    )
+    if detected is not None:
+        obs = replace(obs, keypoints=torch.as_tensor(detected, dtype=torch.float32)[None])
+    return obs, detected
+
+
 def reconstruct_main(
     checkpoint: str | Path,
     image: str | Path,
@@ -176,11 +199,7 @@ def reconstruct_main(
     device: str = "cpu",
 ) -> dict:
     """Reconstruct one photo (module docstring); returns ``result.json``'s content."""
-    from hoi.io.atomic import atomic_write_bytes, atomic_write_json
-    from train.detect import write_openpose_json
     from train.evaluate import load_model, postopt_config
-    from train.observations import real_observations
-    from train.report import _encode_png, overlay_meshes, overlay_panel, write_report
 
     if recipe not in ("paper", "release", "none"):
         raise ValueError(f"--recipe must be paper, release or none, got {recipe!r}")
@@ -195,23 +214,7 @@ def reconstruct_main(
     pcfg = postopt_config(recipe, silhouette, overrides) if recipe != "none" else None
     model, run_cfg = load_model(checkpoint, device)
     tpl = resolve_template(model, object_name, template)
-    detected = None
-    if keypoints in (None, "detect"):
-        detected = _detect(rgb, person_mask, image)
-    # real_observations reads every file (keypoints, pickle, masks) and checks the sizes; detected
-    # keypoints are put in as an array afterwards.
-    obs = real_observations(
-        K,
-        keypoints=None if detected is not None else keypoints,
-        correspondences=correspondences,
-        person_mask=person_mask,
-        object_mask=object_mask,
-        image_size=(width, height),
-    )
-    if detected is not None:
-        from dataclasses import replace
-
-        obs = replace(obs, keypoints=torch.as_tensor(detected, dtype=torch.float32)[None])
+    obs, detected = _observations(K, rgb, image, keypoints, correspondences, person_mask, object_mask)
     label = list(model.object_names).index(object_name)
     batch = {
         k: v.to(device) for k, v in _network_input(rgb, _crop_box(obs, image), K, label, run_cfg).items()
@@ -236,14 +239,6 @@ def reconstruct_main(
     obj = tpl.vertices @ R_obj.T + t_obj
     if not (np.isfinite(human).all() and np.isfinite(obj).all()):
         raise FloatingPointError(f"{image}: the reconstruction is not finite (recipe {recipe})")
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    body_faces = model.body.faces.cpu().numpy()
-    meshes = {"human": (human, body_faces, HUMAN_RGB), "object": (obj, tpl.faces, OBJECT_RGB)}
-    if detected is not None:
-        write_openpose_json(out / "keypoints.json", detected)
-    atomic_write_bytes(out / "overlay.png", _encode_png(overlay_meshes(rgb, K, list(meshes.values()))))
     result = {
         "image": str(image),
         "object": object_name,
@@ -260,26 +255,43 @@ def reconstruct_main(
         "postopt_steps": steps,
         "seconds": seconds,
     }
+    meshes = {
+        "human": (human, model.body.faces.cpu().numpy(), HUMAN_RGB),
+        "object": (obj, tpl.faces, OBJECT_RGB),
+    }
+    _write_outputs(Path(out), rgb, K, meshes, result, detected)
+    return result
+
+
+def _write_outputs(out: Path, rgb, K, meshes: dict, result: dict, detected) -> None:
+    """``keypoints.json`` (when detected), ``overlay.png``, ``result.json`` and the report page in ``out``;
+    meshes: name → (vertices (V, 3) camera frame, faces, RGB)."""
+    from hoi.io.atomic import atomic_write_bytes, atomic_write_json
+    from train.detect import write_openpose_json
+    from train.report import encode_png, overlay_meshes, overlay_panel, write_report
+
+    out.mkdir(parents=True, exist_ok=True)
+    if detected is not None:
+        write_openpose_json(out / "keypoints.json", detected)
+    atomic_write_bytes(out / "overlay.png", encode_png(overlay_meshes(rgb, K, list(meshes.values()))))
     atomic_write_json(out / "result.json", result)
     panel = overlay_panel(*_small(rgb, K), list(meshes.values()))
+    label = f"{result['object']}, recipe {result['recipe']}" + (
+        " + silhouette" if result["silhouette"] else ""
+    )
     write_report(
         out,
-        title=f"Reconstruction: {Path(image).name} ({object_name})",
+        title=f"Reconstruction: {Path(result['image']).name} ({result['object']})",
         tables=[],
         samples=[],
-        overlays=[
-            {
-                "label": f"{object_name}, recipe {recipe}" + (" + silhouette" if silhouette else ""),
-                "image": panel,
-            }
-        ],
+        overlays=[{"label": label, "image": panel}],
         meshes=meshes,
         notes=[
-            f"Object {object_name} at t = ({', '.join(f'{v:.3f}' for v in t_obj)}) m, camera frame.",
-            "Seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in seconds.items()),
+            f"Object {result['object']} at t = ({', '.join(f'{v:.3f}' for v in result['t_obj'])}) m, "
+            "camera frame.",
+            "Seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in result["seconds"].items()),
         ],
     )
-    return result
 
 
 def _small(rgb: np.ndarray, K: np.ndarray, max_side: int = 768) -> tuple[np.ndarray, np.ndarray]:
@@ -289,7 +301,9 @@ def _small(rgb: np.ndarray, K: np.ndarray, max_side: int = 768) -> tuple[np.ndar
     s = min(1.0, max_side / rgb.shape[0])
     if s == 1.0:
         return rgb, K
-    return cv2.resize(rgb, None, fx=s, fy=s, interpolation=cv2.INTER_AREA), np.diag([s, s, 1.0]) @ K
+    # cv2.resize maps pixel centres x → (x + 0.5)·s − 0.5, so K scales about the corner, not the centre.
+    S = np.array([[s, 0.0, 0.5 * (s - 1)], [0.0, s, 0.5 * (s - 1)], [0.0, 0.0, 1.0]])
+    return cv2.resize(rgb, None, fx=s, fy=s, interpolation=cv2.INTER_AREA), S @ K
 
 
 def format_result(result: dict) -> str:

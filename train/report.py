@@ -37,6 +37,7 @@ __all__ = [
     "METRICS",
     "ReportTable",
     "curves_from_jsonl",
+    "encode_png",
     "filter_visible",
     "format_cell",
     "mean_std",
@@ -46,6 +47,7 @@ __all__ = [
     "pick_best_median_worst",
     "readme_table",
     "side_view",
+    "table_md",
     "write_report",
 ]
 
@@ -247,7 +249,8 @@ def _curve_figure(curves: Mapping[str, Sequence[tuple[float, float]]]) -> bytes 
     return _png(fig)
 
 
-def _encode_png(image: np.ndarray) -> bytes:
+def encode_png(image: np.ndarray) -> bytes:
+    """(H, W, 3) uint8 RGB → PNG bytes."""
     import cv2
 
     image = np.asarray(image)
@@ -301,7 +304,8 @@ def _md_cell(text: str) -> str:
     return text.replace("|", "\\|").replace("\n", " ")
 
 
-def _table_md(table: ReportTable) -> str:
+def table_md(table: ReportTable) -> str:
+    """A :class:`ReportTable` as a Markdown section (title, table, caption)."""
     names = [" ".join(c) if isinstance(c, tuple) else c for c in table.columns]
     lines = [f"### {table.title}", "", "| " + " | ".join(_md_cell(n) for n in names) + " |"]
     lines.append("|" + "---|" * len(names))
@@ -376,7 +380,7 @@ def write_report(
     """
     # Check what can be checked before anything is written, so bad input leaves nothing behind.
     mesh_files = {_check_name(name, "mesh"): to_trimesh(mesh, name) for name, mesh in (meshes or {}).items()}
-    overlay_pngs = [_encode_png(item["image"]) for item in overlays or []]
+    overlay_pngs = [encode_png(item["image"]) for item in overlays or []]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     page = _Page()
@@ -388,14 +392,14 @@ def write_report(
         page.section("Results")
         for table in tables:
             page.html.append(_table_html(table))
-            page.md.append(_table_md(table))
+            page.md.append(table_md(table))
 
     if samples:
         page.section(f"Errors over {len(samples)} samples")
         if any("object" in s for s in samples):
             per_object = object_table(samples)
             page.html.append(_table_html(per_object))
-            page.md.append(_table_md(per_object))
+            page.md.append(table_md(per_object))
         png = _histograms(samples)
         if png is not None:
             page.figure(out, "errors_hist.png", png, "Chamfer distance per sample")

@@ -33,7 +33,7 @@ import numpy as np
 
 from hoi.instance import HOIInstance, sample_seed
 
-__all__ = ["KINDS", "Sample", "Source", "load_source", "parse_source", "suite_split"]
+__all__ = ["KINDS", "Sample", "Source", "load_source", "parse_source", "suite_split", "view_sample"]
 
 KINDS = ("suite", "official-aug", "behave", "intercap", "wds")
 Role = Literal["real", "augmented"]
@@ -186,7 +186,7 @@ def suite_split(path: Path, ids: list[str], split: str, seed: int, test_fraction
     return chosen, f"seeded split by instance (seed {seed}, test_fraction {test_fraction})"
 
 
-def _view_sample(
+def view_sample(
     spec: str,
     role: Role,
     key: str,
@@ -231,7 +231,7 @@ def _suite(spec, path, role, split, seed, test_fraction):
             continue
         for v in ds.views(key):
             samples.append(
-                _view_sample(
+                view_sample(
                     spec,
                     role,
                     key,
@@ -262,7 +262,7 @@ def _official(spec, path, role, split, body):
         for key, v in ds.items():
             person, obj = ds.mask_paths(key, v)
             samples.append(
-                _view_sample(
+                view_sample(
                     spec,
                     role,
                     key,

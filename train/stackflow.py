@@ -23,6 +23,7 @@ from hoi.body.base import BodyModel
 from hoi.latent import LatentSpace, LatentSpaceFormatError
 from hoi.rotations import matrix_to_rot6d
 from train.camera import pelvis_from_cam
+from train.flows import shared_factors
 from train.losses import LossConfig, evaluate_body, gt_latent_targets, object_pose, stackflow_terms, weigh
 from train.model import ModelConfig, StackFlowNet
 
@@ -135,7 +136,8 @@ class StackFlow(nn.Module):
         """Weighted terms by name + ``total`` (scalar) + ``raw/<name>`` (unweighted, detached)."""
         cfg = self.loss_cfg
         c = self.net.features(batch["image"])
-        with _no_autocast(c):
+        # One L, U per LU layer for the flows' three calls (NLL, mode, samples) of this step.
+        with _no_autocast(c), shared_factors(self.net):
             c = c.float()
             pred, target = self._outputs(c, batch, generator=generator, num_samples=cfg.num_samples)
             terms = stackflow_terms(pred, target, body=self.body, latent=self.latent, cfg=cfg)

@@ -102,7 +102,7 @@ def wds_samples(spec: str, pattern: str, role, split: str, seed: int, test_fract
     from hoi.datasets.suite import params_from_json
     from hoi.templates import TemplateLibrary
     from render.webdataset_io import member_to_file
-    from train.sources import suite_split
+    from train.sources import suite_split, view_sample
 
     root, index, shards = resolve_shards(spec, pattern)
     dataset = str(index.get("dataset") or root.name)
@@ -130,22 +130,16 @@ def wds_samples(spec: str, pattern: str, role, split: str, seed: int, test_fract
         if shard not in color:
             color[shard] = _color_ext(shard)
         samples.append(
-            Sample(
-                source=spec,
-                role=role,
-                instance_id=inst,
-                view=v,
+            view_sample(
+                spec,
+                role,
+                inst,
+                v,
+                ann,
                 sample_id=f"{dataset}/{inst}/k{v:02d}",
-                image_path=shard / f"{key}.color.{color[shard].get(key, 'jpg')}",
-                person_mask_path=shard / f"{key}.person_mask.png",
-                object_mask_path=shard / f"{key}.object_mask_full.png",
-                instance=ann.instance,
-                K=np.asarray(ann.K, dtype=np.float64),
-                width=int(ann.width),
-                height=int(ann.height),
-                visible_ratio=float(ann.visible_ratio),
-                hoi_box=None if ann.hoi_box is None else tuple(float(b) for b in ann.hoi_box),
-                body_key=f"{spec}|{inst}",
+                image=shard / f"{key}.color.{color[shard].get(key, 'jpg')}",
+                person_mask=shard / f"{key}.person_mask.png",
+                object_mask=shard / f"{key}.object_mask_full.png",
             )
         )
     templates = TemplateLibrary.load(root)

@@ -75,30 +75,61 @@ def load_body25_regressor(path: str | Path, *, dtype: torch.dtype = torch.float3
     return torch.from_numpy(dense).to(dtype)
 
 
-def body25(model: BodyModel, output: BodyOutput, regressor: Tensor | None = None) -> Tensor:
+def body25_vertex_ids(model: BodyModel, regressor: Tensor | None = None) -> Tensor:
+    """(N,) sorted int64 ids of the vertices that :func:`body25` reads: the non-zero columns of
+    ``regressor`` (25, V), or of ``model.keypoint_weights`` for the approximation.
+
+    Pose the body with ``vertex_ids=`` these and pass the same ids to :func:`body25`: the keypoints are
+    those of the full mesh, while only these vertices are skinned.
+    """
+    weights = model.keypoint_weights if regressor is None else regressor
+    return torch.nonzero(weights.abs().sum(dim=0) > 0).flatten().to(device=model.device)
+
+
+def body25(
+    model: BodyModel,
+    output: BodyOutput,
+    regressor: Tensor | None = None,
+    *,
+    vertex_ids: Tensor | None = None,
+) -> Tensor:
     """(B, 25, 3) BODY_25 keypoints of a posed body, same frame and units as ``output``.
 
     Args:
         model: the body model that produced ``output`` (its ``keypoint_weights`` serve the approximation).
-        output: ``BodyOutput`` with vertices (B, V, 3) and joints (B, 22, 3).
+        output: ``BodyOutput`` with vertices (B, V, 3) — or (B, N, 3), the vertices ``vertex_ids`` only —
+            and joints (B, 22, 3).
         regressor: optional (25, V) vertex regressor (``load_body25_regressor``); None = approximation
             (see the module docstring).
+        vertex_ids: (N,) distinct ids of the vertices in ``output`` (e.g. :func:`body25_vertex_ids`), or
+            None for the full mesh. They must cover every vertex the regressor reads.
     """
     vertices = output.vertices
-    if regressor is not None:
+    weights = model.keypoint_weights if regressor is None else regressor
+    if vertex_ids is not None:
+        if vertex_ids.ndim != 1 or vertices.shape[1] != vertex_ids.shape[0]:
+            raise ValueError(
+                f"output: {vertices.shape[1]} vertices, but vertex_ids lists {tuple(vertex_ids.shape)}"
+            )
+        if regressor is not None and (regressor.ndim != 2 or regressor.shape[0] != NUM_BODY25):
+            raise ValueError(f"regressor: expected shape ({NUM_BODY25}, V), got {tuple(weights.shape)}")
+        # Only the listed columns; the keypoints are unchanged when they cover the regressor's support.
+        weights = weights[:, vertex_ids.to(device=weights.device)]
+    elif regressor is not None:
         if regressor.ndim != 2 or tuple(regressor.shape) != (NUM_BODY25, vertices.shape[1]):
             raise ValueError(
                 f"regressor: expected shape ({NUM_BODY25}, {vertices.shape[1]}) for a "
                 f"{vertices.shape[1]}-vertex body, got {tuple(regressor.shape)}"
             )
-        return torch.einsum("kv,bvd->bkd", regressor.to(vertices), vertices)
-    if model.keypoint_weights.shape[1] != vertices.shape[1]:
+    elif model.keypoint_weights.shape[1] != vertices.shape[1]:
         raise ValueError(
             f"output: {vertices.shape[1]} vertices, but the {model.name} model has "
             f"{model.keypoint_weights.shape[1]}"
         )
+    if regressor is not None:
+        return torch.einsum("kv,bvd->bkd", weights.to(vertices), vertices)
     joints = output.joints
-    face_foot = torch.einsum("kv,bvd->bkd", model.keypoint_weights.to(vertices), vertices)
+    face_foot = torch.einsum("kv,bvd->bkd", weights.to(vertices), vertices)
     keypoints = [None] * NUM_BODY25
     for k, j in BODY25_FROM_SMPL.items():
         keypoints[k] = joints[:, j]
