@@ -318,7 +318,7 @@ def _override_key(item: str) -> tuple[str, str]:
     return key, raw
 
 
-def apply_overrides(data: dict, overrides: Sequence[str], *, source: str = "override") -> dict:
+def apply_overrides(data: dict, overrides: Sequence[str]) -> dict:
     """Return a copy of ``data`` with ``a.b.c=value`` overrides applied (values parsed as YAML).
 
     Errors name the key: ``views: '[1,' is not a YAML value (...)``.

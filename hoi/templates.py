@@ -19,13 +19,13 @@ Mesh paths are relative to the dataset folder; the hash is checked on load, so a
 from __future__ import annotations
 
 import hashlib
-import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 from hoi.io.atomic import atomic_path, atomic_write_json
+from hoi.io.bounds import read_json
 from hoi.objects import DEFAULT_OBJECTS, ObjectTemplate, load_object_mesh, make_default_object
 
 __all__ = ["TEMPLATES_DIR", "TEMPLATES_FILE", "TemplateLibrary", "TemplateRecord"]
@@ -187,8 +187,8 @@ class TemplateLibrary:
         if not path.is_file():
             return cls()
         try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            data = read_json(path)
+        except (OSError, ValueError) as err:
             raise ValueError(f"{path}: unreadable template list ({err})") from err
         if not isinstance(data, dict) or not isinstance(data.get("templates"), dict):
             raise ValueError(f"{path}: field 'templates' must be an object of name → record")

@@ -61,6 +61,7 @@ from hoi.datasets.suite import (
 from hoi.datasets.suite import read_manifest as suite_read_manifest
 from hoi.instance import HOIInstance, default_gender, pose_body, sample_seed
 from hoi.io.atomic import atomic_write_json, atomic_write_text, fsync_path
+from hoi.io.bounds import read_json
 from hoi.objects import ObjectTemplate
 from render.appearance import (
     AppearanceConfig,
@@ -178,8 +179,9 @@ def _check_resume(out: Path, cfg: RenderConfig, suffix: str, has_instances: bool
         return want
     if path.is_file():
         try:
-            have = json.loads(path.read_text(encoding="utf-8"))["fingerprint"]
-            assert isinstance(have, dict)
+            have = read_json(path)["fingerprint"]
+            if not isinstance(have, dict):  # not an assert: python -O must refuse it too
+                raise TypeError(f"'fingerprint' is a {type(have).__name__}, not an object")
         except Exception as err:
             raise ValueError(
                 f"{path}: unreadable run fingerprint ({err}); delete it to adopt this run"
@@ -361,10 +363,11 @@ class InstanceRenderer:
 
     def _draw_view(
         self, key: str, v: int, points: np.ndarray
-    ) -> tuple[np.random.Generator, Camera, np.ndarray]:
-        """The first draw of view ``v``, and its generator (for redraws)."""
-        rng = np.random.default_rng(view_seed(self.cfg.seed, key, v))
-        return (rng, *self._draw_camera_and_background(points, rng, v))
+    ) -> tuple[int, np.random.Generator, Camera, np.ndarray]:
+        """The seed of view ``v``, its generator (for redraws) and its first draw."""
+        seed = view_seed(self.cfg.seed, key, v)
+        rng = np.random.default_rng(seed)
+        return (seed, rng, *self._draw_camera_and_background(points, rng, v))
 
     def _render(self, scene: Scene, seed: int) -> RenderOutput:
         # The path tracer samples with the view's recorded seed (mod 2³¹, Mitsuba's range).
@@ -382,6 +385,7 @@ class InstanceRenderer:
         ``min_visible_ratio`` after ``view_redraws`` redraws is dropped. Returns (kept, dropped, ratios)."""
         cfg = self.cfg
         keep_images = cfg.layout in ("official", "both")
+        rig = cfg.cameras.mode == "rig"  # a fixed rig keeps its views; the ratio is recorded
         kept: list[_View] = []
         dropped, ratios, pending = 0, [], []
         # Each view's first camera and background are drawn ahead, on the prep thread, while the previous
@@ -389,11 +393,9 @@ class InstanceRenderer:
         ahead = {v: self.prep.submit(self._draw_view, key, v, look.hull) for v in range(min(2, cfg.views))}
         try:
             for v in range(cfg.views):
-                vrng, cam, bg = ahead.pop(v).result()
+                seed, vrng, cam, bg = ahead.pop(v).result()
                 if v + 2 < cfg.views:
                     ahead[v + 2] = self.prep.submit(self._draw_view, key, v + 2, look.hull)
-                seed = view_seed(cfg.seed, key, v)
-                rig = cfg.cameras.mode == "rig"  # a fixed rig keeps its views; the ratio is recorded
                 for attempt in range(1 if rig else cfg.view_redraws + 1):
                     if attempt:
                         cam, bg = self._draw_camera_and_background(look.hull, vrng)
@@ -637,9 +639,6 @@ def render_dataset(cfg: RenderConfig, *, progress: bool = True) -> dict:
     Everything is checked (paths, source, shard, backgrounds, a resume's settings) before the output
     folder or its ``config.yaml`` is written.
     """
-    from hoi.config import save_config
-    from render.sources import iter_shard
-
     if cfg.layout == "webdataset":  # tar shards: its own driver around the same renderer and executors
         from render.webdataset_io import render_webdataset
 
@@ -647,6 +646,46 @@ def render_dataset(cfg: RenderConfig, *, progress: bool = True) -> dict:
     out = _check_paths(cfg)
     t0 = time.perf_counter()
     worker = InstanceRenderer(cfg) if cfg.workers <= 1 and cfg.executor == "local" else None
+    manifest, done, todo = _prepare_run(cfg, out, worker)
+
+    results: list[dict] = []
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(todo), unit="inst", disable=not progress, desc=f"render {cfg.source}")
+    images = 0
+
+    def record(entry: dict) -> None:
+        nonlocal images
+        results.append(entry)
+        if entry["views"] > 0:  # an instance without views is not done
+            append_manifest(manifest, entry)
+        images += entry["views"]
+        bar.update(1)
+        bar.set_postfix(img_s=f"{images / max(time.perf_counter() - t0, 1e-9):.2f}")
+
+    failed = _dispatch(cfg, worker, todo, out, record, progress=progress)
+    bar.close()
+    # Canonical order, so any worker count or resume gives the same manifest bytes.
+    entries = sorted(read_manifest(manifest), key=lambda e: e["instance_id"])
+    atomic_write_text(manifest, manifest_text(entries))
+    summary = _summary(cfg, out, entries, results, len(done), images, time.perf_counter() - t0)
+    if cfg.executor == "ray" and todo and failed:  # the others are recorded; name the failed keys
+        from render.ray_executor import InstanceFailures
+
+        raise InstanceFailures(failed, {**summary, "failed": failed})
+    return summary
+
+
+def _prepare_run(
+    cfg: RenderConfig, out: Path, worker: InstanceRenderer | None
+) -> tuple[Path, set[str], list[str]]:
+    """Check the source, shard, backgrounds and a resume's settings, then write the run's files.
+
+    Returns the shard's manifest path, the keys already done and the keys still to render.
+    """
+    from hoi.config import save_config
+    from render.sources import iter_shard
+
     source = worker.source if worker else _probe_source(cfg)
     if worker is None and cfg.background_dir:
         BackgroundFolder(cfg.background_dir)  # checked here, not first in the worker processes
@@ -676,22 +715,12 @@ def render_dataset(cfg: RenderConfig, *, progress: bool = True) -> dict:
 
     # A killed run's unfinished `.{key}.tmp` is cleared when that key is redone; other shards' temporary
     # folders are theirs, maybe in progress.
-    todo = [k for k in todo_all if k not in done]
-    results: list[dict] = []
-    from tqdm import tqdm
+    return manifest, done, [k for k in todo_all if k not in done]
 
-    bar = tqdm(total=len(todo), unit="inst", disable=not progress, desc=f"render {cfg.source}")
-    images = 0
 
-    def record(entry: dict) -> None:
-        nonlocal images
-        results.append(entry)
-        if entry["views"] > 0:  # an instance without views is not done
-            append_manifest(manifest, entry)
-        images += entry["views"]
-        bar.update(1)
-        bar.set_postfix(img_s=f"{images / max(time.perf_counter() - t0, 1e-9):.2f}")
-
+def _dispatch(cfg: RenderConfig, worker, todo: list[str], out: Path, record, *, progress: bool) -> list:
+    """Render ``todo`` in this process, on Ray or in a spawn pool; returns Ray's failed keys (else ``[]``)."""
+    failed: list = []
     if worker is not None:
         for key in todo:
             record(worker.render(key, out))
@@ -704,16 +733,7 @@ def render_dataset(cfg: RenderConfig, *, progress: bool = True) -> dict:
         with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg,)) as pool:
             for entry in pool.imap_unordered(_run_one, [(k, str(out)) for k in todo]):
                 record(entry)
-    bar.close()
-    # Canonical order, so any worker count or resume gives the same manifest bytes.
-    entries = sorted(read_manifest(manifest), key=lambda e: e["instance_id"])
-    atomic_write_text(manifest, manifest_text(entries))
-    summary = _summary(cfg, out, entries, results, len(done), images, time.perf_counter() - t0)
-    if cfg.executor == "ray" and todo and failed:  # the others are recorded; name the failed keys
-        from render.ray_executor import InstanceFailures
-
-        raise InstanceFailures(failed, {**summary, "failed": failed})
-    return summary
+    return failed
 
 
 def _summary(

@@ -359,18 +359,13 @@ def _pack(out: Path, staging: Path, j: int, keys: list[str], entries: dict[str, 
     return rec
 
 
-def render_webdataset(cfg, *, progress: bool = True) -> dict:
-    """``render_dataset`` for ``layout=webdataset`` (module docstring); returns the summary, with
-    ``shards`` (finished in this run) and ``failed`` ({key: error}, Ray executor) added."""
-    from tqdm import tqdm
-
+def _prepare_wds_run(cfg, out: Path, worker):
+    """Check the source, shard and a resume's settings, write the run's files and reload what a killed run
+    staged; returns (this shard's groups {shard index: keys}, staging folder, staging manifest, finished
+    shard indices, staged entries {key: entry})."""
     from hoi.config import save_config
     from render import pipeline as P
 
-    out = P._check_paths(cfg)
-    t0 = time.perf_counter()
-    local = cfg.executor == "local"
-    worker = P.InstanceRenderer(cfg) if local and cfg.workers <= 1 else None
     source = worker.source if worker else P._probe_source(cfg)
     keys = [_wds_id(k, where=f"source {cfg.source}") for k in source.keys()]
     N, (si, sn) = cfg.shard_size, cfg.shard
@@ -400,6 +395,22 @@ def render_webdataset(cfg, *, progress: bool = True) -> dict:
         or (staging / validate_instance_id(e["instance_id"], where=str(smanifest))).is_dir()
     }
     atomic_write_text(smanifest, manifest_text(list(staged.values())))
+    return groups, staging, smanifest, finished, staged
+
+
+def render_webdataset(cfg, *, progress: bool = True) -> dict:
+    """``render_dataset`` for ``layout=webdataset`` (module docstring); returns the summary, with
+    ``shards`` (finished in this run) and ``failed`` ({key: error}, Ray executor) added."""
+    from tqdm import tqdm
+
+    from render import pipeline as P
+
+    out = P._check_paths(cfg)
+    t0 = time.perf_counter()
+    local = cfg.executor == "local"
+    worker = P.InstanceRenderer(cfg) if local and cfg.workers <= 1 else None
+    N, sn = cfg.shard_size, cfg.shard[1]
+    groups, staging, smanifest, finished, staged = _prepare_wds_run(cfg, out, worker)
     shard_of = {k: j for j, ks in groups.items() if j not in finished for k in ks}
     todo = [k for k in shard_of if k not in staged]
     entries: dict[str, dict] = {k: e for k, e in staged.items() if k in shard_of}

@@ -107,9 +107,7 @@ def test_ablate_main_loads_a_run(setup, tmp_path, capsys):
 def test_eval_report_in_headless_browser(setup, tmp_path):
     """The evaluation page in headless chromium (offline): no console error, every image decoded, the 3D
     view with the best / median / worst meshes."""
-    import time
-
-    from test_report import _browser, _errors
+    from test_report import _browser, _errors, _wait_for_viewer
 
     from train.eval_report import write_eval_report
     from train.evaluate import postopt_config
@@ -120,10 +118,7 @@ def test_eval_report_in_headless_browser(setup, tmp_path):
     browser = _browser()
     try:
         browser.get(html.as_uri())
-        deadline, state = time.monotonic() + 30, None
-        while state is None and time.monotonic() < deadline:
-            state = browser.execute_script("return window.viewer3d || null")
-            time.sleep(0.1)
+        state = _wait_for_viewer(browser, 30)
         assert state is not None, "the 3D view never finished loading"
         images = browser.execute_script(
             "return Array.from(document.images).map(i => [i.complete, i.naturalWidth])"

@@ -296,6 +296,15 @@ def _errors(browser):
     return [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
 
 
+def _wait_for_viewer(browser, timeout: float):
+    """``window.viewer3d`` once the page's 3D view has loaded, or None after ``timeout`` seconds."""
+    deadline, state = time.monotonic() + timeout, None
+    while state is None and time.monotonic() < deadline:
+        state = browser.execute_script("return window.viewer3d || null")
+        time.sleep(0.1)
+    return state
+
+
 _CANVAS_PIXELS = """
 const c = document.querySelector('.viewer3d canvas');
 const t = document.createElement('canvas'); t.width = c.width; t.height = c.height;
@@ -321,11 +330,7 @@ def test_report_in_headless_browser(report, tmp_path):
         assert _errors(browser), "an external image should fail offline and be logged"
 
         browser.get(report["html"].as_uri())
-        deadline = time.monotonic() + 20
-        state = None
-        while state is None and time.monotonic() < deadline:
-            state = browser.execute_script("return window.viewer3d || null")
-            time.sleep(0.1)
+        state = _wait_for_viewer(browser, 20)
         assert state is not None, "the 3D view never finished loading"
         images = browser.execute_script(
             "return Array.from(document.images).map(i => [i.complete, i.naturalWidth])"

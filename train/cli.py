@@ -27,7 +27,7 @@ import torch
 
 from hoi.config import ConfigError, load_config
 from train.data import DataConfig
-from train.losses import LossConfig
+from train.losses import LossConfig, object_in_camera
 from train.model import ModelConfig
 from train.run_dir import RunDir
 from train.trainer import FitResult, Trainer, TrainerConfig
@@ -154,9 +154,7 @@ def chamfer_metrics(dataset, *, samples: int = 2000, seed: int = 7):
         body = model.body
         pose, shape, t_hoi = batch["pose"].float(), batch["shape"].float(), batch["t_hoi"].float()
         gt_h = body(pose, shape, t_hoi - body.rest_pelvis(shape)).vertices
-        R_hoi = pose[:, 0]
-        R_gt = R_hoi @ batch["R_rel"].float()
-        t_gt = torch.einsum("bij,bj->bi", R_hoi, batch["t_rel"].float()) + t_hoi
+        R_gt, t_gt = object_in_camera(pose[:, 0], t_hoi, batch["R_rel"].float(), batch["t_rel"].float())
         faces = body.faces.cpu().numpy()
         human, obj = [], []
         for i, label in enumerate(batch["object_label"].tolist()):

@@ -382,7 +382,7 @@ def _report_samples(rows_path: Path) -> list[dict]:
     return out
 
 
-def stage_report(cfg: DemoConfig, records: dict, wall_s: float) -> dict:
+def stage_report(cfg: DemoConfig, records: dict) -> dict:
     from train.report import ReportTable, curves_from_jsonl, write_report
 
     p = demo_paths(cfg)
@@ -473,10 +473,11 @@ def run_demo(cfg: DemoConfig, *, stages: tuple[str, ...] = STAGES) -> dict:
     t_start = time.perf_counter()
     records: dict = {}
     timings: dict = {}
+    markers: dict = {}  # each stage's marker record, as on disk
     for i, name in enumerate(STAGES):
         marker = p["stages"] / f"{name}.json"
         if marker.is_file():
-            rec = json.loads(marker.read_text(encoding="utf-8"))
+            rec = markers[name] = json.loads(marker.read_text(encoding="utf-8"))
             records[name], timings[name] = rec["result"], rec["seconds"]
             if name in stages:
                 _say(f"stage {i + 1}/{len(STAGES)} {name}: done already ({rec['seconds']:.0f} s), skipped")
@@ -486,13 +487,17 @@ def run_demo(cfg: DemoConfig, *, stages: tuple[str, ...] = STAGES) -> dict:
         _say(f"stage {i + 1}/{len(STAGES)} {name} …")
         t0, c0 = time.perf_counter(), _cpu_s()
         if name == "report":
-            wall = sum(timings.values()) + (time.perf_counter() - t0)
-            result = stage_report(cfg, records, wall)
+            result = stage_report(cfg, records)
         else:
             result = STAGE_FUNCTIONS[name](cfg)
         seconds, cpu = time.perf_counter() - t0, _cpu_s() - c0
         records[name], timings[name] = result, seconds
-        rec = {"result": result, "seconds": seconds, "cpu_s": cpu, "peak_rss_mb": _peak_rss_mb()}
+        rec = markers[name] = {
+            "result": result,
+            "seconds": seconds,
+            "cpu_s": cpu,
+            "peak_rss_mb": _peak_rss_mb(),
+        }
         atomic_write_json(marker, rec)
         load = os.getloadavg()[0]
         _say(
@@ -503,12 +508,9 @@ def run_demo(cfg: DemoConfig, *, stages: tuple[str, ...] = STAGES) -> dict:
     results = {
         "comparisons": records["report"]["comparisons"],
         "wall_s": sum(timings.values()),  # every stage's own time, over resumed runs too
-        "peak_rss_mb": max(
-            [_peak_rss_mb()]
-            + [json.loads((p["stages"] / f"{n}.json").read_text())["peak_rss_mb"] for n in timings]
-        ),
+        "peak_rss_mb": max([_peak_rss_mb()] + [markers[n]["peak_rss_mb"] for n in timings]),
         "stage_seconds": timings,
-        "stage_cpu_s": {n: json.loads((p["stages"] / f"{n}.json").read_text()).get("cpu_s") for n in timings},
+        "stage_cpu_s": {n: markers[n].get("cpu_s") for n in timings},
         "this_run_s": time.perf_counter() - t_start,
     }
     atomic_write_json(p["results"], results)

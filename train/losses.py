@@ -44,6 +44,7 @@ __all__ = [
     "l1_mean",
     "l1_sum",
     "mse_sum",
+    "object_in_camera",
     "object_keypoints_2d",
     "object_pose",
     "offset_l1",
@@ -269,6 +270,12 @@ def object_pose(latent: LatentSpace, gamma: Tensor, labels: Tensor, h: Tensor) -
         nan = gamma.new_full((), math.nan)
         return nan.expand(B, 3, 3), nan.expand(B, 3)
     return object_pose_from_anchors(h, y_hat, q)
+
+
+def object_in_camera(R_hoi: Tensor, t_hoi: Tensor, R_rel: Tensor, t_rel: Tensor) -> tuple[Tensor, Tensor]:
+    """(R_obj (B, 3, 3), t_obj (B, 3)), object template → camera, from the body's global pose (R_hoi, t_hoi)
+    and the object's pose in the pelvis frame (R_rel, t_rel)."""
+    return R_hoi @ R_rel, torch.einsum("bij,bj->bi", R_hoi, t_rel) + t_hoi
 
 
 def object_keypoints_2d(

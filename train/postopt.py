@@ -49,7 +49,7 @@ from hoi.body.base import BodyOutput
 from hoi.body.body25 import body25, body25_vertex_ids
 from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
 from hoi.rotations import matrix_to_rot6d, rot6d_to_matrix
-from train.losses import evaluate_body
+from train.losses import evaluate_body, object_in_camera
 from train.observations import Observations
 
 __all__ = [
@@ -349,6 +349,7 @@ class _Problem:
         # Non-silhouette steps skin only the anchors and the vertices BODY_25 reads, not the whole mesh.
         self.vertex_ids = torch.cat([anchors.to(self.kp_ids), self.kp_ids])
         self.latent_mean, self.latent_comps = model.latent._gather(self.labels, torch.float32)
+        self.coor_w = coor_weights(obs.w2d, cfg) if obs.x2d is not None and cfg.w_coor > 0 else None
         self.shape_ctx = self.shape if net.shape_embedding is not None else None
         v: dict[str, Tensor] = {}
         with torch.no_grad():
@@ -416,10 +417,10 @@ class _Problem:
             body_anchors, vertices = ev.anchors[:, : self.m], None
             # evaluate_body gives R0ᵀ (v − J0) (row form v @ R0); back to camera axes for the keypoints.
             kp_vertices = ev.anchors[:, self.m :] @ ev.rotmats[:, 0].transpose(1, 2) + t_hoi[:, None]
-        R_hoi = ev.rotmats[:, 0]
         R_rel = rot6d_to_matrix(v["R_rel"])
         t_rel = v["t_rel"]
         o = torch.einsum("bij,bnj->bni", R_rel, self.q) + t_rel[:, None]
+        R_obj, t_obj = object_in_camera(ev.rotmats[:, 0], t_hoi, R_rel, t_rel)
         g = {
             "theta": theta,
             "gamma": gamma,
@@ -431,8 +432,8 @@ class _Problem:
             "t_hoi": t_hoi,
             "R_rel": R_rel,
             "t_rel": t_rel,
-            "R_obj": R_hoi @ R_rel,
-            "t_obj": torch.einsum("bij,bj->bi", R_hoi, t_rel) + t_hoi,
+            "R_obj": R_obj,
+            "t_obj": t_obj,
         }
         return g
 
@@ -451,8 +452,7 @@ class _Problem:
             out["keypoints"] = (conf * (_project(kp, obs.K) - obs.keypoints[..., :2]).abs()).mean(dim=(1, 2))
         if obs.x2d is not None and cfg.w_coor > 0:
             p = torch.einsum("bij,bnj->bni", g["R_obj"], obs.x3d) + g["t_obj"][:, None]
-            w = coor_weights(obs.w2d, cfg)
-            out["coor"] = (w * (_project(p, obs.K) - obs.x2d).abs()).mean(dim=(1, 2))
+            out["coor"] = (self.coor_w * (_project(p, obs.K) - obs.x2d).abs()).mean(dim=(1, 2))
         m = model.latent.m
         if cfg.recipe == "paper":
             if cfg.w_offset > 0:

@@ -418,19 +418,26 @@ def write_report(
             page.figure(out, f"overlay_{i:02d}_{slug}.png", overlay_pngs[i], label)
 
     if meshes:
-        page.section("Meshes")
-        links_html, links_md = [], []
-        for name, tm in mesh_files.items():
-            for ext in ("ply", "glb"):
-                atomic_write_bytes(out / f"{name}.{ext}", tm.export(file_type=ext))
-            links_html.append(
-                f'{html.escape(name)}: <a href="{name}.ply">PLY</a> · <a href="{name}.glb">GLB</a>'
-            )
-            links_md.append(f"- {name}: [PLY]({name}.ply) · [GLB]({name}.glb)")
-        page.html.append("<p>" + "<br>".join(links_html) + "</p>\n")
-        page.html.append(three_viewer_html(dict(meshes)))
-        page.md.append("\n".join(links_md) + "\n\nThe interactive 3D view is in report.html.\n")
+        _mesh_section(page, out, mesh_files, meshes)
+    return _write_pages(out, title, page)
 
+
+def _mesh_section(page: _Page, out: Path, mesh_files: Mapping[str, Any], meshes: Mapping[str, Mesh]) -> None:
+    """The "Meshes" section: each mesh as PLY and GLB files, their links and the interactive viewer."""
+    page.section("Meshes")
+    links_html, links_md = [], []
+    for name, tm in mesh_files.items():
+        for ext in ("ply", "glb"):
+            atomic_write_bytes(out / f"{name}.{ext}", tm.export(file_type=ext))
+        links_html.append(f'{html.escape(name)}: <a href="{name}.ply">PLY</a> · <a href="{name}.glb">GLB</a>')
+        links_md.append(f"- {name}: [PLY]({name}.ply) · [GLB]({name}.glb)")
+    page.html.append("<p>" + "<br>".join(links_html) + "</p>\n")
+    page.html.append(three_viewer_html(dict(meshes)))
+    page.md.append("\n".join(links_md) + "\n\nThe interactive 3D view is in report.html.\n")
+
+
+def _write_pages(out: Path, title: str, page: _Page) -> tuple[Path, Path]:
+    """Write the collected page as ``report.md`` and ``report.html``; returns (html path, md path)."""
     esc_title = html.escape(title)
     document = (
         f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{esc_title}</title>'

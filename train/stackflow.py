@@ -24,7 +24,15 @@ from hoi.latent import LatentSpace, LatentSpaceFormatError
 from hoi.rotations import matrix_to_rot6d
 from train.camera import pelvis_from_cam
 from train.flows import shared_factors
-from train.losses import LossConfig, evaluate_body, gt_latent_targets, object_pose, stackflow_terms, weigh
+from train.losses import (
+    LossConfig,
+    evaluate_body,
+    gt_latent_targets,
+    object_in_camera,
+    object_pose,
+    stackflow_terms,
+    weigh,
+)
 from train.model import ModelConfig, StackFlowNet
 
 __all__ = ["StackFlow"]
@@ -199,7 +207,7 @@ class StackFlow(nn.Module):
             t_hoi = pelvis_from_cam(
                 cam, batch["box_center"], batch["box_size"], batch["focal"], batch["principal"]
             )
-            R_hoi = ev.rotmats[:, 0]
+            R_obj, t_obj = object_in_camera(ev.rotmats[:, 0], t_hoi, R_rel, t_rel)
             return {
                 "shape": shape,
                 "cam": cam,
@@ -209,8 +217,8 @@ class StackFlow(nn.Module):
                 "t_hoi": t_hoi,
                 "R_rel": R_rel,
                 "t_rel": t_rel,
-                "R_obj": R_hoi @ R_rel,
-                "t_obj": torch.einsum("bij,bj->bi", R_hoi, t_rel) + t_hoi,
+                "R_obj": R_obj,
+                "t_obj": t_obj,
                 "vertices": ev.vertices + t_hoi[:, None],
                 "joints": ev.joints + t_hoi[:, None],
             }

@@ -142,39 +142,16 @@ class AnnyBody(BodyModel):
         if gender not in ANNY_GENDER_VALUES:
             raise ValueError(f"gender: expected one of {sorted(ANNY_GENDER_VALUES)}, got {gender!r}")
         # Imported here: building anny is heavy and only this backend needs it.
-        import anny
         from anny.keypoints import KeypointsRegressor
         from anny.skinning.skinning import dense_bone_weights
 
-        # Every argument spelled out: they form anny's cache key, so all users share one cache entry.
-        model = anny.Anny(
-            rig="anny",
-            topology="anny",
-            local_changes="none",
-            facial_actions="none",
-            phenotypes="default",
-            extrapolate_phenotypes=False,
-            pose_parameterization="local-ref",
-            skinning_method="lbs",
-            phenotype_blendshapes="compact",
-        )
-        if tuple(model.phenotype_labels) != ANNY_PHENOTYPE_NAMES:
-            raise RuntimeError(
-                f"anny exposes phenotypes {model.phenotype_labels}, this backend expects "
-                f"{ANNY_PHENOTYPE_NAMES}; check the installed anny version (0.6.2 expected)"
-            )
+        model = self._load_anny()
         self.rest_pose: RestPose = rest_pose
         self.shape_dim = len(ANNY_PHENOTYPE_NAMES)
         self._default_gender = ANNY_GENDER_VALUES[gender]
         self.bone_labels: tuple[str, ...] = tuple(model.bone_labels)
         self.bone_parents: tuple[int, ...] = tuple(int(p) for p in model.bone_parents)
-        bone = {label: i for i, label in enumerate(self.bone_labels)}
-        if self.bone_parents[0] >= 0 or bone.get("root") != 0:
-            raise RuntimeError("anny rig: expected the root bone 'root' at index 0")
-        for joint, labels in ANNY_BONES_FOR_SMPL.items():
-            missing = [label for label in labels if label not in bone]
-            if missing:
-                raise RuntimeError(f"anny rig lacks bones {missing} needed for SMPL joint {joint!r}")
+        bone = self._check_rig()
 
         weights = dense_bone_weights(
             model.vertex_bone_weights, model.vertex_bone_indices, len(self.bone_labels)
@@ -210,6 +187,41 @@ class AnnyBody(BodyModel):
             self.register_buffer(key, value, persistent=False)
         if device is not None:
             self.to(device)
+
+    @staticmethod
+    def _load_anny():
+        """The anny model (rig and topology "anny"), checked to expose :data:`ANNY_PHENOTYPE_NAMES`."""
+        import anny
+
+        # Every argument spelled out: they form anny's cache key, so all users share one cache entry.
+        model = anny.Anny(
+            rig="anny",
+            topology="anny",
+            local_changes="none",
+            facial_actions="none",
+            phenotypes="default",
+            extrapolate_phenotypes=False,
+            pose_parameterization="local-ref",
+            skinning_method="lbs",
+            phenotype_blendshapes="compact",
+        )
+        if tuple(model.phenotype_labels) != ANNY_PHENOTYPE_NAMES:
+            raise RuntimeError(
+                f"anny exposes phenotypes {model.phenotype_labels}, this backend expects "
+                f"{ANNY_PHENOTYPE_NAMES}; check the installed anny version (0.6.2 expected)"
+            )
+        return model
+
+    def _check_rig(self) -> dict[str, int]:
+        """{bone label: index}, once the rig is checked to have the root first and every bone SMPL needs."""
+        bone = {label: i for i, label in enumerate(self.bone_labels)}
+        if self.bone_parents[0] >= 0 or bone.get("root") != 0:
+            raise RuntimeError("anny rig: expected the root bone 'root' at index 0")
+        for joint, labels in ANNY_BONES_FOR_SMPL.items():
+            missing = [label for label in labels if label not in bone]
+            if missing:
+                raise RuntimeError(f"anny rig lacks bones {missing} needed for SMPL joint {joint!r}")
+        return bone
 
     def _bone_parts(self, driver: list[int]) -> Tensor:
         """(K,) SMPL part of each anny bone: the driver of its nearest driven ancestor (itself included)."""

@@ -81,9 +81,7 @@ def kinect_intrinsics(width: int, height: int) -> np.ndarray:
     """
     if int(width) <= 0 or int(height) <= 0:
         raise ValueError(f"kinect_intrinsics: width and height must be positive, got {width}×{height}")
-    cx, cy, fx, fy = KINECT_INTRINSICS
-    sx, sy = width / KINECT_SIZE[0], height / KINECT_SIZE[1]
-    return np.array([[fx * sx, 0.0, cx * sx], [0.0, fy * sy, cy * sy], [0.0, 0.0, 1.0]])
+    return KINECT.scaled(width, height).K
 
 
 def _mat(x: np.ndarray, name: str) -> np.ndarray:

@@ -36,6 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from hoi.instance import HOIInstance, default_gender, pose_body, relative_object_pose
+from hoi.io.bounds import FileLimitError
+from hoi.io.bounds import read_json as bounded_read_json
 
 __all__ = [
     "FORMAT_VERSION",
@@ -215,10 +217,12 @@ def instance_record(inst: HOIInstance, gates: dict, views: list[str]) -> dict:
 
 def _read_json(path: Path) -> dict:
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = bounded_read_json(path)
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: missing") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
+    except FileLimitError:
+        raise
+    except (OSError, ValueError) as err:
         raise ValueError(f"{path}: unreadable JSON ({type(err).__name__}: {err})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
