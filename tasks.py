@@ -358,6 +358,9 @@ def train(c, config=None, data=None, out=None, resume=False, set_=None):
         "out": "output folder (default RUN_DIR/eval/<recipe>[_sil])",
         "device": "cpu | cuda",
         "set_": "key=value override of the recipe's post-optimisation YAML (configs/eval/); repeatable",
+        "batch_size": "samples per batch (default 8); with --executor ray, one batch is one Ray task",
+        "executor": "local (this process) | ray (batches on Ray actors, one model per worker)",
+        "address": "with --executor ray: none starts a local cluster; auto joins this node's; or HOST:PORT",
     },
     iterable=["set_"],
 )
@@ -372,6 +375,9 @@ def evaluate(
     out=None,
     device="cpu",
     set_=None,
+    batch_size=8,
+    executor="local",
+    address=None,
 ):
     """Evaluate a checkpoint: inference, post-optimisation, Chamfer (cm) per sample and summary tables."""
     from hoi.config import split_overrides
@@ -387,6 +393,9 @@ def evaluate(
         out=out,
         overrides=split_overrides(set_ or []),
         device=device,
+        batch_size=int(batch_size),
+        executor=executor,
+        address=address,
     )
     print(
         f"\n== evaluate: {summary['samples']} samples, recipe {recipe}{' + silhouette' if silhouette else ''} =="

@@ -11,8 +11,10 @@ optimisation (the GT with the object moved by 5 cm and turned by 10°). Every ca
   32; ``floor_s`` = 150 forward + backward passes of the body model alone at batch 32, per image;
   ``floor_ratio`` = s_per_image / floor_s (target ≤ 1.5);
 * ``postopt_paper_b1``: the same at batch 1; ``speedup`` = its s_per_image / b32's (target ≥ 8);
-* ``postopt_dense_baseline``: ``offset_form=dense_l1`` (the materialised 3·m·n offsets of the official
-  code), batch 1, as ``baseline_s``; ``speedup`` = baseline_s / b32's s_per_image (target ≥ 20);
+* ``postopt_dense_baseline``: the official code's computation (``reference=true``: the whole mesh skinned
+  every step, the dense BODY_25 regressor, the flows through their own ``from_noise``) with
+  ``offset_form=dense_l1`` (the materialised 3·m·n offsets), batch 1, as ``baseline_s``; ``speedup`` =
+  baseline_s / b32's s_per_image (target ≥ 20);
 * ``postopt_paper_sil_b32``: the b32 run with the silhouette at 128² in the last 30 steps;
   ``sil_ratio`` = its s_per_image / b32's (target ≤ 4).
 
@@ -23,7 +25,9 @@ run is timed both as process CPU time (``time.process_time``, the primary figure
 shared machine distorts least) and wall time; the ratios are given for both (``*_wall``). The start of
 every post-optimisation carries the backbone's features (``init["features"]``, computed untimed, as the
 inference that gives the start has them), so the times are of the post-optimisation alone. The Mitsuba
-renderer keeps its own threads: the silhouette case's CPU time counts them all.
+renderer (Dr.Jit kernels and Embree builds) runs on one thread too (``dr.set_thread_count(1)``): on this
+shared two-core machine its CPU time with two threads grew by ~40 % with the load (idle waits and
+contention), while one thread measures its work.
 
 Modes: ``full`` (above); ``medium``: 30 steps, batch 32, ResNet-50, the silhouette at 128² in the last 6
 steps (the same 1/5 of the run as 30 of 150); ``quick`` (checks that it runs; figures not comparable):
@@ -233,7 +237,7 @@ def _timed(fn) -> tuple[float, float]:
     return time.process_time() - c0, time.perf_counter() - w0
 
 
-def _postopt_case(folder: str, quick, batch: int, offset_form: str, silhouette: bool):
+def _postopt_case(folder: str, quick, batch: int, offset_form: str, silhouette: bool, reference: bool = False):
     """(run(steps) -> PostOptResult, batch) for one post-optimisation case; the features are precomputed."""
     from dataclasses import replace
 
@@ -241,12 +245,16 @@ def _postopt_case(folder: str, quick, batch: int, offset_form: str, silhouette: 
     from train.postopt import postoptimise
 
     z = _sizes(quick)
+    if silhouette:  # one renderer thread, as torch has (module docstring); before Mitsuba's first scene
+        from render.mitsuba_util import mitsuba_modules
+
+        mitsuba_modules()[1].set_thread_count(1)
     model, inputs, obs, init, meshes = _load(folder, quick, batch)
     with torch.no_grad():  # the inference's part, not the post-optimisation's
         init = {**init, "features": model.net.features(inputs["image"])}
     cfg = postopt_config("paper", silhouette)
     cfg = replace(
-        cfg, stages=1, steps=z["steps"], early_stop_rtol=0.0, offset_form=offset_form,
+        cfg, stages=1, steps=z["steps"], early_stop_rtol=0.0, offset_form=offset_form, reference=reference,
         silhouette_steps=z["sil_steps"], silhouette_resolution=z["sil_res"],
     )  # fmt: skip
 
@@ -285,7 +293,7 @@ def case_rounds(folder: str, quick, threads: int = 1) -> dict:
         "floor": _floor_case(folder, quick),
         "b32": _postopt_case(folder, quick, B, "factored", False),
         "b1": _postopt_case(folder, quick, 1, "factored", False),
-        "dense": _postopt_case(folder, quick, 1, "dense_l1", False),
+        "dense": _postopt_case(folder, quick, 1, "dense_l1", False, reference=True),
         "sil": _postopt_case(folder, quick, B, "factored", True),
     }
     for run in cases.values():  # warm-up: allocator, lazy imports, the renderer's first scene

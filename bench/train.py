@@ -4,14 +4,18 @@ Inputs: a small synthetic set rendered once into a temporary folder (anny body, 
 the latent space fitted on it (:func:`train.pca.run_pca`); every case then runs in its own process with
 ``configs/train/cpu_small.yaml`` (ResNet-18, 128 px crops, batch 16, small flows).
 
-* ``train_step``: one full step of :class:`train.trainer.Trainer` (StackFlow losses, backward, clipping,
-  AdamW) = ``ours_s``, against the raw backbone (the same torchvision ResNet, same batch and resolution:
-  forward, a scalar of the features, backward, AdamW) = ``baseline_s``; ``overhead = ours_s / baseline_s − 1``
-  (target ≤ 0.30). ``model_s`` is the model's own step without the trainer (losses, backward, AdamW), so
+* ``train_step``: one iteration of :class:`train.trainer.Trainer`'s loop once the batch is loaded
+  (``Trainer._train_step``: StackFlow losses, backward, clipping, AdamW, the counters and the log.jsonl line)
+  = ``ours_s``, against the raw backbone (the same torchvision ResNet, same batch and resolution: forward, a
+  scalar of the features, backward, and the trainer's AdamW, :func:`train.trainer.build_optimizer`, so both
+  sides use the same kernel) = ``baseline_s``; ``overhead = ours_s / baseline_s − 1`` (target ≤ 0.30).
+  ``backbone_fb_s`` is the backbone's forward + backward alone (no optimiser; ``overhead_vs_fb``).
+  ``model_s`` is the model's own step without the trainer (losses, backward, AdamW), so
   ``trainer_overhead = ours_s / model_s − 1`` is the trainer's share. Protocol: one thread, CPU time of the
-  process (``time.process_time``), the three interleaved, best of N (3 quick, 5 full), so that other load
+  process (``time.process_time``), the four interleaved, best of N (3 quick, 5 full), so that other load
   on the machine barely moves the ratio; ``*_wall_s`` / ``overhead_wall`` are the medians of a wall-clock
-  pass at the default thread count, and ``images_per_s`` (what the loader must sustain) comes from it.
+  pass at the default thread count, and ``images_per_s`` (what the loader must sustain) comes from it. The
+  batch is the config's 16 in both sizes (quick renders 16 images, full 32).
 * ``loader``: ``images_per_s`` of the training DataLoader (``data.num_workers`` processes, worker start-up
   included) on 512×384 renders, and ``ratio`` = that over what ``train_step`` consumes (its wall-clock
   ``images_per_s``; target ≥ 2).
@@ -38,7 +42,9 @@ def case_prepare(folder: str, quick: bool) -> dict:
     from render.pipeline import RenderConfig, render_dataset
     from train.pca import PcaConfig, run_pca
 
-    sizes = ["instances=3", "views=2"] if quick else ["instances=8", "views=4"]
+    # quick: 16 renders, one batch of the config's 16 (a smaller batch would weigh the flows' and losses' fixed
+    # per-op cost more than training does)
+    sizes = ["instances=4", "views=4"] if quick else ["instances=8", "views=4"]
     cfg = load_config(
         RenderConfig,
         None,
@@ -76,29 +82,33 @@ def case_train_step(folder: str, quick: bool) -> dict:
     import torch
     import torchvision
 
-    from train.trainer import Trainer
+    from train.trainer import Trainer, build_optimizer
 
     cfg, model, train_set, batch = _model_and_batch(folder)
-    trainer = Trainer(model, cfg.trainer, train_set)
-    trainer._build(resume=False)  # the stages up to the loop: device, optimiser, generators
+    trainer = Trainer(model, cfg.trainer, train_set, run_dir=Path(folder) / "run", run_config=cfg)
+    trainer._build(resume=False)  # the stages up to the loop: device, optimiser, generators, run folder
+    trainer._open_writers()  # log.jsonl: each step writes its line, as in training (log_every = 1)
+    trainer._train_loader()  # the epoch's sampler (batches per epoch, for the ETA); no worker starts
+    trainer.model.train()
 
     backbone = getattr(torchvision.models, cfg.model.backbone)(weights=None)
     backbone.fc = torch.nn.Identity()
-    opt = torch.optim.AdamW(backbone.parameters(), lr=cfg.trainer.lr, weight_decay=cfg.trainer.weight_decay)
+    opt = build_optimizer(list(backbone.parameters()), cfg.trainer)  # the trainer's AdamW kernel
     image = batch["image"]
 
-    def baseline() -> None:
-        opt.zero_grad(set_to_none=True)
+    def backbone_fb() -> None:
+        backbone.zero_grad(set_to_none=True)
         backbone(image).square().mean().backward()
+
+    def baseline() -> None:
+        backbone_fb()
         opt.step()
 
-    def ours() -> None:
-        trainer._step(batch)
+    def ours() -> None:  # the loop's iteration after the loader: step, counters, log line
+        trainer._train_step(batch, None)
 
     # The model alone (losses, backward, AdamW; no trainer): splits the overhead into model and trainer.
-    model_opt = torch.optim.AdamW(
-        model.parameters(), lr=cfg.trainer.lr, weight_decay=cfg.trainer.weight_decay
-    )
+    model_opt = build_optimizer([p for p in model.parameters() if p.requires_grad], cfg.trainer)
     gen = torch.Generator().manual_seed(0)
 
     def model_only() -> None:
@@ -109,7 +119,7 @@ def case_train_step(folder: str, quick: bool) -> dict:
     ours()  # warm-up: ActNorm's data-dependent initialisation, allocator, kernels
     baseline()
     model_only()
-    fns = {"ours": ours, "baseline": baseline, "model": model_only}
+    fns = {"ours": ours, "baseline": baseline, "model": model_only, "backbone_fb": backbone_fb}
     threads = torch.get_num_threads()
     # The fair comparison: one thread, CPU time of this process (time.process_time), the three interleaved,
     # best of N. One thread and CPU time make the ratio insensitive to what else runs on the machine (other
@@ -121,8 +131,9 @@ def case_train_step(folder: str, quick: bool) -> dict:
     finally:
         torch.set_num_threads(threads)
     # Wall clock at the default thread count, for the throughput the loader must sustain (median).
-    wall = _interleaved(fns, 2 if quick else 3, time.perf_counter)
-    o, b, m = (min(cpu[k]) for k in ("ours", "baseline", "model"))
+    wall = _interleaved({k: fns[k] for k in ("ours", "baseline")}, 2 if quick else 3, time.perf_counter)
+    trainer._close_writers()
+    o, b, m, fb = (min(cpu[k]) for k in ("ours", "baseline", "model", "backbone_fb"))
     ow, bw = (statistics.median(wall[k]) for k in ("ours", "baseline"))
     return {
         "ours_s": o,
@@ -130,6 +141,9 @@ def case_train_step(folder: str, quick: bool) -> dict:
         "overhead": o / b - 1.0,
         "model_s": m,
         "trainer_overhead": o / m - 1.0,
+        "backbone_fb_s": fb,
+        "overhead_vs_fb": o / fb - 1.0,
+        "adamw_fused": bool(trainer.optimizer.param_groups[0]["fused"]),
         "protocol": "1 thread, time.process_time, interleaved, best of N",
         "batch": int(image.shape[0]),
         "resolution": int(image.shape[-1]),
@@ -137,6 +151,7 @@ def case_train_step(folder: str, quick: bool) -> dict:
         "ours_runs": cpu["ours"],
         "baseline_runs": cpu["baseline"],
         "model_runs": cpu["model"],
+        "backbone_fb_runs": cpu["backbone_fb"],
         "ours_wall_s": ow,
         "baseline_wall_s": bw,
         "overhead_wall": ow / bw - 1.0,
@@ -214,7 +229,7 @@ def run_train(quick: bool = False) -> dict:
     loader["consumed_images_per_s"] = consumed
     loader["ratio"] = loader["images_per_s"] / consumed
     step["note"] = (
-        "cpu_small.yaml; baseline = the raw backbone's forward + backward + AdamW at the same batch and "
+        "cpu_small.yaml; baseline = the raw backbone's forward + backward + the trainer's AdamW at the same batch and "
         "resolution; overhead from one-thread CPU time (best of N, interleaved), overhead_wall from the "
         f"median wall clock at {step['threads']} threads; set prepared in {prep['prepare_s']:.0f} s"
     )

@@ -24,6 +24,7 @@ names, and every path deleted or replaced is checked to lie inside ``--out``.
 
 from __future__ import annotations
 
+import functools
 import json
 import multiprocessing as mp
 import os
@@ -60,7 +61,7 @@ from hoi.datasets.suite import (
 )
 from hoi.datasets.suite import read_manifest as suite_read_manifest
 from hoi.instance import HOIInstance, default_gender, pose_body, sample_seed
-from hoi.io.atomic import atomic_write_json, atomic_write_text, fsync_path
+from hoi.io.atomic import atomic_path, atomic_write_json, atomic_write_text, fsync_path
 from hoi.io.bounds import read_json
 from hoi.objects import ObjectTemplate
 from render.appearance import (
@@ -99,7 +100,8 @@ class RenderConfig:
     body: Literal["anny", "smplh", "smplx"] = "anny"
     body_model_dir: Path | None = None  # folder with the SMPL-H / SMPL-X .npz model files
     gender: Literal["neutral", "male", "female"] | None = None  # None: male SMPL-H, neutral SMPL-X (spec §1)
-    instances: PositiveInt = 8  # synthetic: this many; behave / intercap: at most this many frames
+    # synthetic: this many (None = 8); dataset / behave / intercap: at most this many (None = all of them)
+    instances: PositiveInt | None = None
     first_instance: NonNegativeInt = 0  # synthetic: ids start here (a disjoint set: --set first_instance=N)
     views: Annotated[int, Range(1, 100)] = 12  # paper: 12 virtual views per instance; named k00..k99
     renderer: Literal["raster", "pathtrace"] = "raster"
@@ -370,10 +372,9 @@ class InstanceRenderer:
         return (seed, rng, *self._draw_camera_and_background(points, rng, v))
 
     def _render(self, scene: Scene, seed: int) -> RenderOutput:
-        # The path tracer samples with the view's recorded seed (mod 2³¹, Mitsuba's range).
-        if hasattr(self.renderer, "seed"):
-            self.renderer.seed = seed % (2**31)
-        result = self.renderer.render(scene)
+        # A sampling renderer (the path tracer) samples with the view's recorded seed, mod 2³¹ (Mitsuba's
+        # range); the raster renderer ignores it (render.scene.Renderer).
+        result = self.renderer.render(scene, seed=seed % (2**31))
         if self.scene_log is not None:
             self.scene_log.append(scene)
         return result
@@ -437,9 +438,11 @@ class InstanceRenderer:
         self, out_dir: Path, key: str, tmp: Path, inst: HOIInstance, report: dict, kept: list[_View]
     ) -> None:
         """``instance.json`` into ``tmp``, then one rename makes ``out_dir/key`` appear complete."""
-        atomic_write_json(tmp / INSTANCE_FILE, instance_record(inst, report, [v.name for v in kept]))
-        # The views' files are flushed by the writer thread; instance.json flushes the folder. One rename
-        # publishes it: a reader (or a resume) sees either no instance or a complete one.
+        record = instance_record(inst, report, [v.name for v in kept])
+        # Written in place like the views' files (the folder is private), then the folder is flushed as a
+        # whole. One rename publishes it: a reader (or a resume) sees either no instance or a complete one.
+        (tmp / INSTANCE_FILE).write_bytes((json.dumps(record, indent=2, allow_nan=False) + "\n").encode())
+        flush_folder(tmp)
         final = inside(out_dir, out_dir / key, what=f"instance folder of {key!r}")
         if final.is_symlink() or final.is_file():
             final.unlink()
@@ -496,8 +499,9 @@ def view_seed(seed: int, key: str, view: int) -> int:
 
 
 def _bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
-    ys, xs = np.nonzero(mask)
-    return (int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())) if len(xs) else None
+    """(x0, y0, x1, y1) inclusive pixel box of a (H, W) bool mask, None when empty."""
+    ys, xs = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))  # ~5x cheaper than nonzero
+    return (int(xs[0]), int(ys[0]), int(xs[-1]), int(ys[-1])) if len(xs) else None
 
 
 def view_annotation(
@@ -552,26 +556,61 @@ def _annotate_and_write(
 
 
 def write_view(folder: Path, name: str, out: RenderOutput, params: dict, cfg: RenderConfig) -> None:
-    """One view's files into the instance's temporary folder, each flushed to disk before returning."""
+    """One view's files into the instance's temporary folder (flushed to disk with the whole folder by
+    :func:`flush_folder` before it is published)."""
     from render.exr import write_exr
     from render.images import write_image, write_mask
 
     v = view_index(name)
     paths = {kind: folder / view_file(v, kind, color_format=cfg.color_format) for kind in VIEW_KINDS}
-    # Written in place (the folder is private and published by one rename) and flushed below, so the
-    # folder is flushed once (by instance.json) rather than once per file.
+    # Written in place and not flushed here: the folder is private until one rename publishes it, and
+    # publish() flushes it as a whole first (one journal commit per instance rather than 7 per view).
     kw = {"atomic": False, "fsync": False}
     write_image(paths["color"], out.color, **kw)
     write_mask(paths["person_mask"], out.person_mask, **kw)
     write_mask(paths["object_mask"], out.object_mask, **kw)
     write_mask(paths["object_mask_full"], out.object_mask_full, **kw)
     exr = {"compression": cfg.exr_compression, **kw}
-    write_exr(paths["depth"], out.depth.astype(np.float32), **exr)
-    write_exr(paths["object_coords"], out.object_coords.astype(np.float32), **exr)
+    # np.asarray: the renderers return float32 already, so no copy is made.
+    write_exr(paths["depth"], np.asarray(out.depth, dtype=np.float32), **exr)
+    write_exr(paths["object_coords"], np.asarray(out.object_coords, dtype=np.float32), **exr)
     # Compact: the indenting encoder is pure Python and costs ~10x the C one, per view.
     paths["params"].write_text(json.dumps(params, allow_nan=False) + "\n")
-    for path in paths.values():
-        fsync_path(path)
+
+
+@functools.cache
+def _syncfs():
+    """libc's ``syncfs`` (Linux), or None where there is none."""
+    import ctypes
+
+    try:
+        return getattr(ctypes.CDLL(None, use_errno=True), "syncfs", None)
+    except OSError:
+        return None
+
+
+def flush_folder(folder: Path, files: list[Path] | None = None) -> None:
+    """Make ``files`` (default: every file directly in ``folder``) and the folder's entries durable.
+
+    On Linux this is one ``syncfs(2)`` of the folder's filesystem: one journal commit for all of an
+    instance's files. An ``fsync`` per file costs one commit each (on ext4 ~0.35 ms of CPU and ~3 ms of
+    wall per file, 7 files per view, against ~0.5 ms of CPU for a whole instance here), and on a small
+    machine that CPU is taken from the renderer. syncfs also writes back whatever else is dirty on that
+    filesystem, which the kernel would write back within seconds anyway. Elsewhere, or where syncfs
+    reports an error, every file is fsynced, then the folder; a failing fsync raises OSError.
+    """
+    syncfs = _syncfs()
+    if syncfs is not None:
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            if syncfs(fd) == 0:
+                return
+        finally:
+            os.close(fd)
+    for path in sorted(folder.iterdir()) if files is None else files:
+        if path.is_file():
+            fsync_path(path)
+    fsync_path(folder)
 
 
 def write_official(out_dir: Path, inst: HOIInstance, views: list[_View]) -> None:
@@ -589,6 +628,7 @@ def write_official(out_dir: Path, inst: HOIInstance, views: list[_View]) -> None
         out_dir, out_dir.joinpath("rendered_images", *official_folder(inst)), what="official folder"
     )
     target.mkdir(parents=True, exist_ok=True)
+    written = []
     for view in views:
         params = view.params
         pose = np.zeros((24, 3))
@@ -605,11 +645,20 @@ def write_official(out_dir: Path, inst: HOIInstance, views: list[_View]) -> None
             "object_name": obj["name"],
             "transl_is_pelvis": True,
         }
-        atomic_write_json(target / f"{view.name}_params.json", official)
+        paths = [target / f"{view.name}_{kind}" for kind in _OFFICIAL_FILES]
+        # Each file replaced atomically, and all flushed at once below, before the manifest records the
+        # instance (a crash before then only means the instance is rendered again).
+        with atomic_path(paths[0], fsync=False) as tmp:
+            tmp.write_bytes((json.dumps(official, indent=2, allow_nan=False) + "\n").encode())
         color, person, amodal = view.images
-        write_image(target / f"{view.name}_hoi_color.jpg", color)
-        write_mask(target / f"{view.name}_person_mask.jpg", person)
-        write_mask(target / f"{view.name}_object_mask.jpg", amodal)
+        write_image(paths[1], color, fsync=False)
+        write_mask(paths[2], person, fsync=False)
+        write_mask(paths[3], amodal, fsync=False)
+        written += paths
+    flush_folder(target, written)
+
+
+_OFFICIAL_FILES = ("params.json", "hoi_color.jpg", "person_mask.jpg", "object_mask.jpg")
 
 
 # --- the run ---------------------------------------------------------------------------------------------------

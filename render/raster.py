@@ -243,9 +243,9 @@ class RasterRenderer:
     ``floor_half_extent`` (m): half the side of the square floor centred under the person and object.
     ``shadows``: shadow maps for directional lights. Use as a context manager or call :meth:`close`.
 
-    The GL meshes of the last person and object layer stay uploaded: rendering the *same* ``MeshLayer``
-    object again (one instance seen from many cameras) skips the upload, so do not modify a layer's
-    arrays in place between renders; build a new layer instead.
+    The GL meshes of the last person and object layer stay uploaded, and the object's fitted pose is kept:
+    rendering the *same* ``MeshLayer`` object again (one instance seen from many cameras) skips the upload
+    and the fit, so do not modify a layer's arrays in place between renders; build a new layer instead.
     """
 
     def __init__(self, *, width: int, height: int, floor_half_extent: float = 5.0, shadows: bool = True):
@@ -257,7 +257,8 @@ class RasterRenderer:
         self.floor_half_extent = float(floor_half_extent)
         self.shadows = bool(shadows)
         self._gl: pyrender.OffscreenRenderer | None = pyrender.OffscreenRenderer(self.width, self.height)
-        self._meshes: dict[str, tuple[object, pyrender.Mesh]] = {}  # slot → (layer or floor key, GL mesh)
+        # slot → (layer or floor key, GL mesh; or for "object_pose" the object layer's fitted pose)
+        self._meshes: dict[str, tuple[object, object]] = {}
         self._lights: tuple | None = None  # (lights and floor key, person layer, object layer, GL lights)
         self._fresh_shadows: set = set()  # GL lights whose shadow map is current (see _gl_lights)
         self._gl._renderer.__class__ = _ShadowCachingRenderer
@@ -403,7 +404,7 @@ class RasterRenderer:
         return hit[3]
 
     def _cached(self, slot: str, key, make):
-        """The mesh made for ``key`` last time in this slot (layers compared by identity), else ``make()``."""
+        """The value made for ``key`` last time in this slot (layers compared by identity), else ``make()``."""
         hit = self._meshes.get(slot)
         if hit is not None and (
             hit[0] is key or (isinstance(key, tuple) and isinstance(hit[0], tuple) and hit[0] == key)
@@ -418,7 +419,8 @@ class RasterRenderer:
         layer = scene.object
         if layer.template_vertices is None or not object_mask.any():
             return coords
-        R, t = _object_pose(layer)  # world ← template
+        # world ← template; fitted once per object layer (the views of one instance share it)
+        R, t = self._cached("object_pose", layer, lambda: _object_pose(layer))
         rows, cols = np.nonzero(object_mask)
         z = depth[rows, cols].astype(np.float64)
         K = np.asarray(scene.camera.K, dtype=np.float64)

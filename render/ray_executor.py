@@ -1,92 +1,235 @@
-"""``executor=ray``: the render pipeline's instances as tasks on Ray actors, one renderer per actor.
+"""``executor=ray``: jobs on Ray actors that each hold one expensive worker object (a renderer, a model).
 
-Each actor (:class:`RenderActor`, ``num_cpus=1``) builds one :class:`render.pipeline.InstanceRenderer`
-(body model, source, EGL context) when it starts and renders one instance per call into the output
-folder (a filesystem every node reaches, or the WebDataset staging folder). The driver keeps two calls
-in flight per actor, writes the manifest itself as results come back (so a retried call cannot add a
-line twice), shows progress and builds the summary.
+:class:`PoolActor` (``num_cpus=1``, or one GPU) builds its worker once when it starts (body model, source,
+EGL context, network) and runs one job per call. :func:`drive` keeps two calls in flight per actor and
+hands each result to the driver's ``on_result`` as it comes back, so the driver alone writes the manifest
+or the result rows (a retried call cannot add a line twice), shows progress and builds the summary.
+:func:`render_on_ray` runs the render pipeline's instances this way (one :class:`RenderActor` per CPU);
+``invoke evaluate --executor ray`` runs batches of samples (:mod:`train.evaluate`) and ``bench.render``
+raster views on the same pieces.
 
 Guarantees, as for the local pipeline: the same bytes (the renderer is the same code with one torch
 thread per process; each instance's randomness comes from (seed, instance id)); an actor process that
 dies is restarted and its calls retried (``max_restarts`` / ``max_task_retries``), and the instance's
 temporary folder is cleared by the retry; an actor past its restarts gets no more calls, and what is
-left when every actor is gone is reported as failed; a killed driver resumes from the manifest. An
-instance that raises is reported with its key (``{key: "ErrorType: message"}``) and the others go on;
-the run then raises :class:`InstanceFailures` after the manifest and summary are written.
+left when every actor is gone is reported as failed; a killed driver takes its actors with it (Ray kills
+the actors of a dead owner) and resumes from the manifest. A job that raises is reported with its key
+(``{key: "ErrorType: message"}``) and the others go on; the render run then raises
+:class:`InstanceFailures` after the manifest and summary are written.
 
-``ray_address``: None starts a local cluster (or uses the one this process already started with
-``ray.init``), ``auto`` joins the cluster of this node (``ray start --head`` / ``--address``), and
-``HOST:PORT`` a given head node. ``workers``: the number of actors; 1 means one per CPU of the cluster.
+``address``: None starts a local cluster (or uses the one this process already started with
+``ray.init``; never one that ``ray start`` runs on this node), ``auto`` joins the cluster of this node (``ray start --head`` / ``--address``), and
+``HOST:PORT`` a given head node. ``progress``: False keeps the driver quiet (no cluster line, no failure
+lines, Ray's own logs and the workers' output not forwarded); the caller's progress bar follows it too.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+import sys
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 
-__all__ = ["InstanceFailures", "RenderActor", "render_on_ray", "start_actors"]
+__all__ = [
+    "InstanceFailures",
+    "PoolActor",
+    "RenderActor",
+    "connect",
+    "drive",
+    "map_on_actors",
+    "render_on_ray",
+    "start_actors",
+]
 
 MAX_RESTARTS = 4  # actor process deaths survived (per actor)
 MAX_TASK_RETRIES = 3  # retries of one call after its actor died
-IN_FLIGHT = 2  # calls queued per actor: the next instance starts while the driver records the last
+IN_FLIGHT = 2  # calls queued per actor: the next job starts while the driver records the last
 ACTOR_PROBE_S = (
-    120  # how long a failed actor may take to restart (it rebuilds its renderer) before it counts as gone
+    120  # how long a failed actor may take to restart (it rebuilds its worker) before it counts as gone
 )
 
 
 class InstanceFailures(RuntimeError):
-    """Some instances failed (the others were rendered and recorded); ``failed`` maps key → error."""
+    """Some jobs failed (the others finished and were recorded); ``failed`` maps key → error."""
 
-    def __init__(self, failed: dict[str, str], summary: dict | None = None):
+    def __init__(
+        self, failed: dict[str, str], summary: dict | None = None, *, unit: str = "instance",
+        done: str = "rendered",
+    ):  # fmt: skip
         self.failed, self.summary = dict(failed), summary
         shown = "; ".join(f"{k}: {v}" for k, v in sorted(failed.items())[:5])
         more = f" (+{len(failed) - 5} more)" if len(failed) > 5 else ""
         super().__init__(
-            f"{len(failed)} instance(s) failed, the others were rendered: {shown}{more}; "
+            f"{len(failed)} {unit}(s) failed, the others were {done}: {shown}{more}; "
             "fix them and run again to resume"
         )
 
 
-class RenderActor:
-    """One renderer per actor process (wrapped with ``ray.remote`` by :func:`start_actors`)."""
+class PoolActor:
+    """Holds ``build()``'s object for the life of the actor process; ``call`` runs one job on it.
 
-    def __init__(self, cfg, factory: Callable | None = None):
-        from render.pipeline import InstanceRenderer
+    Wrapped with ``ray.remote`` by :func:`start_actors`. Subclasses only rename it: Ray titles the
+    process after the class (``ray::RenderActor``), which is what ``ps`` and ``ray status`` show.
+    """
 
-        self.renderer = factory(cfg) if factory is not None else InstanceRenderer(cfg)
+    def __init__(self, build: Callable[[], object]):
+        self.worker = build()
 
     def pid(self) -> int:
         return os.getpid()
 
-    def render(self, key: str, out_dir: str) -> tuple[str, str, dict | str]:
-        """``("ok", key, manifest entry)`` or ``("error", key, message)``: an instance's own error is a
-        value, not retried (it would fail again); only a dead process is retried."""
+    def call(self, method: str, *args) -> tuple[str, object]:
+        """``("ok", result)`` or ``("error", "ErrorType: message")``: a job's own error is a value, not
+        retried (it would fail again); only a dead process is retried."""
         try:
-            return "ok", key, self.renderer.render(key, Path(out_dir))
-        except Exception as err:  # reported with the key; the run goes on
-            return "error", key, f"{type(err).__name__}: {err}"
+            return "ok", getattr(self.worker, method)(*args)
+        except Exception as err:  # reported with the job's key by the driver; the run goes on
+            return "error", f"{type(err).__name__}: {err}"
 
 
-def _connect(address: str | None) -> bool:
+def _renderer(cfg, factory: Callable | None):
+    from render.pipeline import InstanceRenderer
+
+    return factory(cfg) if factory is not None else InstanceRenderer(cfg)
+
+
+class RenderActor(PoolActor):
+    """One :class:`render.pipeline.InstanceRenderer` (or ``factory(cfg)``) per actor process."""
+
+    def __init__(self, cfg, factory: Callable | None = None):
+        super().__init__(partial(_renderer, cfg, factory))
+
+
+def connect(address: str | None, *, progress: bool = True) -> bool:
     """Connect to (or start) the cluster; True when this call started it (and should shut it down)."""
     import ray
 
     if ray.is_initialized():
         return False
-    ray.init(address=address, include_dashboard=False, log_to_driver=True)
+    try:
+        ray.init(
+            address=address or "local",  # None: a new cluster, not one `ray start` left on this node
+            include_dashboard=False,
+            log_to_driver=progress,
+            logging_level=logging.INFO if progress else logging.WARNING,
+        )
+    except ConnectionError as err:  # Ray's own message names neither of the two usual causes
+        raise ConnectionError(
+            f"ray address {address!r}: {err}. Is the cluster up (`ray status --address {address}`)? Ray "
+            "2.60 clusters use token authentication: on this machine set RAY_AUTH_MODE=token and give it "
+            "the head node's token (~/.ray/auth_token, or RAY_AUTH_TOKEN)"
+        ) from err
     return True
 
 
-def start_actors(cfg, n: int | None = None, *, factory: Callable | None = None) -> list:
-    """``n`` render actors (default: ``cfg.workers``, or one per cluster CPU when that is 1)."""
+def start_actors(
+    actor_cls: type, init_args: tuple, n: int | None = None, *, gpus: float = 0.0, progress: bool = False
+) -> list:
+    """``n`` actors ``actor_cls(*init_args)`` (default: one per cluster CPU, or per GPU with ``gpus``)."""
     import ray
 
-    if n is None:
-        n = cfg.workers if cfg.workers > 1 else max(1, int(ray.cluster_resources().get("CPU", 1)))
-    remote = ray.remote(num_cpus=1, max_restarts=MAX_RESTARTS, max_task_retries=MAX_TASK_RETRIES)(RenderActor)
-    return [remote.remote(cfg, factory) for _ in range(n)]
+    res = ray.cluster_resources()
+    if gpus and res.get("GPU", 0) < gpus:  # the actors would wait for a GPU forever
+        raise RuntimeError(f"{actor_cls.__name__}: needs a GPU, but the Ray cluster has none ({res})")
+    if n is None or n < 1:
+        n = max(1, int(res.get("GPU", 0) // gpus if gpus else res.get("CPU", 1)))
+    remote = ray.remote(
+        num_cpus=1, num_gpus=gpus, max_restarts=MAX_RESTARTS, max_task_retries=MAX_TASK_RETRIES
+    )(actor_cls)
+    if progress:
+        _say(f"ray: {n} {actor_cls.__name__}(s) on a cluster of {res.get('CPU', 0):g} CPU(s)")
+    return [remote.remote(*init_args) for _ in range(n)]
+
+
+def _say(message: str) -> None:
+    from tqdm import tqdm
+
+    tqdm.write(message, file=sys.stderr)  # above the caller's bar, not through it
+
+
+def drive(
+    actors: list,
+    jobs: Sequence[tuple[str, str, tuple]],
+    on_result: Callable[[str, object], None],
+    *,
+    progress: bool = False,
+) -> dict[str, str]:
+    """Run each job ``(key, method, args)`` as ``actor.call(method, *args)``, :data:`IN_FLIGHT` per actor;
+    ``on_result(key, result)`` gets each finished job once, in the order they finish. Returns
+    ``{key: error}`` of the jobs that raised, or whose actor kept dying."""
+    import ray
+    from ray.exceptions import RayError
+
+    queue, pending, failed = deque(jobs), {}, {}
+    dead: set[int] = set()  # actors past their restarts: a call to one fails at once, so none is sent
+
+    def submit(i: int) -> None:
+        key, method, args = queue.popleft()
+        pending[actors[i].call.remote(method, *args)] = (key, i)
+
+    def alive(i: int) -> bool:
+        """After a failed call: whether actor ``i`` came back (it may have restarts left) or is gone."""
+        try:
+            ray.get(actors[i].pid.remote(), timeout=ACTOR_PROBE_S)
+            return True
+        except RayError:
+            return False
+
+    for _ in range(IN_FLIGHT):
+        for i in range(len(actors)):
+            if queue:
+                submit(i)
+    while pending:
+        (ref,), _ = ray.wait(list(pending), num_returns=1)
+        key, i = pending.pop(ref)
+        try:
+            status, value = ray.get(ref)
+        except RayError as err:  # the call's retries ran out: its actor kept dying (or is gone)
+            status, value = "error", f"{type(err).__name__}: {str(err).splitlines()[0]}"
+            if not alive(i):
+                dead.add(i)
+        if status == "ok":
+            on_result(key, value)
+        else:
+            failed[key] = value
+            if progress:
+                _say(f"ray: {key} failed: {value}")
+        if queue and i not in dead:
+            submit(i)
+    for key, _, _ in queue:  # every actor is gone: the rest is reported, not silently dropped
+        failed[key] = f"RayActorError: no actor left (each died more than {MAX_RESTARTS} times)"
+    return failed
+
+
+def map_on_actors(
+    actor_cls: type,
+    init_args: tuple,
+    jobs: Sequence[tuple[str, str, tuple]],
+    on_result: Callable[[str, object], None],
+    *,
+    address: str | None = None,
+    workers: int | None = None,
+    gpus: float = 0.0,
+    progress: bool = True,
+) -> dict[str, str]:
+    """Connect, start ``workers`` actors, :func:`drive` the jobs, then stop the actors (and the cluster
+    when this call started it). Returns ``{key: error}`` of the failed jobs."""
+    import ray
+
+    started = connect(address, progress=progress)
+    try:
+        actors = start_actors(actor_cls, init_args, workers, gpus=gpus, progress=progress)
+        try:
+            return drive(actors, jobs, on_result, progress=progress)
+        finally:
+            for actor in actors:
+                ray.kill(actor, no_restart=True)
+    finally:
+        if started:
+            ray.shutdown()
 
 
 def render_on_ray(
@@ -99,52 +242,10 @@ def render_on_ray(
     factory: Callable | None = None,
 ) -> dict[str, str]:
     """Render ``keys`` into ``out_dir`` on Ray actors; ``on_entry`` (the driver's recorder) gets each
-    finished instance's manifest entry once. Returns ``{key: error}`` of the failed instances."""
-    import ray
-    from ray.exceptions import RayError
-
-    started = _connect(cfg.ray_address)
-    actors = start_actors(cfg, factory=factory)
-    queue, pending, failed = deque(keys), {}, {}
-    dead: set[int] = set()  # actors past their restarts: a call to one fails at once, so none is sent
-
-    def submit(i: int) -> None:
-        key = queue.popleft()
-        pending[actors[i].render.remote(key, str(out_dir))] = (key, i)
-
-    def alive(i: int) -> bool:
-        """After a failed call: whether actor ``i`` came back (it may have restarts left) or is gone."""
-        try:
-            ray.get(actors[i].pid.remote(), timeout=ACTOR_PROBE_S)
-            return True
-        except RayError:
-            return False
-
-    try:
-        for _ in range(IN_FLIGHT):
-            for i in range(len(actors)):
-                if queue:
-                    submit(i)
-        while pending:
-            (ref,), _ = ray.wait(list(pending), num_returns=1)
-            key, i = pending.pop(ref)
-            try:
-                status, _, value = ray.get(ref)
-            except RayError as err:  # the call's retries ran out: its actor kept dying (or is gone)
-                status, value = "error", f"{type(err).__name__}: {str(err).splitlines()[0]}"
-                if not alive(i):
-                    dead.add(i)
-            if status == "ok":
-                on_entry(value)
-            else:
-                failed[key] = value
-            if queue and i not in dead:
-                submit(i)
-        for key in queue:  # every actor is gone: the rest is reported, not silently dropped
-            failed[key] = f"RayActorError: no render actor left (each died more than {MAX_RESTARTS} times)"
-    finally:
-        for actor in actors:
-            ray.kill(actor, no_restart=True)
-        if started:
-            ray.shutdown()
-    return failed
+    finished instance's manifest entry once. ``cfg.workers`` actors (1: one per cluster CPU). Returns
+    ``{key: error}`` of the failed instances."""
+    jobs = [(key, "render", (key, Path(out_dir))) for key in keys]
+    return map_on_actors(
+        RenderActor, (cfg, factory), jobs, lambda _key, entry: on_entry(entry),
+        address=cfg.ray_address, workers=cfg.workers if cfg.workers > 1 else None, progress=progress,
+    )  # fmt: skip

@@ -8,7 +8,7 @@ the projective integrator's sampling of silhouette edges (Zhang et al. 2023, "Pr
 Differentiable Rendering of Geometry"); the interior of a constant emitter has no derivative.
 
 The camera is folded into the vertices, so the Mitsuba scene (one sensor, two meshes) is built once and
-only vertex positions change per call. With OpenCV intrinsics ``K`` the camera-frame point
+only the meshes change per call. With OpenCV intrinsics ``K`` the camera-frame point
 ``(x, y, z)`` projects to ``u = fx x / z + cx``. The linear map
 
     x' = (fx x + (cx - c0) z) / f,   y' = (fy y + (cy - c1) z) / f,   z' = z
@@ -22,6 +22,18 @@ Gotcha that shapes the design: ``mi.render``'s backward pass re-renders the scen
 backward runs*, so wrapping it with ``dr.wrap`` gives wrong gradients once the scene is updated again
 (the next batch element, a second call) before ``loss.backward()``. :class:`_SilhouetteFunction` keeps
 the vertices of every call and sets them again in its backward pass.
+
+Cost (issue 9, measured in README): per element and call, the acceleration structure that Mitsuba
+rebuilds whenever vertices change (Embree, high quality; linear in triangles, ~2 µs each, so batching
+elements into one scene would not make it cheaper), the ray-tracing kernels, and the Python tracing of
+the integrator (kernels themselves come from Dr.Jit's cache). Four measures cut it: only the
+camera-facing faces of closed meshes go to Mitsuba (exact, :meth:`SilhouetteRenderer._front_faces`);
+:meth:`SilhouetteRenderer.mse` runs the gradient pass inside the forward while the element's scene is
+built, so each element is built once instead of twice; the gradient pass takes its own, smaller number
+of silhouette-edge samples (``SilhouetteConfig.spp_grad``); and its silhouette samples are evaluated
+once instead of twice (:func:`_evaluated_projective_detail`). One scene for a whole batch, its elements
+in tiles of one wide film, was measured too and was slower: it saves the tracing, but each boundary
+sample cost 1.45× more and the gaps between tiles add samples.
 
 Emission is one-sided (Mitsuba's ``area`` emitter): faces are seen from their front only. Closed meshes
 are turned outward-facing automatically; open meshes must face the camera.
@@ -49,19 +61,30 @@ _RADIANCE = {"person": (1.0, 0.0, 0.0), "object": (0.0, 1.0, 0.0)}
 
 @dataclass(frozen=True)
 class SilhouetteConfig:
-    """Image size in pixels, samples per pixel (primal and gradient passes), integrator and base seed."""
+    """Image size in pixels, samples per pixel, integrator and base seed.
+
+    ``spp`` is the primal's samples per pixel (the covered fractions); ``spp_grad`` the gradient pass's
+    silhouette-edge samples per pixel (None = ``spp``). The gradient pass samples points on the meshes'
+    silhouette edges only, so far fewer of them than primal samples give a good gradient (measured in
+    tests/test_silhouette.py and README, issue 9).
+    """
 
     width: int
     height: int
     spp: int = 16
     integrator: IntegratorName = "direct_projective"
     seed: int = 0
+    spp_grad: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("width", "height", "spp"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"SilhouetteConfig.{name}: expected a positive int, got {value!r}")
+        if self.spp_grad is not None and (not isinstance(self.spp_grad, int) or self.spp_grad < 1):
+            raise ValueError(
+                f"SilhouetteConfig.spp_grad: expected None or a positive int, got {self.spp_grad!r}"
+            )
         if self.integrator not in ("direct_projective", "prb_projective"):
             raise ValueError(
                 f"SilhouetteConfig.integrator: expected 'direct_projective' or 'prb_projective', "
@@ -69,6 +92,11 @@ class SilhouetteConfig:
             )
         if not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
             raise ValueError(f"SilhouetteConfig.seed: expected an int in [0, 2**32), got {self.seed!r}")
+
+    @property
+    def grad_spp(self) -> int:
+        """Silhouette-edge samples per pixel of the gradient pass."""
+        return self.spp if self.spp_grad is None else self.spp_grad
 
     @property
     def canonical_K(self) -> np.ndarray:
@@ -134,17 +162,41 @@ def _check_faces(name: str, faces: np.ndarray) -> tuple[np.ndarray, bool]:
     return np.asarray(mesh.faces, dtype=np.int64), bool(mesh.is_watertight)
 
 
-def _signed_volume(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """(B, V, 3), (F, 3) → (B,) enclosed volume, positive for outward-facing winding of a closed mesh."""
-    tri = verts[:, faces]  # (B, F, 3, 3)
-    return torch.einsum("bfi,bfi->b", tri[:, :, 0], torch.cross(tri[:, :, 1], tri[:, :, 2], dim=-1)) / 6.0
+def _evaluated_projective_detail(mi: Any, integrator: Any) -> Any:
+    """Mitsuba's projective-sampling helper with its silhouette samples, sensor Jacobians and radiance
+    differences evaluated as soon as they are made.
+
+    Left symbolic (as Mitsuba does), they are computed twice per gradient pass: once in the kernel that
+    develops the (unused) primal of the derivative image and once more inside the backward kernel,
+    each time with the ray tests of the radiance difference. Evaluated, the backward kernel only reads
+    them, which removes one of the gradient pass's two heavy kernels; the values are the same.
+    """
+    dr = mitsuba_modules()[1]
+
+    class _Evaluated(mi.ad.ProjectiveDetail):
+        def sample_primarily_visible_silhouette(self, *args, **kwargs):
+            ss = super().sample_primarily_visible_silhouette(*args, **kwargs)
+            dr.eval(ss)
+            return ss
+
+        def sensor_jacobian(self, *args, **kwargs):
+            J = super().sensor_jacobian(*args, **kwargs)
+            dr.eval(J)
+            return J
+
+        def eval_primary_silhouette_radiance_difference(self, *args, **kwargs):
+            dL, wavelengths = super().eval_primary_silhouette_radiance_difference(*args, **kwargs)
+            dr.eval(dL, wavelengths)
+            return dL, wavelengths
+
+    return _Evaluated(integrator)
 
 
 class SilhouetteRenderer:
     """Differentiable (person, object) silhouettes of two meshes with fixed topology.
 
     ``faces_person`` (Fp, 3), ``faces_object`` (Fo, 3) int. Mitsuba work starts on the first call, which
-    builds the scene; later calls only update vertex positions.
+    builds the scene; later calls only update vertex positions and the faces that go to Mitsuba.
     """
 
     def __init__(self, faces_person: np.ndarray, faces_object: np.ndarray, cfg: SilhouetteConfig) -> None:
@@ -154,9 +206,7 @@ class SilhouetteRenderer:
         fp, closed_p = _check_faces("faces_person", faces_person)
         fo, closed_o = _check_faces("faces_object", faces_object)
         self._faces = {"person": fp, "object": fo}
-        self._faces_t = {role: torch.from_numpy(f) for role, f in self._faces.items()}
         self._closed = {"person": closed_p, "object": closed_o}
-        self._flipped = {"person": False, "object": False}
         self._scene: Any = None
         self._params: Any = None
 
@@ -192,6 +242,8 @@ class SilhouetteRenderer:
                 emitter={"type": "area", "radiance": {"type": "rgb", "value": list(_RADIANCE[role])}},
             )
         self._scene = mi.load_dict(scene)
+        integ = self._scene.integrator()
+        integ.proj_detail = _evaluated_projective_detail(mi, integ)
         self._params = mi.traverse(self._scene)
         self._params.keep([f"{role}.{key}" for role in _ROLES for key in ("vertex_positions", "faces")])
 
@@ -209,15 +261,33 @@ class SilhouetteRenderer:
             self._params[f"{role}.vertex_positions"] = buf
             buffers[role] = buf
             if self._closed[role]:
-                inward = bool(_signed_volume(verts[role].detach()[None].cpu(), self._faces_t[role])[0] < 0)
-                if inward != self._flipped[role]:
-                    faces = self._faces[role][:, ::-1] if inward else self._faces[role]
-                    self._params[f"{role}.faces"] = mi.UInt32(
-                        np.ascontiguousarray(faces, dtype=np.uint32).ravel()
-                    )
-                    self._flipped[role] = inward
+                faces = self._front_faces(role, np_verts[role])
+                self._params[f"{role}.faces"] = mi.UInt32(
+                    np.ascontiguousarray(faces, dtype=np.uint32).ravel()
+                )
         self._params.update()
         return buffers
+
+    def _front_faces(self, role: str, verts: np.ndarray) -> np.ndarray:
+        """(F', 3) outward-wound faces of a closed mesh that face the camera (at the origin).
+
+        Back faces of a closed mesh seen from outside are never the first surface a ray meets, and the
+        edges between front and back faces (the contour that the projective integrator samples) are
+        exactly the boundary edges of the front part, so dropping them changes neither the image nor its
+        gradient, while the acceleration structure, rebuilt on every call and most of a call's cost for
+        a ~14k-vertex body, gets ~60 % fewer triangles. All faces when the camera is inside the mesh's
+        bounding box (then back faces may be the first hit) or none face it.
+        """
+        tri = verts[self._faces[role]]  # (F, 3, 3)
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        # Twice the signed volume's sign (tri[:, 0] · normal sums to 6 V): < 0 for inward winding.
+        height = np.einsum("fi,fi->f", normal, tri[:, 0], dtype=np.float64)
+        inward = bool(height.sum() < 0)
+        faces = self._faces[role][:, ::-1] if inward else self._faces[role]
+        if np.all(verts.min(0) <= 0.0) and np.all(verts.max(0) >= 0.0):
+            return faces
+        front = height >= 0.0 if inward else height <= 0.0  # the outward normal points at the origin
+        return faces[front] if front.any() else faces
 
     def _seeds(self, seed: int) -> tuple[int, int]:
         mi, _ = mitsuba_modules()
@@ -241,7 +311,6 @@ class SilhouetteRenderer:
         self, verts_person: torch.Tensor, verts_object: torch.Tensor, grad_image: torch.Tensor, seed: int
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Vector-Jacobian product: (B, 2, H, W) image gradient → gradients of the two vertex tensors."""
-        mi, dr = mitsuba_modules()
         grads_p, grads_o = [], []
         for b in range(verts_person.shape[0]):
             g = grad_image[b].detach().to("cpu", torch.float32)
@@ -250,21 +319,63 @@ class SilhouetteRenderer:
                 grads_o.append(torch.zeros(verts_object.shape[1:]))
                 continue
             buffers = self._set_vertices({"person": verts_person[b], "object": verts_object[b]}, grad=True)
-            grad_in = np.zeros((self.cfg.height, self.cfg.width, 3), dtype=np.float32)
-            grad_in[..., :2] = g.permute(1, 2, 0).numpy()
-            self._scene.integrator().render_backward(
-                self._scene, self._params, mi.TensorXf(grad_in), seed=self._seeds(seed)[1], spp=self.cfg.spp
-            )
-            out = []
-            for role, verts in (("person", verts_person), ("object", verts_object)):
-                grad = np.array(dr.grad(buffers[role]), dtype=np.float32).reshape(verts.shape[1:])
-                # A degenerate (zero-length) silhouette edge yields 0/0; it carries no derivative.
-                out.append(torch.from_numpy(np.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)))
-                dr.disable_grad(buffers[role])
-            grads_p.append(out[0])
-            grads_o.append(out[1])
+            gp, go = self._element_vjp(buffers, g, seed)
+            grads_p.append(gp)
+            grads_o.append(go)
         dev = verts_person.device
         return torch.stack(grads_p).to(dev), torch.stack(grads_o).to(dev)
+
+    def _element_vjp(
+        self, buffers: dict[str, Any], grad_image: torch.Tensor, seed: int
+    ) -> list[torch.Tensor]:
+        """(2, H, W) image gradient → [(Vp, 3), (Vo, 3)] vertex gradients of the element the scene holds now;
+        ``buffers`` are its grad-enabled vertex buffers (:meth:`_set_vertices`), disabled afterwards."""
+        mi, dr = mitsuba_modules()
+        grad_in = np.zeros((self.cfg.height, self.cfg.width, 3), dtype=np.float32)
+        grad_in[..., :2] = grad_image.detach().to("cpu", torch.float32).permute(1, 2, 0).numpy()
+        self._scene.integrator().render_backward(
+            self._scene, self._params, mi.TensorXf(grad_in), seed=self._seeds(seed)[1], spp=self.cfg.grad_spp
+        )
+        out = []
+        for role in _ROLES:
+            grad = np.array(dr.grad(buffers[role]), dtype=np.float32).reshape(-1, 3)
+            # A degenerate (zero-length) silhouette edge yields 0/0; it carries no derivative.
+            out.append(torch.from_numpy(np.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)))
+            dr.disable_grad(buffers[role])
+        return out
+
+    def render_mse(
+        self,
+        verts_person: torch.Tensor,
+        verts_object: torch.Tensor,
+        target: torch.Tensor,
+        seed: int,
+        grad: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
+        """Per-sample mean squared error against ``target`` with its vertex gradients, in one pass.
+
+        (B, Vp, 3), (B, Vo, 3) canonical-frame vertices, (B, 2, H, W) target → (B,) MSE, the (B, 2, H, W)
+        images and, with ``grad``, d MSE_b / d vertices ((B, Vp, 3), (B, Vo, 3)), else None. Each element's
+        gradient pass runs while the scene still holds its vertices, so the acceleration structure (the
+        bulk of a call's cost for a ~14k-vertex body) is built once per element instead of twice.
+        """
+        mi, dr = mitsuba_modules()
+        losses, images, grads_p, grads_o = [], [], [], []
+        for b in range(verts_person.shape[0]):
+            buffers = self._set_vertices({"person": verts_person[b], "object": verts_object[b]}, grad=grad)
+            with dr.suspend_grad():
+                img = mi.render(self._scene, seed=self._seeds(seed)[0], spp=self.cfg.spp)
+            img = torch.from_numpy(np.array(img)[..., :2]).permute(2, 0, 1)
+            diff = img - target[b].detach().to("cpu", torch.float32)
+            losses.append(diff.square().mean())
+            images.append(img)
+            if grad:
+                gp, go = self._element_vjp(buffers, diff * (2.0 / diff.numel()), seed)
+                grads_p.append(gp)
+                grads_o.append(go)
+        dev = verts_person.device
+        vjp = (torch.stack(grads_p).to(dev), torch.stack(grads_o).to(dev)) if grad else None
+        return torch.stack(losses).to(dev), torch.stack(images).to(dev), vjp
 
     # --------------------------------------------------------------------------- public call
     def __call__(
@@ -285,6 +396,45 @@ class SilhouetteRenderer:
         person, channel 1 the visible object, per-pixel covered fractions. ``seed`` overrides
         ``cfg.seed`` (vary it across optimisation steps to decorrelate the noise).
         """
+        seed, vp, vo = self._fold(verts_person, verts_object, K, R_wc, t_wc, seed)
+        return _SilhouetteFunction.apply(self, seed, vp, vo)
+
+    def mse(
+        self,
+        verts_person: torch.Tensor,
+        verts_object: torch.Tensor,
+        K: torch.Tensor,
+        R_wc: torch.Tensor,
+        t_wc: torch.Tensor,
+        target: torch.Tensor,
+        *,
+        seed: int | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-sample mean squared error of the silhouettes against ``target`` (B, 2, H, W): (B,) loss,
+        differentiable like :meth:`__call__`, and the (B, 2, H, W) images (no gradient).
+
+        Equal to ``((self(...) - target) ** 2).mean((1, 2, 3))`` with the same seed, value and gradient,
+        but the gradient pass runs inside the forward, once per element while its scene is still built
+        (:meth:`render_mse`), so use it where the loss is this MSE. Other arguments as :meth:`__call__`.
+        """
+        seed, vp, vo = self._fold(verts_person, verts_object, K, R_wc, t_wc, seed)
+        shape = (vp.shape[0], 2, self.cfg.height, self.cfg.width)
+        if not isinstance(target, torch.Tensor) or tuple(target.shape) != shape:
+            got = tuple(target.shape) if isinstance(target, torch.Tensor) else type(target).__name__
+            raise ValueError(f"target: expected a tensor of shape {shape}, got {got}")
+        grad = torch.is_grad_enabled() and (vp.requires_grad or vo.requires_grad)
+        return _SilhouetteMSEFunction.apply(self, seed, grad, vp, vo, target)
+
+    def _fold(
+        self,
+        verts_person: torch.Tensor,
+        verts_object: torch.Tensor,
+        K: torch.Tensor,
+        R_wc: torch.Tensor,
+        t_wc: torch.Tensor,
+        seed: int | None,
+    ) -> tuple[int, torch.Tensor, torch.Tensor]:
+        """Check the inputs of :meth:`__call__`; return the seed and the canonical-frame vertices."""
         for name, v, faces in (
             ("verts_person", verts_person, self._faces["person"]),
             ("verts_object", verts_object, self._faces["object"]),
@@ -314,11 +464,11 @@ class SilhouetteRenderer:
             raise ValueError(f"seed: expected an int in [0, 2**32), got {seed}")
 
         ck = torch.as_tensor(self.cfg.canonical_K, dtype=torch.float32, device=verts_person.device)
-        folded = [
+        vp, vo = (
             fold_camera(v.float(), K.float(), R_wc.float(), t_wc.float(), ck)
             for v in (verts_person, verts_object)
-        ]
-        return _SilhouetteFunction.apply(self, seed, folded[0], folded[1])
+        )
+        return seed, vp, vo
 
 
 class _SilhouetteFunction(torch.autograd.Function):
@@ -342,6 +492,36 @@ class _SilhouetteFunction(torch.autograd.Function):
             return None, None, None, None
         gp, go = ctx.renderer.render_backward(vp, vo, grad_image, ctx.seed)
         return None, None, gp.to(vp.dtype), go.to(vo.dtype)
+
+
+class _SilhouetteMSEFunction(torch.autograd.Function):
+    """Per-sample MSE whose vertex gradients are computed in forward (see :meth:`SilhouetteRenderer.mse`);
+    backward only scales them by the incoming (B,) loss gradient."""
+
+    @staticmethod
+    def forward(
+        ctx,
+        renderer: SilhouetteRenderer,
+        seed: int,
+        grad: bool,
+        vp: torch.Tensor,
+        vo: torch.Tensor,
+        target: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        loss, images, vjp = renderer.render_mse(vp, vo, target, seed, grad)
+        ctx.vjp = vjp
+        ctx.mark_non_differentiable(images)
+        return loss, images
+
+    @staticmethod
+    def backward(
+        ctx, grad_loss: torch.Tensor, _grad_images: torch.Tensor | None
+    ) -> tuple[None, None, None, torch.Tensor | None, torch.Tensor | None, None]:
+        if ctx.vjp is None:
+            return None, None, None, None, None, None
+        gp, go = ctx.vjp
+        w = grad_loss[:, None, None]
+        return None, None, None, (gp * w).to(grad_loss.dtype), (go * w).to(grad_loss.dtype), None
 
 
 def render_silhouettes(

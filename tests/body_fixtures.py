@@ -126,3 +126,32 @@ def write_fake_smplx(
     directory: str | Path, seed: int, *, gender: str = "neutral", blendshapes: bool = True
 ) -> Path:
     return write_fake_model("smplx", directory, seed, gender=gender, blendshapes=blendshapes)
+
+
+def fake_female_smplh_arrays(seed: int) -> dict[str, np.ndarray]:
+    """A female SMPL-H that differs from the male ``fake_model_arrays('smplh', seed)`` as real ones do.
+
+    Same skeleton regressor, topology, skinning and pose correctives; the template is the male one moved
+    along the male shape space (betas drawn from ``seed``) plus a small residual no male shape reaches, and
+    the shape directions are the male ones scaled and perturbed. So a female body is close to, but not
+    exactly, a male body with other betas: the case the BEHAVE refit handles.
+    """
+    arrays = fake_model_arrays("smplh", seed)
+    rng = np.random.default_rng([seed, 0xF])
+    shapedirs = arrays["shapedirs"].astype(np.float64)
+    offset = np.zeros(shapedirs.shape[2])
+    offset[:10] = rng.normal(0.0, 1.5, 10)  # within the 10 betas the models use
+    residual = rng.normal(0.0, 0.002, arrays["v_template"].shape)
+    female = dict(arrays)
+    female["v_template"] = arrays["v_template"] + shapedirs @ offset + residual
+    female["shapedirs"] = (0.85 * shapedirs + rng.normal(0.0, 0.001, shapedirs.shape)).astype(np.float32)
+    return female
+
+
+def write_fake_smplh_female(directory: str | Path, seed: int) -> Path:
+    """Write ``directory/smplh/SMPLH_FEMALE.npz`` (:func:`fake_female_smplh_arrays`) and return its path;
+    pair it with ``write_fake_smplh(directory, seed)`` (the male of the same seed)."""
+    path = Path(directory) / "smplh" / "SMPLH_FEMALE.npz"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **fake_female_smplh_arrays(seed))
+    return path

@@ -721,3 +721,78 @@ def test_evaluate_body_anchor_subset(smpl_models):
     assert sub.vertices is None and full.vertices.shape == (4, body.num_vertices, 3)
     np.testing.assert_allclose(sub.anchors.numpy(), full.anchors.numpy(), rtol=0, atol=1e-10)
     np.testing.assert_allclose(sub.joints.numpy(), full.joints.numpy(), rtol=0, atol=1e-10)
+
+
+# ---- fixed shapes (rest_state) ---------------------------------------------------------------------------
+
+
+def _rest_state_vs_shape(body, shapes: torch.Tensor) -> None:
+    """forward(pose, rest_state(shapes)) against forward(pose, shapes[index]): values and pose gradients,
+    with and without a vertex subset and shape_index, the state reused across calls."""
+    index = torch.tensor([2, 0, 2, 1])
+    rotvec = torch.from_numpy(np.random.default_rng(33).normal(0.0, 0.6, (len(index), 22, 3)))
+    state = body.rest_state(shapes)
+    for ids in (None, _subset_ids(body.num_vertices)):
+        for shared in (False, True):
+            results = []
+            for use_state in (False, True):
+                r = rotvec.clone().requires_grad_(True)
+                if shared:
+                    kwargs = {"shape_index": index}
+                    shape = state if use_state else shapes
+                else:
+                    kwargs = {}
+                    shape = body.rest_state(shapes[index]) if use_state else shapes[index]
+                out = body(roma.rotvec_to_rotmat(r), shape, vertex_ids=ids, **kwargs)
+                (out.vertices.square().sum() + out.joints.square().sum()).backward()
+                results.append((out.vertices.detach(), out.joints.detach(), r.grad))
+            assert results[0][2].abs().max() > 1e-3
+            for a, b in zip(*results):
+                np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=0, atol=1e-10)
+
+
+def test_anny_rest_state(anny, monkeypatch):
+    shapes = torch.from_numpy(np.random.default_rng(34).uniform(0.1, 0.9, (3, 6)))
+    _rest_state_vs_shape(anny, shapes)
+    state = anny.rest_state(shapes)
+    # Posing from the state never recomputes the shape part.
+    with monkeypatch.context() as patch:
+        patch.setattr(anny, "_blendshape_coefficients", lambda *a: pytest.fail("shape part recomputed"))
+        anny(random_pose(3, seed=35), state, vertex_ids=torch.tensor([3, 9]))
+
+
+@pytest.mark.parametrize("name", SMPL_NAMES)
+def test_smplx_rest_state(smpl_models, name):
+    body = smpl_models[(name, "blend")]
+    _rest_state_vs_shape(body, torch.from_numpy(np.random.default_rng(36).normal(0.0, 1.0, (3, 10))))
+
+
+def test_rest_state_validation(anny, smpl_models):
+    shapes = torch.full((2, 6), 0.5, dtype=F64)
+    with pytest.raises(ValueError, match="requires grad"):
+        anny.rest_state(shapes.clone().requires_grad_(True))
+    with pytest.raises(ValueError, match=r"shape: expected shape \(B, 6\)"):
+        anny.rest_state(torch.zeros(2, 10, dtype=F64))
+    state = anny.rest_state(shapes)
+    with pytest.raises(ValueError, match="rest state of 2 shapes for 3 bodies; pass shape_index"):
+        anny(identity_pose(3), state)
+    with pytest.raises(ValueError, match="rest state of the anny model, this is the smpl model"):
+        smpl_models[("smpl", "blend")](identity_pose(2), state)
+    with pytest.raises(ValueError, match="shape_index: indices must lie in 0..1"):
+        anny(identity_pose(3), state, shape_index=torch.tensor([0, 1, 2]))
+    with pytest.raises(ValueError, match="make it again after moving the model"):
+        anny(identity_pose(2), anny.rest_state(None).__class__("anny", shapes.float(), {}))
+
+
+def test_evaluate_body_rest_state(anny):
+    """train.losses.evaluate_body with a rest state equals it with the shapes."""
+    from train.losses import evaluate_body
+
+    pose = random_pose(3, seed=37)
+    shape = torch.from_numpy(np.random.default_rng(38).uniform(0.1, 0.9, (3, 6)))
+    anchors = _subset_ids(anny.num_vertices)
+    for mesh in (True, False):
+        a = evaluate_body(anny, pose, shape, anchors, mesh=mesh)
+        b = evaluate_body(anny, pose, anny.rest_state(shape), anchors, mesh=mesh)
+        np.testing.assert_allclose(b.anchors.numpy(), a.anchors.numpy(), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(b.joints.numpy(), a.joints.numpy(), rtol=0, atol=1e-12)

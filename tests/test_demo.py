@@ -167,6 +167,24 @@ def test_demo_refuses_a_folder_with_other_settings(demo_data):
         run_demo(replace(demo_data, train_instances=3), stages=())
 
 
+def test_recipes_keep_their_switches_over_the_demo_weights():
+    """Each ablation's switch wins over the demo's post-optimisation overrides (full config: w_offset=10)."""
+    from train.demo import RECIPES, load_demo_config, recipe_postopt_config
+
+    cfg = load_demo_config()
+    assert "w_offset=10" in cfg.postopt_overrides
+    got = {name: recipe_postopt_config(cfg, name) for name in RECIPES}
+    assert got["none"] is None
+    assert got["offset_only"].w_coor == 0 and got["offset_only"].w_offset == 10
+    assert got["2d3d_only"].w_offset == 0 and got["2d3d_only"].w_coor > 0
+    assert got["paper"].w_offset == 10 and got["paper"].w_coor > 0 and not got["paper"].silhouette
+    assert got["paper_silhouette"].silhouette and got["paper_silhouette"].w_offset == 10
+    assert got["release"].recipe == "release"
+    for name, pcfg in got.items():
+        if pcfg is not None:
+            assert pcfg.lr == 0.05 and pcfg.steps == cfg.postopt_steps, name
+
+
 @pytest.mark.e2e
 def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path):
     """`invoke demo --quick` end to end: every stage runs and every file is written (the comparisons are
@@ -196,6 +214,16 @@ def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path):
         assert (out / "stages" / f"{name}.json").is_file(), name
     html = (out / "report.html").read_text()
     assert "<canvas" in html or "<img" in html
+    # The evaluator's report inside: best / median / worst overlays with their meshes, and both models'
+    # training curves read from their real log.jsonl (loss terms, not bookkeeping).
+    for label in ("best", "median", "worst"):
+        assert f"{label}: " in html, label
+    assert list(out.glob("*.glb")) or list(out.glob("**/*.glb"))
+    from train.report import curves_from_jsonl
+
+    for name in ("captured", "augmented"):
+        curves = curves_from_jsonl(out / "train" / name / "log.jsonl")
+        assert "total" in curves and "loss_offset" in curves and "epoch" not in curves, sorted(curves)
     assert not any(s in html for s in ('src="http', "src='http", 'href="http'))
     # A second run resumes: every stage is skipped and the results are the same.
     again = run_demo(load_demo_config(quick=True, overrides=[f"out={out}"]))

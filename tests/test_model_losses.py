@@ -428,3 +428,32 @@ def test_sample_terms_are_the_mode_terms_averaged_over_samples(body, world):
     orth = np.mean([a["loss_pose_6d"].item() for a in alone])
     assert terms["loss_pose_6d_samples"].item() == pytest.approx(orth, rel=1e-5)
     assert terms["loss_joint_2d_sample"].item() > 1e-3 and terms["object_sample_reproj_loss"].item() > 1e-4
+
+
+def test_terms_cast_the_latent_once_and_equal_the_float64_decode_per_use(body, world):
+    """stackflow_terms casts the float64 latent space to the prediction's dtype once and decodes the mode once
+    for the offset and reprojection terms: both must equal the public functions on the stored float64 space,
+    each decoding for itself (gather, then cast)."""
+    batch = _batch(body, world)
+    latent, cfg = world["latent"], LossConfig()
+    pred, target = _gt_prediction(body, latent, batch, K=2)
+    g = torch.Generator().manual_seed(3)
+    gamma = (pred["gamma"] + 0.05 * torch.randn(pred["gamma"].shape, generator=g)).float()
+    pred["gamma"] = gamma
+    assert latent.components.dtype == torch.float64
+    terms = stackflow_terms(pred, target, body=body, latent=latent, cfg=cfg)
+    labels = batch["object_label"]
+    offset = offset_l1(latent.decode(gamma, labels), target["anchors"], latent.m, chunk=cfg.offset_chunk)
+    assert torch.equal(terms["loss_offset"], offset) and offset.item() > 1e-4  # bit for bit, and not trivial
+    ev = evaluate_body(body, pred["theta"], pred["shape"], latent.body_anchor_indices, mesh=False)
+    R_rel, t_rel = object_pose(latent, gamma, labels, ev.anchors)
+    reproj = keypoint_reprojection(
+        object_keypoints_2d(
+            ev.rotmats[:, 0], R_rel, t_rel, batch["object_kpts_3d"], pred["cam"], batch["focal"]
+        ),
+        batch["object_kpts_2d"],
+        batch["object_kpts_weight"],
+    )
+    # the body is posed once for mode + samples there, alone here: equal up to rounding
+    assert terms["object_reproj_loss"].item() == pytest.approx(reproj.item(), rel=1e-5)
+    assert reproj.item() > 1e-4

@@ -316,3 +316,84 @@ def test_fast_forms_match_the_plain_ones(setup):
                 torch.testing.assert_close(t_sub[key], t_full[key], rtol=1e-4, atol=1e-5)
     finally:
         model.train(was_training)
+
+
+def test_fast_flows_gradients_and_sparse_keypoints(setup):
+    """The split flows' hand-written backward (train.postopt._FrozenLinear) against autograd through the
+    flows' own ``from_noise``; the steps' vertex subset is small and their BODY_25 keypoints are the dense
+    regressor's on the full mesh within 1 mm (hoi.body.body25.sparse_keypoint_weights)."""
+    from hoi.body import body25
+    from hoi.body.base import BodyOutput
+    from train.postopt import _Problem
+
+    model = setup["model"]
+    was_training = model.training
+    model.eval()
+    try:
+        pr = _Problem(model, setup["batch"], setup["start"]["init"], setup["obs"], postopt_config("paper"))
+        g = torch.Generator().manual_seed(5)
+        z_t = pr.vars["z_theta"].detach() + 0.5 * torch.randn(pr.vars["z_theta"].shape, generator=g)
+        z_g = pr.vars["z_gamma"].detach() + 0.5 * torch.randn(pr.vars["z_gamma"].shape, generator=g)
+        w_t, w_g = torch.randn(z_t.shape, generator=g), torch.randn(z_g.shape, generator=g)
+        net, grads = model.net, []
+        for fast in (True, False):
+            a, b = z_t.clone().requires_grad_(True), z_g.clone().requires_grad_(True)
+            if fast:
+                theta = pr.pose_flow.from_noise(a)
+                gamma = pr.offset_flow.from_noise(b, theta)
+            else:
+                theta = net.pose_flow.from_noise(a, pr.c)
+                ctx = net.offset_context(pr.c, theta, pr.labels, pr.shape_ctx)
+                gamma = net.offset_flow.from_noise(b, ctx)
+            ((w_t * theta).sum() + (w_g * gamma).sum() + gamma.square().sum()).backward()
+            grads.append((a.grad, b.grad))
+        assert grads[1][0].abs().max() > 1e-3 and grads[1][1].abs().max() > 1e-3
+        for fast_grad, plain_grad in zip(*grads):
+            torch.testing.assert_close(fast_grad, plain_grad, rtol=1e-4, atol=1e-5)
+
+        assert len(pr.kp_ids) < 400 and len(pr.vertex_ids) == model.latent.m + len(pr.kp_ids)
+        with torch.no_grad():
+            geo = pr.geometry(full=True)
+            dense = body25(model.body, BodyOutput(vertices=geo["vertices"], joints=geo["joints"]))
+            sub = pr.geometry(full=False)
+            ours = body25(model.body, BodyOutput(vertices=sub["kp_vertices"], joints=sub["joints"]),
+                          vertex_ids=pr.kp_ids, keypoint_weights=pr.kp_weights)  # fmt: skip
+        assert float((ours - dense).norm(dim=-1).max()) <= 1e-3
+    finally:
+        model.train(was_training)
+
+
+def test_reference_computation_matches_the_fast_one(setup):
+    """``reference=true`` (the official code's computation, used with ``offset_form=dense_l1`` as the dense
+    baseline of ``bench.evaluate``: whole mesh every step, dense BODY_25 regressor, the flows' own
+    from_noise) computes the same terms and gradients as the default fast path, up to float rounding and the
+    sparse regressor's ≤ 1 mm, from the same perturbed start."""
+    from train.postopt import _Problem, _weights
+
+    model = setup["model"]
+    was_training = model.training
+    model.eval()
+    model.requires_grad_(False)
+    out = {}
+    try:
+        for reference in (False, True):
+            cfg = replace(postopt_config("paper"), reference=reference)
+            pr = _Problem(model, setup["batch"], setup["start"]["init"], setup["obs"], cfg)
+            g = pr.geometry(full=False)
+            terms = pr.terms(g)
+            w = _weights(cfg, 0)
+            sum(w[k] * v for k, v in terms.items()).mean().backward()
+            out[reference] = (pr, {k: v.detach() for k, v in terms.items()},
+                              {k: t.grad.clone() for k, t in pr.vars.items()})  # fmt: skip
+    finally:
+        model.requires_grad_(True)
+        model.train(was_training)
+    (fast, t_fast, g_fast), (ref, t_ref, g_ref) = out[False], out[True]
+    assert fast.pose_flow.fast and not ref.pose_flow.fast and not ref.offset_flow.fast
+    assert ref.kp_weights is model.body.keypoint_weights and fast.kp_weights is not ref.kp_weights
+    assert set(t_fast) == set(t_ref) and "keypoints" in t_fast
+    for key in t_fast:
+        torch.testing.assert_close(t_ref[key], t_fast[key], rtol=2e-3, atol=1e-4)
+    for key in g_fast:
+        cos = torch.nn.functional.cosine_similarity(g_ref[key].flatten(), g_fast[key].flatten(), dim=0)
+        assert cos > 0.999, (key, float(cos))

@@ -138,6 +138,24 @@ def test_reused_renderer_follows_new_layers(renderer):
     assert np.array_equal(again.color, first.color) and np.array_equal(again.depth, first.depth)
 
 
+def test_object_pose_is_fitted_once_per_layer(renderer, monkeypatch):
+    # The views of one object layer share one fit; a new layer (the object moved) gets its own, and its
+    # object coordinates equal a fresh renderer's.
+    import render.raster as raster
+
+    fits, fit = [], raster._object_pose
+    monkeypatch.setattr(raster, "_object_pose", lambda layer: fits.append(layer) or fit(layer))
+    scene = _two_body_scene()
+    for eye in ([0.3, 1.4, 3.2], [1.2, 1.1, 2.9]):
+        renderer.render(Scene(camera=_camera(eye), person=scene.person, object=scene.object, lights=LIGHTS))
+    moved = _object(trimesh.creation.box([0.4, 0.5, 0.3]), _rotation(1), [0.4, 0.8, 0.0])
+    out = renderer.render(Scene(camera=scene.camera, person=scene.person, object=moved, lights=LIGHTS))
+    assert len(fits) == 2 and fits[0] is scene.object and fits[1] is moved
+    with RasterRenderer(width=W, height=H) as fresh:
+        want = fresh.render(Scene(camera=scene.camera, person=scene.person, object=moved, lights=LIGHTS))
+    assert out.object_mask.sum() > 100 and np.array_equal(out.object_coords, want.object_coords)
+
+
 def test_depth_of_axis_aligned_front_face(renderer):
     # Camera on the +z axis looking down -z: the front face z = 0.25 of a box lies at depth 3 - 0.25 m.
     cam = Camera(K=K, R_wc=np.diag([1.0, -1.0, -1.0]), t_wc=np.array([0.0, 0.8, 3.0]), width=W, height=H)

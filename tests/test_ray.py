@@ -1,11 +1,15 @@
-"""``executor=ray`` on a local 2-CPU cluster: the bytes of a local run, a killed actor retried without
-duplicates or losses, a bad instance reported with its key while the others finish, and resume."""
+"""``executor=ray`` on a local 2-CPU cluster (one per module): the bytes of a local run, a killed actor
+retried without duplicates or losses, a bad instance reported with its key while the others finish, and
+resume; a killed driver resumed; ``progress`` honoured; evaluation on Ray equal to a local evaluation, a
+failed batch named by its sample ids, then resumed."""
 
 from __future__ import annotations
 
 import os
 import shutil
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -49,9 +53,22 @@ def _actor_pids() -> set[int]:
 
 @pytest.fixture(scope="module")
 def cluster():
-    ray.init(num_cpus=2, object_store_memory=80 * 1024**2, include_dashboard=False, log_to_driver=False)
+    ray.init(
+        address="local",  # a cluster of its own, even where `ray start` runs one on this node
+        num_cpus=2,
+        object_store_memory=80 * 1024**2,
+        include_dashboard=False,
+        log_to_driver=False,
+    )
     yield
     ray.shutdown()
+
+
+def _wait(condition, seconds: float) -> bool:
+    deadline = time.monotonic() + seconds
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return condition()
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +113,7 @@ def test_killed_actor_is_retried_and_bytes_equal_a_local_run(cluster, local_run,
     assert not list(out.glob(".*.tmp"))
 
 
-def test_bad_instance_is_named_the_others_finish_then_resume(cluster, local_run, tmp_path):
+def test_bad_instance_is_named_the_others_finish_then_resume(cluster, local_run, tmp_path, capfd):
     src = tmp_path / "src"
     shutil.copytree(local_run, src)
     good = (src / "000003" / "instance.json").read_bytes()
@@ -104,7 +121,10 @@ def test_bad_instance_is_named_the_others_finish_then_resume(cluster, local_run,
     out = tmp_path / "rerender"
     cfg = _cfg(out, "executor=ray", "source=dataset", f"root={src}")
     with pytest.raises(InstanceFailures, match="000003") as info:
-        render_dataset(cfg, progress=False)
+        render_dataset(cfg, progress=True)
+    err = capfd.readouterr().err  # progress on: the cluster line and the failure, named, on the driver
+    assert "ray: 2 RenderActor(s) on a cluster of 2 CPU(s)" in err
+    assert "ray: 000003 failed: " in err and "render dataset" in err
     assert list(info.value.failed) == ["000003"]
     assert "instance.json" in info.value.failed["000003"]  # the error names the file
     done = [e["instance_id"] for e in read_manifest(out / "manifest.jsonl")]
@@ -113,3 +133,118 @@ def test_bad_instance_is_named_the_others_finish_then_resume(cluster, local_run,
     (src / "000003" / "instance.json").write_bytes(good)  # fixed: a resume renders only that one
     summary = render_dataset(cfg, progress=False)
     assert (summary["new_instances"], summary["skipped"], summary["instances"]) == (1, 5, 6)
+    err = capfd.readouterr().err  # progress off: neither the executor's lines nor the bar
+    assert "ray: " not in err and "render dataset" not in err, err
+
+
+_DRIVER = """
+import sys
+from hoi.config import load_config
+from render.pipeline import RenderConfig, render_dataset
+render_dataset(load_config(RenderConfig, None, sys.argv[1:]), progress=False)
+"""
+
+
+def test_killed_driver_resumes_without_duplicates(cluster, local_run, tmp_path):
+    """The driver (its own process, on this module's cluster) is SIGKILLed after its first instance; its
+    actors go with it, and a new driver renders only the rest: each instance once, the local bytes."""
+    out = tmp_path / "ray"
+    address = ray.get_runtime_context().gcs_address
+    argv = [f"out={out}", *SMALL, "executor=ray", f"ray_address={address}"]
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    driver = subprocess.Popen([sys.executable, "-c", _DRIVER, *argv], cwd=root, env=env)
+    try:
+        started = _wait(lambda: read_manifest(out / "manifest.jsonl") or driver.poll() is not None, 240)
+        assert started and driver.poll() is None, "the driver ended before it could be killed"
+        os.kill(driver.pid, signal.SIGKILL)
+        driver.wait(timeout=30)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    before = [e["instance_id"] for e in read_manifest(out / "manifest.jsonl")]
+    assert 1 <= len(before) < 6, before  # killed mid-run
+    assert _wait(lambda: not _actor_pids(), 60), "the dead driver's actors are still running"
+    summary = render_dataset(_cfg(out, "executor=ray"), progress=False)
+    assert (summary["skipped"], summary["new_instances"]) == (len(before), 6 - len(before))
+    ids = [e["instance_id"] for e in read_manifest(out / "manifest.jsonl")]
+    assert ids == [f"{i:06d}" for i in range(6)]  # each once
+    a, b = _files(local_run), _files(out)
+    assert a.keys() == b.keys() and [k for k in a if a[k] != b[k]] == []
+    assert not list(out.glob(".*.tmp"))
+
+
+# --- evaluation on Ray ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def eval_run(tmp_path_factory) -> dict:
+    """A tiny rendered set (2 instances × 2 views) and a run folder with an untrained tiny StackFLOW."""
+    from dataclasses import replace
+
+    from eval_fixtures import make_tiny_setup
+
+    from hoi.config import save_config
+    from train.cli import TrainRunConfig
+    from train.trainer import CHECKPOINT_FORMAT, save_checkpoint
+
+    root = tmp_path_factory.mktemp("eval")
+    setup = make_tiny_setup(root)
+    run = root / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    cfg = TrainRunConfig(model=setup["model_cfg"], latent=setup["latent"], body="anny")
+    cfg = replace(cfg, data=replace(cfg.data, crop=replace(cfg.data.crop, size=64)))
+    save_config(cfg, run / "config.yaml")
+    state = {"format_version": CHECKPOINT_FORMAT, "model": setup["model"].state_dict()}
+    save_checkpoint(run / "checkpoints" / "last.pt", state)
+    return {"data": setup["data"], "checkpoint": run / "checkpoints" / "last.pt"}
+
+
+def _rows(out: Path) -> dict[str, dict]:
+    from train.evaluate import SAMPLES_FILE, read_rows
+
+    return read_rows(out / SAMPLES_FILE)
+
+
+def _same_row(a: dict, b: dict) -> None:
+    """Equal but for the timings; Chamfer values to float noise (the actors run one torch thread)."""
+    assert {k: v for k, v in a.items() if k not in ("seconds", "init", "post")} == {
+        k: v for k, v in b.items() if k not in ("seconds", "init", "post")
+    }
+    for stage in ("init", "post"):
+        for align in ("hoi", "none"):
+            for part in ("human", "object"):
+                assert b[stage][align][part] == pytest.approx(a[stage][align][part], rel=1e-4), (stage, a, b)
+
+
+def test_evaluate_on_ray_equals_local_names_a_failed_batch_and_resumes(cluster, eval_run, tmp_path):
+    from train.evaluate import evaluate_main
+
+    ckpt = eval_run["checkpoint"]
+    kw = dict(recipe="paper", overrides=["stages=1", "steps=3"], batch_size=2, progress=False)
+    local = evaluate_main(ckpt, f"suite:{eval_run['data']}", out=tmp_path / "local", **kw)
+    want = _rows(tmp_path / "local")
+    assert local["samples"] == 4 and len(want) == 4
+    # A copy of the set with one unreadable image: its batch (the second: 000001/k00, k01) fails, named.
+    src = tmp_path / "src"
+    shutil.copytree(eval_run["data"], src)
+    bad = next((src / "000001").glob("k01*color*"))
+    good = bad.read_bytes()
+    bad.write_bytes(b"not an image")
+    out = tmp_path / "ray"
+    with pytest.raises(InstanceFailures, match="000001/k01") as info:
+        evaluate_main(ckpt, src, out=out, executor="ray", **kw)
+    assert sorted(info.value.failed) == ["000001/k00", "000001/k01"]
+    assert bad.name in info.value.failed["000001/k01"]  # the error names the file
+    got = _rows(out)
+    assert sorted(got) == ["000000/k00", "000000/k01"]
+    bad.write_bytes(good)  # fixed: the rerun evaluates only the failed batch
+    summary = evaluate_main(ckpt, src, out=out, executor="ray", **kw)
+    got = _rows(out)
+    assert summary["samples"] == 4 and sorted(got) == sorted(want)
+    assert len((out / "samples.jsonl").read_text().splitlines()) == 4  # nothing twice
+    for sid in want:
+        _same_row(want[sid], got[sid])
+    assert summary["all"]["post"]["hoi"]["object"]["mean"] == pytest.approx(
+        local["all"]["post"]["hoi"]["object"]["mean"], rel=1e-4
+    )

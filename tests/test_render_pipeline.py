@@ -280,17 +280,59 @@ def test_path_tracer_seed_is_the_recorded_view_seed(tmp_path):
     worker = InstanceRenderer(_cfg(tmp_path, "instances=1", "views=2", "visibility_filter=false"))
     seen = []
 
-    class Recorder:  # stands in for a seeded renderer: records the seed each render runs with
-        seed = 0
-
-        def render(self, scene):
-            seen.append(self.seed)
-            return raster.render(scene)
+    class Recorder:  # stands in for a seeded renderer (render.scene.Renderer): records each view's seed
+        def render(self, scene, *, seed=None):
+            seen.append(seed)
+            return raster.render(scene, seed=seed)
 
     raster, worker.renderer = worker.renderer, Recorder()
     worker.render("000000", tmp_path)
     recorded = [json.loads((tmp_path / "000000" / f"k0{v}_params.json").read_text())["seed"] for v in (0, 1)]
     assert len(set(recorded)) == 2 and seen == [r % 2**31 for r in recorded]
+
+
+def test_an_instance_folder_is_flushed_once_then_published(tmp_path, monkeypatch):
+    # Durability policy: no file of the private folder is fsynced on its own; the folder is flushed once
+    # (one syncfs of its filesystem) before the rename, then the output folder (the rename) is flushed.
+    import render.pipeline as P
+
+    real_syncfs = P._syncfs()
+    if real_syncfs is None:
+        pytest.skip("no syncfs on this platform (the per-file fallback is tested below)")
+    synced, fsynced = [], []
+
+    def syncfs(fd: int) -> int:
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        return real_syncfs(fd)
+
+    monkeypatch.setattr(P, "_syncfs", lambda: syncfs)
+    monkeypatch.setattr(P, "fsync_path", lambda path: fsynced.append(Path(path)))
+    out = tmp_path / "o"
+    out.mkdir()
+    P.InstanceRenderer(_cfg(out, "instances=1", "views=2", "visibility_filter=false")).render("000000", out)
+    assert synced == [str(out / ".000000.tmp")] and fsynced == [out]
+    assert sorted(p.name for p in (out / "000000").iterdir()) == sorted(
+        ["instance.json"] + [f"k0{v}_{kind}" for v in (0, 1) for kind in (
+            "color.jpg", "person_mask.png", "object_mask.png", "object_mask_full.png", "depth.exr",
+            "object_coords.exr", "params.json")]
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("syncfs", [None, lambda fd: -1], ids=["no syncfs", "syncfs fails"])
+def test_flush_folder_falls_back_to_fsync_every_file(tmp_path, monkeypatch, syncfs):
+    import render.pipeline as P
+
+    for name in ("b.exr", "a.png"):
+        (tmp_path / name).write_bytes(b"x")
+    (tmp_path / "sub").mkdir()
+    fsynced = []
+    monkeypatch.setattr(P, "_syncfs", lambda: syncfs)
+    monkeypatch.setattr(P, "fsync_path", lambda path: fsynced.append(Path(path)))
+    P.flush_folder(tmp_path)
+    assert fsynced == [tmp_path / "a.png", tmp_path / "b.exr", tmp_path]
+    fsynced.clear()
+    P.flush_folder(tmp_path, [tmp_path / "b.exr"])  # only the files named, then the folder
+    assert fsynced == [tmp_path / "b.exr", tmp_path]
 
 
 def test_a_run_whose_views_are_all_dropped_ends_with_its_summary(tmp_path):

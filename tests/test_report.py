@@ -149,14 +149,29 @@ def test_readme_table_numbers():
 
 
 def test_curves_from_jsonl(tmp_path):
+    # The trainer's records (train.trainer.Trainer._log / _validate_and_keep_best): terms nested in
+    # "losses" (weighted, and raw/…), validation in "metrics", bookkeeping at the top level.
     log = tmp_path / "log.jsonl"
-    rows = [{"step": 0, "total": 3.0, "raw/kpt": 1.5, "lr": 1e-3, "epoch": 0, "ok": True, "tag": "x"}]
-    rows += [{"eval": 1.0}, {"step": 10, "total": 2.0, "raw/kpt": 1.0}]
+    rows = [{"kind": "start", "step": 0, "epoch": 0, "world_size": 1, "amp": False, "time": 5.0}]
+    rows += [{"kind": "train", "step": 5, "epoch": 0, "batch": 5, "lr": 1e-3, "grad_norm": 2.0, "eta_s": 9.0,
+              "images_per_s": 30.0, "time": 6.0, "losses": {"total": 3.0, "loss_beta": 0.5, "raw/loss_beta": 5.0}},
+             {"eval": 1.0},
+             {"kind": "val", "step": 8, "epoch": 1, "time": 7.0, "metrics": {"val/total": 2.5}},
+             {"kind": "train", "step": 10, "epoch": 1, "batch": 0, "lr": 1e-3, "grad_norm": 1.0, "eta_s": 1.0,
+              "images_per_s": 31.0, "time": 8.0, "losses": {"total": 2.0, "loss_beta": 0.25, "raw/loss_beta": 2.5}}]  # fmt: skip
     log.write_text("\n".join(json.dumps(r) for r in rows) + "\n\n")
     curves = curves_from_jsonl(log)
-    assert curves["total"] == [(0.0, 3.0), (10.0, 2.0)]
-    assert curves["raw/kpt"] == [(0.0, 1.5), (10.0, 1.0)]
-    assert "ok" not in curves and "tag" not in curves and "eval" not in curves
+    assert curves["total"] == [(5.0, 3.0), (10.0, 2.0)]
+    assert curves["loss_beta"] == [(5.0, 0.5), (10.0, 0.25)]
+    assert curves["val/total"] == [(8.0, 2.5)]
+    assert curves["lr"] == [(5.0, 1e-3), (10.0, 1e-3)] and curves["grad_norm"] == [(5.0, 2.0), (10.0, 1.0)]
+    assert set(curves) == {"total", "loss_beta", "val/total", "lr", "grad_norm"}  # no epoch, time, eta, …
+    assert curves_from_jsonl(log, raw=True)["raw/loss_beta"] == [(5.0, 5.0), (10.0, 2.5)]
+    # A flat record (another tool's log): its numbers but the bookkeeping ones.
+    log.write_text(
+        json.dumps({"step": 0, "total": 3.0, "epoch": 0, "time": 1.0, "ok": True, "tag": "x"}) + "\n"
+    )
+    assert curves_from_jsonl(log) == {"total": [(0.0, 3.0)]}
     log.write_text('{"step": 0, "total": 1}\n{"step": 1, "total": \n')
     with pytest.raises(ValueError, match=r"log\.jsonl:2: not JSON"):
         curves_from_jsonl(log)

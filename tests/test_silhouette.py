@@ -316,6 +316,96 @@ def test_backward_uses_each_calls_own_vertices():
         torch.testing.assert_close(shifts.grad[b], alone[b], rtol=1e-4, atol=1e-4)
 
 
+def test_dropping_back_faces_changes_neither_image_nor_gradient():
+    """Closed meshes go to Mitsuba with their camera-facing faces only; the same renderer with every face
+    (the meshes treated as open) gives the same image and, up to Monte Carlo noise, the same gradient."""
+    person, obj, vp0, vo0, axis = _gradient_setup()
+    K, R, t = _t(GK), torch.eye(3), torch.zeros(3)
+    weights = _t(_weights())[None]
+    Vo, ax = _t(vo0), _t(axis)
+    out = []
+    for cull in (True, False):
+        renderer = SilhouetteRenderer(person.faces, obj.faces, SilhouetteConfig(GW, GH, spp=64))
+        if not cull:
+            renderer._closed = {"person": False, "object": False}
+        grads, images = [], []
+        for seed in range(4):
+            shift = torch.zeros(3, requires_grad=True)
+            angle = torch.zeros((), requires_grad=True)
+            vo = (Vo - Vo.mean(0)) @ roma.rotvec_to_rotmat(ax * angle).T + Vo.mean(0)
+            img = renderer((_t(vp0) + shift)[None], vo[None], K, R, t, seed=seed)
+            (img * weights).sum().backward()
+            grads.append(torch.cat([shift.grad, angle.grad[None]]))
+            images.append(img.detach())
+        n_faces = len(renderer._params["person.faces"]) // 3
+        out.append((torch.stack(images), torch.stack(grads).mean(0), n_faces))
+    (img_c, grad_c, faces_c), (img_a, grad_a, faces_a) = out
+    assert faces_c < faces_a == len(person.faces)
+    torch.testing.assert_close(img_c, img_a, rtol=0, atol=1e-6)
+    assert float((grad_c - grad_a).norm() / grad_a.norm()) < 0.05, (grad_c, grad_a)
+
+
+def test_fused_mse_equals_render_then_loss():
+    """renderer.mse (the gradient pass inside the forward, one scene build per element) gives the same
+    per-sample losses and the same gradients as rendering, then the MSE, then backward, with the same seed;
+    also with unequal per-sample loss weights and another call between forward and backward."""
+    person, obj, vp0, vo0, _ = _gradient_setup()
+    renderer = SilhouetteRenderer(person.faces, obj.faces, SilhouetteConfig(GW, GH, spp=8, spp_grad=2))
+    K, R, t = _t(GK), torch.eye(3), torch.zeros(3)
+    offsets = torch.tensor([[0.0, 0.0, 0.0], [0.03, -0.02, 0.1]])
+    with torch.no_grad():
+        target = renderer(_t(vp0)[None] + offsets[:, None] + 0.02, _t(vo0)[None].expand(2, -1, -1), K, R, t)
+    weights = torch.tensor([1.0, -2.5])
+
+    def run(fused: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        shifts = torch.zeros(2, 3, requires_grad=True)
+        rot = torch.zeros(2, 3, requires_grad=True)
+        vp = _t(vp0)[None] + offsets[:, None] + shifts[:, None]
+        vo = _t(vo0)[None] @ roma.rotvec_to_rotmat(rot).transpose(1, 2)
+        if fused:
+            loss, img = renderer.mse(vp, vo, K, R, t, target, seed=5)
+            assert not img.requires_grad
+        else:
+            loss = (renderer(vp, vo, K, R, t, seed=5) - target).square().mean(dim=(1, 2, 3))
+        with torch.no_grad():
+            renderer.mse(vp + 0.1, vo, K, R, t, target, seed=9)  # moves the scene's meshes in between
+        (loss * weights).sum().backward()
+        return loss.detach(), shifts.grad, rot.grad
+
+    fused, plain = run(True), run(False)
+    assert (plain[0] > 0).all() and plain[1].abs().sum() > 0 and plain[2].abs().sum() > 0
+    for a, b in zip(fused, plain):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_few_gradient_samples_agree_with_a_high_spp_reference():
+    """The gradient pass samples silhouette edges only, so at post-optimisation's 128² and 1 edge sample
+    per pixel (README, issue 9) one render's gradient of an MSE (person translation, object rotation)
+    already points where the 64-spp one does: cosine >= 0.9 for each of four seeds against the mean of four
+    64/64-spp gradients. A wrong sign or a missing occlusion term gives a cosine far below that."""
+    person, obj, vp0, vo0, axis = _gradient_setup()
+    res = 128
+    K = _t([[160.0, 0, 63.5], [0, 160.0, 63.5], [0, 0, 1]])  # GK's view at 4× the pixels
+    R, t = torch.eye(3), torch.zeros(3)
+    ref_renderer = SilhouetteRenderer(person.faces, obj.faces, SilhouetteConfig(res, res, spp=64))
+    with torch.no_grad():
+        moved = _t(_rotate_about_centre(vo0, axis, 0.05))[None]
+        target = ref_renderer(_t(vp0 + [0.01, -0.01, 0.0])[None], moved, K, R, t)
+    Vo, ax = _t(vo0), _t(axis)
+
+    def grad(renderer: SilhouetteRenderer, seed: int) -> torch.Tensor:
+        shift = torch.zeros(3, requires_grad=True)
+        angle = torch.zeros((), requires_grad=True)
+        vo = (Vo - Vo.mean(0)) @ roma.rotvec_to_rotmat(ax * angle).T + Vo.mean(0)
+        renderer.mse((_t(vp0) + shift)[None], vo[None], K, R, t, target, seed=seed)[0].sum().backward()
+        return torch.cat([shift.grad, angle.grad[None]])
+
+    ref = torch.stack([grad(ref_renderer, s) for s in range(4)]).mean(0)
+    cheap = SilhouetteRenderer(person.faces, obj.faces, SilhouetteConfig(res, res, spp=8, spp_grad=1))
+    cos = [float(torch.nn.functional.cosine_similarity(grad(cheap, 10 + s), ref, dim=0)) for s in range(4)]
+    assert min(cos) >= 0.9, cos
+
+
 def test_inconsistent_winding_is_repaired(meshes):
     _, obj = meshes
     mixed = obj.faces.copy()
@@ -400,3 +490,10 @@ def test_bad_faces_and_config():
         SilhouetteConfig(8, 8, integrator="path")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="width"):
         SilhouetteConfig(0, 8)
+    with pytest.raises(ValueError, match="spp_grad"):
+        SilhouetteConfig(8, 8, spp_grad=0)
+    box = trimesh.creation.box((0.3, 0.3, 0.3))
+    renderer = SilhouetteRenderer(box.faces, box.faces, SilhouetteConfig(16, 16, spp=4))
+    v = torch.zeros(1, 8, 3)
+    with pytest.raises(ValueError, match="target"):
+        renderer.mse(v, v, torch.eye(3), torch.eye(3), torch.zeros(3), torch.zeros(1, 2, 8, 8))

@@ -472,9 +472,14 @@ def test_intercap_source_on_the_fixture(tmp_path):
     with pytest.raises(FileNotFoundError, match="intercap_split.json"):
         load_source(f"intercap:{root}", "real", split="test", body=body)
     (root / "intercap_split.json").write_text(json.dumps({"train": [], "test": ["01_01_0"]}))
-    src = load_source(f"intercap:{root}", "real", split="test", body=body)
+    with pytest.raises(ValueError, match="visible-ratio filter"):  # the object lies inside the person box
+        load_source(f"intercap:{root}", "real", split="test", body=body)
+    src = load_source(f"intercap:{root}", "real", split="test", body=body, min_visible_ratio=0.0)
     # The fixture has StackFLOW's person and half-resolution full masks for camera 1 only.
     assert src.before_filter == 2 and {s.view for s in src.samples} == {1}
+    # Visible ratio = 1 − |amodal ∩ person| / |amodal| (spec §8): the half-resolution amodal box
+    # (400, 300)-(520, 420) is (800, 600)-(1040, 840) at full resolution, inside the person box: 0.
+    assert all(s.visible_ratio == 0.0 for s in src.samples)
     assert all(s.object_mask_scale == 2.0 and s.instance.body_model == "smplx" for s in src.samples)
     assert any("skipped" in n for n in src.notes)
     with pytest.raises(ValueError, match="no samples after filtering; 0 before"):
@@ -495,3 +500,26 @@ def test_cli_source_roles():
         sources_from_cli(["render:/x"])
     with pytest.raises(ValueError, match="role 'fake'"):
         sources_from_cli(["fake=suite:/x"])
+
+
+def test_unoccluded_ratio_against_counted_pixels(tmp_path):
+    """InterCap's visible ratio from a half-resolution amodal mask and a full-resolution person mask, against
+    the pixels counted by hand: a 40×20 amodal box at half resolution is 80×40 = 3,200 pixels at full
+    resolution; the person covers its left 30 full-resolution columns, 30×40 = 1,200 pixels."""
+    import cv2
+
+    from train.sources import _unoccluded_ratio
+
+    full = np.zeros((100, 150), np.uint8)
+    full[30:50, 40:80] = 255  # full resolution: rows 60..99, columns 80..159
+    person = np.zeros((200, 300), np.uint8)
+    person[:, :110] = 255  # columns 0..109: 30 of the object's 80 columns
+    cv2.imwrite(str(tmp_path / "full.png"), full)
+    cv2.imwrite(str(tmp_path / "person.png"), person)
+    assert _unoccluded_ratio(tmp_path / "full.png", tmp_path / "person.png", 2.0) == pytest.approx(
+        1 - 1200 / 3200
+    )
+    with pytest.raises(ValueError, match="does not match"):
+        _unoccluded_ratio(tmp_path / "full.png", tmp_path / "person.png", 3.0)
+    with pytest.raises(ValueError, match="cannot read mask"):
+        _unoccluded_ratio(tmp_path / "nothing.png", tmp_path / "person.png", 2.0)

@@ -7,8 +7,10 @@ else, so these tests exercise the trainer alone.
 
 from __future__ import annotations
 
+import copy
 import importlib.util
 import json
+import math
 import os
 import socket
 from pathlib import Path
@@ -18,7 +20,8 @@ import torch
 import torch.multiprocessing as mp
 import yaml
 from torch import nn
-from torch.utils.data import Dataset
+from torch.nn.utils import clip_grad_norm_
+from torch.utils.data import Dataset, default_collate
 
 from train.run_dir import RunDir
 from train.trainer import EpochBatchSampler, Trainer, TrainerConfig, load_checkpoint
@@ -194,6 +197,48 @@ def test_resume_mid_epoch_continues_exactly_and_overrides_a_wrong_lr(tmp_path):
     wrong = tmp_path / "wrong"
     make_trainer(wrong, tiny_config(max_epochs=2, lr=0.5)).fit()
     assert train_losses(wrong)[9] != a[9]
+
+
+@pytest.mark.parametrize(("grad_clip", "fused"), [(0.05, True), (10.0, True), (0.0, True), (0.05, False)])
+def test_steps_match_stock_clip_grad_norm_and_per_tensor_adamw(grad_clip, fused):
+    # The reference: torch's clip_grad_norm_ (which always scales) and the per-tensor-loop AdamW, on a copy
+    # of the model fed the same RNG states; the trainer's steps must agree (the fused kernel to rounding).
+    trainer = make_trainer(None, tiny_config(grad_clip=grad_clip, fused_adamw=fused))
+    ref = copy.deepcopy(trainer.model)
+    trainer._build(resume=False)
+    assert bool(trainer.optimizer.param_groups[0]["fused"]) == fused
+    ref_opt = torch.optim.AdamW(ref.parameters(), lr=3e-2, weight_decay=1e-4, foreach=False, fused=False)
+    ref_gen = torch.Generator().manual_seed(0)
+    batch = default_collate([TinyData()[i] for i in range(8)])
+    norms = []
+    for _ in range(3):
+        rng, gen_state = torch.get_rng_state(), trainer.loss_generator.get_state()
+        values = trainer._step(batch)
+        torch.set_rng_state(rng)
+        ref_gen.set_state(gen_state)
+        ref_opt.zero_grad(set_to_none=True)
+        total = ref.training_losses(batch, epoch=0, generator=ref_gen)["total"]
+        assert total.item() == values["total"]  # the same draws: the states were replayed
+        total.backward()
+        norms.append(float(clip_grad_norm_(ref.parameters(), grad_clip or math.inf, foreach=False)))
+        ref_opt.step()
+        assert values["grad_norm"] == pytest.approx(norms[-1], rel=1e-6)
+        for p, q in zip(trainer.model.parameters(), ref.parameters()):
+            if fused:  # one rounding apart per step; a clipping slip would be ×0.04 here
+                torch.testing.assert_close(p.grad, q.grad, rtol=1e-5, atol=1e-7)  # clipped as stock
+                torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-7)
+            else:  # the loop kernel and the same clipping arithmetic: bit for bit
+                assert torch.equal(p.grad, q.grad) and torch.equal(p, q)
+    # the cases cover both sides of the clip: scaled at 0.05, untouched at 10 and with clipping off
+    assert all(n > 0.05 for n in norms) and all(n < 10.0 for n in norms), norms
+
+
+def test_resume_keeps_the_adamw_kernel_of_the_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    make_trainer(run, tiny_config(max_epochs=2, max_steps=3, fused_adamw=False)).fit()
+    resumed = make_trainer(run, tiny_config(max_epochs=2))  # fused by default
+    resumed.fit(resume=True)
+    assert not resumed.optimizer.param_groups[0]["fused"]
 
 
 def test_nan_loss_names_step_and_term_and_keeps_the_last_good_checkpoint(tmp_path):

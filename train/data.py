@@ -93,6 +93,8 @@ class DataConfig:
     background_dir: Path | None = None  # user folder of background images (replacement is off without it)
     test_fraction: Annotated[float, Check(_test_fraction_ok, "in [0, 1)")] = 0.1  # suite w/o split.json
     intercap_split: Path | None = None  # StackFLOW's intercap_split.json (default ROOT/intercap_split.json)
+    behave_gender: Literal["male_refit", "fit_betas"] = "male_refit"  # female BEHAVE betas: refit (release)
+    behave_refit_cache: Path | None = None  # refit betas cache (default BEHAVE_ROOT/smplh_betas_male.npz)
     fallback_keypoints: Annotated[int, Check(_keypoints_ok, "1..16")] = 8
     seed: Seed = 7
     num_workers: NonNegativeInt = 2
@@ -244,6 +246,8 @@ class TrainDataset(torch.utils.data.Dataset):
             test_fraction=cfg.test_fraction,
             body=body,
             intercap_split=cfg.intercap_split,
+            behave_gender=cfg.behave_gender,
+            refit_cache=cfg.behave_refit_cache,
         )
         # A validation set needs only one non-empty source (augmented data usually has no test split).
         kw["allow_empty"] = split == "test"

@@ -38,6 +38,7 @@ from typing import Annotated
 
 from hoi.config import Check, ConfigError, NonNegativeInt, PositiveInt, Seed, config_to_dict, load_config
 from hoi.io.atomic import atomic_write_json
+from hoi.io.bounds import read_json
 
 __all__ = [
     "COMPARISONS",
@@ -98,7 +99,7 @@ class DemoConfig:
     body: str = "anny"
     # captured sets: the fixed rig, path-traced
     train_instances: PositiveInt = 40
-    test_instances: PositiveInt = 4
+    test_instances: PositiveInt = 12
     train_seed: Seed = 1
     test_seed: Seed = 2
     test_first_instance: NonNegativeInt = 500_000  # test ids start here; train ids are 0 … n_train-1
@@ -113,18 +114,14 @@ class DemoConfig:
     latent_k: PositiveInt = 32
     # training: the same steps for both models (the base run config, then these, then train_overrides)
     train_config: Path = CONFIG_DIR / "train.yaml"
-    train_steps: PositiveInt = 400
+    train_steps: PositiveInt = 600
     aug_ratio: float = 0.5
     train_overrides: tuple[str, ...] = ()
     # evaluation on the captured test set
     eval_limit: PositiveInt | None = None  # test views per recipe; None = all
-    eval_batch: PositiveInt = 16
-    postopt_steps: PositiveInt = 30  # per stage, every optimised recipe
-    postopt_overrides: tuple[str, ...] = (
-        "silhouette_steps=10",
-        "silhouette_resolution=64",
-        "silhouette_spp=4",
-    )
+    eval_batch: PositiveInt = 48
+    postopt_steps: PositiveInt = 150  # per stage, every optimised recipe
+    postopt_overrides: tuple[str, ...] = ("lr=0.05", "w_offset=10")  # chosen on a validation set (setup_note)
     chamfer_samples: PositiveInt = 5000
     progress: bool = True
 
@@ -172,8 +169,9 @@ def _render_config(cfg: DemoConfig, which: str):
         f"resolution={list(cfg.resolution)}",
     ]
     if which == "augmented":  # free viewport, raster, 12 views of the captured TRAIN instances only
+        # Every train instance: render's `instances` caps a dataset source when set.
         over = ["source=dataset", f"root={p['captured_train']}", "renderer=raster", f"views={cfg.aug_views}",
-                f"seed={cfg.aug_seed}", "cameras.mode=free"]  # fmt: skip
+                f"seed={cfg.aug_seed}", "cameras.mode=free", f"instances={cfg.train_instances}"]  # fmt: skip
     else:
         test = which == "captured_test"
         over = ["source=synthetic", "renderer=pathtrace", f"pathtrace_spp={cfg.pathtrace_spp}", "views=4",
@@ -221,7 +219,7 @@ def train_instance_ids(folder: str | Path) -> list[str]:
     from hoi.datasets.suite import SuiteDataset
 
     folder = Path(folder)
-    split = json.loads((folder / "split.json").read_text(encoding="utf-8"))
+    split = read_json(folder / "split.json")
     done = set(SuiteDataset(folder).instance_ids())
     return sorted(k for k in split["train"] if k in done)
 
@@ -310,10 +308,22 @@ def _metric(summary: dict, part: str) -> float | None:
     return stage["hoi"][part]["mean"]
 
 
+def recipe_postopt_config(cfg: DemoConfig, recipe_name: str):
+    """The :class:`train.postopt.PostOptConfig` of one of :data:`RECIPES` (None for ``none``): the recipe's
+    YAML, then the demo's steps and ``postopt_overrides``, then the recipe's own switches, so that an
+    ablation's ``w_offset=0`` survives the demo's weights."""
+    from train.evaluate import postopt_config
+
+    recipe, silhouette, extra = RECIPES[recipe_name]
+    if recipe == "none":
+        return None
+    return postopt_config(recipe, silhouette, [f"steps={cfg.postopt_steps}", *cfg.postopt_overrides, *extra])
+
+
 def stage_evaluate(cfg: DemoConfig) -> dict:
     """Each model on the captured test set, simulated observations, one folder per (model, recipe)."""
     from hoi.datasets.suite import SuiteDataset
-    from train.evaluate import EvalConfig, evaluate, load_model, postopt_config
+    from train.evaluate import EvalConfig, evaluate, load_model
 
     p = demo_paths(cfg)
     out: dict = {}
@@ -327,11 +337,8 @@ def stage_evaluate(cfg: DemoConfig) -> dict:
             )
         crop = run_cfg.data.crop
         for recipe_name in MODEL_RECIPES[name]:
-            recipe, silhouette, extra = RECIPES[recipe_name]
-            pcfg = None
-            if recipe != "none":
-                steps = [f"steps={cfg.postopt_steps}", *extra, *cfg.postopt_overrides]
-                pcfg = postopt_config(recipe, silhouette, steps)
+            recipe, silhouette, _ = RECIPES[recipe_name]
+            pcfg = recipe_postopt_config(cfg, recipe_name)
             ecfg = EvalConfig(
                 recipe=recipe, silhouette=silhouette, observations="simulated", postopt=pcfg,
                 batch_size=cfg.eval_batch, limit=cfg.eval_limit, crop_size=crop.size, crop_padding=crop.padding,
@@ -364,26 +371,35 @@ def comparisons(evaluations: dict) -> list[dict]:
     return rows
 
 
-def _report_samples(rows_path: Path) -> list[dict]:
-    """The evaluator's per-sample rows as the report's records (METRICS keys, cm)."""
+def setup_note(cfg: DemoConfig) -> str:
+    """How the evaluation settings were chosen (README "The demo")."""
+    return (
+        f"Post-optimisation: configs/eval/<recipe>.yaml (the paper's weights) with steps={cfg.postopt_steps} per "
+        f"stage and {', '.join(cfg.postopt_overrides) or 'nothing'} on top, for every optimised recipe (the "
+        "ablations switch terms off from the same weights). The paper runs 2 × 300 steps at lr 0.01 with "
+        "λ_HO-offset 1; the demo's schedule, learning rate and offset weight were chosen on a validation set "
+        "rendered with its own seed and ids (seed 4, ids from 400000), never on this test set."
+    )
+
+
+def finding_lines(comp: list[dict]) -> list[str]:
+    """One sentence per comparison: the two means, the change in per cent, and whether it holds."""
     out = []
-    if not rows_path.is_file():
-        return out
-    for line in rows_path.read_text(encoding="utf-8").splitlines():
-        if not line.strip():
+    for c in comp:
+        b, o = c["baseline"], c["ours"]
+        if b is None or o is None:
+            out.append(f"{c['name']}: not measured ({c['metric']}).")
             continue
-        r = json.loads(line)
-        res = r.get("post") or r["init"]
-        out.append({
-            "sample_id": r["sample_id"], "object": r["object"], "visible_ratio": r["visible_ratio"],
-            "body_cm_aligned": res["hoi"]["human"], "object_cm_aligned": res["hoi"]["object"],
-            "body_cm": res["none"]["human"], "object_cm": res["none"]["object"],
-        })  # fmt: skip
+        change = 100.0 * (o - b) / b if b else float("nan")
+        verdict = "holds" if c["holds"] else "does NOT hold"
+        out.append(f"{c['name']} {verdict}: {b:.2f} → {o:.2f} cm ({change:+.1f} %), {c['metric']}.")
     return out
 
 
 def stage_report(cfg: DemoConfig, records: dict) -> dict:
-    from train.report import ReportTable, curves_from_jsonl, write_report
+    from train.eval_report import eval_tables, overlays_and_meshes, report_samples
+    from train.evaluate import SAMPLES_FILE, read_rows
+    from train.report import ReportTable, curves_from_jsonl, pick_best_median_worst, write_report
 
     p = demo_paths(cfg)
     evaluations = records.get("evaluate", {})
@@ -408,12 +424,21 @@ def stage_report(cfg: DemoConfig, records: dict) -> dict:
         f"(seed {cfg.test_seed}, ids from {cfg.test_first_instance}); augmented: "
         f"{records['render_augmented']['views']} raster views of the train instances. Both models trained "
         f"{cfg.train_steps} steps.",
+        *finding_lines(comp),
+        setup_note(cfg),
     ]
-    log = p["runs"] / "augmented" / "log.jsonl"
-    curves = curves_from_jsonl(log) if log.is_file() else None
-    samples = _report_samples(p["eval"] / "augmented" / "paper" / "samples.jsonl")
-    html, md = write_report(p["out"], title="StackFLOW demo", tables=[table, recipes], samples=samples,
-                            curves=curves, notes=notes)  # fmt: skip
+    logs = {name: p["runs"] / name / "log.jsonl" for name in MODELS}
+    curves = {name: curves_from_jsonl(log) for name, log in logs.items() if log.is_file()} or None
+    # The histograms, per-object table and overlays: our model with the paper recipe, as the evaluator's
+    # own report shows them (best / median / worst by the HOI-aligned object error).
+    ours = p["eval"] / "augmented" / "paper"
+    rows = list(read_rows(ours / SAMPLES_FILE).values()) if (ours / SAMPLES_FILE).is_file() else []
+    samples = report_samples(rows)
+    picks = pick_best_median_worst(samples) if samples else []
+    overlays, meshes = overlays_and_meshes(ours, picks)
+    tables = [table, recipes, *([eval_tables(rows, model="augmented / paper")] if rows else [])]
+    html, md = write_report(p["out"], title="StackFLOW demo", tables=tables, samples=samples, curves=curves,
+                            overlays=overlays, meshes=meshes or None, notes=notes)  # fmt: skip
     return {"report": str(html), "report_md": str(md), "comparisons": comp}
 
 
@@ -438,7 +463,7 @@ def _check_settings(cfg: DemoConfig, path: Path) -> None:
     want = json.loads(json.dumps(config_to_dict(cfg), default=str))
     want.pop("progress", None)
     if path.is_file():
-        have = json.loads(path.read_text(encoding="utf-8"))
+        have = read_json(path)
         diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
         if diff:
             raise ConfigError(
@@ -477,7 +502,7 @@ def run_demo(cfg: DemoConfig, *, stages: tuple[str, ...] = STAGES) -> dict:
     for i, name in enumerate(STAGES):
         marker = p["stages"] / f"{name}.json"
         if marker.is_file():
-            rec = markers[name] = json.loads(marker.read_text(encoding="utf-8"))
+            rec = markers[name] = read_json(marker)
             records[name], timings[name] = rec["result"], rec["seconds"]
             if name in stages:
                 _say(f"stage {i + 1}/{len(STAGES)} {name}: done already ({rec['seconds']:.0f} s), skipped")

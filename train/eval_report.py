@@ -18,14 +18,14 @@ evaluator's visibility rule (ratio > threshold, as ``summary.json``).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from hoi.io.bounds import read_json
 from train.report import ReportTable, curves_from_jsonl, overlay_panel, pick_best_median_worst, write_report
 
-__all__ = ["eval_tables", "report_samples", "write_eval_report"]
+__all__ = ["eval_tables", "overlays_and_meshes", "report_samples", "write_eval_report"]
 
 HUMAN_RGB = (0.55, 0.7, 0.95)
 OBJECT_RGB = (0.95, 0.6, 0.3)
@@ -77,8 +77,9 @@ def _load_rows(path: Path) -> list[dict]:
     return list(read_rows(path).values())
 
 
-def _overlays(eval_dir: Path, picks, max_side: int = 768) -> tuple[list[dict], dict]:
-    """Overlay panels and meshes of the picked samples whose ``meshes/*.npz`` exist."""
+def overlays_and_meshes(eval_dir: Path, picks, max_side: int = 768) -> tuple[list[dict], dict]:
+    """Overlay panels and meshes of the picked samples ([(label, report record)], e.g.
+    :func:`train.report.pick_best_median_worst`) whose ``eval_dir/meshes/*.npz`` exist."""
     import cv2
 
     from hoi.datasets.masks import read_image
@@ -125,7 +126,7 @@ def write_eval_report(eval_dir: str | Path, *, run_dir: str | Path | None = None
     if not rows:
         raise ValueError(f"{eval_dir / SAMPLES_FILE}: holds no sample")
     summary_path = eval_dir / SUMMARY_FILE
-    summary = json.loads(summary_path.read_text(encoding="utf-8")) if summary_path.is_file() else {}
+    summary = read_json(summary_path) if summary_path.is_file() else {}
     threshold = next(
         (float(k.split(">")[1]) for k in summary if isinstance(k, str) and k.startswith("visible>")), 0.3
     )
@@ -133,7 +134,7 @@ def write_eval_report(eval_dir: str | Path, *, run_dir: str | Path | None = None
     model_name = run.name if run_dir is not None else "StackFLOW"
     samples = report_samples(rows)
     picks = pick_best_median_worst(samples) if samples else []
-    overlays, meshes = _overlays(eval_dir, picks)
+    overlays, meshes = overlays_and_meshes(eval_dir, picks)
     log = run / "log.jsonl"
     curves = curves_from_jsonl(log) if log.is_file() else None
     recipe = summary.get("recipe", "?") + (" + silhouette" if summary.get("silhouette") else "")

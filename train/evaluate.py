@@ -14,6 +14,9 @@ stopped (rows already there are skipped). ``DIR/summary.json`` holds mean ± std
 those with visible ratio > ``visible_threshold``, per object, and the seconds per image of inference,
 post-optimisation and its silhouette renders. GT meshes of a suite dataset: the body model posed with the
 GT camera-frame instance and the dataset's own template under the GT object pose.
+
+:func:`evaluate_on_ray` (``invoke evaluate --executor ray``) runs the same batches as jobs on Ray actors that
+each hold the model once (:mod:`render.ray_executor`); the driver writes the rows, so resume is the same.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import os
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -30,20 +34,26 @@ import numpy as np
 import torch
 
 from hoi.io.atomic import atomic_write_json
+from hoi.io.bounds import read_json
 from hoi.metrics import hoi_chamfer
+from render.ray_executor import PoolActor
 from train.observations import Observations, SimulationConfig, real_observations, simulated_observations
 from train.postopt import PostOptConfig, postoptimise
 
 __all__ = [
+    "EvalActor",
     "EvalConfig",
     "EvalSample",
     "evaluate",
     "evaluate_main",
+    "evaluate_on_ray",
     "format_summary",
     "load_model",
     "mesh_file",
     "postopt_config",
     "read_rows",
+    "sample_id",
+    "suite_sample_ids",
     "suite_samples",
     "summarise",
 ]
@@ -127,62 +137,70 @@ def _crop_input(image: np.ndarray, box, K: np.ndarray, cfg: EvalConfig) -> dict:
     }
 
 
-def suite_samples(dataset, body, object_names, cfg: EvalConfig, *, skip=frozenset()):
-    """Yield :class:`EvalSample` for every view of a :class:`hoi.datasets.suite.SuiteDataset`.
+def suite_sample_ids(dataset, limit: int | None = None) -> list[tuple[str, int]]:
+    """``(instance id, view)`` of the first ``limit`` views of a suite dataset, in its order."""
+    ids = [(key, view) for key in dataset.instance_ids() for view in dataset.views(key)]
+    return ids if limit is None else ids[:limit]
+
+
+def sample_id(key: str, view: int) -> str:
+    return f"{key}/k{view:02d}"
+
+
+def suite_samples(dataset, body, object_names, cfg: EvalConfig, *, skip=frozenset(), ids=None):
+    """Yield :class:`EvalSample` for every view of a :class:`hoi.datasets.suite.SuiteDataset` (or for
+    ``ids``, ``(instance id, view)`` pairs; default :func:`suite_sample_ids` with ``cfg.limit``).
 
     Sample id ``<instance>/k<view>``. ``real`` observations read ``k<view>_keypoints.json`` (OpenPose) and
     ``k<view>_epropnp.pkl`` next to the view when present, and the rendered masks as they are.
     """
+    templates = dataset.templates()
+    for key, view in suite_sample_ids(dataset, cfg.limit) if ids is None else ids:
+        if sample_id(key, view) not in skip:
+            yield _suite_sample(dataset, templates, key, view, body, object_names, cfg)
+
+
+def _suite_sample(dataset, templates, key: str, view: int, body, object_names, cfg: EvalConfig) -> EvalSample:
     from hoi.datasets.masks import read_image
     from hoi.instance import pose_body
 
-    templates = dataset.templates()
-    count = 0
-    for key in dataset.instance_ids():
-        for view in dataset.views(key):
-            if cfg.limit is not None and count >= cfg.limit:
-                return
-            count += 1
-            sid = f"{key}/k{view:02d}"
-            if sid in skip:
-                continue
-            ann = dataset.view(key, view)
-            inst = ann.instance
-            if inst.object_name not in object_names:
-                raise KeyError(
-                    f"{dataset.root}/{key}: object {inst.object_name!r} is not in the model's {list(object_names)}"
-                )
-            tpl = templates.get(inst.object_name)
-            image = read_image(dataset.view_path(key, view, "color"))
-            inputs = _crop_input(image, ann.hoi_box, ann.K, cfg)
-            inputs["object_label"] = torch.tensor(list(object_names).index(inst.object_name))
-            if cfg.observations == "simulated":
-                obs = simulated_observations(dataset, key, view, cfg.simulation, tpl.vertices)
-            else:
-                folder = dataset.view_path(key, view, "params").parent
-                kp, pkl = folder / f"k{view:02d}_keypoints.json", folder / f"k{view:02d}_epropnp.pkl"
-                obs = real_observations(
-                    ann.K,
-                    keypoints=kp if kp.is_file() else None,
-                    correspondences=pkl if pkl.is_file() else None,
-                    person_mask=dataset.view_path(key, view, "person_mask"),
-                    object_mask=dataset.view_path(key, view, "object_mask"),
-                    image_size=(ann.width, ann.height),
-                )
-            R_obj, t_obj = inst.object_pose()
-            yield EvalSample(
-                sample_id=sid,
-                object_name=inst.object_name,
-                inputs=inputs,
-                observations=obs,
-                gt_human=pose_body(body, inst).vertices,
-                gt_object=tpl.vertices @ R_obj.T + t_obj,
-                object_vertices=tpl.vertices,
-                object_faces=tpl.faces,
-                visible_ratio=float(ann.visible_ratio),
-                instance=inst,
-                image_path=str(dataset.view_path(key, view, "color")),
-            )
+    ann = dataset.view(key, view)
+    inst = ann.instance
+    if inst.object_name not in object_names:
+        raise KeyError(
+            f"{dataset.root}/{key}: object {inst.object_name!r} is not in the model's {list(object_names)}"
+        )
+    tpl = templates.get(inst.object_name)
+    image = read_image(dataset.view_path(key, view, "color"))
+    inputs = _crop_input(image, ann.hoi_box, ann.K, cfg)
+    inputs["object_label"] = torch.tensor(list(object_names).index(inst.object_name))
+    if cfg.observations == "simulated":
+        obs = simulated_observations(dataset, key, view, cfg.simulation, tpl.vertices)
+    else:
+        folder = dataset.view_path(key, view, "params").parent
+        kp, pkl = folder / f"k{view:02d}_keypoints.json", folder / f"k{view:02d}_epropnp.pkl"
+        obs = real_observations(
+            ann.K,
+            keypoints=kp if kp.is_file() else None,
+            correspondences=pkl if pkl.is_file() else None,
+            person_mask=dataset.view_path(key, view, "person_mask"),
+            object_mask=dataset.view_path(key, view, "object_mask"),
+            image_size=(ann.width, ann.height),
+        )
+    R_obj, t_obj = inst.object_pose()
+    return EvalSample(
+        sample_id=sample_id(key, view),
+        object_name=inst.object_name,
+        inputs=inputs,
+        observations=obs,
+        gt_human=pose_body(body, inst).vertices,
+        gt_object=tpl.vertices @ R_obj.T + t_obj,
+        object_vertices=tpl.vertices,
+        object_faces=tpl.faces,
+        visible_ratio=float(ann.visible_ratio),
+        instance=inst,
+        image_path=str(dataset.view_path(key, view, "color")),
+    )
 
 
 def _collate(samples: list[EvalSample], device) -> tuple[dict, Observations]:
@@ -250,7 +268,7 @@ def _check_same_settings(out: Path, cfg: EvalConfig, pcfg: PostOptConfig | None)
     settings = json.loads(json.dumps(config_to_dict(replace(cfg, postopt=pcfg, limit=None)), default=str))
     path = out / CONFIG_FILE
     if path.is_file() and (out / SAMPLES_FILE).is_file():
-        before = json.loads(path.read_text(encoding="utf-8"))
+        before = read_json(path)
         if before != settings:
             keys = sorted(k for k in set(before) | set(settings) if before.get(k) != settings.get(k))
             raise ValueError(
@@ -258,6 +276,31 @@ def _check_same_settings(out: Path, cfg: EvalConfig, pcfg: PostOptConfig | None)
                 f"use another --out or delete {out / SAMPLES_FILE}"
             )
     atomic_write_json(path, settings)
+
+
+def _resolved_postopt(cfg: EvalConfig) -> PostOptConfig | None:
+    if cfg.recipe == "none":
+        return None
+    pcfg = cfg.postopt if cfg.postopt is not None else postopt_config(cfg.recipe, cfg.silhouette)
+    return replace(pcfg, recipe=cfg.recipe, silhouette=cfg.silhouette or pcfg.silhouette)
+
+
+def _open_out(out: Path, cfg: EvalConfig, pcfg) -> tuple[Path, dict[str, dict]]:
+    """Check a resume's settings and cut a torn row; returns ``samples.jsonl``'s path and its rows."""
+    out.mkdir(parents=True, exist_ok=True)
+    rows_path = out / SAMPLES_FILE
+    _check_same_settings(out, cfg, pcfg)
+    _truncate_torn_tail(rows_path)
+    return rows_path, read_rows(rows_path)
+
+
+def _finish(rows: list[dict], cfg: EvalConfig, pcfg, out: Path | None) -> dict:
+    summary = summarise(rows, cfg.visible_threshold)
+    summary["recipe"] = cfg.recipe
+    summary["silhouette"] = bool(pcfg.silhouette) if pcfg is not None else False
+    if out is not None:
+        atomic_write_json(out / SUMMARY_FILE, summary)
+    return summary
 
 
 def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, samples=None) -> dict:
@@ -269,19 +312,12 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
 
     device = torch.device(cfg.device)
     model.to(device).eval()
-    pcfg = None
-    if cfg.recipe != "none":
-        pcfg = cfg.postopt if cfg.postopt is not None else postopt_config(cfg.recipe, cfg.silhouette)
-        pcfg = replace(pcfg, recipe=cfg.recipe, silhouette=cfg.silhouette or pcfg.silhouette)
+    pcfg = _resolved_postopt(cfg)
     rows_path = None
     done: dict[str, dict] = {}
     if out is not None:
         out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        rows_path = out / SAMPLES_FILE
-        _check_same_settings(out, cfg, pcfg)
-        _truncate_torn_tail(rows_path)
-        done = read_rows(rows_path)
+        rows_path, done = _open_out(out, cfg, pcfg)
     if samples is None:
         ds = data if isinstance(data, SuiteDataset) else SuiteDataset(data)
         samples = suite_samples(ds, model.body, model.object_names, cfg, skip=frozenset(done))
@@ -306,11 +342,87 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
             flush()
     if pending:
         flush()
-    summary = summarise(rows, cfg.visible_threshold)
-    summary["recipe"] = cfg.recipe
-    summary["silhouette"] = bool(pcfg.silhouette) if pcfg is not None else False
-    if out is not None:
+    return _finish(rows, cfg, pcfg, out)
+
+
+# --- on Ray: batches of samples as jobs on actors that hold the model (render/ray_executor.py) ------------
+
+
+class _EvalWorker:
+    """What one Ray actor holds for its life: the model (with its body model) and the dataset."""
+
+    def __init__(self, build_model, data: str, cfg: EvalConfig, pcfg, mesh_dir: str | None):
+        from hoi.datasets.suite import SuiteDataset
+
+        self.cfg, self.pcfg = cfg, pcfg
+        self.device = torch.device(cfg.device)
+        self.model = build_model().to(self.device).eval()
+        self.dataset = SuiteDataset(data)
+        self.templates = self.dataset.templates()
+        self.body_faces = self.model.body.faces.cpu().numpy()
+        self.mesh_dir = Path(mesh_dir) if mesh_dir else None
+
+    def run(self, ids: list[tuple[str, int]]) -> list[dict]:
+        """The rows of one batch (``(instance id, view)`` pairs), as the local loop computes them."""
+        m, ds = self.model, self.dataset
+        samples = [_suite_sample(ds, self.templates, k, v, m.body, m.object_names, self.cfg) for k, v in ids]
+        return _run_batch(m, samples, self.pcfg, self.body_faces, self.cfg, self.device, self.mesh_dir)
+
+
+class EvalActor(PoolActor):
+    """One :class:`_EvalWorker` per Ray actor process (the name ``ps`` and ``ray status`` show)."""
+
+
+def evaluate_on_ray(
+    build_model, data: str | Path, cfg: EvalConfig, *, out: str | Path, address: str | None = None,
+    workers: int | None = None, progress: bool = True,
+) -> dict:  # fmt: skip
+    """:func:`evaluate` with each batch of ``cfg.batch_size`` samples a job on Ray actors (one per cluster
+    CPU, or per GPU with ``cfg.device=cuda``) that each build ``build_model()`` (a picklable callable) once.
+
+    The batches are those of a local run (consecutive samples still to do, in dataset order), so the rows
+    equal a local run's up to float noise (actors run one torch thread). The driver appends each finished
+    batch's rows to ``OUT/samples.jsonl`` (a killed driver resumes from it, like a local run) and writes the
+    summary; a batch that fails is reported by its sample ids and the others go on, then
+    :class:`render.ray_executor.InstanceFailures` is raised (``summary["failed"]``: sample id → error).
+    """
+    from tqdm import tqdm
+
+    from hoi.datasets.suite import SuiteDataset
+    from render.ray_executor import InstanceFailures, map_on_actors
+
+    out, data = Path(out), str(data)
+    pcfg = _resolved_postopt(cfg)
+    rows_path, done = _open_out(out, cfg, pcfg)
+    order = suite_sample_ids(SuiteDataset(data), cfg.limit)
+    todo = [kv for kv in order if sample_id(*kv) not in done]
+    B = cfg.batch_size
+    batches = {f"batch {j // B}": todo[j : j + B] for j in range(0, len(todo), B)}
+    jobs = [(name, "run", (ids,)) for name, ids in batches.items()]
+    rows = dict(done)
+    bar = tqdm(total=len(todo), unit="sample", disable=not progress, desc="evaluate on ray")
+
+    def record(_name: str, batch_rows: list[dict]) -> None:
+        for row in batch_rows:
+            rows[row["sample_id"]] = row
+            _append(rows_path, row)
+        bar.update(len(batch_rows))
+
+    mesh_dir = str(out / MESH_DIR) if cfg.save_meshes else None
+    worker = partial(_EvalWorker, build_model, data, cfg, pcfg, mesh_dir)
+    gpus = 1.0 if cfg.device.startswith("cuda") else 0.0
+    failed_jobs = map_on_actors(
+        EvalActor, (worker,), jobs, record, address=address, workers=workers, gpus=gpus, progress=progress
+    )
+    bar.close()
+    rank = {sample_id(*kv): i for i, kv in enumerate(order)}  # dataset order: the summary's sums too
+    ordered = sorted(rows.values(), key=lambda r: rank.get(r["sample_id"], len(rank)))
+    summary = _finish(ordered, cfg, pcfg, out)
+    failed = {sample_id(*kv): err for name, err in failed_jobs.items() for kv in batches[name]}
+    if failed:
+        summary["failed"] = failed
         atomic_write_json(out / SUMMARY_FILE, summary)
+        raise InstanceFailures(failed, summary, unit="sample", done="evaluated")
     return summary
 
 
@@ -416,15 +528,10 @@ def summarise(rows: list[dict], visible_threshold: float = 0.3) -> dict:
 # --- command entry ----------------------------------------------------------------------------------------
 
 
-def load_model(checkpoint: str | Path, device: str = "cpu"):
-    """(StackFlow, run config) from a trainer checkpoint: the run's ``config.yaml`` is looked up next to the
-    checkpoint or one or two folders above it."""
-    from hoi.instance import default_gender
+def _run_config(checkpoint: Path):
+    """The run's ``config.yaml``, next to the checkpoint or one or two folders above it."""
     from train.cli import load_run_config
-    from train.stackflow import StackFlow
-    from train.trainer import load_checkpoint
 
-    checkpoint = Path(checkpoint)
     if not checkpoint.is_file():
         raise FileNotFoundError(f"--checkpoint {checkpoint} does not exist")
     candidates = [checkpoint.parent / "config.yaml", checkpoint.parent.parent / "config.yaml",
@@ -432,7 +539,18 @@ def load_model(checkpoint: str | Path, device: str = "cpu"):
     config = next((p for p in candidates if p.is_file()), None)
     if config is None:
         raise FileNotFoundError(f"{checkpoint}: no run config.yaml found in {[str(p) for p in candidates]}")
-    cfg = load_run_config(config)
+    return load_run_config(config)
+
+
+def load_model(checkpoint: str | Path, device: str = "cpu"):
+    """(StackFlow, run config) from a trainer checkpoint: the run's ``config.yaml`` is looked up next to the
+    checkpoint or one or two folders above it."""
+    from hoi.instance import default_gender
+    from train.stackflow import StackFlow
+    from train.trainer import load_checkpoint
+
+    checkpoint = Path(checkpoint)
+    cfg = _run_config(checkpoint)
     model = StackFlow.from_config(
         cfg.model, cfg.losses, cfg.latent, cfg.body, cfg.body_model_dir, body_gender=default_gender(cfg.body)
     )
@@ -441,6 +559,10 @@ def load_model(checkpoint: str | Path, device: str = "cpu"):
         raise ValueError(f"{checkpoint}: field 'model' (the state dict) is missing")
     model.load_state_dict(state["model"])
     return model.to(device).eval(), cfg
+
+
+def _model_only(checkpoint: str, device: str):
+    return load_model(checkpoint, device)[0]
 
 
 def evaluate_main(
@@ -454,25 +576,42 @@ def evaluate_main(
     *,
     overrides=(),
     device: str = "cpu",
+    batch_size: int = 8,
+    executor: str = "local",
+    address: str | None = None,
+    progress: bool = True,
 ) -> dict:
     """``invoke evaluate``: load the checkpoint, evaluate on a suite dataset (``suite:PATH`` or PATH), write
     ``OUT/samples.jsonl`` and ``OUT/summary.json`` (default ``<run>/eval/<recipe>``). ``overrides`` are
-    ``key=value`` settings of the recipe's post-optimisation YAML."""
+    ``key=value`` settings of the recipe's post-optimisation YAML. ``executor="ray"``: batches on Ray actors
+    (:func:`evaluate_on_ray`; ``address`` None a local cluster, ``auto`` this node's, or ``HOST:PORT``);
+    the checkpoint, the data and OUT must then be paths every node reaches."""
+    if executor not in ("local", "ray"):
+        raise ValueError(f"--executor must be local or ray, got {executor!r}")
     path = Path(str(data).removeprefix("suite:"))
-    model, run_cfg = load_model(checkpoint, device)
+    checkpoint = Path(checkpoint).resolve()
+    if executor == "ray":  # the actors load the model; the driver only needs the run's settings
+        model, run_cfg = None, _run_config(checkpoint)
+    else:
+        model, run_cfg = load_model(checkpoint, device)
     crop = run_cfg.data.crop
     pcfg = postopt_config(recipe, silhouette, overrides) if recipe != "none" else None
     cfg = EvalConfig(
         recipe=recipe, silhouette=silhouette, observations=observations, postopt=pcfg, limit=limit,
         crop_size=crop.size, crop_padding=crop.padding, release_normalisation=crop.release_normalisation,
-        device=device,
+        device=device, batch_size=batch_size,
     )  # fmt: skip
     if out is None:
-        out = Path(checkpoint).resolve().parent.parent / "eval" / (recipe + ("_sil" if silhouette else ""))
-    summary = evaluate(model, path, cfg, out=out)
+        out = checkpoint.parent.parent / "eval" / (recipe + ("_sil" if silhouette else ""))
+    if model is None:
+        build = partial(_model_only, str(checkpoint), device)
+        summary = evaluate_on_ray(build, path.resolve(), cfg, out=Path(out).resolve(), address=address,
+                                  progress=progress)  # fmt: skip
+    else:
+        summary = evaluate(model, path, cfg, out=out)
     from train.eval_report import write_eval_report
 
-    write_eval_report(out, run_dir=Path(checkpoint).resolve().parent.parent)
+    write_eval_report(out, run_dir=checkpoint.parent.parent)
     return summary
 
 

@@ -21,6 +21,7 @@ to the pelvis frame (spec §1).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, fields
 from typing import Literal
@@ -28,7 +29,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from hoi.body.base import BodyModel
+from hoi.body.base import BodyModel, RestState
 from hoi.latent import LatentSpace
 from hoi.object_pose import object_pose_from_anchors
 from hoi.offsets import offset_loss, stack_anchors
@@ -205,14 +206,15 @@ class BodyEval:
 def evaluate_body(
     body: BodyModel,
     pose: Tensor,
-    shape: Tensor,
+    shape: Tensor | RestState,
     anchor_idx: Tensor,
     *,
     mesh: bool = True,
     shape_index: Tensor | None = None,
 ) -> BodyEval:
     """Pose the body once: pose (B, 22, 3, 3) or rot6d (B, 132), shape (B, shape_dim), or (S, shape_dim)
-    distinct shapes with ``shape_index`` (B,) the row of each body (the body model's ``shape_index``).
+    distinct shapes with ``shape_index`` (B,) the row of each body (the body model's ``shape_index``), or
+    ``body.rest_state(shape)`` for shapes fixed across calls (the shape part computed once, same result).
 
     The pelvis-frame anchors come from the same call: ``v − J0 = R0 (v_local − J0)``, so
     ``h = R0ᵀ (v − J0)`` needs no second body evaluation. ``mesh=False`` skins only the m anchor
@@ -222,7 +224,8 @@ def evaluate_body(
     """
     rotmats = rot6d_to_matrix(pose.reshape(-1, 22, 6)) if pose.shape[-1] == 132 else pose
     B = rotmats.shape[0]
-    if not (torch.isfinite(rotmats).all() and torch.isfinite(shape).all()):
+    finite_shape = isinstance(shape, RestState) or bool(torch.isfinite(shape).all())  # a state is checked
+    if not (finite_shape and torch.isfinite(rotmats).all()):
         nan = rotmats.new_full((), math.nan)
         V, m = body.num_vertices, anchor_idx.shape[0]
         return BodyEval(
@@ -258,12 +261,16 @@ def gt_latent_targets(
         return latent.encode(h, o, labels), stack_anchors(h, o)
 
 
-def object_pose(latent: LatentSpace, gamma: Tensor, labels: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+def object_pose(
+    latent: LatentSpace, gamma: Tensor, labels: Tensor, h: Tensor, *, y_hat: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
     """Closed-form (R_rel (B, 3, 3), t_rel (B, 3)) from γ (B, k) and the body anchors h (B, m, 3) (spec §4).
 
-    Non-finite inputs give NaN outputs instead of an SVD error.
+    ``y_hat``: ``latent.decode(gamma, labels)`` (B, m + n, 3) if the caller has it already. Non-finite inputs
+    give NaN outputs instead of an SVD error.
     """
-    y_hat = latent.decode(gamma, labels)
+    if y_hat is None:
+        y_hat = latent.decode(gamma, labels)
     q = latent.object_anchors[labels].to(gamma.dtype)
     if not (torch.isfinite(y_hat).all() and torch.isfinite(h).all()):
         B = gamma.shape[0]
@@ -297,6 +304,23 @@ def object_keypoints_2d(
     return project_local(torch.einsum("bij,bnj->bni", R_glob, p), cam, focal, crop_size=crop_size)
 
 
+def _latent_in(latent: LatentSpace, dtype: torch.dtype) -> LatentSpace:
+    """``latent`` with its float64 mean, components and object anchors cast to ``dtype`` once.
+
+    Every decode gathers its labels' rows and casts them (B rows of k·(m + n)·3 float64 each, K·B for the
+    samples); casting the O objects' rows once per step instead reads less and gives the same values (a cast
+    is elementwise, so gather-then-cast = cast-then-gather).
+    """
+    if latent.components.dtype == dtype:
+        return latent
+    return dataclasses.replace(
+        latent,
+        mean=latent.mean.to(dtype),
+        components=latent.components.to(dtype),
+        object_anchors=latent.object_anchors.to(dtype),
+    )
+
+
 # --- the full set ----------------------------------------------------------------------------------------
 
 
@@ -319,6 +343,7 @@ def stackflow_terms(
     """
     w = cfg.weights()
     shape, cam, theta, gamma = pred["shape"], pred["cam"], pred["theta"], pred["gamma"]
+    latent = _latent_in(latent, gamma.dtype)
     B = theta.shape[0]
     labels = target["object_label"]
     focal = target["focal"]
@@ -352,8 +377,9 @@ def stackflow_terms(
     terms["loss_joint_2d"] = l1_sum(project_local(joints[0], cam, focal, crop_size=crop), target["joints_2d"])
     terms["loss_gamma"] = l1_mean(gamma, target["gamma"])
 
+    # the mode's decoded anchors, shared by the offset loss and its object pose
+    y_hat = latent.decode(gamma, labels) if w["loss_offset"] > 0 or w["object_reproj_loss"] > 0 else None
     if w["loss_offset"] > 0:
-        y_hat = latent.decode(gamma, labels)
         if cfg.offset_loss == "release_l1":
             terms["loss_offset"] = offset_l1(y_hat, target["anchors"], latent.m, chunk=cfg.offset_chunk)
         else:
@@ -361,7 +387,7 @@ def stackflow_terms(
 
     kp3, kp2, kpw = target["object_kpts_3d"], target["object_kpts_2d"], target["object_kpts_weight"]
     if w["object_reproj_loss"] > 0:
-        R_rel, t_rel = object_pose(latent, gamma, labels, h[0])
+        R_rel, t_rel = object_pose(latent, gamma, labels, h[0], y_hat=y_hat)
         terms["object_reproj_loss"] = keypoint_reprojection(
             object_keypoints_2d(R[0, :, 0], R_rel, t_rel, kp3, cam, focal, crop_size=crop), kp2, kpw
         )

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -46,7 +47,7 @@ import torch
 from torch import Tensor
 
 from hoi.body.base import BodyOutput
-from hoi.body.body25 import body25, body25_vertex_ids
+from hoi.body.body25 import body25, body25_vertex_ids, sparse_keypoint_weights
 from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
 from hoi.rotations import matrix_to_rot6d, rot6d_to_matrix
 from train.losses import evaluate_body, object_in_camera
@@ -94,10 +95,15 @@ class PostOptConfig:
     silhouette: bool = False
     w_silhouette: float = 10.0
     silhouette_resolution: int = 128
-    silhouette_spp: int = 8
+    silhouette_spp: int = 4  # primal samples per pixel
+    silhouette_spp_grad: int = 1  # the gradient pass's (edge sampling: cosine ≥ 0.999 vs 64 spp, tested)
+    silhouette_integrator: Literal["direct_projective", "prb_projective"] = "prb_projective"
     silhouette_steps: int = 30  # the last N steps of the last stage (all of it if shorter)
     silhouette_padding: float = 1.1  # crop side = padding · max side of the masks' HOI box
     multi_object: bool = False
+    # The official code's computation, for benchmarks and checks: the whole mesh skinned every step, the dense
+    # BODY_25 regressor, the flows through their own from_noise. Same results up to float rounding (tested).
+    reference: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -109,7 +115,13 @@ class PostOptConfig:
             )
         if self.coor_weighting not in ("normalised", "exp_clamped", "exp", "raw"):
             raise ValueError(f"postopt.coor_weighting: unknown {self.coor_weighting!r}")
-        for key in ("stages", "steps", "silhouette_resolution", "silhouette_spp", "early_stop_patience"):
+        if self.silhouette_integrator not in ("direct_projective", "prb_projective"):
+            raise ValueError(
+                f"postopt.silhouette_integrator must be direct_projective or prb_projective, "
+                f"got {self.silhouette_integrator!r}"
+            )
+        for key in ("stages", "steps", "silhouette_resolution", "silhouette_spp", "silhouette_spp_grad",
+                    "early_stop_patience"):  # fmt: skip
             if not isinstance(getattr(self, key), int) or getattr(self, key) < 1:
                 raise ValueError(f"postopt.{key} must be an int ≥ 1, got {getattr(self, key)!r}")
         for key in ("lr", "lambda_k2", "lambda_max", "silhouette_padding"):
@@ -247,11 +259,19 @@ class _FrozenContextFlow:
     the H × 132 matrix M instead of forming a C-wide context and feeding it through H × C weights. Equal to
     ``flow.from_noise(z, context)`` up to float reassociation. :meth:`check` compares the two once and, if
     the flow is not built the way this expects, falls back to the flow's own ``from_noise``.
+
+    The conditioner runs on features × batch (H, B) activations: ``W @ xᵀ`` with W as stored (H, H) is
+    MKL's fastest single-thread layout at B = 32 (0.8 ms per 1024² weight read from memory, against 1.05 ms
+    for nn.Linear's ``x @ Wᵀ``; the backward 0.8 against 1.2 ms, see :class:`_FrozenLinear`); the eval-mode
+    batch norms and dropouts are the fixed affine maps / identities they are, and the ActNorm and LU factors
+    are built once (issue 9).
     """
 
-    def __init__(self, flow, context0: Tensor, pose_weight: Tensor | None = None) -> None:
+    def __init__(self, flow, context0: Tensor, pose_weight: Tensor | None = None, *, fast: bool = True) -> None:
         self.flow, self.context0, self.pose_weight = flow, context0, pose_weight
         self.fast = False
+        if not fast:  # the flow's own from_noise every step (PostOptConfig.reference)
+            return
         try:
             self._build()
         except (AttributeError, TypeError, ValueError, RuntimeError):  # not the expected architecture
@@ -260,23 +280,32 @@ class _FrozenContextFlow:
     def _build(self) -> None:
         from train.flows import ActNorm, AdditiveCoupling, LULinear
 
-        self.steps: list[tuple] = []
+        self.steps: list[tuple[str, object, tuple]] = []  # (kind, layer, its constant tensors)
         thetas = []
         for layer in reversed(self.flow.layers):
-            if isinstance(layer, (ActNorm, LULinear)):
-                self.steps.append((layer, None))
+            if isinstance(layer, ActNorm):  # its inverse's factors, once
+                self.steps.append(("actnorm", layer, (layer.shift, torch.exp(-layer.log_scale))))
+                continue
+            if isinstance(layer, LULinear):
+                lower, upper = layer.lower_upper()
+                self.steps.append(("lu", layer, (layer.bias, lower.T.contiguous(), upper.T.contiguous())))
                 continue
             if not isinstance(layer, AdditiveCoupling):
                 raise TypeError(f"unexpected flow layer {type(layer).__name__}")
             net = layer.transform_net
+            if net.training:
+                raise ValueError("the flow is in training mode: its batch norms use batch statistics")
             first = net.initial_layer
             n_id = len(layer.identity_features)
             W_x, W_c = first.weight[:, :n_id], first.weight[:, n_id:]
             u = torch.addmm(first.bias, self.context0.to(W_c), W_c.T)  # (B, H)
             if self.pose_weight is not None:
                 thetas.append(W_c @ self.pose_weight.to(W_c))  # (H, 132)
-            self.steps.append((layer, (W_x.T.contiguous(), u)))
-        self.theta_map = torch.cat(thetas).T.contiguous() if thetas else None  # (132, L·H)
+            blocks = [_frozen_block(block) for block in net.blocks]
+            final = (net.final_layer.weight, net.final_layer.bias[:, None])
+            self.steps.append(("coupling", layer, (W_x, u.T.contiguous(), blocks, final)))
+            self.hidden = first.weight.shape[0]
+        self.theta_map = torch.cat(thetas) if thetas else None  # (L·H, 132)
         self.fast = True
 
     @torch.no_grad()
@@ -297,25 +326,85 @@ class _FrozenContextFlow:
         if not self.fast:
             ctx = self.context0 if theta is None else self.context0 + theta @ self.pose_weight.T
             return self.flow.from_noise(z, ctx)
-        extra = None if theta is None else theta @ self.theta_map
+        # (H, B) per coupling; split, not sliced, so the backward is one concatenation.
+        extra = None if theta is None else (self.theta_map @ theta.T).split(self.hidden)
         k = 0
-        for layer, split in self.steps:
-            if split is None:
-                z = layer.inverse(z, None)
+        for kind, layer, data in self.steps:
+            if kind == "actnorm":  # ActNorm.inverse, LULinear.inverse with their factors built once
+                z = (z - data[0]) * data[1]
                 continue
-            W_xT, u = split
-            net = layer.transform_net
+            if kind == "lu":
+                bias, lower_t, upper_t = data
+                t = torch.linalg.solve_triangular(
+                    lower_t, z - bias, upper=True, left=False, unitriangular=True
+                )
+                z = torch.linalg.solve_triangular(upper_t, t, upper=False, left=False)
+                continue
+            W_x, u, blocks, (W_f, b_f) = data
             if extra is not None:
-                H = u.shape[1]
-                u = u + extra[:, k * H : (k + 1) * H]
+                u = u + extra[k]
             k += 1
-            t = torch.addmm(u, z[:, layer.identity_features], W_xT)
-            for block in net.blocks:
-                t = block(t)
-            shift = net.final_layer(t)
+            t = torch.addmm(u, W_x, z[:, layer.identity_features].T)  # (H, B)
+            for s1, c1, W1, b1, s2, c2, W2, b2 in blocks:  # x + L₂(ReLU(BN₂(L₁(ReLU(BN₁(x))))))
+                a = _FrozenLinear.apply(torch.relu(torch.addcmul(c1, t, s1)), W1, b1)
+                t = t + _FrozenLinear.apply(torch.relu(torch.addcmul(c2, a, s2)), W2, b2)
+            shift = torch.addmm(b_f, W_f, t).T  # (B, D_T)
             tf = layer.transform_features
             z = z.index_copy(1, tf, z[:, tf] - shift)
         return z
+
+
+_TRANSPOSED: dict[int, tuple] = {}  # id(W) -> (weak reference to W, W._version, Wᵀ contiguous)
+
+
+def _transposed(W: Tensor) -> Tensor:
+    """Wᵀ as a contiguous copy, made once per weight (again after an in-place change of W); the entry goes
+    when W does."""
+    key = id(W)
+    hit = _TRANSPOSED.get(key)
+    if hit is None or hit[0]() is not W or hit[1] != W._version:
+        ref = weakref.ref(W, lambda _, key=key: _TRANSPOSED.pop(key, None))
+        hit = (ref, W._version, W.detach().T.contiguous())
+        _TRANSPOSED[key] = hit
+    return hit[2]
+
+
+class _FrozenLinear(torch.autograd.Function):
+    """``W x + b`` for (in, B) activations and a frozen (out, in) W, (out, 1) b; the backward gives x its
+    gradient ``Wᵀ g`` from a contiguous Wᵀ: at B = 32 on one thread either product then takes about 0.8 ms
+    per 1024² weight streamed from memory, where ``W.t() @ g`` on the stored W takes 1.7 ms."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, W: Tensor, b: Tensor) -> Tensor:
+        ctx.W = W
+        return torch.addmm(b, W, x)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        return torch.mm(_transposed(ctx.W), grad), None, None
+
+
+def _frozen_block(block) -> tuple[Tensor, ...]:
+    """A :class:`train.flows.ResidualBlock` in eval mode as column tensors for (H, B) activations:
+    (s₁, c₁, W₁, b₁, s₂, c₂, W₂, b₂), each batch norm as ``BN(x) = s x + c`` (H, 1), dropout the identity."""
+    if block.training:
+        raise ValueError("the flow is in training mode: dropout and batch statistics are on")
+    out: list[Tensor] = []
+    for norm, linear in zip(block.batch_norm_layers, block.linear_layers):
+        H = linear.weight.shape[1]
+        if isinstance(norm, torch.nn.BatchNorm1d):
+            if norm.running_var is None:
+                raise ValueError("batch norm without running statistics")
+            scale = torch.rsqrt(norm.running_var + norm.eps)
+            if norm.weight is not None:
+                scale = scale * norm.weight
+            shift = -norm.running_mean * scale + (norm.bias if norm.bias is not None else 0.0)
+        elif isinstance(norm, torch.nn.Identity):
+            scale, shift = linear.weight.new_ones(H), linear.weight.new_zeros(H)
+        else:
+            raise TypeError(f"unexpected norm layer {type(norm).__name__}")
+        out += [scale[:, None], shift[:, None], linear.weight, linear.bias[:, None]]
+    return tuple(out)
 
 
 class _Problem:
@@ -345,9 +434,15 @@ class _Problem:
         # Constant during the run (the shape is fixed, the network frozen): gathered once per batch.
         self.m = model.latent.m
         anchors = model.latent_body_anchor_indices
-        self.kp_ids = body25_vertex_ids(model.body)
+        # The BODY_25 vertex keypoints from the fewest vertices that hold 99 % of each regressor row (anny's
+        # rows spread over 5,927 vertices; these 301 move the keypoints by < 1 mm, hoi.body.body25).
+        dense = model.body.keypoint_weights
+        self.kp_weights = dense if cfg.reference else sparse_keypoint_weights(dense)
+        self.kp_ids = body25_vertex_ids(model.body, keypoint_weights=self.kp_weights)
         # Non-silhouette steps skin only the anchors and the vertices BODY_25 reads, not the whole mesh.
         self.vertex_ids = torch.cat([anchors.to(self.kp_ids), self.kp_ids])
+        # β is fixed for the run: the body's shape part (blend shapes, rest skeleton) is computed once.
+        self.rest = model.body.rest_state(self.shape)
         self.latent_mean, self.latent_comps = model.latent._gather(self.labels, torch.float32)
         self.coor_w = coor_weights(obs.w2d, cfg) if obs.x2d is not None and cfg.w_coor > 0 else None
         self.shape_ctx = self.shape if net.shape_embedding is not None else None
@@ -359,9 +454,7 @@ class _Problem:
                 if "gamma" in init:
                     gamma0 = init["gamma"].detach().float()
                 else:  # the offsets of the initial body and object
-                    h = evaluate_body(
-                        model.body, theta0, self.shape, model.latent_body_anchor_indices
-                    ).anchors
+                    h = evaluate_body(model.body, theta0, self.rest, model.latent_body_anchor_indices).anchors
                     o = (
                         torch.einsum("bij,bnj->bni", init["R_rel"].float(), self.q)
                         + init["t_rel"].float()[:, None]
@@ -371,9 +464,10 @@ class _Problem:
                     self.c, self._expand(theta0[: self.n_body]), self.labels, self.shape_ctx
                 )
                 v["z_gamma"], _ = net.offset_flow.to_noise(gamma0, ctx)
-                self.pose_flow = _FrozenContextFlow(net.pose_flow, self.c[: self.n_body])
+                fast = not cfg.reference
+                self.pose_flow = _FrozenContextFlow(net.pose_flow, self.c[: self.n_body], fast=fast)
                 self.offset_flow = _FrozenContextFlow(
-                    net.offset_flow, self._offset_context_constant(), net.pose_embedding.weight
+                    net.offset_flow, self._offset_context_constant(), net.pose_embedding.weight, fast=fast
                 )
                 self.pose_flow.check(v["z_theta"], self.c[: self.n_body])
                 self.offset_flow.check(v["z_gamma"], ctx, self._expand(theta0[: self.n_body]))
@@ -409,11 +503,11 @@ class _Problem:
         else:
             theta, gamma = self._expand(v["pose6d"]), None
         t_hoi = self._expand(v["t_hoi"])
-        if full:
-            ev = evaluate_body(model.body, theta, self.shape, model.latent_body_anchor_indices)
+        if full or self.cfg.reference:
+            ev = evaluate_body(model.body, theta, self.rest, model.latent_body_anchor_indices)
             body_anchors, vertices, kp_vertices = ev.anchors, ev.vertices + t_hoi[:, None], None
         else:
-            ev = evaluate_body(model.body, theta, self.shape, self.vertex_ids, mesh=False)
+            ev = evaluate_body(model.body, theta, self.rest, self.vertex_ids, mesh=False)
             body_anchors, vertices = ev.anchors[:, : self.m], None
             # evaluate_body gives R0ᵀ (v − J0) (row form v @ R0); back to camera axes for the keypoints.
             kp_vertices = ev.anchors[:, self.m :] @ ev.rotmats[:, 0].transpose(1, 2) + t_hoi[:, None]
@@ -445,14 +539,18 @@ class _Problem:
         if obs.keypoints is not None and cfg.w_keypoints > 0:
             if g["kp_vertices"] is not None:
                 out_kp = BodyOutput(vertices=g["kp_vertices"], joints=g["joints"])
-                kp = body25(model.body, out_kp, vertex_ids=self.kp_ids)
+                kp = body25(model.body, out_kp, vertex_ids=self.kp_ids, keypoint_weights=self.kp_weights)
             else:
-                kp = body25(model.body, BodyOutput(vertices=g["vertices"], joints=g["joints"]))
+                out_kp = BodyOutput(vertices=g["vertices"], joints=g["joints"])
+                kp = body25(model.body, out_kp, keypoint_weights=self.kp_weights)
             conf = obs.keypoints[..., 2:]
             out["keypoints"] = (conf * (_project(kp, obs.K) - obs.keypoints[..., :2]).abs()).mean(dim=(1, 2))
         if obs.x2d is not None and cfg.w_coor > 0:
-            p = torch.einsum("bij,bnj->bni", g["R_obj"], obs.x3d) + g["t_obj"][:, None]
-            out["coor"] = (self.coor_w * (_project(p, obs.K) - obs.x2d).abs()).mean(dim=(1, 2))
+            # K (R x + t) as (K R) x + K t: one product over the N points instead of two, and no N × 3 sum.
+            KR, Kt = obs.K @ g["R_obj"], (obs.K @ g["t_obj"][..., None])[..., 0]
+            uvw = torch.baddbmm(Kt[:, None], obs.x3d, KR.transpose(1, 2))  # = _project's uvw
+            uv = uvw[..., :2] / uvw[..., 2:3].clamp_min(1e-2)
+            out["coor"] = (self.coor_w * (uv - obs.x2d).abs()).mean(dim=(1, 2))
         m = model.latent.m
         if cfg.recipe == "paper":
             if cfg.w_offset > 0:
@@ -480,14 +578,28 @@ class _Problem:
 
 
 class _Silhouette:
-    """The silhouette term: one renderer per object (the object's faces fix its Mitsuba scene)."""
+    """The silhouette term: one renderer per object (the object's faces fix its Mitsuba scene).
+
+    The loss goes through :meth:`render.silhouette.SilhouetteRenderer.mse`, which runs each element's
+    gradient pass while its scene is still built (one acceleration-structure build per element and
+    step instead of two), with ``silhouette_spp_grad`` silhouette-edge samples per pixel (default 1;
+    the primal keeps ``silhouette_spp``) and ``prb_projective`` at depth 1: measured in README, issue 9.
+    """
 
     def __init__(self, model, obs: Observations, labels: Tensor, object_meshes: dict, cfg: PostOptConfig):
         from render.silhouette import SilhouetteConfig, SilhouetteRenderer
 
         self.K, self.target = _mask_targets(obs, cfg)
         res = cfg.silhouette_resolution
-        sil_cfg = SilhouetteConfig(width=res, height=res, spp=cfg.silhouette_spp, seed=cfg.seed)
+        sil_cfg = SilhouetteConfig(
+            width=res,
+            height=res,
+            spp=cfg.silhouette_spp,
+            seed=cfg.seed,
+            spp_grad=cfg.silhouette_spp_grad,
+            # No emitter sampling at the black surfaces: the cheaper of the two (issue 9)
+            integrator=cfg.silhouette_integrator,
+        )
         body_faces = model.body.faces.cpu().numpy()
         self.groups: dict[int, tuple[Tensor, object, Tensor]] = {}
         for lab in sorted(set(labels.tolist())):
@@ -506,20 +618,21 @@ class _Silhouette:
         """Per-sample mean squared mask error (B,) and the rendered masks (B, 2, R, R)."""
         t0 = time.perf_counter()
         B = g["vertices"].shape[0]
-        images = [None] * B
         dev = g["vertices"].device
+        losses: list[Tensor | None] = [None] * B
+        images: list[Tensor | None] = [None] * B
         eye, zero = torch.eye(3, device=dev), torch.zeros(3, device=dev)
         for idx, renderer, T in self.groups.values():
             T = T.to(dev)
             vo = torch.einsum("bij,vj->bvi", g["R_obj"][idx], T) + g["t_obj"][idx, None]
-            img = renderer(
-                g["vertices"][idx].float(), vo.float(), self.K[idx], eye, zero, seed=step % (2**31)
-            )
+            loss, img = renderer.mse(
+                g["vertices"][idx].float(), vo.float(), self.K[idx], eye, zero, self.target[idx],
+                seed=step % (2**31),
+            )  # fmt: skip
             for k, i in enumerate(idx.tolist()):
-                images[i] = img[k]
-        rendered = torch.stack(images)
+                losses[i], images[i] = loss[k], img[k]
         self.seconds += time.perf_counter() - t0
-        return (rendered - self.target).square().mean(dim=(1, 2, 3)), rendered
+        return torch.stack(losses), torch.stack(images)
 
 
 def _weights(cfg: PostOptConfig, stage: int) -> dict[str, float]:

@@ -158,11 +158,19 @@ def pick_best_median_worst(
     return [("best", ranked[0]), ("median", ranked[(len(ranked) - 1) // 2]), ("worst", ranked[-1])]
 
 
-def curves_from_jsonl(path: str | Path) -> dict[str, list[tuple[float, float]]]:
-    """Loss curves from a trainer's ``log.jsonl`` (one JSON object per line with ``step`` and term values).
+# Bookkeeping fields of a trainer record: numbers, but not curves anyone reads as a loss.
+_NOT_CURVES = frozenset({"step", "epoch", "batch", "time", "world_size", "eta_s"})
 
-    Returns {term: [(step, value), ...]} for every numeric, non-bool key but ``step``; lines without a
-    ``step`` (e.g. evaluation records) are skipped. A malformed line raises ValueError naming file:line.
+
+def curves_from_jsonl(path: str | Path, *, raw: bool = False) -> dict[str, list[tuple[float, float]]]:
+    """Loss curves from a trainer's ``log.jsonl`` (:class:`train.trainer.Trainer` writes one JSON object per
+    line: ``{"kind": "train", "step", "losses": {term: value}, "lr", "grad_norm", …}``, and ``{"kind": "val",
+    "step", "metrics": {"val/term": value}}``).
+
+    Returns {term: [(step, value), ...]}: the weighted terms of ``losses`` (and their ``raw/`` values when
+    ``raw``), the validation ``metrics`` as they are named, and ``lr`` and ``grad_norm``. A record without
+    those dicts gives its numeric top-level fields but the bookkeeping ones (step, epoch, batch, time, …).
+    Lines without a ``step`` are skipped. A malformed line raises ValueError naming file:line.
     """
     path = Path(path)
     curves: dict[str, list[tuple[float, float]]] = {}
@@ -180,8 +188,16 @@ def curves_from_jsonl(path: str | Path) -> dict[str, list[tuple[float, float]]]:
         step = record["step"]
         if isinstance(step, bool) or not isinstance(step, int | float):
             raise ValueError(f"{path}:{number}: field 'step' must be a number, got {step!r}")
-        for term, value in record.items():
-            if term != "step" and isinstance(value, int | float) and not isinstance(value, bool):
+        nested = {k: record[k] for k in ("losses", "metrics") if isinstance(record.get(k), dict)}
+        values = {k: v for part in nested.values() for k, v in part.items()}
+        if nested:
+            values.update({k: record[k] for k in ("lr", "grad_norm") if k in record})
+        else:
+            values = {k: v for k, v in record.items() if k not in _NOT_CURVES}
+        for term, value in values.items():
+            if not raw and term.startswith("raw/"):
+                continue
+            if isinstance(value, int | float) and not isinstance(value, bool):
                 curves.setdefault(term, []).append((float(step), float(value)))
     return curves
 
@@ -226,8 +242,19 @@ def _histograms(samples: Sequence[Mapping[str, Any]]) -> bytes | None:
     return _png(fig)
 
 
-def _curve_figure(curves: Mapping[str, Sequence[tuple[float, float]]]) -> bytes | None:
-    terms = [t for t in curves if len(curves[t])]
+Curves = Mapping[str, Sequence[tuple[float, float]]]
+
+
+def _series(curves: Curves | Mapping[str, Curves]) -> dict[str, Curves]:
+    """{run label: {term: points}}: one run's curves come as {term: points}, several as {label: {term: …}}."""
+    if curves and all(isinstance(v, Mapping) for v in curves.values()):
+        return dict(curves)  # type: ignore[arg-type]
+    return {"": curves}  # type: ignore[dict-item]
+
+
+def _curve_figure(curves: Curves | Mapping[str, Curves]) -> bytes | None:
+    runs = _series(curves)
+    terms = list(dict.fromkeys(t for run in runs.values() for t in run if len(run[t])))
     if not terms:
         return None
     plt = _pyplot()
@@ -236,15 +263,22 @@ def _curve_figure(curves: Mapping[str, Sequence[tuple[float, float]]]) -> bytes 
     fig, axes = plt.subplots(rows, cols, figsize=(4.0 * cols, 2.8 * rows), squeeze=False)
     for ax in axes.flat[len(terms) :]:
         ax.axis("off")
+    colours = ("#4477aa", "#ee6677", "#228833", "#ccbb44")
     for ax, term in zip(axes.flat, terms, strict=False):
-        step, value = np.asarray(curves[term], dtype=np.float64).reshape(-1, 2).T
-        ax.plot(step, value, lw=1.2, color="#4477aa")
-        finite = value[np.isfinite(value)]
+        finite = []
+        for (label, run), colour in zip(runs.items(), colours * len(runs), strict=False):
+            if not run.get(term):
+                continue
+            step, value = np.asarray(run[term], dtype=np.float64).reshape(-1, 2).T
+            ax.plot(step, value, lw=1.2, color=colour, label=label or None)
+            finite.extend(value[np.isfinite(value)])
         # Losses spanning decades read better on a log axis; only possible when all are positive.
-        if len(finite) and finite.min() > 0 and finite.max() / finite.min() > 50:
+        if finite and min(finite) > 0 and max(finite) / min(finite) > 50:
             ax.set_yscale("log")
         ax.set_title(term, fontsize=10)
         ax.set_xlabel("step")
+        if len(runs) > 1:
+            ax.legend(fontsize=7)
     fig.tight_layout()
     return _png(fig)
 
@@ -366,7 +400,7 @@ def write_report(
     title: str,
     tables: Sequence[ReportTable],
     samples: Sequence[Mapping[str, Any]],
-    curves: Mapping[str, Sequence[tuple[float, float]]] | None = None,
+    curves: Curves | Mapping[str, Curves] | None = None,
     overlays: Sequence[Mapping[str, Any]] | None = None,
     meshes: Mapping[str, Mesh] | None = None,
     notes: str | Sequence[str] | None = None,
@@ -374,7 +408,8 @@ def write_report(
     """Write ``report.html``, ``report.md`` and their PNG / PLY / GLB files into ``out_dir``.
 
     ``samples``: per-sample dicts with ``sample_id``, ``object``, ``visible_ratio`` and the Chamfer metrics
-    of :data:`METRICS` (cm); ``curves``: {term: [(step, value)]}; ``overlays``: [{"label", "image" (H, W, 3)
+    of :data:`METRICS` (cm); ``curves``: {term: [(step, value)]}, or {run label: {term: …}} to overlay several
+    runs; ``overlays``: [{"label", "image" (H, W, 3)
     uint8 RGB}]; ``meshes``: {name: (vertices (V, 3), faces (F, 3), rgb)}; ``notes``: paragraphs shown under
     the title (a summary). Returns (html path, md path).
     """

@@ -8,9 +8,15 @@ Kinds:
   view of an instance lands on the same side.
 * ``official-aug:DIR``: StackFLOW's ``rendered_images/`` layout (:class:`OfficialAugDataset`); training
   data only (its ``test`` split is empty).
-* ``behave:ROOT``: real BEHAVE frames, all Kinects, official ``split.json`` split; male SMPL-H body
-  (spec §1), betas as the fit holds them. The full object mask is ``k<c>.obj_rend_full`` (full
-  resolution) or StackFLOW's half-resolution ``object_coor_maps/…/k<c>.mask_full.jpg``.
+* ``behave:ROOT``: real BEHAVE frames, all Kinects, official ``split.json`` split; the male SMPL-H body
+  for every subject (spec §1). ``behave_gender`` (``data.behave_gender``) says what the female subjects
+  (6, 7, 8) get: ``male_refit`` (default, the release's protocol: StackFLOW's ``smplh_betas_male``) their
+  fitted female betas re-fitted to the male model (:mod:`hoi.body.refit`; needs ``SMPLH_FEMALE.npz``
+  next to the male model file), once per frame and cached in ``refit_cache`` (default
+  ``ROOT/smplh_betas_male.npz``); ``fit_betas`` the fitted betas unchanged on the male model (the
+  behaviour before the switch; female shapes come out wrong). The world translation is the fit's in
+  both, as in the release. The full object mask is ``k<c>.obj_rend_full`` (full resolution) or
+  StackFLOW's half-resolution ``object_coor_maps/…/k<c>.mask_full.jpg``.
 * ``wds:PATH_OR_PATTERN``: WebDataset shards of a suite dataset (:mod:`train.wds_source`): the same
   samples, ids and split as the folder it came from; read by random access or streamed.
 * ``intercap:ROOT``: real InterCap frames, six cameras, neutral SMPL-X, split from
@@ -24,6 +30,7 @@ that names the source, its count before filtering and the setting to change.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,10 +40,24 @@ import numpy as np
 
 from hoi.instance import HOIInstance, sample_seed
 
-__all__ = ["KINDS", "Sample", "Source", "load_source", "parse_source", "suite_split", "view_sample"]
+__all__ = [
+    "BEHAVE_GENDERS",
+    "BEHAVE_REFIT_CACHE",
+    "KINDS",
+    "Sample",
+    "Source",
+    "load_source",
+    "parse_source",
+    "suite_split",
+    "view_sample",
+]
 
 KINDS = ("suite", "official-aug", "behave", "intercap", "wds")
 Role = Literal["real", "augmented"]
+BehaveGender = Literal["male_refit", "fit_betas"]
+BEHAVE_GENDERS: tuple[str, ...] = ("male_refit", "fit_betas")
+BEHAVE_REFIT_CACHE = "smplh_betas_male.npz"
+"""Default refit cache, under the BEHAVE root (next to StackFLOW's derived ``openpose/``, ``epro_pnp/``)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,10 +143,13 @@ def load_source(
     body=None,
     intercap_split: Path | None = None,
     allow_empty: bool = False,
+    behave_gender: BehaveGender = "male_refit",
+    refit_cache: Path | None = None,
 ) -> Source:
     """Read, split and filter one source. ``body`` is the body model (needed by behave / intercap, and
     by official-aug files with smplx ``transl``). ``allow_empty``: return an empty source instead of
-    raising (validation sets, where e.g. augmented data has no test split)."""
+    raising (validation sets, where e.g. augmented data has no test split). ``behave_gender`` and
+    ``refit_cache``: the female BEHAVE subjects' betas (module docstring); other kinds ignore them."""
     if role not in ("real", "augmented"):
         raise ValueError(f"data source {spec!r}: role {role!r} must be 'real' or 'augmented'")
     if split not in ("train", "test"):
@@ -136,7 +160,7 @@ def load_source(
     elif kind == "official-aug":
         samples, templates, notes = _official(spec, path, role, split, body)
     elif kind == "behave":
-        samples, templates, notes = _behave(spec, path, role, split, body)
+        samples, templates, notes = _behave(spec, path, role, split, body, behave_gender, refit_cache)
     elif kind == "wds":
         from train.wds_source import wds_samples
 
@@ -304,7 +328,28 @@ def _visible_ratio(visible: Path | None, full: Path, full_scale: float) -> float
     return float((vis > 127).sum()) / area if area > 0 else 0.0
 
 
-def _camera_sample(spec, role, ann, body, sample_id, person, full, scale, visible, templates):
+def _unoccluded_ratio(full: Path, person: Path, full_scale: float) -> float:
+    """1 − |amodal object ∩ person| / |amodal object| (masks > 127, at the person mask's full resolution):
+    StackFLOW's visible ratio where a dataset has no visible object mask (InterCap, BEHAVE-Ext; spec §8)."""
+    import cv2
+
+    ful = cv2.imread(str(full), cv2.IMREAD_GRAYSCALE)
+    per = cv2.imread(str(person), cv2.IMREAD_GRAYSCALE)
+    if ful is None or per is None:
+        raise ValueError(f"cannot read mask {full if ful is None else person}")
+    if ful.shape != per.shape:  # the amodal mask is stored at 1 / full_scale: nearest upsampling
+        if abs(ful.shape[1] * full_scale - per.shape[1]) > full_scale:
+            raise ValueError(
+                f"{full}: {ful.shape[::-1]} × {full_scale:g} does not match {person} {per.shape[::-1]}"
+            )
+        ful = cv2.resize(ful, (per.shape[1], per.shape[0]), interpolation=cv2.INTER_NEAREST)
+    obj = ful > 127
+    area = int(obj.sum())
+    return 1.0 - float((obj & (per > 127)).sum()) / area if area > 0 else 0.0
+
+
+def _camera_sample(spec, role, ann, body, sample_id, person, full, scale, visible, templates, *,
+                   occluder: Path | None = None):  # fmt: skip
     from hoi.instance import instance_from_annotation
 
     inst = instance_from_annotation(ann, body, sample_id.replace("/", "_"), source=ann.dataset)
@@ -324,7 +369,11 @@ def _camera_sample(spec, role, ann, body, sample_id, person, full, scale, visibl
         K=np.asarray(ann.K, dtype=np.float64),
         width=int(ann.image_size[0]),
         height=int(ann.image_size[1]),
-        visible_ratio=_visible_ratio(visible, full, scale),
+        visible_ratio=(
+            _unoccluded_ratio(full, occluder, scale)
+            if visible is None and occluder is not None
+            else _visible_ratio(visible, full, scale)
+        ),
         object_mask_scale=scale,
         body_key=f"{spec}|{ann.sequence}/{ann.frame}",
     )
@@ -339,13 +388,18 @@ def _mesh_templates(paths: dict[str, Path]):
     return lib
 
 
-def _behave(spec, path, role, split, body):
+def _behave(spec, path, role, split, body, behave_gender, refit_cache):
     from hoi.datasets.behave import BehaveDataset
     from hoi.datasets.masks import find_mask
 
     _need_body(spec, body, "smplh")
+    if behave_gender not in BEHAVE_GENDERS:
+        raise ValueError(
+            f"data source {spec!r}: data.behave_gender is {behave_gender!r}; "
+            f"expected one of {list(BEHAVE_GENDERS)}"
+        )
     ds = BehaveDataset(path)
-    samples, templates, skipped = [], {}, 0
+    found, skipped = [], 0
     for k in range(4):
         for ann in ds.annotations(split=split, camera=k, on_missing="skip"):
             person = find_mask(ds.person_mask_path(ann.sequence, ann.frame, k))
@@ -356,15 +410,84 @@ def _behave(spec, path, role, split, body):
             if person is None or full is None or ann.image_path is None or not ann.image_path.is_file():
                 skipped += 1
                 continue
-            visible = find_mask(ds.object_mask_path(ann.sequence, ann.frame, k))
-            sid = f"behave/{ann.img_id}"
-            samples.append(
-                _camera_sample(spec, role, ann, body, sid, person, full, scale, visible, templates)
+            found.append(
+                (ann, person, full, scale, find_mask(ds.object_mask_path(ann.sequence, ann.frame, k)))
             )
     notes = [f"official split.json ({split}), Kinects 0-3, male SMPL-H"]
+    refit = {}
+    if behave_gender == "male_refit":
+        cache = Path(refit_cache) if refit_cache is not None else path / BEHAVE_REFIT_CACHE
+        refit, note = _female_refit(spec, [f[0] for f in found], body, cache)
+        notes += [note] if note else []
+    elif any(f[0].gender == "female" for f in found):
+        notes.append(
+            "female subjects: fitted betas used unchanged on the male SMPL-H (behave_gender fit_betas)"
+        )
+    samples, templates = [], {}
+    for ann, person, full, scale, visible in found:
+        key = f"{ann.sequence}/{ann.frame}"
+        if key in refit:  # the camera views of a frame share its body: refit once, used by each
+            ann = dataclasses.replace(ann, betas=refit[key])
+        sid = f"behave/{ann.img_id}"
+        samples.append(_camera_sample(spec, role, ann, body, sid, person, full, scale, visible, templates))
     if skipped:
         notes.append(f"{skipped} frames skipped: no image, person mask or full object mask")
     return samples, _mesh_templates(templates), notes
+
+
+def _female_refit(spec, anns, body, cache: Path) -> tuple[dict[str, np.ndarray], str]:
+    """``{"<sequence>/<frame>": male betas (10,)}`` for the female frames of ``anns`` (one entry per frame,
+    whatever the camera), from the cache ``cache`` or :func:`hoi.body.refit.cached_refit`; and a note.
+
+    Ranks that load the source together all compute a missing entry (the refit is deterministic) and
+    write the cache atomically: the last complete file wins, none is ever half-written."""
+    from hoi.body.refit import cached_refit
+
+    frames = {f"{a.sequence}/{a.frame}": a for a in anns if a.gender == "female"}
+    if not frames:
+        return {}, ""
+    female = _female_smplh(spec, body, len(frames))
+    keys = sorted(frames)
+    betas = np.stack([frames[k].betas for k in keys])
+    pose = np.stack([frames[k].pose_rotmat[:22] for k in keys])
+    try:
+        male, info = cached_refit(cache, female, body, keys, betas, pose)
+    except OSError as err:
+        raise OSError(
+            f"data source {spec!r}: cannot write the refit cache {cache} ({err}); set data.behave_refit_cache "
+            "to a writable .npz path"
+        ) from err
+    stale = ", stale cache rebuilt" if info["stale"] else ""
+    note = (
+        f"female subjects: betas of {len(keys)} frames refit to the male SMPL-H ({info['computed']} computed, "
+        f"{info['cached']} from {cache}{stale})"
+    )
+    return dict(zip(keys, male)), note
+
+
+def _female_smplh(spec, body, count: int):
+    """The female SMPL-H (float64) next to the male model file of ``body``; clear errors when it cannot be."""
+    import torch
+
+    from hoi.body.smplx_body import SMPLXBody, resolve_model_file
+
+    model_file, gender = getattr(body, "model_file", None), getattr(body, "gender", None)
+    switch = "or set data.behave_gender: fit_betas to use the fitted betas unchanged"
+    if gender != "male" or model_file is None:
+        raise ValueError(
+            f"data source {spec!r}: data.behave_gender 'male_refit' (the release's protocol) refits the female "
+            f"subjects' betas to the male SMPL-H, but the body model is {gender!r} SMPL-H "
+            f"({model_file or 'no model file'}); build it with gender='male', {switch}"
+        )
+    try:
+        path = resolve_model_file("smplh", Path(model_file).parent, "female")
+    except (FileNotFoundError, ValueError) as err:
+        raise FileNotFoundError(
+            f"data source {spec!r}: {count} frames of female subjects need the female SMPL-H to refit their "
+            f"betas to the male model (data.behave_gender 'male_refit', the release's protocol): {err}. Put "
+            f"SMPLH_FEMALE.npz next to {model_file}, {switch}"
+        ) from err
+    return SMPLXBody("smplh", path, gender="female", dtype=torch.float64).to(body.device)
 
 
 def _intercap(spec, path, role, split, body, split_file):
@@ -393,8 +516,15 @@ def _intercap(spec, path, role, split, body, split_file):
                 skipped += 1
                 continue
             sid = f"intercap/{ann.img_id}"
-            samples.append(_camera_sample(spec, role, ann, body, sid, person, full, 2.0, None, templates))
-    notes = [f"split {split_path.name} ({split}), cameras 1-6, neutral SMPL-X, no visible mask: ratio 1"]
+            samples.append(
+                _camera_sample(
+                    spec, role, ann, body, sid, person, full, 2.0, None, templates, occluder=person
+                )
+            )
+    notes = [
+        f"split {split_path.name} ({split}), cameras 1-6, neutral SMPL-X, visible ratio = 1 − amodal object ∩ "
+        "person mask (spec §8)"
+    ]
     if skipped:
         notes.append(f"{skipped} frames skipped: no person mask or full object mask")
     return samples, _mesh_templates(templates), notes

@@ -46,6 +46,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from hoi.config import config_from_dict, config_to_dict
 from hoi.instance import sample_seed
 from hoi.io.atomic import atomic_path, atomic_write_json
+from hoi.io.bounds import read_json
 from train.run_dir import RunDir
 
 __all__ = [
@@ -54,6 +55,7 @@ __all__ = [
     "FitResult",
     "Trainer",
     "TrainerConfig",
+    "build_optimizer",
     "load_checkpoint",
     "save_checkpoint",
     "trainer_config_from_checkpoint",
@@ -68,6 +70,9 @@ class TrainerConfig:
 
     lr: float = 1e-4  # AdamW
     weight_decay: float = 1e-4
+    # torch's fused AdamW kernel (CPU and CUDA): one pass over each tensor instead of ~8, 3.4× faster than the
+    # per-tensor loop on StackFlow's 12.6 M CPU parameters; the same update up to the last bits. false = the loop.
+    fused_adamw: bool = True
     grad_clip: float = 10.0  # max global L2 norm of the gradients; 0 turns clipping off
     batch_size: int = 32  # per process: under DDP the global batch is batch_size × world size
     drop_last: bool = True
@@ -314,6 +319,37 @@ def _format_eta(seconds: float) -> str:
     return f"{h}:{rem // 60:02d}:{rem % 60:02d}"
 
 
+def build_optimizer(params: list[nn.Parameter], config: TrainerConfig) -> torch.optim.AdamW:
+    """The trainer's AdamW over ``params`` (lr, weight decay and kernel from ``config``).
+
+    The fused kernel is used where torch has one for every parameter (floating point, CPU or CUDA). A resume
+    restores the checkpoint's choice with its param groups (``load_state_dict``), so a run continues with the
+    kernel it started with.
+    """
+    fused = config.fused_adamw and all(
+        p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params
+    )
+    return torch.optim.AdamW(
+        params, lr=config.lr, weight_decay=config.weight_decay, fused=True if fused else None
+    )
+
+
+def _clip_gradients(params: list[nn.Parameter], max_norm: float) -> Tensor:
+    """The global L2 norm of the gradients (a scalar tensor), after scaling them to ≤ ``max_norm`` (0 = off).
+
+    The same arithmetic as ``clip_grad_norm_``, except that the gradients are left untouched when its factor
+    ``min(max_norm / (norm + 1e-6), 1)`` is 1 (most steps): the ×1 pass over every gradient is skipped. That
+    choice reads the norm on the host, a sync the trainer pays anyway to log it.
+    """
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(())
+    total = torch.nn.utils.get_total_norm(grads)
+    if max_norm > 0 and bool(max_norm / (total + 1e-6) < 1.0):
+        torch.nn.utils.clip_grads_with_norm_(params, max_norm, total)
+    return total
+
+
 # --- the trainer ------------------------------------------------------------------------------------------
 
 
@@ -369,6 +405,9 @@ class Trainer:
         self.last_validation: dict[str, float] = {}
         self._built = False
         self._sync_after_step = False  # DDP, fresh start: rank 0's parameters after the first step
+        # step timing for images/s and the ETA (reset by the loop; _batches_per_epoch set per epoch's loader)
+        self._train_seconds, self._steps_timed, self._tick = 0.0, 0, time.perf_counter()
+        self._batches_per_epoch = 0
 
     # --- stage 1: build ----------------------------------------------------------------------------------
 
@@ -402,8 +441,8 @@ class Trainer:
                 device_ids=[self.device.index] if self.device.type == "cuda" else None,
                 find_unused_parameters=cfg.find_unused_parameters,
             )
-        params = [p for p in self.model.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self._params = [p for p in self.model.parameters() if p.requires_grad]  # built once, not per step
+        self.optimizer = build_optimizer(self._params, cfg)
         # Every rank draws different dropout / flow samples, from one base seed (model init used the base
         # seed itself, identical on all ranks, before the trainer was built).
         _seed_process(sample_seed(cfg.seed, "rank", self.rank))
@@ -508,7 +547,7 @@ class Trainer:
         self.best = state["best"]["value"]
         record = self.run_dir.best_record
         if record.is_file():  # validation after the last checkpoint may have found a better value
-            self.best = json.loads(record.read_text()).get("value", self.best)
+            self.best = read_json(record).get("value", self.best)
         if len(state["rng"]) == self.world_size:
             _set_rng_state(state["rng"][self.rank], self.loss_generator)
         else:
@@ -611,15 +650,9 @@ class Trainer:
         loader = self._train_loader()
         bar = self._progress_bar(len(loader))
         try:
-            tick = time.perf_counter()
-            for batch in loader:  # the time between ticks includes waiting for the loader
-                losses = self._step(batch)
-                self.global_step += 1
-                self.batch_in_epoch += 1
-                now = time.perf_counter()
-                self._train_seconds += now - tick
-                tick = now
-                self._after_step(losses, _batch_size(batch), bar)
+            self._tick = time.perf_counter()
+            for batch in loader:
+                self._train_step(batch, bar)
                 if cfg.checkpoint_every_steps and self.global_step % cfg.checkpoint_every_steps == 0:
                     self._write_checkpoint()
                 if cfg.max_steps is not None and self.global_step >= cfg.max_steps:
@@ -628,6 +661,17 @@ class Trainer:
             if bar is not None:
                 bar.close()
         return True
+
+    def _train_step(self, batch: Any, bar) -> None:
+        """One step and its bookkeeping (counters, images/s and ETA, the log line): what a loop iteration costs
+        once the batch is loaded (``bench.train`` times this)."""
+        losses = self._step(batch)
+        self.global_step += 1
+        self.batch_in_epoch += 1
+        now = time.perf_counter()
+        self._train_seconds += now - self._tick  # since the last step: includes waiting for the loader
+        self._tick = now
+        self._after_step(losses, _batch_size(batch), bar)
 
     def _step(self, batch: Any) -> dict[str, float]:
         """One optimisation step; returns the terms (averaged over ranks). Raises on a non-finite loss."""
@@ -645,9 +689,7 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(losses["total"]).backward()
         self.scaler.unscale_(self.optimizer)
-        params = [p for g in self.optimizer.param_groups for p in g["params"]]
-        max_norm = cfg.grad_clip if cfg.grad_clip > 0 else float("inf")
-        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm))
+        grad_norm = float(_clip_gradients(self._params, cfg.grad_clip))
         if not math.isfinite(grad_norm) and not self.scaler.is_enabled():
             raise FloatingPointError(
                 f"non-finite gradient at step {self.global_step + 1} (epoch {self.epoch}, batch "

@@ -15,6 +15,8 @@ early_stop_patience: 20
 silhouette: false
 w_silhouette: 10.0
 silhouette_resolution: 128
-silhouette_spp: 8
+silhouette_spp: 4          # primal; gradient cosine 0.998 vs 8 spp
+silhouette_spp_grad: 1     # edge samples of the gradient pass
+silhouette_integrator: prb_projective
 silhouette_steps: 30
 silhouette_padding: 1.1

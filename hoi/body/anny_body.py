@@ -311,10 +311,6 @@ class AnnyBody(BodyModel):
     def _forward_local(
         self, body_pose: Tensor, shape: Tensor, vertex_ids: Tensor | None, shape_index: Tensor | None
     ) -> tuple[Tensor, Tensor, Tensor]:
-        from anny.skinning.skinning import dense_linear_blend_skinning
-        from anny.utils.kinematics import forward_kinematic
-
-        batch_size = body_pose.shape[0]
         # The shape part, once per row of ``shape``: blend-shape coefficients, the rest mesh, the rest
         # skeleton and its T-pose corrections. The joints come from the bone heads' own blend shapes,
         # never from the vertices: a vertex subset changes nothing but which vertices are skinned.
@@ -322,6 +318,39 @@ class AnnyBody(BodyModel):
         rest_vertices, weights = self._rest_vertices(coefficients, vertex_ids)
         heads = self._rest_heads(coefficients)
         accumulated = self._tpose_corrections(heads)
+        return self._posed(body_pose, rest_vertices, weights, heads, accumulated, shape_index)
+
+    def _rest_data(self, shape: Tensor) -> dict[str, Tensor]:
+        """The shape part of :meth:`_forward_local` for S shapes: the full rest mesh (S, V, 3), the rest bone
+        heads (S, K, 3) and the T-pose corrections (S, 22, 3, 3)."""
+        coefficients = self._blendshape_coefficients(shape)
+        heads = self._rest_heads(coefficients)
+        vertices, _ = self._rest_vertices(coefficients, None)
+        return {"vertices": vertices, "heads": heads, "accumulated": self._tpose_corrections(heads)}
+
+    def _forward_rest(self, body_pose, rest, vertex_ids, shape_index) -> tuple[Tensor, Tensor, Tensor]:
+        vertices, weights = rest.data["vertices"], self.anny.dense_vertex_bone_weights
+        if vertex_ids is not None:  # rows of the full rest mesh: the subset path's blend, done once
+            vertices, weights = vertices.index_select(1, vertex_ids), weights.index_select(0, vertex_ids)
+        heads, accumulated = rest.data["heads"], rest.data["accumulated"]
+        return self._posed(body_pose, vertices, weights, heads, accumulated, shape_index)
+
+    def _posed(
+        self,
+        body_pose: Tensor,
+        rest_vertices: Tensor,
+        weights: Tensor,
+        heads: Tensor,
+        accumulated: Tensor,
+        shape_index: Tensor | None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """The pose part: rest vertices (S, V', 3) with their skinning weights (V', K), heads (S, K, 3) and
+        T-pose corrections (S, 22, 3, 3) of S shapes, row ``shape_index[b]`` (or b) for body b, posed by
+        ``body_pose`` (B, 21, 3, 3) → vertices (B, V', 3), joints (B, 22, 3), rest pelvis (B, 3)."""
+        from anny.skinning.skinning import dense_linear_blend_skinning
+        from anny.utils.kinematics import forward_kinematic
+
+        batch_size = body_pose.shape[0]
         if shape_index is not None:
             rest_vertices, heads, accumulated = (x[shape_index] for x in (rest_vertices, heads, accumulated))
         eye = torch.eye(3, dtype=self.dtype, device=self.device)

@@ -21,6 +21,11 @@ Shared shapes. ``forward(pose, shape, shape_index=idx)`` takes S distinct shapes
 (B,) index of each body's shape; the shape-dependent part (blend shapes of the rest mesh and skeleton,
 rest joints) is computed once per distinct shape. Equal to ``forward(pose, shape[idx])``; it pays off
 when several bodies share one shape (a mode and its samples, which share β̂).
+
+Fixed shapes. ``state = body.rest_state(shape)`` computes that shape part once for S shapes that stay
+fixed over many calls (a post-optimisation, where β is not a variable); ``forward(pose, state)`` (and
+``shape_index`` (B,) as above) then equals ``forward(pose, shape)`` and only poses and skins. A backend
+without a precomputation (the base default) recomputes the shape part from ``state.shape``.
 """
 
 from __future__ import annotations
@@ -45,6 +50,22 @@ class BodyOutput:
 
     vertices: Tensor
     joints: Tensor
+
+
+@dataclass(frozen=True)
+class RestState:
+    """The shape part of a forward pass for S fixed shapes (:meth:`BodyModel.rest_state`); pass it as
+    ``shape`` to :meth:`BodyModel.forward`.
+
+    Attributes:
+        model: ``name`` of the body model that made it.
+        shape: (S, shape_dim) the shapes, checked, model dtype and device, no autograd graph.
+        data: the backend's precomputed tensors (empty for a backend that recomputes from ``shape``).
+    """
+
+    model: str
+    shape: Tensor
+    data: dict[str, Tensor]
 
 
 class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
@@ -103,6 +124,32 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
             rest pelvis J0 (B, 3), metres, canonical frame.
         """
 
+    def _rest_data(self, shape: Tensor) -> dict[str, Tensor]:
+        """The backend's shape part for checked shapes (S, shape_dim), for :meth:`rest_state`; none here."""
+        return {}
+
+    def _forward_rest(
+        self, body_pose: Tensor, rest: RestState, vertex_ids: Tensor | None, shape_index: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``_forward_local`` from a :class:`RestState`; here by recomputing the shape part."""
+        return self._forward_local(body_pose, rest.shape, vertex_ids, shape_index)
+
+    def rest_state(self, shape: Tensor | None) -> RestState:
+        """The shape part of :meth:`forward` for shapes (S, shape_dim) that stay fixed across calls
+        (``None``: the default shape, S = 1); see the module docstring.
+
+        Raises:
+            ValueError: a bad shape (as ``forward``), or one that requires grad: the state is computed once
+                and reused, so it cannot carry a gradient to the shape (detach it, or pass the shape itself).
+        """
+        shape = self._check_shape(shape, batch_size=None)
+        if shape.requires_grad:
+            raise ValueError(
+                "shape: a rest state is for a fixed shape, got one that requires grad (detach it)"
+            )
+        with torch.no_grad():
+            return RestState(model=self.name, shape=shape, data=self._rest_data(shape))
+
     def rest_pelvis(self, shape: Tensor | None) -> Tensor:
         """(B, 3) pelvis joint J0 of the shaped body at identity pose and zero translation, metres.
 
@@ -115,7 +162,7 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
     def forward(
         self,
         pose: Tensor,
-        shape: Tensor | None = None,
+        shape: Tensor | RestState | None = None,
         transl: Tensor | None = None,
         *,
         vertex_ids: Tensor | None = None,
@@ -126,7 +173,8 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
         Args:
             pose: (B, 22, 3, 3) rotation matrices: [0] global orientation, [1:] SMPL body joints 1..21
                 relative to their parents, canonical axes. Cast to the model dtype.
-            shape: (B, shape_dim), or None for the default shape.
+            shape: (B, shape_dim), or None for the default shape, or a :class:`RestState` of this model
+                (S = B shapes, or any S with ``shape_index``).
             transl: (B, 3) metres, or None for zero.
             vertex_ids: (V',) integer vertex indices in ``0..V-1`` (any order, repeats allowed), or None.
                 When given, only those vertices are blended and skinned and ``vertices`` is (B, V', 3),
@@ -141,12 +189,16 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
         """
         pose = self._check_pose(pose)
         batch_size = pose.shape[0]
-        if shape_index is None:
+        rest = self._check_rest(shape, batch_size if shape_index is None else None)
+        if rest is not None:
+            shape = rest.shape
+        elif shape_index is None:
             shape = self._check_shape(shape, batch_size=batch_size)
         else:
             if shape is None:
                 raise ValueError("shape_index: needs the distinct shapes (S, shape_dim) as shape, got None")
             shape = self._check_shape(shape, batch_size=None)
+        if shape_index is not None:
             shape_index = _check_index("shape_index", shape_index, shape.shape[0], self.device, "shape rows")
             if shape_index.shape[0] != batch_size:
                 raise ValueError(
@@ -157,7 +209,10 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
         if vertex_ids is not None:
             where = f"vertices of the {self.name} model"
             vertex_ids = _check_index("vertex_ids", vertex_ids, self.num_vertices, self.device, where)
-        vertices, joints, pelvis = self._forward_local(pose[:, 1:], shape, vertex_ids, shape_index)
+        if rest is None:
+            vertices, joints, pelvis = self._forward_local(pose[:, 1:], shape, vertex_ids, shape_index)
+        else:
+            vertices, joints, pelvis = self._forward_rest(pose[:, 1:], rest, vertex_ids, shape_index)
         return BodyOutput(
             vertices=_rigid_about(vertices, pose[:, 0], pelvis, transl),
             joints=_rigid_about(joints, pose[:, 0], pelvis, transl),
@@ -208,6 +263,24 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
                 f"shape: expected shape {expected} for the {self.name} model, got {tuple(shape.shape)}"
             )
         self._check_finite("shape", shape)
+        return shape
+
+    def _check_rest(self, shape: object, batch_size: int | None) -> RestState | None:
+        """``shape`` if it is a usable :class:`RestState` of this model (S = ``batch_size`` unless None)."""
+        if not isinstance(shape, RestState):
+            return None
+        if shape.model != self.name or shape.shape.shape[1] != self.shape_dim:
+            raise ValueError(f"shape: a rest state of the {shape.model} model, this is the {self.name} model")
+        if shape.shape.device != self.device or shape.shape.dtype != self.dtype:
+            raise ValueError(
+                f"shape: rest state on {shape.shape.device} ({shape.shape.dtype}), the model is on "
+                f"{self.device} ({self.dtype}); make it again after moving the model"
+            )
+        if batch_size is not None and shape.shape.shape[0] != batch_size:
+            raise ValueError(
+                f"shape: a rest state of {shape.shape.shape[0]} shapes for {batch_size} bodies; "
+                f"pass shape_index (B,) to pick a row per body"
+            )
         return shape
 
     def _check_transl(self, transl: object, *, batch_size: int) -> Tensor:

@@ -12,6 +12,14 @@ file is not at hand) they are approximated:
 
 The approximation differs from EasyMocap's regressor by a few cm (its joints are vertex regressions, not
 SMPL's skeleton joints); use the regressor where the 2D keypoints must match OpenPose closely.
+
+Sparse weights. anny's regressor spreads each keypoint over many vertices (5,927 in all, the ears alone
+4,105) with a long tail of tiny weights, so skinning "the vertices BODY_25 reads" would skin nearly half
+the mesh. :func:`sparse_keypoint_weights` keeps, per row, the fewest largest weights that hold ``mass`` of
+it and renormalises them: at the default 0.99 anny's rows keep 9-62 vertices (301 in all) and the
+keypoints move by at most about 0.2 mm over random poses and shapes (``tests/test_body25_sparse.py``
+checks ≤ 1 mm against the dense regressor). smplx's rows (one vertex each) are unchanged. Pass the result
+as ``keypoint_weights=`` to :func:`body25_vertex_ids` and :func:`body25`.
 """
 
 from __future__ import annotations
@@ -75,15 +83,58 @@ def load_body25_regressor(path: str | Path, *, dtype: torch.dtype = torch.float3
     return torch.from_numpy(dense).to(dtype)
 
 
-def body25_vertex_ids(model: BodyModel, regressor: Tensor | None = None) -> Tensor:
-    """(N,) sorted int64 ids of the vertices that :func:`body25` reads: the non-zero columns of
-    ``regressor`` (25, V), or of ``model.keypoint_weights`` for the approximation.
+def sparse_keypoint_weights(weights: Tensor, mass: float = 0.99) -> Tensor:
+    """(K, V) ``weights`` (K, V) with each row cut to its fewest largest entries holding ``mass`` of the row's
+    total, then rescaled to the row's total (see the module docstring).
 
-    Pose the body with ``vertex_ids=`` these and pass the same ids to :func:`body25`: the keypoints are
-    those of the full mesh, while only these vertices are skinned.
+    A row's kept entries are its largest ones in order until their running sum reaches ``mass`` × the row
+    sum (ties broken by vertex id); every other entry becomes 0. The weights must be ≥ 0 (a vertex mean).
+
+    Raises:
+        ValueError: ``weights`` not 2-D, a negative or non-finite entry, a row summing to 0, or ``mass``
+            outside (0, 1].
     """
-    weights = model.keypoint_weights if regressor is None else regressor
+    if weights.ndim != 2:
+        raise ValueError(f"keypoint weights: expected shape (K, V), got {tuple(weights.shape)}")
+    if not 0.0 < mass <= 1.0:
+        raise ValueError(f"keypoint weights: mass must be in (0, 1], got {mass}")
+    if not bool(torch.isfinite(weights).all()) or bool((weights < 0).any()):
+        raise ValueError("keypoint weights: entries must be finite and ≥ 0 (weighted vertex means)")
+    total = weights.sum(dim=1, keepdim=True)
+    if bool((total <= 0).any()):
+        raise ValueError(
+            f"keypoint weights: rows {torch.nonzero(total[:, 0] <= 0).flatten().tolist()} sum to 0"
+        )
+    values, order = weights.sort(dim=1, descending=True, stable=True)
+    before = values.cumsum(dim=1) - values  # mass of the larger entries: keep until it reaches the target
+    kept = torch.where(before < mass * total, values, torch.zeros_like(values))
+    sparse = torch.zeros_like(weights).scatter_(1, order, kept)
+    return sparse * (total / sparse.sum(dim=1, keepdim=True))
+
+
+def body25_vertex_ids(
+    model: BodyModel, regressor: Tensor | None = None, *, keypoint_weights: Tensor | None = None
+) -> Tensor:
+    """(N,) sorted int64 ids of the vertices that :func:`body25` reads: the non-zero columns of
+    ``regressor`` (25, V), or of ``keypoint_weights`` (default ``model.keypoint_weights``) for the
+    approximation.
+
+    Pose the body with ``vertex_ids=`` these and pass the same ids (and ``keypoint_weights``) to
+    :func:`body25`: the keypoints are those of the full mesh, while only these vertices are skinned.
+    """
+    weights = _weights(model, regressor, keypoint_weights)
     return torch.nonzero(weights.abs().sum(dim=0) > 0).flatten().to(device=model.device)
+
+
+def _weights(model: BodyModel, regressor: Tensor | None, keypoint_weights: Tensor | None) -> Tensor:
+    if regressor is not None:
+        return regressor
+    if keypoint_weights is None:
+        return model.keypoint_weights
+    expected = tuple(model.keypoint_weights.shape)
+    if tuple(keypoint_weights.shape) != expected:
+        raise ValueError(f"keypoint_weights: expected shape {expected}, got {tuple(keypoint_weights.shape)}")
+    return keypoint_weights
 
 
 def body25(
@@ -92,6 +143,7 @@ def body25(
     regressor: Tensor | None = None,
     *,
     vertex_ids: Tensor | None = None,
+    keypoint_weights: Tensor | None = None,
 ) -> Tensor:
     """(B, 25, 3) BODY_25 keypoints of a posed body, same frame and units as ``output``.
 
@@ -103,9 +155,11 @@ def body25(
             (see the module docstring).
         vertex_ids: (N,) distinct ids of the vertices in ``output`` (e.g. :func:`body25_vertex_ids`), or
             None for the full mesh. They must cover every vertex the regressor reads.
+        keypoint_weights: (11, V) rows for the approximation's vertex keypoints instead of
+            ``model.keypoint_weights`` (e.g. :func:`sparse_keypoint_weights`); ignored with a regressor.
     """
     vertices = output.vertices
-    weights = model.keypoint_weights if regressor is None else regressor
+    weights = _weights(model, regressor, keypoint_weights)
     if vertex_ids is not None:
         if vertex_ids.ndim != 1 or vertices.shape[1] != vertex_ids.shape[0]:
             raise ValueError(
@@ -121,20 +175,35 @@ def body25(
                 f"regressor: expected shape ({NUM_BODY25}, {vertices.shape[1]}) for a "
                 f"{vertices.shape[1]}-vertex body, got {tuple(regressor.shape)}"
             )
-    elif model.keypoint_weights.shape[1] != vertices.shape[1]:
+    elif weights.shape[1] != vertices.shape[1]:
         raise ValueError(
-            f"output: {vertices.shape[1]} vertices, but the {model.name} model has "
-            f"{model.keypoint_weights.shape[1]}"
+            f"output: {vertices.shape[1]} vertices, but the {model.name} model has {weights.shape[1]}"
         )
     if regressor is not None:
         return torch.einsum("kv,bvd->bkd", weights.to(vertices), vertices)
     joints = output.joints
     face_foot = torch.einsum("kv,bvd->bkd", weights.to(vertices), vertices)
-    keypoints = [None] * NUM_BODY25
+    mid_hip = joints[:, _HIPS].mean(dim=1, keepdim=True)
+    # One gather from [joints (22) | face & foot (11) | mid-hip (1)]: 25 selects and a stack cost 10× more
+    # in the backward (each select's gradient is a zero-filled copy of its whole input).
+    order = torch.as_tensor(_ORDER, device=joints.device)
+    return torch.cat([joints, face_foot, mid_hip], dim=1).index_select(1, order)
+
+
+_HIPS = [SMPL_JOINT_NAMES.index("left_hip"), SMPL_JOINT_NAMES.index("right_hip")]
+
+
+def _gather_order() -> list[int]:
+    """Row of each BODY_25 keypoint in ``[joints (22) | face & foot (11) | mid-hip (1)]``."""
+    order = [-1] * NUM_BODY25
     for k, j in BODY25_FROM_SMPL.items():
-        keypoints[k] = joints[:, j]
+        order[k] = j
     for k, row in BODY25_FROM_FACE_FOOT.items():
-        keypoints[k] = face_foot[:, row]
-    hips = [SMPL_JOINT_NAMES.index("left_hip"), SMPL_JOINT_NAMES.index("right_hip")]
-    keypoints[BODY25_NAMES.index("mid_hip")] = joints[:, hips].mean(dim=1)
-    return torch.stack(keypoints, dim=1)
+        order[k] = len(SMPL_JOINT_NAMES) + row
+    order[BODY25_NAMES.index("mid_hip")] = len(SMPL_JOINT_NAMES) + len(BODY25_FROM_FACE_FOOT)
+    if min(order) < 0:
+        raise RuntimeError("hoi.body.skeleton: BODY_25 keypoints without a source")
+    return order
+
+
+_ORDER = _gather_order()
