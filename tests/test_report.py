@@ -260,6 +260,24 @@ def test_report_files(report):
     assert not list(out.glob(".*tmp*"))  # atomic writes leave no temporaries
 
 
+def test_rewritten_report_keeps_only_its_own_overlays(tmp_path):
+    image = np.full((40, 60, 3), 90, np.uint8)
+    samples = _samples()
+
+    def write(labels):
+        overlays = [{"label": label, "image": image} for label in labels]
+        write_report(tmp_path, title="t", tables=[], samples=samples, overlays=overlays)
+        return sorted(p.name for p in tmp_path.glob("overlay_*.png"))
+
+    assert write(["best a 1.0 cm", "worst b 9.0 cm"]) == [
+        "overlay_00_best_a_1_0_cm.png",
+        "overlay_01_worst_b_9_0_cm.png",
+    ]
+    (tmp_path / "overlay_notes.png").write_bytes(b"not ours")  # not a report overlay name: left alone
+    assert write(["best c 2.0 cm"]) == ["overlay_00_best_c_2_0_cm.png", "overlay_notes.png"]
+    assert "overlay_01" not in (tmp_path / "report.html").read_text()
+
+
 def test_report_refuses_bad_inputs(tmp_path):
     with pytest.raises(ValueError, match="overlay image"):
         write_report(

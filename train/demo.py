@@ -114,7 +114,7 @@ class DemoConfig:
     latent_k: PositiveInt = 32
     # training: the same steps for both models (the base run config, then these, then train_overrides)
     train_config: Path = CONFIG_DIR / "train.yaml"
-    train_steps: PositiveInt = 600
+    train_steps: PositiveInt = 900
     aug_ratio: float = 0.5
     train_overrides: tuple[str, ...] = ()
     # evaluation on the captured test set

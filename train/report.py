@@ -445,12 +445,17 @@ def write_report(
             page.section("Training curves")
             page.figure(out, "loss_curves.png", png, "Loss per term")
 
+    names = []
     if overlays:
         page.section("Reconstructions")
         for i, item in enumerate(overlays):
             label = str(item["label"])
             slug = re.sub(r"[^A-Za-z0-9_-]+", "_", label).strip("_") or "overlay"
-            page.figure(out, f"overlay_{i:02d}_{slug}.png", overlay_pngs[i], label)
+            names.append(f"overlay_{i:02d}_{slug}.png")
+            page.figure(out, names[-1], overlay_pngs[i], label)
+    # Overlays are named by their sample and error: a rewritten report leaves none of an earlier one behind.
+    for stale in set(out.glob("overlay_[0-9][0-9]_*.png")) - {out / n for n in names}:
+        stale.unlink()
 
     if meshes:
         _mesh_section(page, out, mesh_files, meshes)
