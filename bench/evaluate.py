@@ -237,7 +237,9 @@ def _timed(fn) -> tuple[float, float]:
     return time.process_time() - c0, time.perf_counter() - w0
 
 
-def _postopt_case(folder: str, quick, batch: int, offset_form: str, silhouette: bool, reference: bool = False):
+def _postopt_case(
+    folder: str, quick, batch: int, offset_form: str, silhouette: bool, reference: bool = False
+):
     """(run(steps) -> PostOptResult, batch) for one post-optimisation case; the features are precomputed."""
     from dataclasses import replace
 

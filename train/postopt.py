@@ -267,7 +267,9 @@ class _FrozenContextFlow:
     are built once (issue 9).
     """
 
-    def __init__(self, flow, context0: Tensor, pose_weight: Tensor | None = None, *, fast: bool = True) -> None:
+    def __init__(
+        self, flow, context0: Tensor, pose_weight: Tensor | None = None, *, fast: bool = True
+    ) -> None:
         self.flow, self.context0, self.pose_weight = flow, context0, pose_weight
         self.fast = False
         if not fast:  # the flow's own from_noise every step (PostOptConfig.reference)

@@ -14,7 +14,7 @@ render_workers: 1
 latent_k: 4
 train_steps: 4
 aug_ratio: 0.5
-train_overrides: [trainer.batch_size=4, data.crop.size=64, model.head_hidden=32, model.flow_hidden=16, model.flow_layers=2, model.feature_conv=false]
+train_overrides: [trainer.batch_size=4, trainer.log_every=1, data.crop.size=64, model.head_hidden=32, model.flow_hidden=16, model.flow_layers=2, model.feature_conv=false]
 eval_limit: 2
 eval_batch: 2
 postopt_steps: 3

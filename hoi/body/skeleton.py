@@ -85,21 +85,9 @@ BODY25_FROM_SMPL: dict[int, int] = {
 """BODY_25 index -> SMPL joint index, for the keypoints that are SMPL joints (mid-hip, #8, is the mean of
 the two hips)."""
 
-FACE_FOOT_KEYPOINT_NAMES: tuple[str, ...] = (
-    "nose",
-    "right_eye",
-    "left_eye",
-    "right_ear",
-    "left_ear",
-    "left_big_toe",
-    "left_small_toe",
-    "left_heel",
-    "right_big_toe",
-    "right_small_toe",
-    "right_heel",
-)
+FACE_FOOT_KEYPOINT_NAMES: tuple[str, ...] = (BODY25_NAMES[0], *BODY25_NAMES[15:])
 """The 11 vertex-based keypoints every backend provides (``BodyModel.keypoint_weights`` rows), in the
-order of smplx's ``VertexJointSelector``."""
+order of smplx's ``VertexJointSelector``: nose, eyes, ears, then the feet (BODY_25 #0 and #15–24)."""
 
 BODY25_FROM_FACE_FOOT: dict[int, int] = {
     BODY25_NAMES.index(n): i for i, n in enumerate(FACE_FOOT_KEYPOINT_NAMES)
