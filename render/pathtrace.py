@@ -142,7 +142,21 @@ class PathTracer:
         """Render one view. Arrays at the camera resolution (see :class:`RenderOutput`).
 
         ``seed`` (an int in [0, 2³¹)) seeds the colour sampler for this view; None uses ``self.seed``.
+
+        The view renders on one Dr.Jit thread (the process's thread count is restored afterwards): with
+        several, the colour of a few pixels came out a level or so apart from run to run when another process
+        loaded the CPU (Mitsuba accumulates each pixel's samples with atomic adds, whose order then varies).
+        Worker processes (``--workers N``) use the other cores.
         """
+        _, dr = mitsuba_modules()
+        before = dr.thread_count()
+        dr.set_thread_count(1)
+        try:
+            return self._render(scene, seed)
+        finally:
+            dr.set_thread_count(before)
+
+    def _render(self, scene: Scene, seed: int | None) -> RenderOutput:
         scene.validate()
         if seed is None:
             seed = self.seed

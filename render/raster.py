@@ -208,6 +208,13 @@ def _display_encode(linear) -> np.ndarray:
     )
 
 
+def _address(handle) -> int | None:
+    """The pointer value of an EGL handle (PyOpenGL returns a new ctypes object per call)."""
+    import ctypes
+
+    return ctypes.cast(handle, ctypes.c_void_p).value if handle is not None else None
+
+
 def _release(gl: pyrender.OffscreenRenderer) -> None:
     """Free one OffscreenRenderer's GL objects and EGL context, but leave the EGL display alive.
 
@@ -218,11 +225,25 @@ def _release(gl: pyrender.OffscreenRenderer) -> None:
     if platform is None or not hasattr(platform, "_egl_context"):  # not EGL: pyrender's path is safe
         gl.delete()
         return
-    from OpenGL.EGL import EGL_NO_CONTEXT, EGL_NO_SURFACE, eglDestroyContext, eglMakeCurrent
+    from OpenGL.EGL import (
+        EGL_DRAW,
+        EGL_NO_CONTEXT,
+        EGL_NO_SURFACE,
+        EGL_READ,
+        eglDestroyContext,
+        eglGetCurrentContext,
+        eglGetCurrentDisplay,
+        eglGetCurrentSurface,
+        eglMakeCurrent,
+    )
 
     display, context = platform._egl_display, platform._egl_context
     if display is None or context is None:
         return
+    # This may run from the garbage collector in the middle of another renderer's render on this thread:
+    # whatever context was current is made current again afterwards.
+    previous = (eglGetCurrentDisplay(), eglGetCurrentSurface(EGL_DRAW), eglGetCurrentSurface(EGL_READ),
+                eglGetCurrentContext())  # fmt: skip
     platform.make_current()
     gl._renderer.delete()
     # pyrender's delete() forgets its framebuffers but not the shadow one, and its __del__ calls delete()
@@ -230,6 +251,8 @@ def _release(gl: pyrender.OffscreenRenderer) -> None:
     gl._renderer._shadow_fb = None
     eglMakeCurrent(display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
     eglDestroyContext(display, context)
+    if _address(previous[3]) not in (None, 0, _address(context)):
+        eglMakeCurrent(*previous)
     # Disarm pyrender's __del__ hooks, which would otherwise call eglTerminate.
     platform._egl_context = None
     platform._egl_display = None

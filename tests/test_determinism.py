@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -114,3 +115,48 @@ def test_raster_colour_does_not_depend_on_the_heap_layout():
             keep.append([_Blob(k) for _ in range(k + 1)])
             changed.append(int((renderer.render(scene).color != first).any(-1).sum()))
     assert changed == [0] * 10, f"pixels changed per re-render: {changed}"
+
+
+def test_path_tracer_renders_on_one_drjit_thread(monkeypatch):
+    """The mechanism of the path tracer's determinism: every Mitsuba render of a view runs on one Dr.Jit
+    thread (several threads accumulate a pixel's samples with atomic adds in a varying order), and the
+    caller's thread count is restored afterwards."""
+    from test_pathtrace import _scene
+
+    from render.mitsuba_util import mitsuba_modules
+    from render.pathtrace import PathTracer
+
+    mi, dr = mitsuba_modules()
+    seen = []
+    real = mi.render
+
+    def spy(*args, **kwargs):
+        seen.append(dr.thread_count())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(mi, "render", spy)
+    before = dr.thread_count()
+    dr.set_thread_count(2)
+    try:
+        PathTracer(spp=2, max_depth=2, seed=3).render(_scene())
+        assert seen and set(seen) == {1}
+        assert dr.thread_count() == 2
+    finally:
+        dr.set_thread_count(before)
+
+
+def test_path_traced_colour_under_load_is_byte_identical(busy_cpu, tmp_path):
+    """The demo's training view 000006/k00 (512×384, 16 spp, the captured rig): with Dr.Jit's default
+    threads and another process loading the CPU its colour came out in one of two versions (113 pixels a few
+    levels apart; 1 run in 3 measured). Three renders under load must give the same bytes."""
+    from train.demo import _render_config, load_demo_config
+
+    cfg = load_demo_config()
+    digests = set()
+    for i in range(3):
+        rc = replace(_render_config(cfg, "captured_train"), out=tmp_path / f"r{i}", first_instance=6,
+                     instances=1, workers=1, contact_sheet=False)  # fmt: skip
+        render_dataset(rc, progress=False)
+        assert busy_cpu.poll() is None, "the load helper died: the test would not be under load"
+        digests.add((tmp_path / f"r{i}" / "000006" / "k00_color.jpg").read_bytes())
+    assert len(digests) == 1

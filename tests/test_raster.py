@@ -338,3 +338,26 @@ def test_shadow_maps_reused_across_views_give_fresh_bytes(monkeypatch):
         with RasterRenderer(width=W, height=H) as fresh:
             assert np.array_equal(out.color, fresh.render(scene).color), f"view {k}"
     assert not np.array_equal(outs[1].color, outs[3].color)  # the relit view's shadow moved
+
+
+def test_a_renderer_closed_in_the_middle_of_another_ones_render():
+    """The garbage collector may close a leaked renderer while another one renders on the same thread (its
+    ``__del__`` releases its EGL context): the rendering one's context must stay current."""
+    scene = _two_body_scene()
+    with RasterRenderer(width=W, height=H) as ref:
+        want = ref.render(scene)
+    a = RasterRenderer(width=W, height=H)
+    b = RasterRenderer(width=W, height=H)
+    inner = a._gl._renderer.render
+
+    def render_while_b_is_collected(*args, **kwargs):
+        b.close()  # as b.__del__ would, from a garbage collection inside a's render
+        return inner(*args, **kwargs)
+
+    a._gl._renderer.render = render_while_b_is_collected
+    try:
+        got = a.render(scene)
+    finally:
+        a.close()
+    assert got.color.tobytes() == want.color.tobytes()
+    assert got.person_mask.tobytes() == want.person_mask.tobytes()
