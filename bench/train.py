@@ -78,7 +78,10 @@ def _model_and_batch(folder: str):
     return cfg, model, train_set, batch
 
 
-def case_train_step(folder: str, quick: bool) -> dict:
+def _step_cases(folder: str):
+    """The timed functions of ``case_train_step`` on one batch: ours (the trainer's loop iteration), the
+    baseline (raw backbone forward + backward + the same AdamW), the model alone, and the backbone's forward +
+    backward alone; with the trainer (to close its writers), the batch's images and the run config."""
     import torch
     import torchvision
 
@@ -120,6 +123,13 @@ def case_train_step(folder: str, quick: bool) -> dict:
     baseline()
     model_only()
     fns = {"ours": ours, "baseline": baseline, "model": model_only, "backbone_fb": backbone_fb}
+    return fns, trainer, image, cfg
+
+
+def case_train_step(folder: str, quick: bool) -> dict:
+    import torch
+
+    fns, trainer, image, cfg = _step_cases(folder)
     threads = torch.get_num_threads()
     # The fair comparison: one thread, CPU time of this process (time.process_time), the three interleaved,
     # best of N. One thread and CPU time make the ratio insensitive to what else runs on the machine (other

@@ -24,7 +24,6 @@ names, and every path deleted or replaced is checked to lie inside ``--out``.
 
 from __future__ import annotations
 
-import functools
 import json
 import multiprocessing as mp
 import os
@@ -61,7 +60,7 @@ from hoi.datasets.suite import (
 )
 from hoi.datasets.suite import read_manifest as suite_read_manifest
 from hoi.instance import HOIInstance, default_gender, pose_body, sample_seed
-from hoi.io.atomic import atomic_path, atomic_write_json, atomic_write_text, fsync_path
+from hoi.io.atomic import atomic_path, atomic_write_json, atomic_write_text, flush_folder, fsync_path
 from hoi.io.bounds import read_json
 from hoi.objects import ObjectTemplate
 from render.appearance import (
@@ -576,41 +575,6 @@ def write_view(folder: Path, name: str, out: RenderOutput, params: dict, cfg: Re
     write_exr(paths["object_coords"], np.asarray(out.object_coords, dtype=np.float32), **exr)
     # Compact: the indenting encoder is pure Python and costs ~10x the C one, per view.
     paths["params"].write_text(json.dumps(params, allow_nan=False) + "\n")
-
-
-@functools.cache
-def _syncfs():
-    """libc's ``syncfs`` (Linux), or None where there is none."""
-    import ctypes
-
-    try:
-        return getattr(ctypes.CDLL(None, use_errno=True), "syncfs", None)
-    except OSError:
-        return None
-
-
-def flush_folder(folder: Path, files: list[Path] | None = None) -> None:
-    """Make ``files`` (default: every file directly in ``folder``) and the folder's entries durable.
-
-    On Linux this is one ``syncfs(2)`` of the folder's filesystem: one journal commit for all of an
-    instance's files. An ``fsync`` per file costs one commit each (on ext4 ~0.35 ms of CPU and ~3 ms of
-    wall per file, 7 files per view, against ~0.5 ms of CPU for a whole instance here), and on a small
-    machine that CPU is taken from the renderer. syncfs also writes back whatever else is dirty on that
-    filesystem, which the kernel would write back within seconds anyway. Elsewhere, or where syncfs
-    reports an error, every file is fsynced, then the folder; a failing fsync raises OSError.
-    """
-    syncfs = _syncfs()
-    if syncfs is not None:
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            if syncfs(fd) == 0:
-                return
-        finally:
-            os.close(fd)
-    for path in sorted(folder.iterdir()) if files is None else files:
-        if path.is_file():
-            fsync_path(path)
-    fsync_path(folder)
 
 
 def write_official(out_dir: Path, inst: HOIInstance, views: list[_View]) -> None:

@@ -294,9 +294,10 @@ def test_path_tracer_seed_is_the_recorded_view_seed(tmp_path):
 def test_an_instance_folder_is_flushed_once_then_published(tmp_path, monkeypatch):
     # Durability policy: no file of the private folder is fsynced on its own; the folder is flushed once
     # (one syncfs of its filesystem) before the rename, then the output folder (the rename) is flushed.
+    import hoi.io.atomic as A
     import render.pipeline as P
 
-    real_syncfs = P._syncfs()
+    real_syncfs = A._syncfs()
     if real_syncfs is None:
         pytest.skip("no syncfs on this platform (the per-file fallback is tested below)")
     synced, fsynced = [], []
@@ -305,8 +306,9 @@ def test_an_instance_folder_is_flushed_once_then_published(tmp_path, monkeypatch
         synced.append(os.readlink(f"/proc/self/fd/{fd}"))
         return real_syncfs(fd)
 
-    monkeypatch.setattr(P, "_syncfs", lambda: syncfs)
-    monkeypatch.setattr(P, "fsync_path", lambda path: fsynced.append(Path(path)))
+    monkeypatch.setattr(A, "_syncfs", lambda: syncfs)
+    for module in (A, P):
+        monkeypatch.setattr(module, "fsync_path", lambda path: fsynced.append(Path(path)))
     out = tmp_path / "o"
     out.mkdir()
     P.InstanceRenderer(_cfg(out, "instances=1", "views=2", "visibility_filter=false")).render("000000", out)
@@ -320,7 +322,7 @@ def test_an_instance_folder_is_flushed_once_then_published(tmp_path, monkeypatch
 
 @pytest.mark.parametrize("syncfs", [None, lambda fd: -1], ids=["no syncfs", "syncfs fails"])
 def test_flush_folder_falls_back_to_fsync_every_file(tmp_path, monkeypatch, syncfs):
-    import render.pipeline as P
+    import hoi.io.atomic as P
 
     for name in ("b.exr", "a.png"):
         (tmp_path / name).write_bytes(b"x")

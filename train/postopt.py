@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import math
 import time
-import weakref
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -183,10 +182,15 @@ def coor_weights(w2d: Tensor, cfg: PostOptConfig) -> Tensor:
 # --- geometry ---------------------------------------------------------------------------------------------
 
 
-def _project(points: Tensor, K: Tensor) -> Tensor:
-    """(B, N, 3) camera → (B, N, 2) pixels; depth clamped at 1 cm so a point behind the camera stays finite."""
-    uvw = points @ K.transpose(-1, -2)
+def _dehomogenise(uvw: Tensor) -> Tensor:
+    """(…, 3) K-projected points → (…, 2) pixels; depth clamped at 1 cm so a point behind the camera stays
+    finite."""
     return uvw[..., :2] / uvw[..., 2:3].clamp_min(1e-2)
+
+
+def _project(points: Tensor, K: Tensor) -> Tensor:
+    """(B, N, 3) camera → (B, N, 2) pixels (:func:`_dehomogenise`)."""
+    return _dehomogenise(points @ K.transpose(-1, -2))
 
 
 def crop_camera(box, K: np.ndarray, resolution: int, padding: float) -> tuple[np.ndarray, np.ndarray]:
@@ -347,48 +351,35 @@ class _FrozenContextFlow:
                 u = u + extra[k]
             k += 1
             t = torch.addmm(u, W_x, z[:, layer.identity_features].T)  # (H, B)
-            for s1, c1, W1, b1, s2, c2, W2, b2 in blocks:  # x + L₂(ReLU(BN₂(L₁(ReLU(BN₁(x))))))
-                a = _FrozenLinear.apply(torch.relu(torch.addcmul(c1, t, s1)), W1, b1)
-                t = t + _FrozenLinear.apply(torch.relu(torch.addcmul(c2, a, s2)), W2, b2)
+            for s1, c1, W1, W1_t, b1, s2, c2, W2, W2_t, b2 in blocks:  # x + L₂(ReLU(BN₂(L₁(ReLU(BN₁(x))))))
+                a = _FrozenLinear.apply(torch.relu(torch.addcmul(c1, t, s1)), W1, W1_t, b1)
+                t = t + _FrozenLinear.apply(torch.relu(torch.addcmul(c2, a, s2)), W2, W2_t, b2)
             shift = torch.addmm(b_f, W_f, t).T  # (B, D_T)
             tf = layer.transform_features
             z = z.index_copy(1, tf, z[:, tf] - shift)
         return z
 
 
-_TRANSPOSED: dict[int, tuple] = {}  # id(W) -> (weak reference to W, W._version, Wᵀ contiguous)
-
-
-def _transposed(W: Tensor) -> Tensor:
-    """Wᵀ as a contiguous copy, made once per weight (again after an in-place change of W); the entry goes
-    when W does."""
-    key = id(W)
-    hit = _TRANSPOSED.get(key)
-    if hit is None or hit[0]() is not W or hit[1] != W._version:
-        ref = weakref.ref(W, lambda _, key=key: _TRANSPOSED.pop(key, None))
-        hit = (ref, W._version, W.detach().T.contiguous())
-        _TRANSPOSED[key] = hit
-    return hit[2]
-
-
 class _FrozenLinear(torch.autograd.Function):
     """``W x + b`` for (in, B) activations and a frozen (out, in) W, (out, 1) b; the backward gives x its
-    gradient ``Wᵀ g`` from a contiguous Wᵀ: at B = 32 on one thread either product then takes about 0.8 ms
-    per 1024² weight streamed from memory, where ``W.t() @ g`` on the stored W takes 1.7 ms."""
+    gradient ``Wᵀ g`` from ``W_t``, a contiguous Wᵀ made once per run (:func:`_frozen_block`): at B = 32 on
+    one thread either product then takes about 0.8 ms per 1024² weight streamed from memory, where
+    ``W.t() @ g`` on the stored W takes 1.7 ms."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, W: Tensor, b: Tensor) -> Tensor:
-        ctx.W = W
+    def forward(ctx, x: Tensor, W: Tensor, W_t: Tensor, b: Tensor) -> Tensor:
+        ctx.W_t = W_t
         return torch.addmm(b, W, x)
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        return torch.mm(_transposed(ctx.W), grad), None, None
+        return torch.mm(ctx.W_t, grad), None, None, None
 
 
 def _frozen_block(block) -> tuple[Tensor, ...]:
     """A :class:`train.flows.ResidualBlock` in eval mode as column tensors for (H, B) activations:
-    (s₁, c₁, W₁, b₁, s₂, c₂, W₂, b₂), each batch norm as ``BN(x) = s x + c`` (H, 1), dropout the identity."""
+    (s₁, c₁, W₁, W₁ᵀ, b₁, s₂, c₂, W₂, W₂ᵀ, b₂), each batch norm as ``BN(x) = s x + c`` (H, 1), dropout the
+    identity, Wᵀ a contiguous copy for the backward (held for the run only)."""
     if block.training:
         raise ValueError("the flow is in training mode: dropout and batch statistics are on")
     out: list[Tensor] = []
@@ -405,7 +396,8 @@ def _frozen_block(block) -> tuple[Tensor, ...]:
             scale, shift = linear.weight.new_ones(H), linear.weight.new_zeros(H)
         else:
             raise TypeError(f"unexpected norm layer {type(norm).__name__}")
-        out += [scale[:, None], shift[:, None], linear.weight, linear.bias[:, None]]
+        W = linear.weight
+        out += [scale[:, None], shift[:, None], W, W.detach().T.contiguous(), linear.bias[:, None]]
     return tuple(out)
 
 
@@ -550,8 +542,7 @@ class _Problem:
         if obs.x2d is not None and cfg.w_coor > 0:
             # K (R x + t) as (K R) x + K t: one product over the N points instead of two, and no N × 3 sum.
             KR, Kt = obs.K @ g["R_obj"], (obs.K @ g["t_obj"][..., None])[..., 0]
-            uvw = torch.baddbmm(Kt[:, None], obs.x3d, KR.transpose(1, 2))  # = _project's uvw
-            uv = uvw[..., :2] / uvw[..., 2:3].clamp_min(1e-2)
+            uv = _dehomogenise(torch.baddbmm(Kt[:, None], obs.x3d, KR.transpose(1, 2)))
             out["coor"] = (self.coor_w * (uv - obs.x2d).abs()).mean(dim=(1, 2))
         m = model.latent.m
         if cfg.recipe == "paper":

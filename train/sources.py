@@ -314,18 +314,23 @@ def _need_body(spec: str, body, name: str):
         raise ValueError(f"data source {spec!r}: expects a {name} body model, got {body.name!r}")
 
 
+def _mask(path: Path) -> np.ndarray:
+    """(H, W) bool mask (:func:`hoi.datasets.masks.read_mask`); a missing or broken file is a ValueError."""
+    from hoi.datasets.masks import read_mask
+
+    try:
+        return read_mask(path)
+    except (FileNotFoundError, ValueError) as err:
+        raise ValueError(f"cannot read mask {path}: {err}") from None
+
+
 def _visible_ratio(visible: Path | None, full: Path, full_scale: float) -> float:
     """|visible object mask| / |amodal mask| (both > 127), areas at full resolution; 1 without a visible mask."""
-    import cv2
-
     if visible is None:
         return 1.0
-    vis = cv2.imread(str(visible), cv2.IMREAD_GRAYSCALE)
-    ful = cv2.imread(str(full), cv2.IMREAD_GRAYSCALE)
-    if vis is None or ful is None:
-        raise ValueError(f"cannot read mask {visible if vis is None else full}")
-    area = float((ful > 127).sum()) * full_scale**2
-    return float((vis > 127).sum()) / area if area > 0 else 0.0
+    vis, ful = _mask(visible), _mask(full)
+    area = float(ful.sum()) * full_scale**2
+    return float(vis.sum()) / area if area > 0 else 0.0
 
 
 def _unoccluded_ratio(full: Path, person: Path, full_scale: float) -> float:
@@ -333,19 +338,16 @@ def _unoccluded_ratio(full: Path, person: Path, full_scale: float) -> float:
     StackFLOW's visible ratio where a dataset has no visible object mask (InterCap, BEHAVE-Ext; spec §8)."""
     import cv2
 
-    ful = cv2.imread(str(full), cv2.IMREAD_GRAYSCALE)
-    per = cv2.imread(str(person), cv2.IMREAD_GRAYSCALE)
-    if ful is None or per is None:
-        raise ValueError(f"cannot read mask {full if ful is None else person}")
-    if ful.shape != per.shape:  # the amodal mask is stored at 1 / full_scale: nearest upsampling
-        if abs(ful.shape[1] * full_scale - per.shape[1]) > full_scale:
+    obj, per = _mask(full), _mask(person)
+    if obj.shape != per.shape:  # the amodal mask is stored at 1 / full_scale: nearest upsampling
+        if abs(obj.shape[1] * full_scale - per.shape[1]) > full_scale:
             raise ValueError(
-                f"{full}: {ful.shape[::-1]} × {full_scale:g} does not match {person} {per.shape[::-1]}"
+                f"{full}: {obj.shape[::-1]} × {full_scale:g} does not match {person} {per.shape[::-1]}"
             )
-        ful = cv2.resize(ful, (per.shape[1], per.shape[0]), interpolation=cv2.INTER_NEAREST)
-    obj = ful > 127
+        size = (per.shape[1], per.shape[0])
+        obj = cv2.resize(obj.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(bool)
     area = int(obj.sum())
-    return 1.0 - float((obj & (per > 127)).sum()) / area if area > 0 else 0.0
+    return 1.0 - float((obj & per).sum()) / area if area > 0 else 0.0
 
 
 def _camera_sample(spec, role, ann, body, sample_id, person, full, scale, visible, templates, *,

@@ -20,6 +20,7 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
+    "flush_folder",
     "fsync_path",
     "output_path",
 ]
@@ -116,3 +117,39 @@ def atomic_write_text(path: str | Path, text: str, *, encoding: str = "utf-8") -
 def atomic_write_json(path: str | Path, obj: Any, *, indent: int | None = 2) -> None:
     """Serialise ``obj`` as JSON (NaN/inf refused: they are not JSON) and write it atomically."""
     atomic_write_text(path, json.dumps(obj, indent=indent, allow_nan=False) + "\n")
+
+
+@functools.cache
+def _syncfs():
+    """libc's ``syncfs`` (Linux), or None where there is none."""
+    import ctypes
+
+    try:
+        return getattr(ctypes.CDLL(None, use_errno=True), "syncfs", None)
+    except OSError:
+        return None
+
+
+def flush_folder(folder: str | Path, files: list[Path] | None = None) -> None:
+    """Make ``files`` (default: every file directly in ``folder``) and the folder's entries durable.
+
+    On Linux this is one ``syncfs(2)`` of the folder's filesystem: one journal commit for all of the
+    folder's files (e.g. one rendered instance). An ``fsync`` per file costs one commit each (on ext4
+    ~0.35 ms of CPU and ~3 ms of wall per file; ~0.5 ms of CPU for a whole instance of 7 files per view
+    with syncfs), and on a small machine that CPU is taken from the work itself. syncfs also writes back
+    whatever else is dirty on that filesystem, which the kernel would write back within seconds anyway. Elsewhere, or where syncfs
+    reports an error, every file is fsynced, then the folder; a failing fsync raises OSError.
+    """
+    folder = Path(folder)
+    syncfs = _syncfs()
+    if syncfs is not None:
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            if syncfs(fd) == 0:
+                return
+        finally:
+            os.close(fd)
+    for path in sorted(folder.iterdir()) if files is None else files:
+        if path.is_file():
+            fsync_path(path)
+    fsync_path(folder)
