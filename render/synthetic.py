@@ -2,7 +2,9 @@
 
 Stages per instance (each draw uses one ``np.random.Generator`` seeded from (global seed, index)):
 
-1. **Interaction**: an interaction type compatible with the object category (:data:`INTERACTIONS`).
+1. **Interaction**: an interaction type compatible with the object category (:data:`INTERACTIONS`), drawn
+   at random or, with ``balanced``, by index (every pair once in any :attr:`SyntheticGenerator.pairs`
+   consecutive ids).
 2. **Body**: the type's key pose (standing, sitting, crouching, reaching …) plus Gaussian joint
    perturbations, and an adult phenotype (age, weight, height, sex, muscle).
 3. **Fit**: where the pose must match the object (a grip's width, a table's or a seat's height, clearing the
@@ -294,6 +296,11 @@ class SyntheticConfig:
     penetration_tol: NonNegativeFloat = 0.03
     floor_tol: NonNegativeFloat = 0.03  # grounded objects and feet: height above the floor
     dangle_tol: NonNegativeFloat = 0.12  # sitting: the feet may hang this far above the floor
+    # Each instance draws its (interaction, object) pair at random; balanced: instance i takes pair number
+    # i mod P of the P enumerated pairs (INTERACTIONS order, then the interaction's objects), so any P
+    # consecutive ids cover every pair once. A small test set drawn at random can hold one interaction three
+    # times as often as training does (the demo's 12 test instances once had 4 of 12 lift_overhead).
+    balanced: bool = False
     max_draws: PositiveInt = 20
     bisection_steps: NonNegativeInt = 10
     # anny: 0.667 young adult … 1.0 old
@@ -374,6 +381,11 @@ class SyntheticGenerator:
         if not self._pairs:
             raise ValueError(f"no interaction in {cfg.interactions} supports any object in {cfg.objects}")
         self._parts = body.parts.cpu().numpy()
+
+    @property
+    def pairs(self) -> list[tuple[str, str]]:
+        """The (interaction, object) pairs this generator draws from, in the order ``balanced`` cycles."""
+        return [(i.name, o) for i, o in self._pairs]
 
     def template(self, name: str) -> ObjectTemplate:
         return self.templates.get(name)
@@ -651,16 +663,19 @@ class SyntheticGenerator:
         """The instance of this index, and its gate report. Raises GateError after ``max_draws`` rejects."""
         seed = sample_seed(self.seed, index)
         rng = np.random.default_rng(seed)
+        pair = self._pairs[index % len(self._pairs)] if self.cfg.balanced else None
         for draw in range(self.cfg.max_draws):
-            inst, report = self._draw(rng, f"{index:06d}", seed)
+            inst, report = self._draw(rng, f"{index:06d}", seed, pair)
             report["draw"] = draw
             if inst is not None:
                 return inst, report
         raise GateError(f"instance {index}: no draw passed the gates in {self.cfg.max_draws} tries")
 
-    def _draw(self, rng: np.random.Generator, instance_id: str, seed: int) -> tuple[HOIInstance | None, dict]:
+    def _draw(
+        self, rng: np.random.Generator, instance_id: str, seed: int, pair: tuple | None = None
+    ) -> tuple[HOIInstance | None, dict]:
         cfg = self.cfg
-        inter, obj_name = self._pairs[rng.integers(len(self._pairs))]
+        inter, obj_name = pair if pair is not None else self._pairs[rng.integers(len(self._pairs))]
         variant, offsets = inter.variants[rng.integers(len(inter.variants))]
         obj = self.template(obj_name)
         shape = self._sample_shape(rng)

@@ -4,6 +4,8 @@ all vertices, not the generator's prefiltered ones); determinism; rejection and 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -106,6 +108,24 @@ def test_generation_depends_only_on_seed_and_index(body):
             assert np.array_equal(getattr(ia, field), getattr(ib, field)), field
     other, _ = SyntheticGenerator(body, seed=5).generate(2)
     assert not np.array_equal(other.pose, a.generate(2)[0].pose)
+
+
+def test_balanced_draws_cover_every_pair_once_per_cycle(body):
+    # The demo's three objects; ids from an offset that is not a multiple of the cycle.
+    cfg = SyntheticConfig(objects=("boxsmall", "basketball", "chair"), balanced=True)
+    gen = SyntheticGenerator(body, cfg, seed=2)
+    expected = {(i.name, o) for i in INTERACTIONS for o in i.objects if o in cfg.objects}
+    assert set(gen.pairs) == expected and len(gen.pairs) == len(expected) == 8
+    first = 500_003
+    got = [(inst.interaction, inst.object_name) for inst in (gen.generate(i)[0] for i in range(first, first + 8))]
+    assert sorted(got) == sorted(expected)  # each pair exactly once
+    assert got == [gen.pairs[i % 8] for i in range(first, first + 8)]
+    # The rest of the draw is still (seed, index)'s, and the random default draws the pair itself.
+    again, _ = SyntheticGenerator(body, cfg, seed=2).generate(first)
+    assert np.array_equal(again.pose, gen.generate(first)[0].pose)
+    free = SyntheticGenerator(body, replace(cfg, balanced=False), seed=2)
+    random_pairs = [(inst.interaction, inst.object_name) for inst in (free.generate(i)[0] for i in range(first, first + 8))]
+    assert len(set(random_pairs)) < len(expected)  # seed 2 repeats a pair in these 8 (checked): not a cycle
 
 
 def test_rejected_draws_are_redrawn_and_impossible_gates_fail_clearly(body):

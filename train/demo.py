@@ -99,12 +99,15 @@ class DemoConfig:
     body: str = "anny"
     # captured sets: the fixed rig, path-traced
     train_instances: PositiveInt = 40
-    test_instances: PositiveInt = 12
+    test_instances: PositiveInt = 16
     train_seed: Seed = 1
     test_seed: Seed = 2
     test_first_instance: NonNegativeInt = 500_000  # test ids start here; train ids are 0 … n_train-1
     # objects of both captured sets (render.synthetic); few, so each gets enough train instances
     objects: tuple[str, ...] = ("boxsmall", "basketball", "chair")
+    # every (interaction, object) pair equally often in each captured set (render.synthetic ``balanced``):
+    # drawn at random, 12 test instances held 4 lift_overhead and no sit, against 4 and 8 of 40 in training
+    balanced: bool = True
     resolution: Annotated[tuple[int, int], Check(_side_ok, "two sides in 16..4096")] = (512, 384)
     pathtrace_spp: PositiveInt = 16
     # augmented set: free-viewport raster renders of the captured train instances
@@ -119,7 +122,7 @@ class DemoConfig:
     train_overrides: tuple[str, ...] = ()
     # evaluation on the captured test set
     eval_limit: PositiveInt | None = None  # test views per recipe; None = all
-    eval_batch: PositiveInt = 48
+    eval_batch: PositiveInt = 64
     postopt_steps: PositiveInt = 150  # per stage, every optimised recipe
     postopt_overrides: tuple[str, ...] = ("lr=0.05", "w_offset=10")  # chosen on a validation set (setup_note)
     chamfer_samples: PositiveInt = 5000
@@ -178,7 +181,7 @@ def _render_config(cfg: DemoConfig, which: str):
                 "cameras.mode=rig", f"seed={cfg.test_seed if test else cfg.train_seed}",
                 f"instances={cfg.test_instances if test else cfg.train_instances}",
                 f"first_instance={cfg.test_first_instance if test else 0}",
-                f"synthetic.objects={list(cfg.objects)}"]  # fmt: skip
+                f"synthetic.objects={list(cfg.objects)}", f"synthetic.balanced={str(cfg.balanced).lower()}"]  # fmt: skip
     return load_config(RenderConfig, None, [*common, *over])
 
 

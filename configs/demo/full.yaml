@@ -3,7 +3,8 @@
 # 512×384, 16 spp; a train step (ResNet-18, 128 px, batch 16) ~0.5-0.8 s with loading.
 out: runs/demo
 train_instances: 40          # × 4 rig views, path-traced
-test_instances: 12           # × 4 rig views: 48 test views, ids from test_first_instance, seed test_seed
+balanced: true               # 8 (interaction, object) pairs: 5 train and 2 test instances each
+test_instances: 16           # × 4 rig views: 64 test views, ids from test_first_instance, seed test_seed
 train_seed: 1
 test_seed: 2
 test_first_instance: 500000
@@ -18,7 +19,7 @@ train_steps: 900             # both models, batch 16 (configs/demo/train.yaml)
 aug_ratio: 0.5
 train_overrides: []
 eval_limit: null
-eval_batch: 48               # the whole test set in one post-optimisation batch
+eval_batch: 64               # the whole test set in one post-optimisation batch
 # Post-optimisation: configs/eval/<recipe>.yaml with these on top, for every optimised recipe (the ablations
 # switch terms off from the same weights). The paper's schedule is 2 × 300 steps at lr 0.01; the demo runs
 # 2 × 150 at lr 0.05 (more reach in half the steps), and λ_HO-offset 10 instead of 1 (our offset term is an RMS
