@@ -9,18 +9,19 @@ optimisation (the GT with the object moved by 5 cm and turned by 10°). Every ca
 
 * ``postopt_paper_b32``: ``s_per_image`` of the paper recipe, 150 steps (one stage, no early stop), batch
   32; ``floor_s`` = 150 forward + backward passes of the body model alone at batch 32, per image;
-  ``floor_ratio`` = s_per_image / floor_s (target ≤ 1.5);
+  ``floor_ratio`` = s_per_image / floor_s (target ≤ 1.5); ``float32_grad_s_per_image``: the same with the flows' backward products in float32 (the default
+  ``flow_grad_dtype: auto`` takes bfloat16 on a CPU with native bf16 matmul; ``flow_grad_dtype`` says which);
 * ``postopt_paper_b1``: the same at batch 1; ``speedup`` = its s_per_image / b32's (target ≥ 8);
 * ``postopt_dense_baseline``: the official code's computation (``reference=true``: the whole mesh skinned
   every step, the dense BODY_25 regressor, the flows through their own ``from_noise``) with
   ``offset_form=dense_l1`` (the materialised 3·m·n offsets), batch 1, as ``baseline_s``; ``speedup`` =
-  baseline_s / b32's s_per_image (target ≥ 20);
+  baseline_s / b32's s_per_image (target ≥ 20); ``speedup_float32_grad`` the same against float32 gradients;
 * ``postopt_paper_sil_b32``: the b32 run with the silhouette at 128² in the last 30 steps;
   ``sil_ratio`` = its s_per_image / b32's (target ≤ 4).
 
 Protocol: every case runs in one fresh process with one torch thread (``torch.set_num_threads(1)``), after
-a 2-step warm-up of each; the cases are interleaved (floor, b32, b1, dense, sil, then again) ``repeats``
-times and each keeps its best run, so a load spike hits one run of every case rather than one case. Each
+a 2-step warm-up of each; the cases are interleaved (floor, b32, b32 float32, b1, dense, sil, then again)
+``repeats`` times and each keeps its best run, so a load spike hits one run of every case rather than one case. Each
 run is timed both as process CPU time (``time.process_time``, the primary figure: it is what a busy,
 shared machine distorts least) and wall time; the ratios are given for both (``*_wall``). The start of
 every post-optimisation carries the backbone's features (``init["features"]``, computed untimed, as the
@@ -238,11 +239,13 @@ def _timed(fn) -> tuple[float, float]:
 
 
 def _postopt_case(
-    folder: str, quick, batch: int, offset_form: str, silhouette: bool, reference: bool = False
-):
+    folder: str, quick, batch: int, offset_form: str, silhouette: bool, reference: bool = False,
+    grad_dtype: str = "auto",
+):  # fmt: skip
     """(run(steps) -> PostOptResult, batch) for one post-optimisation case; the features are precomputed."""
     from dataclasses import replace
 
+    from hoi.body.proxy import body_proxy
     from train.evaluate import postopt_config
     from train.postopt import postoptimise
 
@@ -257,12 +260,14 @@ def _postopt_case(
     cfg = postopt_config("paper", silhouette)
     cfg = replace(
         cfg, stages=1, steps=z["steps"], early_stop_rtol=0.0, offset_form=offset_form, reference=reference,
-        silhouette_steps=z["sil_steps"], silhouette_resolution=z["sil_res"],
+        silhouette_steps=z["sil_steps"], silhouette_resolution=z["sil_res"], flow_grad_dtype=grad_dtype,
     )  # fmt: skip
+    # The decimated body is a per-run constant, built once like the evaluator does (train.evaluate).
+    proxy = body_proxy(model.body, cfg.silhouette_body_reduction) if silhouette else None
 
     def run(steps: int | None = None):
         c = cfg if steps is None else replace(cfg, steps=steps, silhouette_steps=min(1, cfg.silhouette_steps))
-        return postoptimise(model, inputs, obs, c, init=init, object_meshes=meshes)
+        return postoptimise(model, inputs, obs, c, init=init, object_meshes=meshes, body_proxy=proxy)
 
     return run
 
@@ -294,6 +299,7 @@ def case_rounds(folder: str, quick, threads: int = 1) -> dict:
     cases = {
         "floor": _floor_case(folder, quick),
         "b32": _postopt_case(folder, quick, B, "factored", False),
+        "b32_f32": _postopt_case(folder, quick, B, "factored", False, grad_dtype="float32"),
         "b1": _postopt_case(folder, quick, 1, "factored", False),
         "dense": _postopt_case(folder, quick, 1, "dense_l1", False, reference=True),
         "sil": _postopt_case(folder, quick, B, "factored", True),
@@ -308,7 +314,7 @@ def case_rounds(folder: str, quick, threads: int = 1) -> dict:
             cpu, wall = _timed(lambda: out.append(run()))  # noqa: B023
             best[name] = [min(best[name][0], cpu), min(best[name][1], wall)]
             last[name] = out[0]
-    batch = {"floor": B, "b32": B, "b1": 1, "dense": 1, "sil": B}
+    batch = {"floor": B, "b32": B, "b32_f32": B, "b1": 1, "dense": 1, "sil": B}
     res = {}
     for name in cases:
         entry = {"s_per_image": best[name][0] / batch[name], "wall_s_per_image": best[name][1] / batch[name]}
@@ -331,7 +337,10 @@ def run_evaluate(quick: bool = False, mode: str | None = None) -> dict:
         prep = run_isolated("bench.evaluate:case_prepare", tmp, mode)
         r = run_isolated("bench.evaluate:case_rounds", tmp, mode)
     load_after = machine_load()
-    floor, b32, b1, dense, sil = (r[k] for k in ("floor", "b32", "b1", "dense", "sil"))
+    floor, b32, b32_f32, b1, dense, sil = (r[k] for k in ("floor", "b32", "b32_f32", "b1", "dense", "sil"))
+    from train.postopt import PostOptConfig, flow_grad_dtype
+
+    grad = str(flow_grad_dtype(PostOptConfig(), _device())).removeprefix("torch.")
     ours, ours_w = b32["s_per_image"], b32["wall_s_per_image"]
     note = (
         f"{mode}: {z['steps']} steps, batch {B}, {z['backbone']}, device "
@@ -344,6 +353,7 @@ def run_evaluate(quick: bool = False, mode: str | None = None) -> dict:
             **b32, "ours_s": ours, "floor_s": floor["s_per_image"],
             "floor_ratio": ours / floor["s_per_image"],
             "floor_ratio_wall": ours_w / floor["wall_s_per_image"], "note": note,
+            "flow_grad_dtype": grad, "float32_grad_s_per_image": b32_f32["s_per_image"],
         },
         "postopt_paper_b1": {
             **b1, "ours_s": b1["s_per_image"], "speedup": b1["s_per_image"] / ours,
@@ -352,6 +362,7 @@ def run_evaluate(quick: bool = False, mode: str | None = None) -> dict:
         "postopt_dense_baseline": {
             **dense, "baseline_s": dense["s_per_image"], "ours_s": ours,
             "speedup": dense["s_per_image"] / ours, "speedup_wall": dense["wall_s_per_image"] / ours_w,
+            "speedup_float32_grad": dense["s_per_image"] / b32_f32["s_per_image"],
         },
         "postopt_paper_sil_b32": {
             **sil, "ours_s": sil["s_per_image"], "sil_ratio": sil["s_per_image"] / ours,

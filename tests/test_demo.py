@@ -168,21 +168,26 @@ def test_demo_refuses_a_folder_with_other_settings(demo_data):
 
 
 def test_recipes_keep_their_switches_over_the_demo_weights():
-    """Each ablation's switch wins over the demo's post-optimisation overrides (full config: w_offset=10)."""
+    """Each ablation's switch wins over the demo's post-optimisation overrides (the full config raises
+    w_offset well above the YAML's 1)."""
     from train.demo import RECIPES, load_demo_config, recipe_postopt_config
+    from train.evaluate import postopt_config
 
     cfg = load_demo_config()
-    assert "w_offset=10" in cfg.postopt_overrides
+    w_off = float(next(o for o in cfg.postopt_overrides if o.startswith("w_offset=")).split("=")[1])
+    assert w_off > 1
     got = {name: recipe_postopt_config(cfg, name) for name in RECIPES}
     assert got["none"] is None
-    assert got["offset_only"].w_coor == 0 and got["offset_only"].w_offset == 10
+    assert got["offset_only"].w_coor == 0 and got["offset_only"].w_offset == w_off
     assert got["2d3d_only"].w_offset == 0 and got["2d3d_only"].w_coor > 0
-    assert got["paper"].w_offset == 10 and got["paper"].w_coor > 0 and not got["paper"].silhouette
-    assert got["paper_silhouette"].silhouette and got["paper_silhouette"].w_offset == 10
-    assert got["release"].recipe == "release"
+    assert got["paper"].w_offset == w_off and got["paper"].w_coor > 0 and not got["paper"].silhouette
+    assert got["paper_silhouette"].silhouette and got["paper_silhouette"].w_offset == w_off
+    release = postopt_config("release")  # its own weights, the demo's steps
+    assert got["release"].recipe == "release" and got["release"].lr == release.lr
+    assert got["release"].w_keypoints == release.w_keypoints
     for name, pcfg in got.items():
         if pcfg is not None:
-            assert pcfg.lr == 0.05 and pcfg.steps == cfg.postopt_steps, name
+            assert pcfg.steps == cfg.postopt_steps and (pcfg.lr == 0.05 or name == "release"), name
 
 
 @pytest.mark.e2e

@@ -330,7 +330,8 @@ def test_fast_flows_gradients_and_sparse_keypoints(setup):
     was_training = model.training
     model.eval()
     try:
-        pr = _Problem(model, setup["batch"], setup["start"]["init"], setup["obs"], postopt_config("paper"))
+        cfg = replace(postopt_config("paper"), flow_grad_dtype="float32")  # bfloat16: the test below
+        pr = _Problem(model, setup["batch"], setup["start"]["init"], setup["obs"], cfg)
         g = torch.Generator().manual_seed(5)
         z_t = pr.vars["z_theta"].detach() + 0.5 * torch.randn(pr.vars["z_theta"].shape, generator=g)
         z_g = pr.vars["z_gamma"].detach() + 0.5 * torch.randn(pr.vars["z_gamma"].shape, generator=g)
@@ -377,7 +378,7 @@ def test_reference_computation_matches_the_fast_one(setup):
     out = {}
     try:
         for reference in (False, True):
-            cfg = replace(postopt_config("paper"), reference=reference)
+            cfg = replace(postopt_config("paper"), reference=reference, flow_grad_dtype="float32")
             pr = _Problem(model, setup["batch"], setup["start"]["init"], setup["obs"], cfg)
             g = pr.geometry(full=False)
             terms = pr.terms(g)
@@ -397,3 +398,45 @@ def test_reference_computation_matches_the_fast_one(setup):
     for key in g_fast:
         cos = torch.nn.functional.cosine_similarity(g_ref[key].flatten(), g_fast[key].flatten(), dim=0)
         assert cos > 0.999, (key, float(cos))
+
+
+def test_bfloat16_flow_gradients_agree_with_float32(setup):
+    """``flow_grad_dtype: bfloat16`` (the flows' backward products in bf16, everything else float32) against
+    float32: the same values, gradients within bf16 rounding, and a whole run that ends where float32's does."""
+    from train.postopt import _Problem, flow_grad_dtype
+
+    model = setup["model"]
+    base = replace(postopt_config("paper"), **NO_POSTERIOR, stages=1, steps=40)
+    assert flow_grad_dtype(replace(base, flow_grad_dtype="float32"), torch.device("cpu")) == torch.float32
+    assert flow_grad_dtype(replace(base, flow_grad_dtype="auto"), torch.device("cuda")) == torch.float32
+    g = torch.Generator().manual_seed(6)
+    was_training = model.training
+    model.eval()
+    out = {}
+    try:
+        for dtype in ("float32", "bfloat16"):
+            pr = _Problem(model, setup["batch"], setup["start"]["init"], setup["obs"],
+                          replace(base, flow_grad_dtype=dtype))  # fmt: skip
+            if not out:  # the same point and projections for both
+                z_t = pr.vars["z_theta"].detach() + 0.5 * torch.randn(pr.vars["z_theta"].shape, generator=g)
+                z_g = pr.vars["z_gamma"].detach() + 0.5 * torch.randn(pr.vars["z_gamma"].shape, generator=g)
+                w_t, w_g = torch.randn(z_t.shape, generator=g), torch.randn(z_g.shape, generator=g)
+            a, b = z_t.clone().requires_grad_(True), z_g.clone().requires_grad_(True)
+            theta = pr.pose_flow.from_noise(a)
+            gamma = pr.offset_flow.from_noise(b, theta)
+            ((w_t * theta).sum() + (w_g * gamma).sum() + gamma.square().sum()).backward()
+            out[dtype] = (theta.detach(), gamma.detach(), a.grad, b.grad)
+    finally:
+        model.train(was_training)
+    (th32, ga32, *g32), (th16, ga16, *g16) = out["float32"], out["bfloat16"]
+    assert torch.equal(th32, th16) and torch.equal(ga32, ga16)  # the forward does not change
+    for a32, a16 in zip(g32, g16):
+        cos = torch.nn.functional.cosine_similarity(a32.flatten(), a16.flatten(), dim=0)
+        assert a32.abs().max() > 1e-3 and 0.999 < cos, float(cos)
+    assert not torch.equal(g32[0], g16[0])  # the bf16 products did run (the tiny flows barely move z_γ's)
+    runs = {d: postoptimise(model, setup["batch"], setup["obs"], replace(base, flow_grad_dtype=d),
+                            init=setup["start"]["init"]) for d in ("float32", "bfloat16")}  # fmt: skip
+    moved = (runs["float32"].params["vertices"] - _initial_params(setup)["vertices"]).norm(dim=-1)
+    gap = (runs["float32"].params["vertices"] - runs["bfloat16"].params["vertices"]).norm(dim=-1)
+    assert float(gap.max()) < 1e-3, float(gap.max())  # < 1 mm after 40 steps
+    assert float(moved.mean()) > 20 * float(gap.mean()), (float(moved.mean()), float(gap.mean()))

@@ -117,14 +117,19 @@ def test_balanced_draws_cover_every_pair_once_per_cycle(body):
     expected = {(i.name, o) for i in INTERACTIONS for o in i.objects if o in cfg.objects}
     assert set(gen.pairs) == expected and len(gen.pairs) == len(expected) == 8
     first = 500_003
-    got = [(inst.interaction, inst.object_name) for inst in (gen.generate(i)[0] for i in range(first, first + 8))]
+    got = [
+        (inst.interaction, inst.object_name) for inst in (gen.generate(i)[0] for i in range(first, first + 8))
+    ]
     assert sorted(got) == sorted(expected)  # each pair exactly once
     assert got == [gen.pairs[i % 8] for i in range(first, first + 8)]
     # The rest of the draw is still (seed, index)'s, and the random default draws the pair itself.
     again, _ = SyntheticGenerator(body, cfg, seed=2).generate(first)
     assert np.array_equal(again.pose, gen.generate(first)[0].pose)
     free = SyntheticGenerator(body, replace(cfg, balanced=False), seed=2)
-    random_pairs = [(inst.interaction, inst.object_name) for inst in (free.generate(i)[0] for i in range(first, first + 8))]
+    random_pairs = [
+        (inst.interaction, inst.object_name)
+        for inst in (free.generate(i)[0] for i in range(first, first + 8))
+    ]
     assert len(set(random_pairs)) < len(expected)  # seed 2 repeats a pair in these 8 (checked): not a cycle
 
 

@@ -124,7 +124,8 @@ class DemoConfig:
     eval_limit: PositiveInt | None = None  # test views per recipe; None = all
     eval_batch: PositiveInt = 64
     postopt_steps: PositiveInt = 150  # per stage, every optimised recipe
-    postopt_overrides: tuple[str, ...] = ("lr=0.05", "w_offset=10")  # chosen on a validation set (setup_note)
+    # chosen on a validation set (setup_note; configs/demo/full.yaml)
+    postopt_overrides: tuple[str, ...] = ("lr=0.05", "w_offset=100", "w_keypoints=3", "w_silhouette=100")
     chamfer_samples: PositiveInt = 5000
     progress: bool = True
 
@@ -313,14 +314,16 @@ def _metric(summary: dict, part: str) -> float | None:
 
 def recipe_postopt_config(cfg: DemoConfig, recipe_name: str):
     """The :class:`train.postopt.PostOptConfig` of one of :data:`RECIPES` (None for ``none``): the recipe's
-    YAML, then the demo's steps and ``postopt_overrides``, then the recipe's own switches, so that an
-    ablation's ``w_offset=0`` survives the demo's weights."""
+    YAML, then the demo's steps and (for the paper recipe and its ablations) ``postopt_overrides``, then the
+    recipe's own switches, so that an ablation's ``w_offset=0`` survives the demo's weights. The release
+    recipe keeps its own weights: the demo's were chosen for the paper recipe's terms."""
     from train.evaluate import postopt_config
 
     recipe, silhouette, extra = RECIPES[recipe_name]
     if recipe == "none":
         return None
-    return postopt_config(recipe, silhouette, [f"steps={cfg.postopt_steps}", *cfg.postopt_overrides, *extra])
+    tuned = cfg.postopt_overrides if recipe == "paper" else ()
+    return postopt_config(recipe, silhouette, [f"steps={cfg.postopt_steps}", *tuned, *extra])
 
 
 def stage_evaluate(cfg: DemoConfig) -> dict:
@@ -379,9 +382,10 @@ def setup_note(cfg: DemoConfig) -> str:
     return (
         f"Post-optimisation: configs/eval/<recipe>.yaml (the paper's weights) with steps={cfg.postopt_steps} per "
         f"stage and {', '.join(cfg.postopt_overrides) or 'nothing'} on top, for every optimised recipe (the "
-        "ablations switch terms off from the same weights). The paper runs 2 × 300 steps at lr 0.01 with "
-        "λ_HO-offset 1; the demo's schedule, learning rate and offset weight were chosen on a validation set "
-        "rendered with its own seed and ids (seed 4, ids from 400000), never on this test set."
+        "ablations switch terms off from the same weights; the release recipe keeps its own). The paper runs "
+        "2 × 300 steps at lr 0.01 with λ_HO-offset 1 and λ_J 0.1; the demo's schedule, learning rate and the "
+        "offset, keypoint and silhouette weights were chosen on a balanced validation set rendered with its own "
+        "seed and ids (seed 4, ids from 400000) with the demo's two models, never on this test set."
     )
 
 

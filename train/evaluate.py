@@ -326,9 +326,10 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
     pending: list[EvalSample] = []
 
     mesh_dir = out / MESH_DIR if out is not None and cfg.save_meshes else None
+    proxy = _silhouette_proxy(model, pcfg)
 
     def flush():
-        for row in _run_batch(model, pending, pcfg, body_faces, cfg, device, mesh_dir):
+        for row in _run_batch(model, pending, pcfg, body_faces, cfg, device, mesh_dir, proxy):
             rows.append(row)
             if rows_path is not None:
                 _append(rows_path, row)
@@ -361,12 +362,15 @@ class _EvalWorker:
         self.templates = self.dataset.templates()
         self.body_faces = self.model.body.faces.cpu().numpy()
         self.mesh_dir = Path(mesh_dir) if mesh_dir else None
+        self.proxy = _silhouette_proxy(self.model, pcfg)
 
     def run(self, ids: list[tuple[str, int]]) -> list[dict]:
         """The rows of one batch (``(instance id, view)`` pairs), as the local loop computes them."""
         m, ds = self.model, self.dataset
         samples = [_suite_sample(ds, self.templates, k, v, m.body, m.object_names, self.cfg) for k, v in ids]
-        return _run_batch(m, samples, self.pcfg, self.body_faces, self.cfg, self.device, self.mesh_dir)
+        return _run_batch(
+            m, samples, self.pcfg, self.body_faces, self.cfg, self.device, self.mesh_dir, self.proxy
+        )
 
 
 class EvalActor(PoolActor):
@@ -453,8 +457,18 @@ def _save_meshes(mesh_dir: Path, s: EvalSample, human, obj, body_faces, K) -> No
     atomic_write_bytes(mesh_file(mesh_dir, s.sample_id), buf.getvalue())
 
 
+def _silhouette_proxy(model, pcfg):
+    """The decimated body the silhouette term draws, built once per run (None: no silhouette, or the full
+    mesh)."""
+    if pcfg is None or not pcfg.silhouette or pcfg.silhouette_body_reduction == 0:
+        return None
+    from hoi.body.proxy import body_proxy
+
+    return body_proxy(model.body, pcfg.silhouette_body_reduction)
+
+
 def _run_batch(
-    model, samples: list[EvalSample], pcfg, body_faces, cfg: EvalConfig, device, mesh_dir=None
+    model, samples: list[EvalSample], pcfg, body_faces, cfg: EvalConfig, device, mesh_dir=None, proxy=None
 ) -> list[dict]:
     B = len(samples)
     batch, obs = _collate(samples, device)
@@ -466,7 +480,7 @@ def _run_batch(
     steps = 0
     if pcfg is not None:
         meshes = {s.object_name: (s.object_vertices, s.object_faces) for s in samples}
-        res = postoptimise(model, batch, obs, pcfg, init=pred, object_meshes=meshes)
+        res = postoptimise(model, batch, obs, pcfg, init=pred, object_meshes=meshes, body_proxy=proxy)
         stages["post"] = res.params
         t_post, t_sil, steps = res.seconds / B, res.seconds_silhouette / B, res.steps
     rows = []

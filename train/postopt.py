@@ -18,8 +18,10 @@ Two recipes, chosen by :attr:`PostOptConfig.recipe`:
 Option ``silhouette``: the differentiable Mitsuba silhouette (:mod:`render.silhouette`) of the current
 human and object meshes against the person and (visible) object masks, mean squared error over the two
 channels, in the last ``silhouette_steps`` steps. The masks and the camera are cropped to the masks' HOI
-box (K adjusted), so a ``silhouette_resolution``² render covers the region of interest. Its gradient
-reaches the body (through the vertices) and the object pose.
+box (K adjusted), so a ``silhouette_resolution``² render covers the region of interest. The body is drawn
+as a decimated proxy of its mesh (``silhouette_body_reduction``: at 128² the outline is the same, and the
+per-step cost falls with the triangles). Its gradient reaches the body (through the vertices) and the object
+pose.
 
 Option ``multi_object`` (spec §11): the batch is one image with one element per object; one shared human
 (element 0's variables broadcast to every element) and one (R_rel, t_rel) per element.
@@ -57,6 +59,7 @@ __all__ = [
     "PostOptResult",
     "coor_weights",
     "crop_camera",
+    "flow_grad_dtype",
     "lambda_coor_exp",
     "postoptimise",
 ]
@@ -99,7 +102,16 @@ class PostOptConfig:
     silhouette_integrator: Literal["direct_projective", "prb_projective"] = "prb_projective"
     silhouette_steps: int = 30  # the last N steps of the last stage (all of it if shorter)
     silhouette_padding: float = 1.1  # crop side = padding · max side of the masks' HOI box
+    # The body the silhouette renders: decimated by this fraction of its faces (hoi.body.proxy; 0 = the
+    # full mesh). At 128² the outlines agree to well under a pixel, and each step's acceleration-structure
+    # build, linear in the triangles, is the bulk of the term's cost.
+    silhouette_body_reduction: float = 0.8
     multi_object: bool = False
+    # dtype of the flows' backward weight products (Wᵀ g of the 1024² residual layers); every forward value and
+    # the loss stay float32. bfloat16 (float32 accumulation) is 3.5x faster per product on CPUs with native
+    # bf16 matmul (AMX / AVX512-BF16) and moves a 150-step result by < 1 mm (tests/test_postopt.py); auto =
+    # bfloat16 on such a CPU, float32 elsewhere (emulated bf16 is slower) and on CUDA.
+    flow_grad_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
     # The official code's computation, for benchmarks and checks: the whole mesh skinned every step, the dense
     # BODY_25 regressor, the flows through their own from_noise. Same results up to float rounding (tested).
     reference: bool = False
@@ -114,6 +126,10 @@ class PostOptConfig:
             )
         if self.coor_weighting not in ("normalised", "exp_clamped", "exp", "raw"):
             raise ValueError(f"postopt.coor_weighting: unknown {self.coor_weighting!r}")
+        if self.flow_grad_dtype not in ("auto", "float32", "bfloat16"):
+            raise ValueError(
+                f"postopt.flow_grad_dtype must be auto, float32 or bfloat16, got {self.flow_grad_dtype!r}"
+            )
         if self.silhouette_integrator not in ("direct_projective", "prb_projective"):
             raise ValueError(
                 f"postopt.silhouette_integrator must be direct_projective or prb_projective, "
@@ -133,6 +149,10 @@ class PostOptConfig:
         bad = set(self.fixed) - set(VARIABLES)
         if bad:
             raise ValueError(f"postopt.fixed: unknown variables {sorted(bad)}; expected some of {VARIABLES}")
+        if not 0.0 <= self.silhouette_body_reduction < 1.0:
+            raise ValueError(
+                f"postopt.silhouette_body_reduction must be in [0, 1), got {self.silhouette_body_reduction}"
+            )
         if not (isinstance(self.silhouette_steps, int) and self.silhouette_steps >= 0):
             raise ValueError(f"postopt.silhouette_steps must be an int ≥ 0, got {self.silhouette_steps!r}")
 
@@ -147,6 +167,28 @@ class PostOptResult:
     steps: int = 0
     seconds: float = 0.0
     seconds_silhouette: float = 0.0  # time the silhouette term added, forward + backward
+
+
+# --- the flows' gradient dtype ---------------------------------------------------------------------------
+
+
+def native_bf16_matmul() -> bool:
+    """Whether this CPU multiplies bfloat16 matrices natively (AMX-BF16 or AVX512-BF16, Linux cpuinfo)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            flags = next((line for line in f if line.startswith("flags")), "").split()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def flow_grad_dtype(cfg: PostOptConfig, device: torch.device) -> torch.dtype:
+    """The dtype of the flows' backward products for ``cfg.flow_grad_dtype`` on ``device``."""
+    if cfg.flow_grad_dtype == "bfloat16":
+        return torch.bfloat16
+    if cfg.flow_grad_dtype == "auto" and device.type == "cpu" and native_bf16_matmul():
+        return torch.bfloat16
+    return torch.float32
 
 
 # --- the adaptive 2D–3D weight ------------------------------------------------------------------------
@@ -272,9 +314,16 @@ class _FrozenContextFlow:
     """
 
     def __init__(
-        self, flow, context0: Tensor, pose_weight: Tensor | None = None, *, fast: bool = True
+        self,
+        flow,
+        context0: Tensor,
+        pose_weight: Tensor | None = None,
+        *,
+        fast: bool = True,
+        grad_dtype: torch.dtype = torch.float32,
     ) -> None:
         self.flow, self.context0, self.pose_weight = flow, context0, pose_weight
+        self.grad_dtype = grad_dtype
         self.fast = False
         if not fast:  # the flow's own from_noise every step (PostOptConfig.reference)
             return
@@ -307,7 +356,7 @@ class _FrozenContextFlow:
             u = torch.addmm(first.bias, self.context0.to(W_c), W_c.T)  # (B, H)
             if self.pose_weight is not None:
                 thetas.append(W_c @ self.pose_weight.to(W_c))  # (H, 132)
-            blocks = [_frozen_block(block) for block in net.blocks]
+            blocks = [_frozen_block(block, self.grad_dtype) for block in net.blocks]
             final = (net.final_layer.weight, net.final_layer.bias[:, None])
             self.steps.append(("coupling", layer, (W_x, u.T.contiguous(), blocks, final)))
             self.hidden = first.weight.shape[0]
@@ -363,8 +412,9 @@ class _FrozenContextFlow:
 class _FrozenLinear(torch.autograd.Function):
     """``W x + b`` for (in, B) activations and a frozen (out, in) W, (out, 1) b; the backward gives x its
     gradient ``Wᵀ g`` from ``W_t``, a contiguous Wᵀ made once per run (:func:`_frozen_block`): at B = 32 on
-    one thread either product then takes about 0.8 ms per 1024² weight streamed from memory, where
-    ``W.t() @ g`` on the stored W takes 1.7 ms."""
+    one thread either product then takes about 0.46 ms per 1024² weight, where ``W.t() @ g`` on the stored W
+    takes 0.65 ms. A bfloat16 ``W_t`` (``flow_grad_dtype``) takes 0.13 ms on a CPU with AMX, with float32
+    accumulation and the result back in float32."""
 
     @staticmethod
     def forward(ctx, x: Tensor, W: Tensor, W_t: Tensor, b: Tensor) -> Tensor:
@@ -373,13 +423,16 @@ class _FrozenLinear(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        return torch.mm(ctx.W_t, grad), None, None, None
+        W_t = ctx.W_t
+        if W_t.dtype == grad.dtype:
+            return torch.mm(W_t, grad), None, None, None
+        return torch.mm(W_t, grad.to(W_t.dtype)).to(grad.dtype), None, None, None
 
 
-def _frozen_block(block) -> tuple[Tensor, ...]:
+def _frozen_block(block, grad_dtype: torch.dtype = torch.float32) -> tuple[Tensor, ...]:
     """A :class:`train.flows.ResidualBlock` in eval mode as column tensors for (H, B) activations:
     (s₁, c₁, W₁, W₁ᵀ, b₁, s₂, c₂, W₂, W₂ᵀ, b₂), each batch norm as ``BN(x) = s x + c`` (H, 1), dropout the
-    identity, Wᵀ a contiguous copy for the backward (held for the run only)."""
+    identity, Wᵀ a contiguous copy in ``grad_dtype`` for the backward (held for the run only)."""
     if block.training:
         raise ValueError("the flow is in training mode: dropout and batch statistics are on")
     out: list[Tensor] = []
@@ -397,7 +450,8 @@ def _frozen_block(block) -> tuple[Tensor, ...]:
         else:
             raise TypeError(f"unexpected norm layer {type(norm).__name__}")
         W = linear.weight
-        out += [scale[:, None], shift[:, None], W, W.detach().T.contiguous(), linear.bias[:, None]]
+        W_t = W.detach().T.to(grad_dtype).contiguous()
+        out += [scale[:, None], shift[:, None], W, W_t, linear.bias[:, None]]
     return tuple(out)
 
 
@@ -459,10 +513,14 @@ class _Problem:
                 )
                 v["z_gamma"], _ = net.offset_flow.to_noise(gamma0, ctx)
                 fast = not cfg.reference
-                self.pose_flow = _FrozenContextFlow(net.pose_flow, self.c[: self.n_body], fast=fast)
-                self.offset_flow = _FrozenContextFlow(
-                    net.offset_flow, self._offset_context_constant(), net.pose_embedding.weight, fast=fast
+                gd = flow_grad_dtype(cfg, self.c.device)
+                self.pose_flow = _FrozenContextFlow(
+                    net.pose_flow, self.c[: self.n_body], fast=fast, grad_dtype=gd
                 )
+                self.offset_flow = _FrozenContextFlow(
+                    net.offset_flow, self._offset_context_constant(), net.pose_embedding.weight, fast=fast,
+                    grad_dtype=gd,
+                )  # fmt: skip
                 self.pose_flow.check(v["z_theta"], self.c[: self.n_body])
                 self.offset_flow.check(v["z_gamma"], ctx, self._expand(theta0[: self.n_body]))
             else:
@@ -577,9 +635,14 @@ class _Silhouette:
     gradient pass while its scene is still built (one acceleration-structure build per element and
     step instead of two), with ``silhouette_spp_grad`` silhouette-edge samples per pixel (default 1;
     the primal keeps ``silhouette_spp``) and ``prb_projective`` at depth 1: measured in README, issue 9.
+    The body is drawn as its decimated proxy (``silhouette_body_reduction``, :mod:`hoi.body.proxy`), whose
+    vertices are fixed linear combinations of the skinned mesh's, so the gradient reaches the body as before.
     """
 
-    def __init__(self, model, obs: Observations, labels: Tensor, object_meshes: dict, cfg: PostOptConfig):
+    def __init__(
+        self, model, obs: Observations, labels: Tensor, object_meshes: dict, cfg: PostOptConfig, proxy=None
+    ):
+        from hoi.body.proxy import body_proxy
         from render.silhouette import SilhouetteConfig, SilhouetteRenderer
 
         self.K, self.target = _mask_targets(obs, cfg)
@@ -593,7 +656,10 @@ class _Silhouette:
             # No emitter sampling at the black surfaces: the cheaper of the two (issue 9)
             integrator=cfg.silhouette_integrator,
         )
-        body_faces = model.body.faces.cpu().numpy()
+        if proxy is None and cfg.silhouette_body_reduction > 0:
+            proxy = body_proxy(model.body, cfg.silhouette_body_reduction)
+        self.proxy = proxy
+        body_faces = proxy.faces if proxy is not None else model.body.faces.cpu().numpy()
         self.groups: dict[int, tuple[Tensor, object, Tensor]] = {}
         for lab in sorted(set(labels.tolist())):
             name = model.object_names[lab]
@@ -615,11 +681,12 @@ class _Silhouette:
         losses: list[Tensor | None] = [None] * B
         images: list[Tensor | None] = [None] * B
         eye, zero = torch.eye(3, device=dev), torch.zeros(3, device=dev)
+        body = g["vertices"] if self.proxy is None else self.proxy.apply(g["vertices"])
         for idx, renderer, T in self.groups.values():
             T = T.to(dev)
             vo = torch.einsum("bij,vj->bvi", g["R_obj"][idx], T) + g["t_obj"][idx, None]
             loss, img = renderer.mse(
-                g["vertices"][idx].float(), vo.float(), self.K[idx], eye, zero, self.target[idx],
+                body[idx].float(), vo.float(), self.K[idx], eye, zero, self.target[idx],
                 seed=step % (2**31),
             )  # fmt: skip
             for k, i in enumerate(idx.tolist()):
@@ -648,6 +715,7 @@ def postoptimise(
     *,
     init: dict[str, Tensor] | None = None,
     object_meshes: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+    body_proxy=None,
 ) -> PostOptResult:
     """Optimise one batch.
 
@@ -660,6 +728,9 @@ def postoptimise(
             optionally ``gamma`` and ``features``, the backbone's c (B, C) for ``batch["image"]``, which
             saves a second backbone pass); None = the network mode (``model.predict(batch)``).
         object_meshes: name → (centred template vertices (V, 3), faces (F, 3)); needed by ``silhouette``.
+        body_proxy: the :class:`hoi.body.proxy.MeshProxy` the silhouette draws the body with (a per-run
+            constant a caller can build once for many batches); None = built from
+            ``silhouette_body_reduction`` (about 1 s for anny).
     Returns:
         :class:`PostOptResult`; ``params`` has the keys of ``predict`` (detached).
     """
@@ -674,7 +745,11 @@ def postoptimise(
         if init is None:
             init = model.predict(batch)
         problem = _Problem(model, batch, init, obs, cfg)
-        sil = _Silhouette(model, obs, problem.labels, object_meshes or {}, cfg) if cfg.silhouette else None
+        sil = (
+            _Silhouette(model, obs, problem.labels, object_meshes or {}, cfg, body_proxy)
+            if cfg.silhouette
+            else None
+        )
         result = _run(problem, sil, cfg)
     finally:
         for p, f in zip(model.parameters(), flags):

@@ -20,12 +20,14 @@ aug_ratio: 0.5
 train_overrides: []
 eval_limit: null
 eval_batch: 64               # the whole test set in one post-optimisation batch
-# Post-optimisation: configs/eval/<recipe>.yaml with these on top, for every optimised recipe (the ablations
-# switch terms off from the same weights). The paper's schedule is 2 × 300 steps at lr 0.01; the demo runs
-# 2 × 150 at lr 0.05 (more reach in half the steps), and λ_HO-offset 10 instead of 1 (our offset term is an RMS
-# in metres against pixel terms: at 1 the 2D–3D term moved the object alone and left the human where it was).
-# Both were chosen on a validation set rendered with its own seed and ids (seed 4, ids from 400000), never on
-# the test set. The silhouette as configs/eval: 128², 4 spp, the last 30 steps.
+# Post-optimisation: configs/eval/<recipe>.yaml with these on top, for the paper recipe and its ablations (the
+# ablations switch terms off from the same weights; the release recipe keeps its own). The paper's schedule is
+# 2 × 300 steps at lr 0.01; the demo runs 2 × 150 at lr 0.05 (more reach in half the steps). Against the paper's
+# weights (λ_coor 1, posteriors 0.1 / 1), λ_HO-offset 100 and λ_J 3: the 2D keypoints hold the person in the image
+# while the offset term carries the PnP-placed object's depth to the person (at λ_J 0.1 the offset prior dragged
+# people by up to 1.5 m off their keypoints). λ_silhouette 100 (the silhouette as configs/eval: 128², 4 spp, the
+# last 30 steps). All chosen on a balanced validation set (16 instances × 4 views, seed 4, ids from 400000) with
+# the demo's two models, never on the test set: README "The demo".
 postopt_steps: 150           # per stage (2 stages)
-postopt_overrides: [lr=0.05, w_offset=10]
+postopt_overrides: [lr=0.05, w_offset=100, w_keypoints=3, w_silhouette=100]
 chamfer_samples: 5000

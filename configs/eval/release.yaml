@@ -20,3 +20,5 @@ silhouette_spp_grad: 1     # edge samples of the gradient pass
 silhouette_integrator: prb_projective
 silhouette_steps: 30
 silhouette_padding: 1.1
+silhouette_body_reduction: 0.8  # the body drawn with ~72 % fewer faces (hoi.body.proxy)
+flow_grad_dtype: auto   # the flows' backward products: bfloat16 where the CPU has it natively (AMX), else float32
