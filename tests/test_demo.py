@@ -206,6 +206,8 @@ def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path):
         "augmented_vs_real_only_smpl",
         "augmented_vs_real_only_object",
         "silhouette_vs_paper_object",
+        "augmented_vs_real_only_smpl_mode",
+        "augmented_vs_real_only_object_mode",
     }
     assert {c["name"] for c in results["comparisons"]} == names
     for c in results["comparisons"]:

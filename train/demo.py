@@ -63,8 +63,9 @@ RECIPES: dict[str, tuple[str, bool, tuple[str, ...]]] = {
     "release": ("release", False, ()),
 }
 MODELS = ("captured", "augmented")  # captured only (baseline) vs captured + augmented (ours)
-# The recipes each model is evaluated with: the baseline model only needs the paper recipe (Table 5).
-MODEL_RECIPES = {"captured": ("paper",), "augmented": tuple(RECIPES)}
+# The recipes each model is evaluated with: the baseline model needs the paper recipe (Table 5) and the
+# network mode (the same comparison before post-optimisation).
+MODEL_RECIPES = {"captured": ("none", "paper"), "augmented": tuple(RECIPES)}
 # name -> (metric part, (baseline model, recipe), (ours model, recipe)); lower is better.
 COMPARISONS: dict[str, tuple[str, tuple[str, str], tuple[str, str]]] = {
     "postopt_vs_none_smpl": ("human", ("augmented", "none"), ("augmented", "paper")),
@@ -74,6 +75,10 @@ COMPARISONS: dict[str, tuple[str, tuple[str, str], tuple[str, str]]] = {
     "augmented_vs_real_only_smpl": ("human", ("captured", "paper"), ("augmented", "paper")),
     "augmented_vs_real_only_object": ("object", ("captured", "paper"), ("augmented", "paper")),
     "silhouette_vs_paper_object": ("object", ("augmented", "paper"), ("augmented", "paper_silhouette")),
+    # Beyond the list: Table 5 at the network mode, before the post-optimisation pulls both models
+    # towards what the observations say.
+    "augmented_vs_real_only_smpl_mode": ("human", ("captured", "none"), ("augmented", "none")),
+    "augmented_vs_real_only_object_mode": ("object", ("captured", "none"), ("augmented", "none")),
 }
 STAGES = (
     "render_train",
