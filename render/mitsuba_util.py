@@ -17,6 +17,7 @@ pixel centres at half-integers, so an OpenCV principal point ``cx`` sits at film
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from types import ModuleType
 from typing import Any
@@ -96,6 +97,23 @@ def mitsuba_modules() -> tuple[ModuleType, ModuleType]:
     import mitsuba as mi
 
     return mi, dr
+
+
+@contextlib.contextmanager
+def one_drjit_thread():
+    """Run the enclosed Mitsuba work on one Dr.Jit thread, then restore the process's thread count.
+
+    With several threads, Mitsuba accumulates samples (a pixel's, or a gradient's scatter into the vertex
+    buffer) with atomic adds whose order varies from run to run, so results differ in the last bits; on one
+    thread they are the same bytes every time. Parallelism comes from worker processes instead.
+    """
+    _, dr = mitsuba_modules()
+    before = dr.thread_count()
+    dr.set_thread_count(1)
+    try:
+        yield
+    finally:
+        dr.set_thread_count(before)
 
 
 def _check_camera(K: np.ndarray, R_wc: np.ndarray, t_wc: np.ndarray, width: int, height: int) -> None:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from render.images import linear_to_srgb, srgb_to_linear
-from render.mitsuba_util import make_mesh, mitsuba_modules, perspective_sensor, shape_id
+from render.mitsuba_util import make_mesh, mitsuba_modules, one_drjit_thread, perspective_sensor, shape_id
 from render.scene import FLOOR_DROP, Camera, Light, MeshLayer, RenderOutput, Scene
 
 __all__ = ["PathTracer", "linear_to_srgb", "srgb_to_linear"]
@@ -148,13 +148,8 @@ class PathTracer:
         loaded the CPU (Mitsuba accumulates each pixel's samples with atomic adds, whose order then varies).
         Worker processes (``--workers N``) use the other cores.
         """
-        _, dr = mitsuba_modules()
-        before = dr.thread_count()
-        dr.set_thread_count(1)
-        try:
+        with one_drjit_thread():
             return self._render(scene, seed)
-        finally:
-            dr.set_thread_count(before)
 
     def _render(self, scene: Scene, seed: int | None) -> RenderOutput:
         scene.validate()

@@ -48,7 +48,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from render.mitsuba_util import make_mesh, mitsuba_modules, perspective_sensor
+from render.mitsuba_util import make_mesh, mitsuba_modules, one_drjit_thread, perspective_sensor
 
 __all__ = ["SilhouetteConfig", "SilhouetteRenderer", "fold_camera", "render_silhouettes"]
 
@@ -196,7 +196,9 @@ class SilhouetteRenderer:
     """Differentiable (person, object) silhouettes of two meshes with fixed topology.
 
     ``faces_person`` (Fp, 3), ``faces_object`` (Fo, 3) int. Mitsuba work starts on the first call, which
-    builds the scene; later calls only update vertex positions and the faces that go to Mitsuba.
+    builds the scene; later calls only update vertex positions and the faces that go to Mitsuba. It runs on
+    one Dr.Jit thread (:func:`render.mitsuba_util.one_drjit_thread`), so images and gradients are the same
+    bytes from run to run (on two threads a demo evaluation's silhouette row moved in the second decimal).
     """
 
     def __init__(self, faces_person: np.ndarray, faces_object: np.ndarray, cfg: SilhouetteConfig) -> None:
@@ -300,7 +302,7 @@ class SilhouetteRenderer:
         """(B, Vp, 3), (B, Vo, 3) canonical-frame vertices → (B, 2, H, W) float32 (no gradient)."""
         mi, dr = mitsuba_modules()
         images = []
-        with dr.suspend_grad():
+        with dr.suspend_grad(), one_drjit_thread():
             for b in range(verts_person.shape[0]):
                 self._set_vertices({"person": verts_person[b], "object": verts_object[b]}, grad=False)
                 img = mi.render(self._scene, seed=self._seeds(seed)[0], spp=self.cfg.spp)
@@ -318,8 +320,11 @@ class SilhouetteRenderer:
                 grads_p.append(torch.zeros(verts_person.shape[1:]))
                 grads_o.append(torch.zeros(verts_object.shape[1:]))
                 continue
-            buffers = self._set_vertices({"person": verts_person[b], "object": verts_object[b]}, grad=True)
-            gp, go = self._element_vjp(buffers, g, seed)
+            with one_drjit_thread():
+                buffers = self._set_vertices(
+                    {"person": verts_person[b], "object": verts_object[b]}, grad=True
+                )
+                gp, go = self._element_vjp(buffers, g, seed)
             grads_p.append(gp)
             grads_o.append(go)
         dev = verts_person.device
@@ -359,6 +364,10 @@ class SilhouetteRenderer:
         gradient pass runs while the scene still holds its vertices, so the acceleration structure (the
         bulk of a call's cost for a ~14k-vertex body) is built once per element instead of twice.
         """
+        with one_drjit_thread():
+            return self._render_mse(verts_person, verts_object, target, seed, grad)
+
+    def _render_mse(self, verts_person, verts_object, target, seed: int, grad: bool):
         mi, dr = mitsuba_modules()
         losses, images, grads_p, grads_o = [], [], [], []
         for b in range(verts_person.shape[0]):

@@ -160,3 +160,52 @@ def test_path_traced_colour_under_load_is_byte_identical(busy_cpu, tmp_path):
         assert busy_cpu.poll() is None, "the load helper died: the test would not be under load"
         digests.add((tmp_path / f"r{i}" / "000006" / "k00_color.jpg").read_bytes())
     assert len(digests) == 1
+
+
+def test_silhouette_loss_and_gradients_are_the_same_bytes_under_load(busy_cpu):
+    """The differentiable silhouette (render.silhouette) gives byte-identical losses, images and vertex
+    gradients from run to run with a busy process beside it, and its Mitsuba calls run on one Dr.Jit thread
+    (the process's count restored)."""
+    import numpy as np
+    import torch
+    import trimesh
+
+    from render.mitsuba_util import mitsuba_modules
+    from render.silhouette import SilhouetteConfig, SilhouetteRenderer
+
+    mi, dr = mitsuba_modules()
+    person = trimesh.creation.icosphere(subdivisions=3, radius=0.4)
+    box = trimesh.creation.box((0.3, 0.3, 0.3))
+    vp = torch.tensor(np.asarray(person.vertices)[None] + [0.0, 0.0, 3.0], dtype=torch.float32)
+    vo = torch.tensor(np.asarray(box.vertices)[None] + [0.35, 0.1, 2.6], dtype=torch.float32)
+    K = torch.tensor([[120.0, 0.0, 47.5], [0.0, 120.0, 47.5], [0.0, 0.0, 1.0]])
+    target = torch.zeros(1, 2, 96, 96)
+    target[:, 0, 30:70, 25:65] = 1.0
+    cfg = SilhouetteConfig(width=96, height=96, spp=8, spp_grad=2, integrator="prb_projective")
+    before = dr.thread_count()
+    dr.set_thread_count(2)
+    seen = []
+    real = mi.render
+
+    def spy(*args, **kwargs):
+        seen.append(dr.thread_count())
+        return real(*args, **kwargs)
+
+    try:
+        runs = []
+        for _ in range(3):
+            a, b = vp.clone().requires_grad_(True), vo.clone().requires_grad_(True)
+            renderer = SilhouetteRenderer(person.faces, box.faces, cfg)
+            mi.render = spy
+            try:
+                loss, img = renderer.mse(a, b, K, torch.eye(3), torch.zeros(3), target, seed=5)
+                loss.sum().backward()
+            finally:
+                mi.render = real
+            runs.append((loss.detach().numpy().tobytes(), img.numpy().tobytes(), a.grad.numpy().tobytes(),
+                         b.grad.numpy().tobytes()))  # fmt: skip
+        assert dr.thread_count() == 2 and seen and set(seen) == {1}
+    finally:
+        dr.set_thread_count(before)
+    assert runs[0] == runs[1] == runs[2]
+    assert np.abs(np.frombuffer(runs[0][2], np.float32)).max() > 0  # a real gradient, not all zeros
