@@ -314,19 +314,19 @@ class SilhouetteRenderer:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Vector-Jacobian product: (B, 2, H, W) image gradient → gradients of the two vertex tensors."""
         grads_p, grads_o = [], []
-        for b in range(verts_person.shape[0]):
-            g = grad_image[b].detach().to("cpu", torch.float32)
-            if not torch.any(g != 0):
-                grads_p.append(torch.zeros(verts_person.shape[1:]))
-                grads_o.append(torch.zeros(verts_object.shape[1:]))
-                continue
-            with one_drjit_thread():
+        with one_drjit_thread():
+            for b in range(verts_person.shape[0]):
+                g = grad_image[b].detach().to("cpu", torch.float32)
+                if not torch.any(g != 0):
+                    grads_p.append(torch.zeros(verts_person.shape[1:]))
+                    grads_o.append(torch.zeros(verts_object.shape[1:]))
+                    continue
                 buffers = self._set_vertices(
                     {"person": verts_person[b], "object": verts_object[b]}, grad=True
                 )
                 gp, go = self._element_vjp(buffers, g, seed)
-            grads_p.append(gp)
-            grads_o.append(go)
+                grads_p.append(gp)
+                grads_o.append(go)
         dev = verts_person.device
         return torch.stack(grads_p).to(dev), torch.stack(grads_o).to(dev)
 
