@@ -11,6 +11,7 @@ with two workers under load, and compares every file, colour included; on the ol
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from dataclasses import replace
@@ -209,3 +210,62 @@ def test_silhouette_loss_and_gradients_are_the_same_bytes_under_load(busy_cpu):
         dr.set_thread_count(before)
     assert runs[0] == runs[1] == runs[2]
     assert np.abs(np.frombuffer(runs[0][2], np.float32)).max() > 0  # a real gradient, not all zeros
+
+
+def _digest_weights(checkpoint: Path) -> bytes:
+    import hashlib
+
+    import torch
+
+    from train.trainer import load_checkpoint
+
+    state = load_checkpoint(checkpoint)["model"]
+    h = hashlib.sha256()
+    for name in sorted(state):
+        h.update(
+            name.encode() + state[name].detach().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
+        )
+    return h.digest()
+
+
+# ~30 s on a free 2-core machine: renders a tiny set and trains it three times
+def test_mixed_training_on_single_threaded_workers_is_the_same_bytes_under_load(busy_cpu, tmp_path):
+    """StackFLOW trained on a real + augmented mix (the demo's augmented model) on train.workers' one-thread
+    processes, two side by side with a busy process beside them, gives bit-identical weights; so does a
+    third run alone. (With two intra-op threads the demo's augmented model once parted at step 555.)"""
+    from render.pipeline import RenderConfig, render_dataset
+    from train.cli import train_main
+    from train.pca import PcaConfig, run_pca
+    from train.trainer import load_checkpoint
+    from train.workers import run_jobs
+
+    data = tmp_path / "set"
+    render_dataset(
+        load_config(
+            RenderConfig,
+            None,
+            [f"out={data}", "instances=2", "views=3", "resolution=[96,72]", "contact_sheet=false", "seed=3"],
+        ),
+        progress=False,
+    )
+    run_pca(PcaConfig(data=f"suite:{data}", out=tmp_path / "latent.safetensors", test_fraction=0.0))
+    config = Path(__file__).parent.parent / "configs" / "train" / "cpu_tiny.yaml"
+    sources = [f"real=suite:{data}", f"augmented=suite:{data}"]
+    overrides = [
+        f"latent={tmp_path / 'latent.safetensors'}",
+        "data.test_fraction=0.0",
+        "data.aug_ratio=0.5",
+        "trainer.max_steps=6",
+        "trainer.max_epochs=100",
+        "trainer.drop_lr_at=null",
+        "trainer.val_every=0",
+    ]
+    job = lambda name: (train_main, (config, sources, tmp_path / name, False, overrides))  # noqa: E731
+    runs = run_jobs({"a": job("a"), "b": job("b")})
+    assert busy_cpu.poll() is None, "the load helper died: the test would not be under load"
+    runs |= run_jobs({"c": job("c")})
+    assert {r["threads"] for r in runs.values()} == {1}
+    assert {r["result"].global_step for r in runs.values()} == {6}
+    mix = json.loads(load_checkpoint(tmp_path / "a" / "checkpoints" / "last.pt")["mix"])
+    assert mix["train"]["rule"] == "replace", mix  # really the real + augmented mix
+    assert len({_digest_weights(tmp_path / n / "checkpoints" / "last.pt") for n in "abc"}) == 1

@@ -15,10 +15,10 @@ inside (the renderer skips finished instances, the trainer resumes from ``last.p
 
 1. ``render_train``, ``render_test``, ``render_augmented``;
 2. ``latent``: the latent spaces from the captured train instances (ids recorded in ``OUT/latent.json``);
-3. ``train_captured``, ``train_augmented``: two models, same steps, captured only vs captured + augmented
-   (the release's per-sample replacement, ``aug_ratio``);
+3. ``train``: two models, same steps, captured only vs captured + augmented (the release's per-sample
+   replacement, ``aug_ratio``), side by side on one thread each (:mod:`train.workers`: bit-reproducible);
 4. ``evaluate``: both models on the captured test set with simulated observations, per recipe
-   (:data:`RECIPES`);
+   (:data:`RECIPES`), the runs again on single-threaded workers;
 5. ``report``: ``OUT/report.html`` (the evaluator's report, summary on top) and ``OUT/results.json``.
 
 ``OUT/demo_config.json`` records the settings; a re-run with other settings stops, naming the keys.
@@ -85,8 +85,7 @@ STAGES = (
     "render_test",
     "render_augmented",
     "latent",
-    "train_captured",
-    "train_augmented",
+    "train",
     "evaluate",
     "report",
 )
@@ -265,7 +264,8 @@ def train_data_specs(cfg: DemoConfig, name: str) -> list[str]:
     return data
 
 
-def _train(cfg: DemoConfig, name: str) -> dict:
+def train_one(cfg: DemoConfig, name: str) -> dict:
+    """Train (or resume) model ``name``; run in a single-threaded worker by :func:`stage_train`."""
     from train.cli import train_main
     from train.run_dir import RunDir
 
@@ -278,7 +278,7 @@ def _train(cfg: DemoConfig, name: str) -> dict:
         f"trainer.max_steps={cfg.train_steps}",
         "trainer.max_epochs=100000",  # the step count decides, equal for both models
         f"data.aug_ratio={cfg.aug_ratio}",
-        f"trainer.progress={str(cfg.progress).lower()}",
+        "trainer.progress=false",  # two trainers side by side: the stage shows one bar for both
         *cfg.train_overrides,
     ]
     resume = RunDir(run).last_checkpoint.is_file()
@@ -299,12 +299,57 @@ def _train(cfg: DemoConfig, name: str) -> dict:
     }
 
 
-def stage_train_captured(cfg: DemoConfig) -> dict:
-    return _train(cfg, "captured")
+def _logged_step(log: Path) -> int:
+    """The last step a trainer's ``log.jsonl`` records (0 before its first line)."""
+    try:
+        with open(log, "rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 65536))
+            lines = f.read().splitlines()
+    except FileNotFoundError:
+        return 0
+    for line in reversed(lines):
+        try:
+            return int(json.loads(line).get("step", 0))
+        except ValueError:  # a line being written, or the tail's cut first line
+            continue
+    return 0
 
 
-def stage_train_augmented(cfg: DemoConfig) -> dict:
-    return _train(cfg, "augmented")
+def _bar(total: float, unit: str, desc: str):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, unit=unit, desc=desc, dynamic_ncols=True, leave=False)
+
+
+def _job_records(jobs: dict) -> dict:
+    """:func:`train.workers.run_jobs`' records, flattened: the result plus its worker's cost."""
+    return {k: {**v["result"], "worker": {n: v[n] for n in ("seconds", "cpu_s", "peak_rss_mb", "threads")}}
+            for k, v in jobs.items()}  # fmt: skip
+
+
+def stage_train(cfg: DemoConfig) -> dict:
+    """Both models side by side, each on one core with one thread (:mod:`train.workers`: same bytes every
+    run, and more steps per second than one process with two threads); one progress bar for both."""
+    from train.workers import run_jobs
+
+    p = demo_paths(cfg)
+    logs = [p["runs"] / name / "log.jsonl" for name in MODELS]
+    bar = _bar(len(MODELS) * cfg.train_steps, "step", "train both models") if cfg.progress else None
+
+    def poll(_finished):
+        if bar is not None:
+            bar.update(sum(_logged_step(log) for log in logs) - bar.n)
+
+    try:
+        jobs = run_jobs({name: (train_one, (cfg, name)) for name in MODELS}, poll=poll)
+    finally:
+        if bar is not None:
+            bar.close()
+    for name, job in jobs.items():
+        _say(
+            f"train {name}: {job['result']['steps']} steps in {job['seconds']:.0f} s on {job['threads']} thread"
+        )
+    return _job_records(jobs)
 
 
 # --- stage 4: evaluation --------------------------------------------------------------------------------
@@ -331,40 +376,67 @@ def recipe_postopt_config(cfg: DemoConfig, recipe_name: str):
     return postopt_config(recipe, silhouette, [f"steps={cfg.postopt_steps}", *tuned, *extra])
 
 
-def stage_evaluate(cfg: DemoConfig) -> dict:
-    """Each model on the captured test set, simulated observations, one folder per (model, recipe)."""
+def evaluate_one(cfg: DemoConfig, name: str, recipe_name: str) -> dict:
+    """Model ``name`` on the captured test set with one recipe, into ``OUT/eval/<name>/<recipe>`` (resumable
+    from its ``samples.jsonl``); run in a single-threaded worker by :func:`stage_evaluate`."""
     from hoi.datasets.suite import SuiteDataset
     from train.evaluate import EvalConfig, evaluate, load_model
 
     p = demo_paths(cfg)
-    out: dict = {}
+    model, run_cfg = load_model(p["runs"] / name / "checkpoints" / "last.pt")
     test_objects = {e.get("object") for e in SuiteDataset(p["captured_test"]).entries.values()}
-    for name in MODELS:
-        model, run_cfg = load_model(p["runs"] / name / "checkpoints" / "last.pt")
-        if test_objects - set(model.object_names):
-            raise ValueError(
-                f"{p['captured_test']}: test objects {sorted(test_objects - set(model.object_names))} have no "
-                f"training instance (the latent space has {list(model.object_names)}); raise train_instances"
-            )
-        crop = run_cfg.data.crop
-        for recipe_name in MODEL_RECIPES[name]:
-            recipe, silhouette, _ = RECIPES[recipe_name]
-            pcfg = recipe_postopt_config(cfg, recipe_name)
-            ecfg = EvalConfig(
-                recipe=recipe, silhouette=silhouette, observations="simulated", postopt=pcfg,
-                batch_size=cfg.eval_batch, limit=cfg.eval_limit, crop_size=crop.size, crop_padding=crop.padding,
-                release_normalisation=crop.release_normalisation, chamfer_samples=cfg.chamfer_samples,
-            )  # fmt: skip
-            _say(f"evaluate {name} / {recipe_name}")
-            t0 = time.perf_counter()
-            summary = evaluate(model, p["captured_test"], ecfg, out=p["eval"] / name / recipe_name)
-            out[f"{name}/{recipe_name}"] = {
-                "samples": summary["samples"],
-                "human_cm": _metric(summary, "human"),
-                "object_cm": _metric(summary, "object"),
-                "seconds": time.perf_counter() - t0,
-            }
-    return out
+    if test_objects - set(model.object_names):
+        raise ValueError(
+            f"{p['captured_test']}: test objects {sorted(test_objects - set(model.object_names))} have no "
+            f"training instance (the latent space has {list(model.object_names)}); raise train_instances"
+        )
+    crop = run_cfg.data.crop
+    recipe, silhouette, _ = RECIPES[recipe_name]
+    ecfg = EvalConfig(
+        recipe=recipe, silhouette=silhouette, observations="simulated", postopt=recipe_postopt_config(cfg, recipe_name),
+        batch_size=cfg.eval_batch, limit=cfg.eval_limit, crop_size=crop.size, crop_padding=crop.padding,
+        release_normalisation=crop.release_normalisation, chamfer_samples=cfg.chamfer_samples,
+    )  # fmt: skip
+    summary = evaluate(model, p["captured_test"], ecfg, out=p["eval"] / name / recipe_name)
+    return {
+        "samples": summary["samples"],
+        "human_cm": _metric(summary, "human"),
+        "object_cm": _metric(summary, "object"),
+    }
+
+
+# Relative cost of a recipe's evaluation, to hand the longest runs out first (the silhouette's late stage
+# costs about 4× the paper recipe; the network mode almost nothing).
+RECIPE_COST = {
+    "paper_silhouette": 4.0,
+    "release": 1.5,
+    "paper": 1.0,
+    "offset_only": 1.0,
+    "2d3d_only": 1.0,
+    "none": 0.1,
+}
+
+
+def stage_evaluate(cfg: DemoConfig) -> dict:
+    """Each model on the captured test set, simulated observations, one folder per (model, recipe): the
+    runs on two single-threaded workers (:mod:`train.workers`), longest first."""
+    from train.workers import run_jobs
+
+    runs = sorted(((n, r) for n in MODELS for r in MODEL_RECIPES[n]), key=lambda nr: -RECIPE_COST[nr[1]])
+    bar = _bar(len(runs), "run", "evaluate") if cfg.progress else None
+
+    def poll(finished):
+        if bar is not None:
+            bar.update(len(finished) - bar.n)
+
+    try:
+        jobs = run_jobs({f"{n}/{r}": (evaluate_one, (cfg, n, r)) for n, r in runs}, poll=poll)
+    finally:
+        if bar is not None:
+            bar.close()
+    for key, job in jobs.items():
+        _say(f"evaluate {key}: {job['result']['samples']} views in {job['seconds']:.0f} s")
+    return {key: {**rec, "seconds": rec["worker"]["seconds"]} for key, rec in _job_records(jobs).items()}
 
 
 # --- stage 5: report ------------------------------------------------------------------------------------
@@ -492,8 +564,7 @@ STAGE_FUNCTIONS: dict[str, Callable[[DemoConfig], dict]] = {
     "render_test": stage_render_test,
     "render_augmented": stage_render_augmented,
     "latent": stage_latent,
-    "train_captured": stage_train_captured,
-    "train_augmented": stage_train_augmented,
+    "train": stage_train,
     "evaluate": stage_evaluate,
 }
 
