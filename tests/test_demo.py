@@ -235,3 +235,25 @@ def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path):
     # A second run resumes: every stage is skipped and the results are the same.
     again = run_demo(load_demo_config(quick=True, overrides=[f"out={out}"]))
     assert again["comparisons"] == results["comparisons"]
+
+
+def test_paired_difference_is_the_mean_and_standard_error_of_per_view_differences():
+    """Against numpy on made-up rows: only views both runs hold, the stage after post-optimisation where a
+    row has one (else the network mode), ours − baseline."""
+    from train.demo import paired_difference
+
+    rng = np.random.default_rng(0)
+    base, ours, want = {}, {}, []
+    for i in range(40):
+        a, b = rng.uniform(2, 20, 2)
+        base[f"v{i}"] = {"init": {"hoi": {"object": 99.0}}, "post": {"hoi": {"object": a}}}
+        ours[f"v{i}"] = {"init": {"hoi": {"object": b}}}  # the network mode only (recipe none)
+        want.append(b - a)
+    base["only_base"] = {"init": {"hoi": {"object": 1.0}}}
+    got = paired_difference(base, ours, "object")
+    want = np.array(want)
+    assert got["n"] == 40
+    assert got["mean"] == pytest.approx(want.mean())
+    assert got["se"] == pytest.approx(want.std(ddof=1) / np.sqrt(40))
+    assert got["ours_better"] == pytest.approx((want < 0).mean())
+    assert paired_difference({}, ours, "object") is None

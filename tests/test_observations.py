@@ -162,6 +162,30 @@ def test_simulated_outliers_and_keypoints(dataset):
     assert np.abs(kp[seen, :2] - ann.body25_2d[seen]).std() > 0.3
 
 
+def test_smooth_coordinate_error_has_its_rms_and_correlation(dataset):
+    """coord_smooth_m adds a field of that RMS per axis whose neighbouring cells agree (white noise's would
+    not), only to the cells that are not outliers, and leaves every other draw as it was."""
+    from train.observations import smooth_field
+
+    f = smooth_field(np.random.default_rng(0), GRID_SIZE, 8.0, 0.02)
+    assert f.shape == (GRID_SIZE, GRID_SIZE, 3) and np.sqrt(np.mean(f**2)) == pytest.approx(0.02)
+    d = f - f.mean(axis=(0, 1))
+    rho = np.sum(d[:, 1:] * d[:, :-1]) / np.sqrt(np.sum(d[:, 1:] ** 2) * np.sum(d[:, :-1] ** 2))
+    assert rho > 0.95  # σ = 8 cells: neighbours nearly equal
+    key = dataset.instance_ids()[0]
+    base = replace(EXACT, outlier_fraction=0.2)
+    plain = simulated_observations(dataset, key, 0, base)
+    smooth = simulated_observations(dataset, key, 0, replace(base, coord_smooth_m=0.02))
+    assert torch.equal(plain.x2d, smooth.x2d) and torch.equal(plain.w2d, smooth.w2d)
+    assert torch.equal(plain.keypoints, smooth.keypoints)
+    on = plain.w2d[0, :, 0] > 0
+    moved = (smooth.x3d[0] - plain.x3d[0]).norm(dim=1)
+    assert (moved[~on] == 0).all()
+    share = (moved[on] > 0).float().mean()  # the outliers keep their uniform draw
+    assert 0.7 < share < 0.9
+    assert 0.005 < moved[on][moved[on] > 0].median() < 0.1
+
+
 def test_simulated_masks_flip_only_boundary_pixels():
     mask = np.zeros((40, 50), bool)
     mask[10:30, 15:35] = True

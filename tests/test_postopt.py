@@ -440,3 +440,48 @@ def test_bfloat16_flow_gradients_agree_with_float32(setup):
     gap = (runs["float32"].params["vertices"] - runs["bfloat16"].params["vertices"]).norm(dim=-1)
     assert float(gap.max()) < 1e-3, float(gap.max())  # < 1 mm after 40 steps
     assert float(moved.mean()) > 20 * float(gap.mean()), (float(moved.mean()), float(gap.mean()))
+
+
+def test_fused_reprojection_term_matches_autograd_and_finite_differences():
+    """The 2D–3D term's one-pass forward / backward (train.postopt._WeightedReprojectionL1) on the
+    weighted points only (_nonzero_first) equals the autograd form over the whole grid, value and gradient,
+    points behind the camera (clamped depth) included; and its gradient passes a finite-difference check."""
+    from train.postopt import _dehomogenise, _nonzero_first, _WeightedReprojectionL1
+
+    g = torch.Generator().manual_seed(0)
+    B, N = 3, 200
+    KR = (
+        torch.randn(B, 3, 3, generator=g, dtype=torch.float64) * 0.3 + torch.eye(3, dtype=torch.float64) * 500
+    )
+    KR[:, 2] = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64) + 0.05 * torch.randn(
+        B, 3, generator=g, dtype=torch.float64
+    )
+    Kt = torch.randn(B, 3, generator=g, dtype=torch.float64) * 5
+    Kt[:, 2] = 2.5
+    x3d = torch.randn(B, N, 3, generator=g, dtype=torch.float64) * 0.3
+    x3d[0, :5, 2] = -60.0  # behind the camera: depth clamped, no depth gradient
+    x2d = torch.randn(B, N, 2, generator=g, dtype=torch.float64) * 50
+    w = torch.rand(B, N, 2, generator=g, dtype=torch.float64)
+    w[torch.rand(B, N, generator=g) < 0.6] = 0.0  # most of the grid off the object
+    w[2] = 0.0
+    w[2, 7] = 1.0  # one weighted point in the last element
+
+    def reference(KR, Kt):
+        uv = _dehomogenise(torch.baddbmm(Kt[:, None], x3d, KR.transpose(1, 2)))
+        return (w * (uv - x2d).abs()).mean(dim=(1, 2))
+
+    pts = _nonzero_first(x3d, x2d, w)
+    assert pts[0].shape[1] == int((w != 0).any(-1).sum(1).max()) < N
+    a = [KR.clone().requires_grad_(True), Kt.clone().requires_grad_(True)]
+    b = [KR.clone().requires_grad_(True), Kt.clone().requires_grad_(True)]
+    ours, ref = _WeightedReprojectionL1.apply(*a, *pts, N), reference(*b)
+    coeff = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+    (ours * coeff).sum().backward()
+    (ref * coeff).sum().backward()
+    assert torch.allclose(ours, ref, rtol=1e-12, atol=1e-12)
+    for x, y in zip(a, b):
+        assert torch.allclose(x.grad, y.grad, rtol=1e-10, atol=1e-12)
+    assert torch.autograd.gradcheck(
+        lambda KR, Kt: _WeightedReprojectionL1.apply(KR, Kt, *pts, N),
+        (KR.clone().requires_grad_(True), Kt.clone().requires_grad_(True)),
+    )

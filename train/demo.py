@@ -454,6 +454,42 @@ def comparisons(evaluations: dict) -> list[dict]:
     return rows
 
 
+def paired_difference(base_rows: dict, ours_rows: dict, part: str) -> dict | None:
+    """Per test view, ours − baseline of the HOI-aligned ``part`` Chamfer (cm) at each run's reported stage
+    (after post-optimisation, else the network mode): ``{"mean", "se", "n", "ours_better"}`` over the views
+    both runs hold, or None without any. The means of a comparison can differ by less than the views' spread;
+    this says by how many standard errors."""
+    import math
+
+    def value(row: dict) -> float:
+        return float((row.get("post") or row["init"])["hoi"][part])
+
+    keys = sorted(set(base_rows) & set(ours_rows))
+    d = [value(ours_rows[k]) - value(base_rows[k]) for k in keys]
+    if not d:
+        return None
+    mean = sum(d) / len(d)
+    var = sum((x - mean) ** 2 for x in d) / (len(d) - 1) if len(d) > 1 else float("nan")
+    return {
+        "mean": mean,
+        "se": math.sqrt(var / len(d)),
+        "n": len(d),
+        "ours_better": sum(x < 0 for x in d) / len(d),
+    }
+
+
+def with_paired_differences(comp: list[dict], eval_dir: Path) -> list[dict]:
+    """Each comparison with its ``paired`` difference (:func:`paired_difference`) from the runs' rows."""
+    from train.evaluate import SAMPLES_FILE, read_rows
+
+    out = []
+    for c in comp:
+        part, base, ours = COMPARISONS[c["name"]]
+        rows = [read_rows(eval_dir / model / recipe / SAMPLES_FILE) for model, recipe in (base, ours)]
+        out.append({**c, "paired": paired_difference(*rows, part)})
+    return out
+
+
 def setup_note(cfg: DemoConfig) -> str:
     """How the evaluation settings were chosen (README "The demo")."""
     return (
@@ -476,8 +512,15 @@ def finding_lines(comp: list[dict]) -> list[str]:
             continue
         change = 100.0 * (o - b) / b if b else float("nan")
         verdict = "holds" if c["holds"] else "does NOT hold"
-        out.append(f"{c['name']} {verdict}: {b:.2f} → {o:.2f} cm ({change:+.1f} %), {c['metric']}.")
+        pd = c.get("paired")
+        paired = (f"; per view {pd['mean']:+.2f} ± {pd['se']:.2f} cm (mean ± standard error over {pd['n']} views, "
+                  f"ours lower in {100 * pd['ours_better']:.0f} %)") if pd else ""  # fmt: skip
+        out.append(f"{c['name']} {verdict}: {b:.2f} → {o:.2f} cm ({change:+.1f} %{paired}), {c['metric']}.")
     return out
+
+
+def _paired_cell(pd: dict | None) -> str:
+    return f"{pd['mean']:+.2f} ± {pd['se']:.2f}" if pd else "–"
 
 
 def stage_report(cfg: DemoConfig, records: dict) -> dict:
@@ -487,11 +530,11 @@ def stage_report(cfg: DemoConfig, records: dict) -> dict:
 
     p = demo_paths(cfg)
     evaluations = records.get("evaluate", {})
-    comp = comparisons(evaluations)
+    comp = with_paired_differences(comparisons(evaluations), p["eval"])
     table = ReportTable(
         title="Findings (mean HOI-aligned Chamfer on the captured test set, cm; lower is better)",
-        columns=("comparison", "baseline", "ours", "holds"),
-        rows=[(c["name"], c["baseline"], c["ours"], c["holds"]) for c in comp],
+        columns=("comparison", "baseline", "ours", "holds", "ours − baseline per view (± s.e.)"),
+        rows=[(c["name"], c["baseline"], c["ours"], c["holds"], _paired_cell(c.get("paired"))) for c in comp],
     )
     recipes = ReportTable(
         title="Every (model, recipe)",
@@ -627,11 +670,12 @@ def run_demo(cfg: DemoConfig, *, stages: tuple[str, ...] = STAGES) -> dict:
 
 
 def _print_table(results: dict) -> None:
-    print(f"{'comparison':34s} {'baseline':>9s} {'ours':>9s}  holds")
+    print(f"{'comparison':34s} {'baseline':>9s} {'ours':>9s}  holds  ours − baseline per view (± s.e.)")
     for c in results["comparisons"]:
         fmt = lambda x: "–" if x is None else f"{x:9.2f}"  # noqa: E731
         print(
-            f"{c['name']:34s} {fmt(c['baseline']):>9s} {fmt(c['ours']):>9s}  {'yes' if c['holds'] else 'NO'}"
+            f"{c['name']:34s} {fmt(c['baseline']):>9s} {fmt(c['ours']):>9s}  {'yes' if c['holds'] else 'NO ':5s}"
+            f"  {_paired_cell(c.get('paired'))}"
         )
     print(f"wall {results['wall_s']:.0f} s, peak RSS {results['peak_rss_mb']:.0f} MB")
 

@@ -206,7 +206,8 @@ class SimulationConfig:
     ``keypoint_dropout``; kept ones get a confidence U(confidence_range) (OpenPose's demo range).
     Grid: 64 × 64 grid over the square crop of side 1.5 · max side of the amodal object box (spec §9.3);
     x3d = the rendered object-coordinate map at the nearest pixel + N(0, coord_noise_m²); a fraction
-    ``outlier_fraction`` of the on-object cells gets a uniform point of the template's box instead;
+    ``outlier_fraction`` of the on-object cells gets a uniform point of the template's box instead, and
+    the others a smooth error field of RMS ``coord_smooth_m`` (:func:`smooth_field`);
     w2d = U(weight_range) per axis on the visible object, 0 off it (and outside the image).
     Masks: boundary pixels (within ``mask_boundary_px`` of the edge) flipped with ``mask_flip``.
     """
@@ -219,6 +220,11 @@ class SimulationConfig:
     grid: bool = True
     coord_noise_m: float = 0.005
     outlier_fraction: float = 0.05
+    # Spatially correlated coordinate error: a smooth random field over the grid (white noise blurred by a
+    # Gaussian of ``coord_smooth_cells`` cells, scaled to an RMS of ``coord_smooth_m`` per axis). A CNN's
+    # coordinate map errs in smooth patches, which a PnP does not average away as it does i.i.d. noise.
+    coord_smooth_m: float = 0.0
+    coord_smooth_cells: float = 8.0
     weight_range: tuple[float, float] = (0.005, 0.05)  # ≈ the demo pickles' on-object w2d scale
     masks: bool = True
     mask_boundary_px: int = 1
@@ -228,7 +234,7 @@ class SimulationConfig:
         for key in ("keypoint_dropout", "outlier_fraction", "mask_flip"):
             if not _prob(getattr(self, key)):
                 raise ValueError(f"observations.{key} must be in [0, 1], got {getattr(self, key)}")
-        for key in ("keypoint_noise_px", "coord_noise_m", "mask_boundary_px"):
+        for key in ("keypoint_noise_px", "coord_noise_m", "coord_smooth_m", "mask_boundary_px"):
             if not _nonneg(getattr(self, key)):
                 raise ValueError(f"observations.{key} must be ≥ 0, got {getattr(self, key)}")
         for key in ("confidence_range", "weight_range"):
@@ -287,7 +293,20 @@ def simulate_grid(
     lo, hi = template_vertices.min(axis=0), template_vertices.max(axis=0)
     x3d[outlier] = rng.uniform(lo, hi, (int(outlier.sum()), 3))
     w2d = rng.uniform(*cfg.weight_range, (len(x2d), 2)) * on[:, None]
+    if cfg.coord_smooth_m > 0:  # drawn last: the draws above do not change with it
+        good = on & ~outlier
+        x3d[good] += smooth_field(rng, GRID_SIZE, cfg.coord_smooth_cells, cfg.coord_smooth_m).reshape(-1, 3)[good]
     return x2d, x3d, w2d
+
+
+def smooth_field(rng: np.random.Generator, size: int, cells: float, rms: float) -> np.ndarray:
+    """(size, size, 3) white noise blurred by a Gaussian of σ = ``cells`` grid cells, then scaled to RMS
+    ``rms`` per axis over the grid (its mean part included: a smooth error is partly a constant offset)."""
+    import cv2
+
+    noise = rng.normal(0.0, 1.0, (size, size, 3)).astype(np.float32)
+    field = cv2.GaussianBlur(noise, (0, 0), sigmaX=cells, borderType=cv2.BORDER_REFLECT).astype(np.float64)
+    return field * (rms / max(float(np.sqrt(np.mean(field**2))), 1e-12))
 
 
 def simulate_mask(mask: np.ndarray, cfg: SimulationConfig, rng: np.random.Generator) -> np.ndarray:

@@ -224,10 +224,54 @@ def coor_weights(w2d: Tensor, cfg: PostOptConfig) -> Tensor:
 # --- geometry ---------------------------------------------------------------------------------------------
 
 
+MIN_DEPTH = 1e-2  # metres: the projection's depth clamp, so a point behind the camera stays finite
+
+
 def _dehomogenise(uvw: Tensor) -> Tensor:
-    """(…, 3) K-projected points → (…, 2) pixels; depth clamped at 1 cm so a point behind the camera stays
-    finite."""
-    return uvw[..., :2] / uvw[..., 2:3].clamp_min(1e-2)
+    """(…, 3) K-projected points → (…, 2) pixels; depth clamped at ``MIN_DEPTH``."""
+    return uvw[..., :2] / uvw[..., 2:3].clamp_min(MIN_DEPTH)
+
+
+class _WeightedReprojectionL1(torch.autograd.Function):
+    """The 2D–3D term per sample, ``Σ w ⊙ |π(KR x + Kt) − x2d| / (2 n)`` over points and both axes, as one
+    forward and one backward pass.
+
+    Autograd's chain (the projection, the depth division, the residual, its weighted absolute value and the
+    mean) keeps five (B, N, ·) intermediates and runs a backward kernel for each; this keeps the pixels, the
+    clamped depths and the weighted signs, and gives the 12 projection parameters their gradient with one
+    (B, 3, N) × (B, N, 3) product. ``n`` is the count the mean divides by (the grid's, when zero-weight
+    points were dropped). Equal to the autograd form up to float reassociation (tests/test_postopt.py).
+    """
+
+    @staticmethod
+    def forward(ctx, KR: Tensor, Kt: Tensor, x3d: Tensor, x2d: Tensor, w: Tensor, n: int) -> Tensor:
+        uvw = torch.baddbmm(Kt[:, None], x3d, KR.transpose(1, 2))  # (B, N, 3)
+        depth = uvw[..., 2:3]
+        clamped = depth.clamp_min(MIN_DEPTH)
+        uv = uvw[..., :2] / clamped
+        r = uv - x2d
+        signed = w * torch.sign(r)
+        ctx.save_for_backward(x3d, uv, clamped, depth >= MIN_DEPTH, signed)
+        ctx.n = n
+        return (w * r.abs()).sum(dim=(1, 2)) / (2 * n)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        x3d, uv, clamped, live, signed = ctx.saved_tensors
+        s = signed * (grad / (2 * ctx.n))[:, None, None]  # ∂/∂uv (B, N, 2)
+        g_z = torch.where(live, -(s * uv).sum(dim=-1, keepdim=True) / clamped, 0.0)
+        g = torch.cat([s / clamped, g_z], dim=-1)  # ∂/∂uvw
+        return torch.bmm(g.transpose(1, 2), x3d), g.sum(dim=1), None, None, None, None
+
+
+def _nonzero_first(x3d: Tensor, x2d: Tensor, w: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The correspondences with a weight, first and in order, cut to the largest such count in the batch
+    (the rest are zero-weight padding): EPro-PnP's 64 × 64 grid mostly lies off the object, where w2d = 0."""
+    keep = (w != 0).any(dim=-1)  # (B, N)
+    n = int(keep.sum(dim=1).max())
+    order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :n]
+    take = lambda t: torch.gather(t, 1, order[..., None].expand(-1, -1, t.shape[-1]))  # noqa: E731
+    return take(x3d), take(x2d), take(w)
 
 
 def _project(points: Tensor, K: Tensor) -> Tensor:
@@ -493,6 +537,8 @@ class _Problem:
         self.rest = model.body.rest_state(self.shape)
         self.latent_mean, self.latent_comps = model.latent._gather(self.labels, torch.float32)
         self.coor_w = coor_weights(obs.w2d, cfg) if obs.x2d is not None and cfg.w_coor > 0 else None
+        if self.coor_w is not None and not cfg.reference:
+            self.coor_points = _nonzero_first(obs.x3d, obs.x2d, self.coor_w)
         self.shape_ctx = self.shape if net.shape_embedding is not None else None
         v: dict[str, Tensor] = {}
         with torch.no_grad():
@@ -600,8 +646,12 @@ class _Problem:
         if obs.x2d is not None and cfg.w_coor > 0:
             # K (R x + t) as (K R) x + K t: one product over the N points instead of two, and no N × 3 sum.
             KR, Kt = obs.K @ g["R_obj"], (obs.K @ g["t_obj"][..., None])[..., 0]
-            uv = _dehomogenise(torch.baddbmm(Kt[:, None], obs.x3d, KR.transpose(1, 2)))
-            out["coor"] = (self.coor_w * (uv - obs.x2d).abs()).mean(dim=(1, 2))
+            if cfg.reference:  # the autograd form, over the whole grid
+                uv = _dehomogenise(torch.baddbmm(Kt[:, None], obs.x3d, KR.transpose(1, 2)))
+                out["coor"] = (self.coor_w * (uv - obs.x2d).abs()).mean(dim=(1, 2))
+            else:
+                x3d, x2d, w = self.coor_points
+                out["coor"] = _WeightedReprojectionL1.apply(KR, Kt, x3d, x2d, w, obs.x2d.shape[1])
         m = model.latent.m
         if cfg.recipe == "paper":
             if cfg.w_offset > 0:
