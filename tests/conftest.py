@@ -32,3 +32,23 @@ needs_reference_demo = pytest.mark.skipif(
     not REFERENCE_DEMO.is_dir(),
     reason=f"reference demo files not found in {[str(p) for p in _SHARED_CANDIDATES]}; set STACKFLOW_SHARED",
 )
+
+
+def render_tiny_training_set(folder: Path, views: int = 2) -> tuple[Path, Path]:
+    """A tiny rendered set (2 instances × ``views``, 96 × 72, seed 3) and its latent space: (data, latent)."""
+    from hoi.config import load_config
+    from render.pipeline import RenderConfig, render_dataset
+    from train.pca import PcaConfig, run_pca
+
+    data, latent = folder / "set", folder / "latent.safetensors"
+    sets = [
+        f"out={data}",
+        "instances=2",
+        f"views={views}",
+        "resolution=[96,72]",
+        "contact_sheet=false",
+        "seed=3",
+    ]
+    render_dataset(load_config(RenderConfig, None, sets), progress=False)
+    run_pca(PcaConfig(data=f"suite:{data}", out=latent, test_fraction=0.0))
+    return data, latent

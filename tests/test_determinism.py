@@ -233,26 +233,17 @@ def test_mixed_training_on_single_threaded_workers_is_the_same_bytes_under_load(
     """StackFLOW trained on a real + augmented mix (the demo's augmented model) on train.workers' one-thread
     processes, two side by side with a busy process beside them, gives bit-identical weights; so does a
     third run alone. (With two intra-op threads the demo's augmented model once parted at step 555.)"""
-    from render.pipeline import RenderConfig, render_dataset
+    from conftest import render_tiny_training_set
+
     from train.cli import train_main
-    from train.pca import PcaConfig, run_pca
     from train.trainer import load_checkpoint
     from train.workers import run_jobs
 
-    data = tmp_path / "set"
-    render_dataset(
-        load_config(
-            RenderConfig,
-            None,
-            [f"out={data}", "instances=2", "views=3", "resolution=[96,72]", "contact_sheet=false", "seed=3"],
-        ),
-        progress=False,
-    )
-    run_pca(PcaConfig(data=f"suite:{data}", out=tmp_path / "latent.safetensors", test_fraction=0.0))
+    data, latent = render_tiny_training_set(tmp_path, views=3)
     config = Path(__file__).parent.parent / "configs" / "train" / "cpu_tiny.yaml"
     sources = [f"real=suite:{data}", f"augmented=suite:{data}"]
     overrides = [
-        f"latent={tmp_path / 'latent.safetensors'}",
+        f"latent={latent}",
         "data.test_fraction=0.0",
         "data.aug_ratio=0.5",
         "trainer.max_steps=6",

@@ -361,24 +361,14 @@ def test_cli_errors_name_the_key_and_the_missing_latent_file(tmp_path):
 
 @pytest.mark.slow  # renders a tiny set and fits its latent space; ~1 min on a free 2-core machine
 def test_stackflow_tiny_run_lowers_the_loss(tmp_path):
-    from hoi.config import load_config
-    from render.pipeline import RenderConfig, render_dataset
-    from train.cli import train_main
-    from train.pca import PcaConfig, run_pca
+    from conftest import render_tiny_training_set
 
-    data = tmp_path / "set"
-    render_dataset(
-        load_config(
-            RenderConfig,
-            None,
-            [f"out={data}", "instances=2", "views=2", "resolution=[96,72]", "contact_sheet=false", "seed=3"],
-        ),
-        progress=False,
-    )
-    run_pca(PcaConfig(data=f"suite:{data}", out=tmp_path / "latent.safetensors", test_fraction=0.0))
+    from train.cli import train_main
+
+    data, latent = render_tiny_training_set(tmp_path)
     run = tmp_path / "run"
     overrides = [
-        f"latent={tmp_path / 'latent.safetensors'}",
+        f"latent={latent}",
         "data.test_fraction=0.0",
         "trainer.max_epochs=6",
         "trainer.drop_lr_at=null",
