@@ -679,7 +679,9 @@ def _shared_vs_repeated(body, shapes: torch.Tensor) -> None:
             (out.vertices.square().sum() + out.joints.square().sum()).backward()
             results.append((out.vertices.detach(), out.joints.detach(), r.grad, s.grad))
         for a, b in zip(*results):
-            np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=0, atol=1e-10)
+            # float64; the shared row's gradient sums its bodies in another order (anny's reach 4.5e4 here,
+            # where one rounding is 7e-12), so relative as well as absolute
+            np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-12, atol=1e-10)
         assert results[0][3][1].abs().max() > 1e-3  # shape row 1 (three bodies) gets its gradient
 
 

@@ -218,7 +218,12 @@ def test_steps_match_stock_clip_grad_norm_and_per_tensor_adamw(grad_clip, fused)
         ref_gen.set_state(gen_state)
         ref_opt.zero_grad(set_to_none=True)
         total = ref.training_losses(batch, epoch=0, generator=ref_gen)["total"]
-        assert total.item() == values["total"]  # the same draws: the states were replayed
+        # the same draws (the states were replayed); after a fused step the weights, hence the loss, are a
+        # rounding apart (bit-equal on some CPUs, not on others)
+        if fused:
+            assert total.item() == pytest.approx(values["total"], rel=1e-6)
+        else:
+            assert total.item() == values["total"]
         total.backward()
         norms.append(float(clip_grad_norm_(ref.parameters(), grad_clip or math.inf, foreach=False)))
         ref_opt.step()

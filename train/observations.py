@@ -294,8 +294,9 @@ def simulate_grid(
     x3d[outlier] = rng.uniform(lo, hi, (int(outlier.sum()), 3))
     w2d = rng.uniform(*cfg.weight_range, (len(x2d), 2)) * on[:, None]
     if cfg.coord_smooth_m > 0:  # drawn last: the draws above do not change with it
+        field = smooth_field(rng, GRID_SIZE, cfg.coord_smooth_cells, cfg.coord_smooth_m).reshape(-1, 3)
         good = on & ~outlier
-        x3d[good] += smooth_field(rng, GRID_SIZE, cfg.coord_smooth_cells, cfg.coord_smooth_m).reshape(-1, 3)[good]
+        x3d[good] += field[good]
     return x2d, x3d, w2d
 
 
