@@ -257,3 +257,7 @@ def test_paired_difference_is_the_mean_and_standard_error_of_per_view_difference
     assert got["se"] == pytest.approx(want.std(ddof=1) / np.sqrt(40))
     assert got["ours_better"] == pytest.approx((want < 0).mean())
     assert paired_difference({}, ours, "object") is None
+    base["v0"]["post"]["hoi"]["object"] = float("nan")  # a view without a finite value is left out
+    assert paired_difference(base, ours, "object")["n"] == 39
+    one = paired_difference({"v1": base["v1"]}, ours, "object")
+    assert one["n"] == 1 and one["se"] is None and one["mean"] == pytest.approx(want[1])

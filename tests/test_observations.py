@@ -167,8 +167,13 @@ def test_smooth_coordinate_error_has_its_rms_and_correlation(dataset):
     not), only to the cells that are not outliers, and leaves every other draw as it was."""
     from train.observations import smooth_field
 
-    f = smooth_field(np.random.default_rng(0), GRID_SIZE, 8.0, 0.02)
-    assert f.shape == (GRID_SIZE, GRID_SIZE, 3) and np.sqrt(np.mean(f**2)) == pytest.approx(0.02)
+    draws = np.stack([smooth_field(np.random.default_rng(i), GRID_SIZE, 8.0, 0.02) for i in range(150)])
+    assert draws.shape == (150, GRID_SIZE, GRID_SIZE, 3)
+    # the expected square per axis, over the whole grid and at its centre (no edge effect), is 0.02²
+    np.testing.assert_allclose(np.sqrt(np.mean(draws**2, axis=(0, 1, 2))), 0.02, rtol=0.1)
+    np.testing.assert_allclose(np.sqrt(np.mean(draws[:, 24:40, 24:40] ** 2, axis=(0, 1, 2))), 0.02, rtol=0.15)
+    assert abs(np.corrcoef(draws[..., 0].ravel(), draws[..., 1].ravel())[0, 1]) < 0.05  # axes independent
+    f = draws[0]
     d = f - f.mean(axis=(0, 1))
     rho = np.sum(d[:, 1:] * d[:, :-1]) / np.sqrt(np.sum(d[:, 1:] ** 2) * np.sum(d[:, :-1] ** 2))
     assert rho > 0.95  # σ = 8 cells: neighbours nearly equal

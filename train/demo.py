@@ -422,7 +422,9 @@ def stage_evaluate(cfg: DemoConfig) -> dict:
     runs on two single-threaded workers (:mod:`train.workers`), longest first."""
     from train.workers import run_jobs
 
-    runs = sorted(((n, r) for n in MODELS for r in MODEL_RECIPES[n]), key=lambda nr: -RECIPE_COST[nr[1]])
+    runs = sorted(
+        ((n, r) for n in MODELS for r in MODEL_RECIPES[n]), key=lambda nr: -RECIPE_COST.get(nr[1], 1.0)
+    )
     bar = _bar(len(runs), "run", "evaluate") if cfg.progress else None
 
     def poll(finished):
@@ -436,7 +438,9 @@ def stage_evaluate(cfg: DemoConfig) -> dict:
             bar.close()
     for key, job in jobs.items():
         _say(f"evaluate {key}: {job['result']['samples']} views in {job['seconds']:.0f} s")
-    return {key: {**rec, "seconds": rec["worker"]["seconds"]} for key, rec in _job_records(jobs).items()}
+    records = _job_records(jobs)  # model-major again, as the report's table lists them
+    return {f"{n}/{r}": {**records[f"{n}/{r}"], "seconds": records[f"{n}/{r}"]["worker"]["seconds"]}
+            for n in MODELS for r in MODEL_RECIPES[n]}  # fmt: skip
 
 
 # --- stage 5: report ------------------------------------------------------------------------------------
@@ -457,7 +461,7 @@ def comparisons(evaluations: dict) -> list[dict]:
 def paired_difference(base_rows: dict, ours_rows: dict, part: str) -> dict | None:
     """Per test view, ours − baseline of the HOI-aligned ``part`` Chamfer (cm) at each run's reported stage
     (after post-optimisation, else the network mode): ``{"mean", "se", "n", "ours_better"}`` over the views
-    both runs hold, or None without any. The means of a comparison can differ by less than the views' spread;
+    both runs hold with finite values (``se`` None for one view), or None without any. The means of a comparison can differ by less than the views' spread;
     this says by how many standard errors."""
     import math
 
@@ -465,17 +469,12 @@ def paired_difference(base_rows: dict, ours_rows: dict, part: str) -> dict | Non
         return float((row.get("post") or row["init"])["hoi"][part])
 
     keys = sorted(set(base_rows) & set(ours_rows))
-    d = [value(ours_rows[k]) - value(base_rows[k]) for k in keys]
+    d = [x for x in (value(ours_rows[k]) - value(base_rows[k]) for k in keys) if math.isfinite(x)]
     if not d:
         return None
     mean = sum(d) / len(d)
-    var = sum((x - mean) ** 2 for x in d) / (len(d) - 1) if len(d) > 1 else float("nan")
-    return {
-        "mean": mean,
-        "se": math.sqrt(var / len(d)),
-        "n": len(d),
-        "ours_better": sum(x < 0 for x in d) / len(d),
-    }
+    se = math.sqrt(sum((x - mean) ** 2 for x in d) / (len(d) - 1) / len(d)) if len(d) > 1 else None
+    return {"mean": mean, "se": se, "n": len(d), "ours_better": sum(x < 0 for x in d) / len(d)}
 
 
 def with_paired_differences(comp: list[dict], eval_dir: Path) -> list[dict]:
@@ -513,14 +512,16 @@ def finding_lines(comp: list[dict]) -> list[str]:
         change = 100.0 * (o - b) / b if b else float("nan")
         verdict = "holds" if c["holds"] else "does NOT hold"
         pd = c.get("paired")
-        paired = (f"; per view {pd['mean']:+.2f} ± {pd['se']:.2f} cm (mean ± standard error over {pd['n']} views, "
+        paired = (f"; per view {_paired_cell(pd)} cm (mean ± standard error over {pd['n']} views, "
                   f"ours lower in {100 * pd['ours_better']:.0f} %)") if pd else ""  # fmt: skip
         out.append(f"{c['name']} {verdict}: {b:.2f} → {o:.2f} cm ({change:+.1f} %{paired}), {c['metric']}.")
     return out
 
 
 def _paired_cell(pd: dict | None) -> str:
-    return f"{pd['mean']:+.2f} ± {pd['se']:.2f}" if pd else "–"
+    if not pd:
+        return "–"
+    return f"{pd['mean']:+.2f} ± {pd['se']:.2f}" if pd["se"] is not None else f"{pd['mean']:+.2f}"
 
 
 def stage_report(cfg: DemoConfig, records: dict) -> dict:

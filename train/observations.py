@@ -221,7 +221,7 @@ class SimulationConfig:
     coord_noise_m: float = 0.005
     outlier_fraction: float = 0.05
     # Spatially correlated coordinate error: a smooth random field over the grid (white noise blurred by a
-    # Gaussian of ``coord_smooth_cells`` cells, scaled to an RMS of ``coord_smooth_m`` per axis). A CNN's
+    # Gaussian of ``coord_smooth_cells`` cells, with an expected RMS of ``coord_smooth_m`` per axis). A CNN's
     # coordinate map errs in smooth patches, which a PnP does not average away as it does i.i.d. noise.
     coord_smooth_m: float = 0.0
     coord_smooth_cells: float = 8.0
@@ -234,6 +234,8 @@ class SimulationConfig:
         for key in ("keypoint_dropout", "outlier_fraction", "mask_flip"):
             if not _prob(getattr(self, key)):
                 raise ValueError(f"observations.{key} must be in [0, 1], got {getattr(self, key)}")
+        if not self.coord_smooth_cells > 0:
+            raise ValueError(f"observations.coord_smooth_cells must be > 0, got {self.coord_smooth_cells}")
         for key in ("keypoint_noise_px", "coord_noise_m", "coord_smooth_m", "mask_boundary_px"):
             if not _nonneg(getattr(self, key)):
                 raise ValueError(f"observations.{key} must be ≥ 0, got {getattr(self, key)}")
@@ -301,13 +303,18 @@ def simulate_grid(
 
 
 def smooth_field(rng: np.random.Generator, size: int, cells: float, rms: float) -> np.ndarray:
-    """(size, size, 3) white noise blurred by a Gaussian of σ = ``cells`` grid cells, then scaled to RMS
-    ``rms`` per axis over the grid (its mean part included: a smooth error is partly a constant offset)."""
+    """(size, size, 3) white noise blurred by a Gaussian of σ = ``cells`` grid cells, with an expected RMS of
+    ``rms`` on each axis at every cell (its mean over the grid included: a smooth error is partly a constant
+    offset). The noise is drawn on a grid padded by 3σ and cropped, so the edges are not reflections, and
+    scaled by the kernel's own gain, not by the draw's, so one draw's RMS varies as a random field's does."""
     import cv2
 
-    noise = rng.normal(0.0, 1.0, (size, size, 3)).astype(np.float32)
-    field = cv2.GaussianBlur(noise, (0, 0), sigmaX=cells, borderType=cv2.BORDER_REFLECT).astype(np.float64)
-    return field * (rms / max(float(np.sqrt(np.mean(field**2))), 1e-12))
+    pad = int(np.ceil(3 * cells))
+    kernel = cv2.getGaussianKernel(2 * pad + 1, cells, cv2.CV_64F)
+    gain = float(np.sum(kernel**2))  # std of unit white noise after the separable blur: √((Σk²)²)
+    noise = rng.normal(0.0, 1.0, (size + 2 * pad, size + 2 * pad, 3))
+    field = cv2.sepFilter2D(noise, cv2.CV_64F, kernel, kernel, borderType=cv2.BORDER_CONSTANT)
+    return field[pad : pad + size, pad : pad + size] * (rms / gain)
 
 
 def simulate_mask(mask: np.ndarray, cfg: SimulationConfig, rng: np.random.Generator) -> np.ndarray:

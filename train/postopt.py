@@ -46,6 +46,7 @@ from typing import Literal
 import numpy as np
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from hoi.body.base import BodyOutput
 from hoi.body.body25 import body25, body25_vertex_ids, sparse_keypoint_weights
@@ -251,11 +252,12 @@ class _WeightedReprojectionL1(torch.autograd.Function):
         uv = uvw[..., :2] / clamped
         r = uv - x2d
         signed = w * torch.sign(r)
-        ctx.save_for_backward(x3d, uv, clamped, depth >= MIN_DEPTH, signed)
+        ctx.save_for_backward(x3d, uv, clamped, depth > MIN_DEPTH, signed)  # as clamp_min's gradient
         ctx.n = n
         return (w * r.abs()).sum(dim=(1, 2)) / (2 * n)
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad: Tensor):
         x3d, uv, clamped, live, signed = ctx.saved_tensors
         s = signed * (grad / (2 * ctx.n))[:, None, None]  # ∂/∂uv (B, N, 2)
