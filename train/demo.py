@@ -419,7 +419,7 @@ RECIPE_COST = {
 
 def stage_evaluate(cfg: DemoConfig) -> dict:
     """Each model on the captured test set, simulated observations, one folder per (model, recipe): the
-    runs on two single-threaded workers (:mod:`train.workers`), longest first."""
+    runs on single-threaded processes (:mod:`train.workers`), two at a time, longest first."""
     from train.workers import run_jobs
 
     runs = sorted(
