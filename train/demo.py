@@ -315,10 +315,18 @@ def _logged_step(log: Path) -> int:
     return 0
 
 
-def _bar(total: float, unit: str, desc: str):
+def _run_with_bar(jobs: dict, cfg: DemoConfig, total: int, unit: str, desc: str, done: Callable) -> dict:
+    """:func:`train.workers.run_jobs` under one progress bar of ``total`` ``unit``; ``done(finished_names)``
+    says how many are done so far (the workers show no bars of their own)."""
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, unit=unit, desc=desc, dynamic_ncols=True, leave=False)
+    from train.workers import run_jobs
+
+    bar = tqdm(total=total, unit=unit, desc=desc, dynamic_ncols=True, leave=False, disable=not cfg.progress)
+    try:
+        return run_jobs(jobs, poll=lambda finished: bar.update(done(finished) - bar.n))
+    finally:
+        bar.close()
 
 
 def _job_records(jobs: dict) -> dict:
@@ -330,21 +338,13 @@ def _job_records(jobs: dict) -> dict:
 def stage_train(cfg: DemoConfig) -> dict:
     """Both models side by side, each on one core with one thread (:mod:`train.workers`: same bytes every
     run, and more steps per second than one process with two threads); one progress bar for both."""
-    from train.workers import run_jobs
+    from train.run_dir import RunDir
 
-    p = demo_paths(cfg)
-    logs = [p["runs"] / name / "log.jsonl" for name in MODELS]
-    bar = _bar(len(MODELS) * cfg.train_steps, "step", "train both models") if cfg.progress else None
-
-    def poll(_finished):
-        if bar is not None:
-            bar.update(sum(_logged_step(log) for log in logs) - bar.n)
-
-    try:
-        jobs = run_jobs({name: (train_one, (cfg, name)) for name in MODELS}, poll=poll)
-    finally:
-        if bar is not None:
-            bar.close()
+    logs = [RunDir(demo_paths(cfg)["runs"] / name).log for name in MODELS]
+    jobs = _run_with_bar(
+        {name: (train_one, (cfg, name)) for name in MODELS}, cfg, len(MODELS) * cfg.train_steps, "step",
+        "train both models", lambda _finished: sum(_logged_step(log) for log in logs),
+    )  # fmt: skip
     for name, job in jobs.items():
         _say(
             f"train {name}: {job['result']['steps']} steps in {job['seconds']:.0f} s on {job['threads']} thread"
@@ -420,22 +420,12 @@ RECIPE_COST = {
 def stage_evaluate(cfg: DemoConfig) -> dict:
     """Each model on the captured test set, simulated observations, one folder per (model, recipe): the
     runs on single-threaded processes (:mod:`train.workers`), two at a time, longest first."""
-    from train.workers import run_jobs
-
     runs = sorted(
         ((n, r) for n in MODELS for r in MODEL_RECIPES[n]), key=lambda nr: -RECIPE_COST.get(nr[1], 1.0)
     )
-    bar = _bar(len(runs), "run", "evaluate") if cfg.progress else None
-
-    def poll(finished):
-        if bar is not None:
-            bar.update(len(finished) - bar.n)
-
-    try:
-        jobs = run_jobs({f"{n}/{r}": (evaluate_one, (cfg, n, r)) for n, r in runs}, poll=poll)
-    finally:
-        if bar is not None:
-            bar.close()
+    jobs = _run_with_bar(
+        {f"{n}/{r}": (evaluate_one, (cfg, n, r)) for n, r in runs}, cfg, len(runs), "run", "evaluate", len
+    )
     for key, job in jobs.items():
         _say(f"evaluate {key}: {job['result']['samples']} views in {job['seconds']:.0f} s")
     records = _job_records(jobs)  # model-major again, as the report's table lists them
@@ -461,8 +451,8 @@ def comparisons(evaluations: dict) -> list[dict]:
 def paired_difference(base_rows: dict, ours_rows: dict, part: str) -> dict | None:
     """Per test view, ours − baseline of the HOI-aligned ``part`` Chamfer (cm) at each run's reported stage
     (after post-optimisation, else the network mode): ``{"mean", "se", "n", "ours_better"}`` over the views
-    both runs hold with finite values (``se`` None for one view), or None without any. The means of a comparison can differ by less than the views' spread;
-    this says by how many standard errors."""
+    both runs hold with finite values (``se`` None for one view), or None without any. The means of a
+    comparison can differ by less than the views' spread; this says by how many standard errors."""
     import math
 
     def value(row: dict) -> float:

@@ -36,7 +36,8 @@ THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"
 
 
 class JobError(RuntimeError):
-    """A job failed in its worker; the message names the job, the cause is the worker's exception."""
+    """A job failed in its worker: the message names the job and holds the worker's exception and traceback,
+    or the exit code of a worker that died without replying."""
 
 
 def _die_with_parent() -> None:
