@@ -338,3 +338,80 @@ def test_repeats_and_shared_factors_change_nothing(d, c):
         for p in flow.parameters():
             p.add_(0.05)
         assert not torch.allclose(flow.mode(ctx), before, atol=1e-6)
+
+
+@pytest.mark.parametrize(("d", "c"), CONFIGS, ids=IDS)
+@pytest.mark.parametrize(("blocks", "batch_norm"), [(2, True), (1, True), (3, False)])
+def test_frozen_flow_equals_from_noise_with_its_gradients(d, c, blocks, batch_norm):
+    """train.frozen_flow.FrozenFlow (context split off, batch norms folded, the last block's second Linear
+    merged into the final one, LU + ActNorm inverses as one affine map, a hand-written backward) against the
+    flow's own ``from_noise`` through autograd: values, and gradients to z and to θ of a context C₀ + θ Wᵀ."""
+    from train.frozen_flow import FrozenFlow
+
+    torch.manual_seed(0)
+    flow = ConditionalGlow(d, c, hidden_features=24, num_layers=3, num_blocks_per_layer=blocks,
+                           dropout=0.0, batch_norm=batch_norm).to(DT)  # fmt: skip
+    x, ctx = _data(64, d, c, 7)
+    flow.train()
+    flow.log_prob(x, ctx)
+    _randomise(flow, 8)
+    g = _gen(9)
+    with torch.no_grad():  # batch-norm statistics far from (0, 1)
+        for m in flow.modules():
+            if isinstance(m, torch.nn.BatchNorm1d):
+                m.running_mean.copy_(torch.randn(m.running_mean.shape, generator=g, dtype=DT))
+                m.running_var.copy_(torch.rand(m.running_var.shape, generator=g, dtype=DT) + 0.2)
+    flow.eval()
+    flow.requires_grad_(False)
+    B, P = 5, 7
+    c0 = torch.randn(B, c, generator=g, dtype=DT)
+    W = torch.randn(c, P, generator=g, dtype=DT) / P
+    z0, theta0 = torch.randn(B, d, generator=g, dtype=DT), torch.randn(B, P, generator=g, dtype=DT)
+    weights = torch.randn(B, d, generator=g, dtype=DT)
+    for pose_weight in (None, W):
+        frozen = FrozenFlow(flow, c0, pose_weight)
+        assert frozen.fast
+        grads = []
+        for ours in (True, False):
+            z, theta = z0.clone().requires_grad_(True), theta0.clone().requires_grad_(True)
+            context = c0 if pose_weight is None else c0 + theta @ W.T
+            out = (
+                frozen.from_noise(z, None if pose_weight is None else theta)
+                if ours
+                else flow.from_noise(z, context)
+            )
+            ((weights * out).sum() + out.square().sum()).backward()
+            grads.append((out.detach(), z.grad, theta.grad))
+        (a, ga, ta), (b, gb, tb) = grads
+        assert b.abs().max() > 0.1 and gb.abs().max() > 0.1
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(ga, gb, rtol=1e-10, atol=1e-10)
+        if pose_weight is None:
+            assert ta is None and tb is None
+        else:
+            assert tb.abs().max() > 1e-3
+            torch.testing.assert_close(ta, tb, rtol=1e-10, atol=1e-10)
+        frozen.check(
+            z0, c0 if pose_weight is None else c0 + theta0 @ W.T, None if pose_weight is None else theta0
+        )
+        assert frozen.fast
+
+
+def test_frozen_flow_check_falls_back_when_it_disagrees():
+    """FrozenFlow.check compares with the flow's own from_noise and, on a mismatch (here: the flow's weights
+    changed after the constants were built), uses from_noise from then on; a flow in training mode is refused."""
+    from train.frozen_flow import FrozenFlow
+
+    flow, _, ctx = _ready(32, 48)
+    flow.train()
+    assert not FrozenFlow(flow, ctx[:4]).fast  # batch statistics: not a frozen flow
+    flow.eval()
+    frozen = FrozenFlow(flow, ctx[:4])
+    z = torch.randn(4, 32, generator=_gen(3), dtype=DT)
+    frozen.check(z, ctx[:4])
+    assert frozen.fast
+    with torch.no_grad():
+        flow.layers[2].transform_net.final_layer.bias.add_(0.5)
+    frozen.check(z, ctx[:4])
+    assert not frozen.fast
+    torch.testing.assert_close(frozen.from_noise(z), flow.from_noise(z, ctx[:4]))

@@ -82,25 +82,27 @@ def test_offset_term_alone_pulls_object_back(setup):
 
 
 def test_offset_forms_agree_with_brute_force(setup):
-    """The factored term is the RMS of the m·n offset differences, the dense one their mean |·| ([exp])."""
+    """The factored term is the RMS of the m·n offset differences, the dense one their mean |·| ([exp]),
+    also when decoded as the official code does, through the dense 3·m·n × k PCA matrix (``reference``)."""
     from hoi.offsets import materialise_offsets
     from train.postopt import _Problem
 
     model, init = setup["model"], setup["start"]["init"]
-    values = {}
-    for form in ("factored", "dense_l1"):
-        problem = _Problem(model, setup["batch"], init, setup["obs"], PostOptConfig(offset_form=form))
-        g = problem.geometry()
-        values[form] = problem.terms(g)["offset"]
     m = model.latent.m
-    d = materialise_offsets(g["anchors"], m) - materialise_offsets(
-        model.latent.decode(g["gamma"], problem.labels).float(), m
-    )
-    torch.testing.assert_close(
-        values["factored"], d.square().sum(-1).mean(dim=(1, 2)).sqrt(), rtol=1e-4, atol=1e-6
-    )
-    torch.testing.assert_close(values["dense_l1"], d.abs().mean(dim=(1, 2, 3)), rtol=1e-4, atol=1e-6)
-    assert (values["factored"] > 0.02).all()  # the displaced object
+    for form, reference in (("factored", False), ("dense_l1", False), ("dense_l1", True)):
+        cfg = PostOptConfig(offset_form=form, reference=reference)
+        problem = _Problem(model, setup["batch"], init, setup["obs"], cfg)
+        assert hasattr(problem, "dense_comps") == reference
+        g = problem.geometry()
+        value = problem.terms(g)["offset"]
+        d = materialise_offsets(g["anchors"], m) - materialise_offsets(
+            model.latent.decode(g["gamma"], problem.labels).float(), m
+        )
+        expected = (
+            d.square().sum(-1).mean(dim=(1, 2)).sqrt() if form == "factored" else d.abs().mean(dim=(1, 2, 3))
+        )
+        torch.testing.assert_close(value, expected, rtol=1e-4, atol=1e-6)
+        assert (value > 0.02).all()  # the displaced object
 
 
 def test_silhouette_lowers_mask_error_and_reaches_body_and_object(setup):
@@ -471,10 +473,10 @@ def test_fused_reprojection_term_matches_autograd_and_finite_differences():
         return (w * (uv - x2d).abs()).mean(dim=(1, 2))
 
     pts = _nonzero_first(x3d, x2d, w)
-    assert pts[0].shape[1] == int((w != 0).any(-1).sum(1).max()) < N
+    assert pts.x3d.shape[1] == int((w != 0).any(-1).sum(1).max()) < N and pts.count == N
     a = [KR.clone().requires_grad_(True), Kt.clone().requires_grad_(True)]
     b = [KR.clone().requires_grad_(True), Kt.clone().requires_grad_(True)]
-    ours, ref = _WeightedReprojectionL1.apply(*a, *pts, N), reference(*b)
+    ours, ref = _WeightedReprojectionL1.apply(*a, pts), reference(*b)
     coeff = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
     (ours * coeff).sum().backward()
     (ref * coeff).sum().backward()
@@ -482,6 +484,6 @@ def test_fused_reprojection_term_matches_autograd_and_finite_differences():
     for x, y in zip(a, b):
         assert torch.allclose(x.grad, y.grad, rtol=1e-10, atol=1e-12)
     assert torch.autograd.gradcheck(
-        lambda KR, Kt: _WeightedReprojectionL1.apply(KR, Kt, *pts, N),
+        lambda KR, Kt: _WeightedReprojectionL1.apply(KR, Kt, pts),
         (KR.clone().requires_grad_(True), Kt.clone().requires_grad_(True)),
     )

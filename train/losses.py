@@ -218,7 +218,8 @@ def evaluate_body(
 
     The pelvis-frame anchors come from the same call: ``v − J0 = R0 (v_local − J0)``, so
     ``h = R0ᵀ (v − J0)`` needs no second body evaluation. ``mesh=False`` skins only the m anchor
-    vertices (``vertex_ids``; the losses read nothing else) and leaves ``vertices`` None. A non-finite
+    vertices (``vertex_ids``; the losses read nothing else) in the pelvis frame
+    (:meth:`hoi.body.base.BodyModel.pelvis_frame`) and leaves ``vertices`` None. A non-finite
     input returns NaN outputs (the body model would raise), so the caller's terms turn non-finite and can
     be reported by name.
     """
@@ -231,13 +232,17 @@ def evaluate_body(
         return BodyEval(
             rotmats, nan.expand(B, 22, 3), nan.expand(B, V, 3) if mesh else None, nan.expand(B, m, 3)
         )
-    out = body(rotmats, shape, vertex_ids=None if mesh else anchor_idx, shape_index=shape_index)
     dtype = rotmats.dtype
+    if not mesh:  # the anchors are pelvis-frame points: skinned there, never rotated out and back
+        local = body.pelvis_frame(rotmats, shape, vertex_ids=anchor_idx, shape_index=shape_index)
+        joints = local.joints.to(dtype) @ rotmats[:, 0].transpose(1, 2)  # row-vector form of R0 x
+        return BodyEval(rotmats, joints, None, local.vertices.to(dtype))
+    out = body(rotmats, shape, shape_index=shape_index)
     root = out.joints[:, :1]
     joints = (out.joints - root).to(dtype)
     vertices = (out.vertices - root).to(dtype)
-    anchors = (vertices[:, anchor_idx] if mesh else vertices) @ rotmats[:, 0]  # row-vector form of R0ᵀ x
-    return BodyEval(rotmats, joints, vertices if mesh else None, anchors)
+    anchors = vertices[:, anchor_idx] @ rotmats[:, 0]  # row-vector form of R0ᵀ x
+    return BodyEval(rotmats, joints, vertices, anchors)
 
 
 def gt_latent_targets(

@@ -29,7 +29,7 @@ Option ``multi_object`` (spec §11): the batch is one image with one element per
 The network is in eval mode, its features are computed once (or taken from ``init["features"]``) and
 detached, and its parameters are frozen for the duration (restored afterwards). Per-run constants are
 built once: the latent mean and components of the batch's objects, each flow coupling's context term
-(:class:`_FrozenContextFlow`), and the vertex subset (body anchors + the BODY_25 regressor's vertices) that
+(:class:`train.frozen_flow.FrozenFlow`), and the vertex subset (body anchors + the BODY_25 regressor's vertices) that
 every step but the silhouette ones skins instead of the full mesh. Early stop: a stage ends when the total loss changed by less than
 ``early_stop_rtol`` (relative) over ``early_stop_patience`` steps; the silhouette window is always run.
 The test is on the batch's total, so once a stage stops early a sample's result depends on its batch
@@ -52,6 +52,7 @@ from hoi.body.base import BodyOutput
 from hoi.body.body25 import body25, body25_vertex_ids, sparse_keypoint_weights
 from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
 from hoi.rotations import matrix_to_rot6d, rot6d_to_matrix
+from train.frozen_flow import FrozenFlow
 from train.losses import evaluate_body, object_in_camera
 from train.observations import Observations
 
@@ -114,7 +115,9 @@ class PostOptConfig:
     # bfloat16 on such a CPU, float32 elsewhere (emulated bf16 is slower) and on CUDA.
     flow_grad_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
     # The official code's computation, for benchmarks and checks: the whole mesh skinned every step, the dense
-    # BODY_25 regressor, the flows through their own from_noise. Same results up to float rounding (tested).
+    # BODY_25 regressor, the flows through their own from_noise, and with offset_form dense_l1 the offsets
+    # decoded as the official code does, x̂ = Cᵀγ + μ through the 3·m·n × k PCA matrix (about 17 MB per
+    # sample, for B = 1 benchmarks). Same results up to float rounding (tested).
     reference: bool = False
     seed: int = 0
 
@@ -233,47 +236,67 @@ def _dehomogenise(uvw: Tensor) -> Tensor:
     return uvw[..., :2] / uvw[..., 2:3].clamp_min(MIN_DEPTH)
 
 
+@dataclass(frozen=True)
+class _Points:
+    """A batch's weighted 2D–3D correspondences in the layouts the fused term reads (:func:`_nonzero_first`):
+    x3d (B, n, 3) and, point index last, x3d_t (B, 3, n), x2d_t (B, 2, n), w_t (B, 2, n); ``count`` is
+    the grid's N, which the term's mean divides by."""
+
+    x3d: Tensor
+    x3d_t: Tensor
+    x2d_t: Tensor
+    w_t: Tensor
+    count: int
+
+
 class _WeightedReprojectionL1(torch.autograd.Function):
-    """The 2D–3D term per sample, ``Σ w ⊙ |π(KR x + Kt) − x2d| / (2 n)`` over points and both axes, as one
+    """The 2D–3D term per sample, ``Σ w ⊙ |π(KR x + Kt) − x2d| / (2 N)`` over points and both axes, as one
     forward and one backward pass.
 
     Autograd's chain (the projection, the depth division, the residual, its weighted absolute value and the
     mean) keeps five (B, N, ·) intermediates and runs a backward kernel for each; this keeps the pixels, the
-    clamped depths and the weighted signs, and gives the 12 projection parameters their gradient with one
-    (B, 3, N) × (B, N, 3) product. ``n`` is the count the mean divides by (the grid's, when zero-weight
-    points were dropped). Equal to the autograd form up to float reassociation (tests/test_postopt.py).
+    inverse depths and the weighted signs, and gives the 12 projection parameters their gradient with one
+    (B, 3, n) × (B, n, 3) product. The points run along the last axis: ``KR x`` as three multiply-adds over
+    (B, 3, n) rows, where a (B, n, 3) × (3, 3) batched product is five times slower on a CPU, and every
+    elementwise pass contiguous. Equal to the autograd form up to float rounding (tests/test_postopt.py).
     """
 
     @staticmethod
-    def forward(ctx, KR: Tensor, Kt: Tensor, x3d: Tensor, x2d: Tensor, w: Tensor, n: int) -> Tensor:
-        uvw = torch.baddbmm(Kt[:, None], x3d, KR.transpose(1, 2))  # (B, N, 3)
-        depth = uvw[..., 2:3]
-        clamped = depth.clamp_min(MIN_DEPTH)
-        uv = uvw[..., :2] / clamped
-        r = uv - x2d
-        signed = w * torch.sign(r)
-        ctx.save_for_backward(x3d, uv, clamped, depth > MIN_DEPTH, signed)  # as clamp_min's gradient
-        ctx.n = n
-        return (w * r.abs()).sum(dim=(1, 2)) / (2 * n)
+    def forward(ctx, KR: Tensor, Kt: Tensor, pts: _Points) -> Tensor:
+        X = pts.x3d_t
+        uvw = torch.addcmul(Kt[:, :, None], KR[:, :, 0:1], X[:, 0:1])  # (B, 3, n)
+        uvw = torch.addcmul(uvw, KR[:, :, 1:2], X[:, 1:2])
+        uvw = torch.addcmul(uvw, KR[:, :, 2:3], X[:, 2:3])
+        depth = uvw[:, 2:3]
+        inv = depth.clamp_min(MIN_DEPTH).reciprocal_()
+        uv = uvw[:, :2] * inv
+        r = uv - pts.x2d_t
+        signed = pts.w_t * torch.sign(r)
+        ctx.save_for_backward(uv, inv, depth > MIN_DEPTH, signed)  # the mask as clamp_min's gradient
+        ctx.pts = pts
+        return (signed * r).sum(dim=(1, 2)) / (2 * pts.count)  # w · sign(r) · r = w |r|, exactly
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad: Tensor):
-        x3d, uv, clamped, live, signed = ctx.saved_tensors
-        s = signed * (grad / (2 * ctx.n))[:, None, None]  # ∂/∂uv (B, N, 2)
-        g_z = torch.where(live, -(s * uv).sum(dim=-1, keepdim=True) / clamped, 0.0)
-        g = torch.cat([s / clamped, g_z], dim=-1)  # ∂/∂uvw
-        return torch.bmm(g.transpose(1, 2), x3d), g.sum(dim=1), None, None, None, None
+        uv, inv, live, signed = ctx.saved_tensors
+        pts = ctx.pts
+        s = signed * (grad / (2 * pts.count))[:, None, None]  # ∂/∂uv (B, 2, n)
+        g_z = (s * uv).sum(dim=1, keepdim=True).mul_(inv).neg_().masked_fill_(~live, 0.0)
+        g = torch.cat([s * inv, g_z], dim=1)  # ∂/∂uvw (B, 3, n)
+        return torch.bmm(g, pts.x3d), g.sum(dim=2), None
 
 
-def _nonzero_first(x3d: Tensor, x2d: Tensor, w: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _nonzero_first(x3d: Tensor, x2d: Tensor, w: Tensor) -> _Points:
     """The correspondences with a weight, first and in order, cut to the largest such count in the batch
     (the rest are zero-weight padding): EPro-PnP's 64 × 64 grid mostly lies off the object, where w2d = 0."""
     keep = (w != 0).any(dim=-1)  # (B, N)
-    n = int(keep.sum(dim=1).max())
+    count, n = x3d.shape[1], int(keep.sum(dim=1).max())
     order = torch.argsort((~keep).to(torch.int8), dim=1, stable=True)[:, :n]
     take = lambda t: torch.gather(t, 1, order[..., None].expand(-1, -1, t.shape[-1]))  # noqa: E731
-    return take(x3d), take(x2d), take(w)
+    x3d, x2d, w = take(x3d), take(x2d), take(w)
+    last = lambda t: t.transpose(1, 2).contiguous()  # noqa: E731
+    return _Points(x3d, last(x3d), last(x2d), last(w), count)
 
 
 def _project(points: Tensor, K: Tensor) -> Tensor:
@@ -341,166 +364,6 @@ def _mask_targets(obs: Observations, cfg: PostOptConfig) -> tuple[Tensor, Tensor
 # --- the optimisation -------------------------------------------------------------------------------------
 
 
-class _FrozenContextFlow:
-    """``from_noise`` of a :class:`train.flows.ConditionalGlow` whose context is fixed for the whole run, up
-    to a linear term in θ: ``context = C₀ + θ W_θᵀ`` (the offset flow's ``c + W_θ θ + b_θ + E``; W_θ None =
-    the pose flow's constant ``c``).
-
-    Each coupling net's first layer is ``W_x x_I + W_c context + b``. Its context part is split off once:
-    ``u = C₀ W_cᵀ + b`` (B, H) and, for the θ term, ``M = W_c W_θ`` (H, 132), so a step multiplies θ by
-    the H × 132 matrix M instead of forming a C-wide context and feeding it through H × C weights. Equal to
-    ``flow.from_noise(z, context)`` up to float reassociation. :meth:`check` compares the two once and, if
-    the flow is not built the way this expects, falls back to the flow's own ``from_noise``.
-
-    The conditioner runs on features × batch (H, B) activations: ``W @ xᵀ`` with W as stored (H, H) is
-    MKL's fastest single-thread layout at B = 32 (0.8 ms per 1024² weight read from memory, against 1.05 ms
-    for nn.Linear's ``x @ Wᵀ``; the backward 0.8 against 1.2 ms, see :class:`_FrozenLinear`); the eval-mode
-    batch norms and dropouts are the fixed affine maps / identities they are, and the ActNorm and LU factors
-    are built once (issue 9).
-    """
-
-    def __init__(
-        self,
-        flow,
-        context0: Tensor,
-        pose_weight: Tensor | None = None,
-        *,
-        fast: bool = True,
-        grad_dtype: torch.dtype = torch.float32,
-    ) -> None:
-        self.flow, self.context0, self.pose_weight = flow, context0, pose_weight
-        self.grad_dtype = grad_dtype
-        self.fast = False
-        if not fast:  # the flow's own from_noise every step (PostOptConfig.reference)
-            return
-        try:
-            self._build()
-        except (AttributeError, TypeError, ValueError, RuntimeError):  # not the expected architecture
-            self.fast = False
-
-    def _build(self) -> None:
-        from train.flows import ActNorm, AdditiveCoupling, LULinear
-
-        self.steps: list[tuple[str, object, tuple]] = []  # (kind, layer, its constant tensors)
-        thetas = []
-        for layer in reversed(self.flow.layers):
-            if isinstance(layer, ActNorm):  # its inverse's factors, once
-                self.steps.append(("actnorm", layer, (layer.shift, torch.exp(-layer.log_scale))))
-                continue
-            if isinstance(layer, LULinear):
-                lower, upper = layer.lower_upper()
-                self.steps.append(("lu", layer, (layer.bias, lower.T.contiguous(), upper.T.contiguous())))
-                continue
-            if not isinstance(layer, AdditiveCoupling):
-                raise TypeError(f"unexpected flow layer {type(layer).__name__}")
-            net = layer.transform_net
-            if net.training:
-                raise ValueError("the flow is in training mode: its batch norms use batch statistics")
-            first = net.initial_layer
-            n_id = len(layer.identity_features)
-            W_x, W_c = first.weight[:, :n_id], first.weight[:, n_id:]
-            u = torch.addmm(first.bias, self.context0.to(W_c), W_c.T)  # (B, H)
-            if self.pose_weight is not None:
-                thetas.append(W_c @ self.pose_weight.to(W_c))  # (H, 132)
-            blocks = [_frozen_block(block, self.grad_dtype) for block in net.blocks]
-            final = (net.final_layer.weight, net.final_layer.bias[:, None])
-            self.steps.append(("coupling", layer, (W_x, u.T.contiguous(), blocks, final)))
-            self.hidden = first.weight.shape[0]
-        self.theta_map = torch.cat(thetas) if thetas else None  # (L·H, 132)
-        self.fast = True
-
-    @torch.no_grad()
-    def check(self, z: Tensor, context: Tensor, theta: Tensor | None = None, rtol: float = 1e-4) -> None:
-        """Use the split form only if it reproduces ``flow.from_noise(z, context)`` on this start."""
-        if not self.fast:
-            return
-        ref = self.flow.from_noise(z, context)
-        try:
-            ours = self.from_noise(z, theta)
-            ok = ours.shape == ref.shape and bool(((ours - ref).abs() <= rtol * (1 + ref.abs())).all())
-        except (RuntimeError, TypeError, ValueError, AttributeError):
-            ok = False
-        self.fast = ok
-
-    def from_noise(self, z: Tensor, theta: Tensor | None = None) -> Tensor:
-        """z (B, D) → x (B, D); θ (B, 132) for a flow built with ``pose_weight``."""
-        if not self.fast:
-            ctx = self.context0 if theta is None else self.context0 + theta @ self.pose_weight.T
-            return self.flow.from_noise(z, ctx)
-        # (H, B) per coupling; split, not sliced, so the backward is one concatenation.
-        extra = None if theta is None else (self.theta_map @ theta.T).split(self.hidden)
-        k = 0
-        for kind, layer, data in self.steps:
-            if kind == "actnorm":  # ActNorm.inverse, LULinear.inverse with their factors built once
-                z = (z - data[0]) * data[1]
-                continue
-            if kind == "lu":
-                bias, lower_t, upper_t = data
-                t = torch.linalg.solve_triangular(
-                    lower_t, z - bias, upper=True, left=False, unitriangular=True
-                )
-                z = torch.linalg.solve_triangular(upper_t, t, upper=False, left=False)
-                continue
-            W_x, u, blocks, (W_f, b_f) = data
-            if extra is not None:
-                u = u + extra[k]
-            k += 1
-            t = torch.addmm(u, W_x, z[:, layer.identity_features].T)  # (H, B)
-            for s1, c1, W1, W1_t, b1, s2, c2, W2, W2_t, b2 in blocks:  # x + L₂(ReLU(BN₂(L₁(ReLU(BN₁(x))))))
-                a = _FrozenLinear.apply(torch.relu(torch.addcmul(c1, t, s1)), W1, W1_t, b1)
-                t = t + _FrozenLinear.apply(torch.relu(torch.addcmul(c2, a, s2)), W2, W2_t, b2)
-            shift = torch.addmm(b_f, W_f, t).T  # (B, D_T)
-            tf = layer.transform_features
-            z = z.index_copy(1, tf, z[:, tf] - shift)
-        return z
-
-
-class _FrozenLinear(torch.autograd.Function):
-    """``W x + b`` for (in, B) activations and a frozen (out, in) W, (out, 1) b; the backward gives x its
-    gradient ``Wᵀ g`` from ``W_t``, a contiguous Wᵀ made once per run (:func:`_frozen_block`): at B = 32 on
-    one thread either product then takes about 0.46 ms per 1024² weight, where ``W.t() @ g`` on the stored W
-    takes 0.65 ms. A bfloat16 ``W_t`` (``flow_grad_dtype``) takes 0.13 ms on a CPU with AMX, with float32
-    accumulation and the result back in float32."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor, W: Tensor, W_t: Tensor, b: Tensor) -> Tensor:
-        ctx.W_t = W_t
-        return torch.addmm(b, W, x)
-
-    @staticmethod
-    def backward(ctx, grad: Tensor):
-        W_t = ctx.W_t
-        if W_t.dtype == grad.dtype:
-            return torch.mm(W_t, grad), None, None, None
-        return torch.mm(W_t, grad.to(W_t.dtype)).to(grad.dtype), None, None, None
-
-
-def _frozen_block(block, grad_dtype: torch.dtype = torch.float32) -> tuple[Tensor, ...]:
-    """A :class:`train.flows.ResidualBlock` in eval mode as column tensors for (H, B) activations:
-    (s₁, c₁, W₁, W₁ᵀ, b₁, s₂, c₂, W₂, W₂ᵀ, b₂), each batch norm as ``BN(x) = s x + c`` (H, 1), dropout the
-    identity, Wᵀ a contiguous copy in ``grad_dtype`` for the backward (held for the run only)."""
-    if block.training:
-        raise ValueError("the flow is in training mode: dropout and batch statistics are on")
-    out: list[Tensor] = []
-    for norm, linear in zip(block.batch_norm_layers, block.linear_layers):
-        H = linear.weight.shape[1]
-        if isinstance(norm, torch.nn.BatchNorm1d):
-            if norm.running_var is None:
-                raise ValueError("batch norm without running statistics")
-            scale = torch.rsqrt(norm.running_var + norm.eps)
-            if norm.weight is not None:
-                scale = scale * norm.weight
-            shift = -norm.running_mean * scale + (norm.bias if norm.bias is not None else 0.0)
-        elif isinstance(norm, torch.nn.Identity):
-            scale, shift = linear.weight.new_ones(H), linear.weight.new_zeros(H)
-        else:
-            raise TypeError(f"unexpected norm layer {type(norm).__name__}")
-        W = linear.weight
-        W_t = W.detach().T.to(grad_dtype).contiguous()
-        out += [scale[:, None], shift[:, None], W, W_t, linear.bias[:, None]]
-    return tuple(out)
-
-
 class _Problem:
     """The variables of one recipe and the forward pass from them to the geometry the terms need."""
 
@@ -538,6 +401,11 @@ class _Problem:
         # β is fixed for the run: the body's shape part (blend shapes, rest skeleton) is computed once.
         self.rest = model.body.rest_state(self.shape)
         self.latent_mean, self.latent_comps = model.latent._gather(self.labels, torch.float32)
+        if cfg.reference and cfg.offset_form == "dense_l1" and cfg.recipe == "paper":
+            # The official decoder: μ (B, 3mn) and C (B, k, 3mn) as dense arrays (spec §3).
+            B, k = self.latent_comps.shape[:2]
+            self.dense_mean = materialise_offsets(self.latent_mean, self.m).reshape(B, -1)
+            self.dense_comps = materialise_offsets(self.latent_comps, self.m).reshape(B, k, -1)
         self.coor_w = coor_weights(obs.w2d, cfg) if obs.x2d is not None and cfg.w_coor > 0 else None
         if self.coor_w is not None and not cfg.reference:
             self.coor_points = _nonzero_first(obs.x3d, obs.x2d, self.coor_w)
@@ -562,10 +430,9 @@ class _Problem:
                 v["z_gamma"], _ = net.offset_flow.to_noise(gamma0, ctx)
                 fast = not cfg.reference
                 gd = flow_grad_dtype(cfg, self.c.device)
-                self.pose_flow = _FrozenContextFlow(
-                    net.pose_flow, self.c[: self.n_body], fast=fast, grad_dtype=gd
-                )
-                self.offset_flow = _FrozenContextFlow(
+                gd = None if gd == torch.float32 else gd  # float32: the flows' own dtype
+                self.pose_flow = FrozenFlow(net.pose_flow, self.c[: self.n_body], fast=fast, grad_dtype=gd)
+                self.offset_flow = FrozenFlow(
                     net.offset_flow, self._offset_context_constant(), net.pose_embedding.weight, fast=fast,
                     grad_dtype=gd,
                 )  # fmt: skip
@@ -652,14 +519,18 @@ class _Problem:
                 uv = _dehomogenise(torch.baddbmm(Kt[:, None], obs.x3d, KR.transpose(1, 2)))
                 out["coor"] = (self.coor_w * (uv - obs.x2d).abs()).mean(dim=(1, 2))
             else:
-                x3d, x2d, w = self.coor_points
-                out["coor"] = _WeightedReprojectionL1.apply(KR, Kt, x3d, x2d, w, obs.x2d.shape[1])
+                out["coor"] = _WeightedReprojectionL1.apply(KR, Kt, self.coor_points)
         m = model.latent.m
         if cfg.recipe == "paper":
-            if cfg.w_offset > 0:
+            if cfg.w_offset > 0 and cfg.offset_form == "dense_l1" and cfg.reference:
+                # [exp]: the actual offsets against Cᵀγ + μ, both dense (B, 3mn), mean |Δ| (benchmarks).
+                x_hat = torch.baddbmm(self.dense_mean[:, None], g["gamma"][:, None], self.dense_comps)[:, 0]
+                d = materialise_offsets(g["anchors"], m).reshape(self.B, -1) - x_hat.to(g["anchors"].dtype)
+                out["offset"] = d.abs().mean(dim=1)
+            elif cfg.w_offset > 0:
                 y_hat = self.latent_mean + torch.einsum("bk,bkac->bac", g["gamma"], self.latent_comps)
                 y_hat = y_hat.to(g["anchors"].dtype)
-                if cfg.offset_form == "dense_l1":  # the official form: all m·n offsets, mean |Δ| (benchmarks)
+                if cfg.offset_form == "dense_l1":  # all m·n offsets, decoded in anchor space, mean |Δ|
                     d = materialise_offsets(g["anchors"], m) - materialise_offsets(y_hat, m)
                     out["offset"] = d.abs().mean(dim=(1, 2, 3))
                 else:

@@ -167,6 +167,7 @@ class AnnyBody(BodyModel):
                 driver[bone[label]] = j
                 joint_from_bones[j, bone[label]] = 1.0 / len(labels)
         bone_part = self._bone_parts(driver)
+        chain = self._reduced_chain(driver)
 
         self.anny = model.to(dtype=dtype)
         segments = [_TPOSE_SEGMENTS.get(joint) for joint in SMPL_JOINT_NAMES]
@@ -182,9 +183,16 @@ class AnnyBody(BodyModel):
             "smpl_parents": torch.tensor((0, *SMPL_PARENTS[1:]), dtype=torch.int64),
             "tpose_bones": torch.tensor([[bone[s[0]], bone[s[1]]] for s in segments if s is not None]),
             "tpose_targets": torch.tensor([s[2] for s in segments if s is not None], dtype=dtype),
+            "node_bones": chain["bones"],
+            "node_driver": torch.tensor(driver, dtype=torch.int64)[chain["bones"]],
+            "node_weights": (model.dense_vertex_bone_weights.double() @ chain["of_bone"]).to(dtype),
+            "joint_from_nodes": joint_from_bones[:, chain["bones"]].to(dtype),
         }
         for key, value in buffers.items():
             self.register_buffer(key, value, persistent=False)
+        self._levels = [(start, end) for start, end, _ in chain["levels"]]
+        for d, (_, _, local) in enumerate(chain["levels"]):
+            self.register_buffer(f"_level_parents_{d}", local, persistent=False)
         if device is not None:
             self.to(device)
 
@@ -222,6 +230,41 @@ class AnnyBody(BodyModel):
             if missing:
                 raise RuntimeError(f"anny rig lacks bones {missing} needed for SMPL joint {joint!r}")
         return bone
+
+    def _reduced_chain(self, driver: list[int]) -> dict:
+        """The kinematic chain over the N bones that move on their own, the "nodes": the root and the driven
+        bones. A bone no SMPL joint drives has the identity delta, so its skinning transform is its parent's
+        (:meth:`_posed`).
+
+        Returns ``bones`` (N,) the node bones ordered by depth (node n is ``bones[n]``), ``of_bone`` (K, N)
+        float64, one-hot of each bone's node (its nearest node ancestor, itself included), and ``levels``:
+        per depth d ≥ 1, (first node, end node, (n_d,) parent of each as a position within depth d − 1).
+        """
+        parents = self.bone_parents
+        is_node = [b == 0 or driver[b] != 0 for b in range(len(parents))]
+
+        def node_of(b: int) -> int:
+            while not is_node[b]:
+                b = parents[b]
+            return b
+
+        depth, up = {0: 0}, {}
+        for b in range(1, len(parents)):  # anny lists parents before children
+            if is_node[b]:
+                up[b] = node_of(parents[b])
+                depth[b] = depth[up[b]] + 1
+        bones = sorted(depth, key=lambda b: (depth[b], b))
+        pos = {b: i for i, b in enumerate(bones)}
+        first = {d: min(pos[b] for b in bones if depth[b] == d) for d in set(depth.values())}
+        of_bone = torch.zeros(len(parents), len(bones), dtype=torch.float64)
+        for b in range(len(parents)):
+            of_bone[b, pos[node_of(b)]] = 1.0
+        levels = []
+        for d in range(1, max(depth.values()) + 1):
+            level = [b for b in bones if depth[b] == d]
+            local = torch.tensor([pos[up[b]] - first[d - 1] for b in level])
+            levels.append((first[d], first[d] + len(level), local))
+        return {"bones": torch.tensor(bones), "of_bone": of_bone, "levels": levels}
 
     def _bone_parts(self, driver: list[int]) -> Tensor:
         """(K,) SMPL part of each anny bone: the driver of its nearest driven ancestor (itself included)."""
@@ -291,14 +334,14 @@ class AnnyBody(BodyModel):
         return torch.stack(accumulated, dim=1)
 
     def _rest_vertices(self, coefficients: Tensor, vertex_ids: Tensor | None) -> tuple[Tensor, Tensor]:
-        """Rest vertices (B, V', 3), canonical frame, and their skinning weights (V', K).
+        """Rest vertices (B, V', 3), canonical frame, and their skinning weights per node (V', N).
 
         ``vertex_ids`` None gives all V vertices; otherwise only the rows ``vertex_ids`` of the template,
         the blend shapes and the weights take part (anny's ``apply_linear_blendshape`` on the subset).
         """
         from anny.skinning.skinning import apply_linear_blendshape
 
-        weights = self.anny.dense_vertex_bone_weights
+        weights = self.node_weights
         if vertex_ids is None:
             rest = self.anny.get_rest_vertices(coefficients)
         else:
@@ -329,7 +372,7 @@ class AnnyBody(BodyModel):
         return {"vertices": vertices, "heads": heads, "accumulated": self._tpose_corrections(heads)}
 
     def _forward_rest(self, body_pose, rest, vertex_ids, shape_index) -> tuple[Tensor, Tensor, Tensor]:
-        vertices, weights = rest.data["vertices"], self.anny.dense_vertex_bone_weights
+        vertices, weights = rest.data["vertices"], self.node_weights
         if vertex_ids is not None:  # rows of the full rest mesh: the subset path's blend, done once
             vertices, weights = vertices.index_select(1, vertex_ids), weights.index_select(0, vertex_ids)
         heads, accumulated = rest.data["heads"], rest.data["accumulated"]
@@ -344,40 +387,62 @@ class AnnyBody(BodyModel):
         accumulated: Tensor,
         shape_index: Tensor | None,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """The pose part: rest vertices (S, V', 3) with their skinning weights (V', K), heads (S, K, 3) and
+        """The pose part: rest vertices (S, V', 3) with their node skinning weights (V', N), heads (S, K, 3) and
         T-pose corrections (S, 22, 3, 3) of S shapes, row ``shape_index[b]`` (or b) for body b, posed by
-        ``body_pose`` (B, 21, 3, 3) → vertices (B, V', 3), joints (B, 22, 3), rest pelvis (B, 3)."""
-        from anny.skinning.skinning import dense_linear_blend_skinning
-        from anny.utils.kinematics import forward_kinematic
+        ``body_pose`` (B, 21, 3, 3) → vertices (B, V', 3), joints (B, 22, 3), rest pelvis (B, 3).
 
+        Anny's ``local-ref`` chain on rest frames of identity orientation gives bone c the skinning transform
+        ``x ↦ A_c x + τ_c`` with ``A_c = A_p D_c`` and ``τ_c = τ_p + A_p (h_c − D_c h_c)`` (p the parent, D_c the
+        world-axes delta about the head h_c, root A = I, τ = 0), and the posed head ``A_c h_c + τ_c``. A bone with
+        D = I therefore has its parent's transform, so the chain runs over the N ≈ 31 nodes
+        (:meth:`_reduced_chain`: the root and the bones SMPL joints drive) instead of all 104 bones, and the
+        skinning (:func:`_skin`) blends N transforms with the bone weights summed per node. The same result
+        as ``anny.utils.kinematics.forward_kinematic`` with anny's dense skinning, up to float rounding
+        (tested), at about half the cost, which post-optimisation and training pay at every step.
+        """
         batch_size = body_pose.shape[0]
         if shape_index is not None:
             rest_vertices, heads, accumulated = (x[shape_index] for x in (rest_vertices, heads, accumulated))
-        eye = torch.eye(3, dtype=self.dtype, device=self.device)
+        eye = torch.eye(3, dtype=self.dtype, device=self.device).expand(batch_size, 1, 3, 3)
 
         # Deltas in world axes: D_j = E_p^T R_j E_j, with E the T-pose corrections (identity if native).
         parents = accumulated[:, self.smpl_parents[1:]]
         joint_deltas = parents.transpose(-1, -2) @ body_pose @ accumulated[:, 1:]  # (B, 21, 3, 3)
-        # Row 0 is identity: it drives the root and the undriven bones (the base class applies the
-        # global orientation).
-        joint_deltas = torch.cat([eye.expand(batch_size, 1, 3, 3), joint_deltas], dim=1)
-        bone_deltas = joint_deltas[:, self.bone_driver]  # (B, K, 3, 3)
+        # Row 0 is identity: the root's (the base class applies the global orientation).
+        joint_deltas = torch.cat([eye, joint_deltas], dim=1)
+        D = joint_deltas[:, self.node_driver]  # (B, N, 3, 3)
+        h = heads[:, self.node_bones]  # (B, N, 3)
+        lever = h - (D @ h[..., None])[..., 0]  # (I − D_c) h_c
 
-        num_bones = len(self.bone_labels)
-        rest_frames = torch.zeros(batch_size, num_bones, 4, 4, dtype=self.dtype, device=self.device)
-        rest_frames[..., :3, :3] = eye
-        rest_frames[..., :3, 3] = heads
-        rest_frames[..., 3, 3] = 1.0
-        deltas = torch.zeros_like(rest_frames)
-        deltas[..., :3, :3] = bone_deltas
-        deltas[:, 0, :3, 3] = heads[:, 0]  # keeps the root where it rests
-        deltas[..., 3, 3] = 1.0
-        chain = (self.anny.kinematic_chain_levels, self.anny.kinematic_chain_indices)
-        transforms, posed_frames = forward_kinematic(chain, rest_frames, deltas, "local-ref", None)
+        A, tau = [eye], [h.new_zeros(batch_size, 1, 3)]  # per depth, the root first
+        for d, (start, end) in enumerate(self._levels):
+            local = getattr(self, f"_level_parents_{d}")
+            A_p, tau_p = A[-1][:, local], tau[-1][:, local]
+            A.append(A_p @ D[:, start:end])
+            tau.append(tau_p + (A_p @ lever[:, start:end, :, None])[..., 0])
+        A, tau = torch.cat(A, dim=1), torch.cat(tau, dim=1)
 
-        vertices = dense_linear_blend_skinning(rest_vertices, weights, transforms)
-        joints = torch.einsum("jk,bkd->bjd", self.joint_from_bones, posed_frames[..., :3, 3])
+        transforms = torch.cat([A, tau[..., None]], dim=-1)  # (B, N, 3, 4)
+        vertices = _skin(rest_vertices, weights, transforms)
+        posed_heads = (A @ h[..., None])[..., 0] + tau
+        joints = torch.einsum("jn,bnd->bjd", self.joint_from_nodes, posed_heads)
         return vertices, joints, heads[:, 0]
+
+
+def _skin(rest: Tensor, weights: Tensor, transforms: Tensor) -> Tensor:
+    """Linear blend skinning: rest vertices (B, V, 3), weights (V, N), transforms (B, N, 3, 4) → (B, V, 3).
+
+    The sum of anny's ``dense_linear_blend_skinning``, ``Σ_n w_vn (A_n x_v + τ_n)``, laid out as
+    (column k, batch, axis, vertex): one product gives every vertex's blended 3 × 4 matrix with each column
+    contiguous over the vertices, and three multiply-adds apply it. anny's (B, V, 3, 4) broadcast product over
+    the size-4 last axis costs about 3× as much, forward and backward, at the post-optimisation's sizes.
+    """
+    B, N = transforms.shape[:2]
+    blend = (transforms.permute(3, 0, 2, 1).reshape(4 * B * 3, N) @ weights.T).view(4, B, 3, -1)
+    x = rest.permute(2, 0, 1)[:, :, None]  # (3, B, 1, V)
+    out = torch.addcmul(blend[3], blend[0], x[0])
+    out = torch.addcmul(out, blend[1], x[1])
+    return torch.addcmul(out, blend[2], x[2]).transpose(1, 2)
 
 
 def _swing(a: Tensor, b: Tensor) -> Tensor:

@@ -187,6 +187,34 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
             ValueError: on a wrong shape, a non-floating tensor or a NaN/inf value in any argument, or
                 ``vertex_ids`` / ``shape_index`` not a 1-D integer tensor of valid indices.
         """
+        pose, transl, (vertices, joints, pelvis) = self._posed_local(
+            pose, shape, transl, vertex_ids, shape_index
+        )
+        return BodyOutput(
+            vertices=_rigid_about(vertices, pose[:, 0], pelvis, transl),
+            joints=_rigid_about(joints, pose[:, 0], pelvis, transl),
+        )
+
+    def pelvis_frame(
+        self,
+        pose: Tensor,
+        shape: Tensor | RestState | None = None,
+        *,
+        vertex_ids: Tensor | None = None,
+        shape_index: Tensor | None = None,
+    ) -> BodyOutput:
+        """The body in its pelvis frame: posed by ``pose[:, 1:]`` with identity global orientation, the rest
+        pelvis J0 at the origin, ``v_local − J0`` (the frame of the body anchors, spec §3).
+
+        Equal to ``R0ᵀ (forward(pose, shape).vertices − J0)`` for any global orientation ``pose[:, 0]`` (which
+        does not enter), without rotating the vertices to the world and back. Arguments as :meth:`forward`.
+        """
+        _, _, (vertices, joints, pelvis) = self._posed_local(pose, shape, None, vertex_ids, shape_index)
+        return BodyOutput(vertices=vertices - pelvis[:, None], joints=joints - pelvis[:, None])
+
+    def _posed_local(self, pose, shape, transl, vertex_ids, shape_index):
+        """Checked pose and transl, and the backend's (vertices, joints, rest pelvis) at identity global
+        orientation and zero translation (:meth:`_forward_local` / :meth:`_forward_rest`)."""
         pose = self._check_pose(pose)
         batch_size = pose.shape[0]
         rest = self._check_rest(shape, batch_size if shape_index is None else None)
@@ -210,13 +238,8 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
             where = f"vertices of the {self.name} model"
             vertex_ids = _check_index("vertex_ids", vertex_ids, self.num_vertices, self.device, where)
         if rest is None:
-            vertices, joints, pelvis = self._forward_local(pose[:, 1:], shape, vertex_ids, shape_index)
-        else:
-            vertices, joints, pelvis = self._forward_rest(pose[:, 1:], rest, vertex_ids, shape_index)
-        return BodyOutput(
-            vertices=_rigid_about(vertices, pose[:, 0], pelvis, transl),
-            joints=_rigid_about(joints, pose[:, 0], pelvis, transl),
-        )
+            return pose, transl, self._forward_local(pose[:, 1:], shape, vertex_ids, shape_index)
+        return pose, transl, self._forward_rest(pose[:, 1:], rest, vertex_ids, shape_index)
 
     # ---- input checks -------------------------------------------------------------------------------
 
