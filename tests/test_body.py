@@ -800,55 +800,41 @@ def test_evaluate_body_rest_state(anny):
         np.testing.assert_allclose(b.joints.numpy(), a.joints.numpy(), rtol=0, atol=1e-12)
 
 
-def _anny_posed_by_anny(body, pose: torch.Tensor, shape: torch.Tensor):
-    """The pose part as anny runs it: ``forward_kinematic`` ('local-ref') over all 104 bones on rest frames of
-    identity orientation, then ``dense_linear_blend_skinning`` with the per-bone weights; the reference of
-    AnnyBody's reduced chain (hoi.body.anny_body.AnnyBody._posed)."""
-    from anny.skinning.skinning import dense_linear_blend_skinning
-    from anny.utils.kinematics import forward_kinematic
-
-    rest = body._rest_data(shape)
-    heads, acc = rest["heads"], rest["accumulated"]
-    B, K = pose.shape[0], len(body.bone_labels)
-    eye = torch.eye(3, dtype=F64)
-    deltas = acc[:, body.smpl_parents[1:]].transpose(-1, -2) @ pose[:, 1:] @ acc[:, 1:]
-    bone_deltas = torch.cat([eye.expand(B, 1, 3, 3), deltas], dim=1)[:, body.bone_driver]
-    frames = torch.zeros(B, K, 4, 4, dtype=F64)
-    frames[..., :3, :3], frames[..., :3, 3], frames[..., 3, 3] = eye, heads, 1.0
-    delta = torch.zeros_like(frames)
-    delta[..., :3, :3], delta[:, 0, :3, 3], delta[..., 3, 3] = bone_deltas, heads[:, 0], 1.0
-    chain = (body.anny.kinematic_chain_levels, body.anny.kinematic_chain_indices)
-    transforms, posed = forward_kinematic(chain, frames, delta, "local-ref", None)
-    vertices = dense_linear_blend_skinning(rest["vertices"], body.anny.dense_vertex_bone_weights, transforms)
-    return vertices, torch.einsum("jk,bkd->bjd", body.joint_from_bones, posed[..., :3, 3])
-
-
 @pytest.mark.parametrize("fixture", ["anny", "anny_native"])
 def test_anny_reduced_chain_equals_anny_kinematics(request, fixture):
-    """The chain over the driven bones only, with the bone weights summed per node and our skinning layout,
-    against anny's own forward kinematics and skinning over all 104 bones: same vertices and joints, and the
-    same gradient to the pose."""
+    """The fixed-shape (rest state) pose path, a chain over the driven bones only with the bone weights summed
+    per node and our skinning layout, against anny's own forward kinematics and skinning over all 104 bones
+    (the shape path): same vertices and joints, and the same gradient to the pose."""
     body = request.getfixturevalue(fixture)
     assert len(body.node_bones) < len(body.bone_labels) / 3
     torch.testing.assert_close(body.node_weights.sum(1), torch.ones(body.num_vertices, dtype=F64))
     shape = torch.from_numpy(np.random.default_rng(41).uniform(0.1, 0.9, (3, 6)))
     pose = random_pose(3, seed=42, scale=0.8).requires_grad_(True)
     weights = torch.randn(3, body.num_vertices, 3, generator=torch.Generator().manual_seed(43), dtype=F64)
+    state = body.rest_state(shape)
     results = []
-    for ours in (True, False):
-        if ours:
-            rest = body._rest_data(shape)
-            v, j, _ = body._posed(pose[:, 1:], rest["vertices"], body.node_weights, rest["heads"],
-                                  rest["accumulated"], None)  # fmt: skip
-        else:
-            v, j = _anny_posed_by_anny(body, pose, shape)
-        (grad,) = torch.autograd.grad((weights * v).sum() + j.square().sum(), pose)
-        results.append((v.detach(), j.detach(), grad))
+    for out in (body(pose, state), body(pose, shape)):  # reduced chain, anny's chain
+        (grad,) = torch.autograd.grad((weights * out.vertices).sum() + out.joints.square().sum(), pose)
+        results.append((out.vertices.detach(), out.joints.detach(), grad))
     (v1, j1, g1), (v2, j2, g2) = results
-    assert float((v2 - body._rest_data(shape)["vertices"]).norm(dim=-1).max()) > 0.3  # the pose bites
+    rest = body(identity_pose(3), shape).vertices
+    assert float((v2 - rest).norm(dim=-1).max()) > 0.3  # the pose bites
     torch.testing.assert_close(v1, v2, rtol=0, atol=1e-12)
     torch.testing.assert_close(j1, j2, rtol=0, atol=1e-12)
     torch.testing.assert_close(g1, g2, rtol=1e-10, atol=1e-9)
+    # The two paths are what they say: the state never runs anny's chain, the shape always does.
+    import anny.utils.kinematics as kinematics
+
+    calls = []
+    original = kinematics.forward_kinematic
+    kinematics.forward_kinematic = lambda *a, **k: calls.append(1) or original(*a, **k)
+    try:
+        body(pose, state)
+        assert not calls
+        body(pose, shape)
+        assert calls
+    finally:
+        kinematics.forward_kinematic = original
 
 
 @pytest.mark.parametrize("which", ["anny", "smplh"])

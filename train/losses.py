@@ -211,6 +211,7 @@ def evaluate_body(
     *,
     mesh: bool = True,
     shape_index: Tensor | None = None,
+    pelvis_frame: bool = False,
 ) -> BodyEval:
     """Pose the body once: pose (B, 22, 3, 3) or rot6d (B, 132), shape (B, shape_dim), or (S, shape_dim)
     distinct shapes with ``shape_index`` (B,) the row of each body (the body model's ``shape_index``), or
@@ -218,8 +219,9 @@ def evaluate_body(
 
     The pelvis-frame anchors come from the same call: ``v − J0 = R0 (v_local − J0)``, so
     ``h = R0ᵀ (v − J0)`` needs no second body evaluation. ``mesh=False`` skins only the m anchor
-    vertices (``vertex_ids``; the losses read nothing else) in the pelvis frame
-    (:meth:`hoi.body.base.BodyModel.pelvis_frame`) and leaves ``vertices`` None. A non-finite
+    vertices (``vertex_ids``; the losses read nothing else) and leaves ``vertices`` None; with
+    ``pelvis_frame`` it skins them in that frame (:meth:`hoi.body.base.BodyModel.pelvis_frame`: no rotation to
+    the camera and back, the same values up to float rounding; the post-optimisation's path). A non-finite
     input returns NaN outputs (the body model would raise), so the caller's terms turn non-finite and can
     be reported by name.
     """
@@ -233,16 +235,16 @@ def evaluate_body(
             rotmats, nan.expand(B, 22, 3), nan.expand(B, V, 3) if mesh else None, nan.expand(B, m, 3)
         )
     dtype = rotmats.dtype
-    if not mesh:  # the anchors are pelvis-frame points: skinned there, never rotated out and back
+    if pelvis_frame and not mesh:  # pelvis-frame points skinned there, never rotated out and back
         local = body.pelvis_frame(rotmats, shape, vertex_ids=anchor_idx, shape_index=shape_index)
         joints = local.joints.to(dtype) @ rotmats[:, 0].transpose(1, 2)  # row-vector form of R0 x
         return BodyEval(rotmats, joints, None, local.vertices.to(dtype))
-    out = body(rotmats, shape, shape_index=shape_index)
+    out = body(rotmats, shape, vertex_ids=None if mesh else anchor_idx, shape_index=shape_index)
     root = out.joints[:, :1]
     joints = (out.joints - root).to(dtype)
     vertices = (out.vertices - root).to(dtype)
-    anchors = vertices[:, anchor_idx] @ rotmats[:, 0]  # row-vector form of R0ᵀ x
-    return BodyEval(rotmats, joints, vertices, anchors)
+    anchors = (vertices[:, anchor_idx] if mesh else vertices) @ rotmats[:, 0]  # row-vector form of R0ᵀ x
+    return BodyEval(rotmats, joints, vertices if mesh else None, anchors)
 
 
 def gt_latent_targets(

@@ -474,7 +474,7 @@ class _Problem:
             ev = evaluate_body(model.body, theta, self.rest, model.latent_body_anchor_indices)
             body_anchors, vertices, kp_vertices = ev.anchors, ev.vertices + t_hoi[:, None], None
         else:
-            ev = evaluate_body(model.body, theta, self.rest, self.vertex_ids, mesh=False)
+            ev = evaluate_body(model.body, theta, self.rest, self.vertex_ids, mesh=False, pelvis_frame=True)
             body_anchors, vertices = ev.anchors[:, : self.m], None
             # evaluate_body gives R0ᵀ (v − J0) (row form v @ R0); back to camera axes for the keypoints.
             kp_vertices = ev.anchors[:, self.m :] @ ev.rotmats[:, 0].transpose(1, 2) + t_hoi[:, None]

@@ -334,14 +334,14 @@ class AnnyBody(BodyModel):
         return torch.stack(accumulated, dim=1)
 
     def _rest_vertices(self, coefficients: Tensor, vertex_ids: Tensor | None) -> tuple[Tensor, Tensor]:
-        """Rest vertices (B, V', 3), canonical frame, and their skinning weights per node (V', N).
+        """Rest vertices (B, V', 3), canonical frame, and their skinning weights (V', K).
 
         ``vertex_ids`` None gives all V vertices; otherwise only the rows ``vertex_ids`` of the template,
         the blend shapes and the weights take part (anny's ``apply_linear_blendshape`` on the subset).
         """
         from anny.skinning.skinning import apply_linear_blendshape
 
-        weights = self.node_weights
+        weights = self.anny.dense_vertex_bone_weights
         if vertex_ids is None:
             rest = self.anny.get_rest_vertices(coefficients)
         else:
@@ -376,7 +376,16 @@ class AnnyBody(BodyModel):
         if vertex_ids is not None:  # rows of the full rest mesh: the subset path's blend, done once
             vertices, weights = vertices.index_select(1, vertex_ids), weights.index_select(0, vertex_ids)
         heads, accumulated = rest.data["heads"], rest.data["accumulated"]
-        return self._posed(body_pose, vertices, weights, heads, accumulated, shape_index)
+        return self._posed_reduced(body_pose, vertices, weights, heads, accumulated, shape_index)
+
+    def _joint_deltas(self, body_pose: Tensor, accumulated: Tensor) -> Tensor:
+        """(B, 22, 3, 3) world-axes deltas ``D_j = E_pᵀ R_j E_j`` of the SMPL joints (E the T-pose corrections,
+        identity if native); row 0 is identity: it drives the root and the undriven bones (the base class
+        applies the global orientation)."""
+        eye = torch.eye(3, dtype=self.dtype, device=self.device)
+        parents = accumulated[:, self.smpl_parents[1:]]
+        joint_deltas = parents.transpose(-1, -2) @ body_pose @ accumulated[:, 1:]  # (B, 21, 3, 3)
+        return torch.cat([eye.expand(body_pose.shape[0], 1, 3, 3), joint_deltas], dim=1)
 
     def _posed(
         self,
@@ -387,30 +396,63 @@ class AnnyBody(BodyModel):
         accumulated: Tensor,
         shape_index: Tensor | None,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """The pose part: rest vertices (S, V', 3) with their node skinning weights (V', N), heads (S, K, 3) and
-        T-pose corrections (S, 22, 3, 3) of S shapes, row ``shape_index[b]`` (or b) for body b, posed by
-        ``body_pose`` (B, 21, 3, 3) → vertices (B, V', 3), joints (B, 22, 3), rest pelvis (B, 3).
+        """The pose part, as anny runs it: rest vertices (S, V', 3) with their skinning weights (V', K), heads
+        (S, K, 3) and T-pose corrections (S, 22, 3, 3) of S shapes, row ``shape_index[b]`` (or b) for body b,
+        posed by ``body_pose`` (B, 21, 3, 3) → vertices (B, V', 3), joints (B, 22, 3), rest pelvis (B, 3).
+
+        anny's own ``forward_kinematic`` over all K bones and its dense skinning: the reference every pose
+        goes through except the fixed-shape path (:meth:`_posed_reduced`)."""
+        from anny.skinning.skinning import dense_linear_blend_skinning
+        from anny.utils.kinematics import forward_kinematic
+
+        batch_size = body_pose.shape[0]
+        if shape_index is not None:
+            rest_vertices, heads, accumulated = (x[shape_index] for x in (rest_vertices, heads, accumulated))
+        eye = torch.eye(3, dtype=self.dtype, device=self.device)
+        bone_deltas = self._joint_deltas(body_pose, accumulated)[:, self.bone_driver]  # (B, K, 3, 3)
+
+        num_bones = len(self.bone_labels)
+        rest_frames = torch.zeros(batch_size, num_bones, 4, 4, dtype=self.dtype, device=self.device)
+        rest_frames[..., :3, :3] = eye
+        rest_frames[..., :3, 3] = heads
+        rest_frames[..., 3, 3] = 1.0
+        deltas = torch.zeros_like(rest_frames)
+        deltas[..., :3, :3] = bone_deltas
+        deltas[:, 0, :3, 3] = heads[:, 0]  # keeps the root where it rests
+        deltas[..., 3, 3] = 1.0
+        chain = (self.anny.kinematic_chain_levels, self.anny.kinematic_chain_indices)
+        transforms, posed_frames = forward_kinematic(chain, rest_frames, deltas, "local-ref", None)
+
+        vertices = dense_linear_blend_skinning(rest_vertices, weights, transforms)
+        joints = torch.einsum("jk,bkd->bjd", self.joint_from_bones, posed_frames[..., :3, 3])
+        return vertices, joints, heads[:, 0]
+
+    def _posed_reduced(
+        self,
+        body_pose: Tensor,
+        rest_vertices: Tensor,
+        weights: Tensor,
+        heads: Tensor,
+        accumulated: Tensor,
+        shape_index: Tensor | None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`_posed` over the N ≈ 30 nodes of :meth:`_reduced_chain`, with their skinning weights (V', N);
+        the pose path of a :class:`hoi.body.base.RestState` (poses of fixed shapes, e.g. every step of a
+        post-optimisation).
 
         Anny's ``local-ref`` chain on rest frames of identity orientation gives bone c the skinning transform
         ``x ↦ A_c x + τ_c`` with ``A_c = A_p D_c`` and ``τ_c = τ_p + A_p (h_c − D_c h_c)`` (p the parent, D_c the
         world-axes delta about the head h_c, root A = I, τ = 0), and the posed head ``A_c h_c + τ_c``. A bone with
-        D = I therefore has its parent's transform, so the chain runs over the N ≈ 31 nodes
-        (:meth:`_reduced_chain`: the root and the bones SMPL joints drive) instead of all 104 bones, and the
-        skinning (:func:`_skin`) blends N transforms with the bone weights summed per node. The same result
-        as ``anny.utils.kinematics.forward_kinematic`` with anny's dense skinning, up to float rounding
-        (tested), at about half the cost, which post-optimisation and training pay at every step.
+        D = I therefore has its parent's transform, so the chain runs over the root and the bones SMPL joints
+        drive instead of all 104 bones, and the skinning (:func:`_skin`) blends N transforms with the bone
+        weights summed per node. The same result as :meth:`_posed` up to float rounding (tested), at about a
+        third of its cost (forward + backward, post-optimisation's sizes).
         """
         batch_size = body_pose.shape[0]
         if shape_index is not None:
             rest_vertices, heads, accumulated = (x[shape_index] for x in (rest_vertices, heads, accumulated))
         eye = torch.eye(3, dtype=self.dtype, device=self.device).expand(batch_size, 1, 3, 3)
-
-        # Deltas in world axes: D_j = E_p^T R_j E_j, with E the T-pose corrections (identity if native).
-        parents = accumulated[:, self.smpl_parents[1:]]
-        joint_deltas = parents.transpose(-1, -2) @ body_pose @ accumulated[:, 1:]  # (B, 21, 3, 3)
-        # Row 0 is identity: the root's (the base class applies the global orientation).
-        joint_deltas = torch.cat([eye, joint_deltas], dim=1)
-        D = joint_deltas[:, self.node_driver]  # (B, N, 3, 3)
+        D = self._joint_deltas(body_pose, accumulated)[:, self.node_driver]  # (B, N, 3, 3)
         h = heads[:, self.node_bones]  # (B, N, 3)
         lever = h - (D @ h[..., None])[..., 0]  # (I − D_c) h_c
 
