@@ -14,7 +14,8 @@ optimisation (the GT with the object moved by 5 cm and turned by 10°). Every ca
 * ``postopt_paper_b1``: the same at batch 1; ``speedup`` = its s_per_image / b32's (target ≥ 8);
 * ``postopt_dense_baseline``: the official code's computation (``reference=true``: the whole mesh skinned
   every step, the dense BODY_25 regressor, the flows through their own ``from_noise``) with
-  ``offset_form=dense_l1`` (the materialised 3·m·n offsets), batch 1, as ``baseline_s``; ``speedup`` =
+  ``offset_form=dense_l1`` (the materialised 3·m·n offsets, decoded through the dense 3·m·n × k PCA matrix as
+  the official code does), batch 1, as ``baseline_s``; ``speedup`` =
   baseline_s / b32's s_per_image (target ≥ 20); ``speedup_float32_grad`` the same against float32 gradients;
 * ``postopt_paper_sil_b32``: the b32 run with the silhouette at 128² in the last 30 steps;
   ``sil_ratio`` = its s_per_image / b32's (target ≤ 4).

@@ -28,9 +28,10 @@ Option ``multi_object`` (spec §11): the batch is one image with one element per
 
 The network is in eval mode, its features are computed once (or taken from ``init["features"]``) and
 detached, and its parameters are frozen for the duration (restored afterwards). Per-run constants are
-built once: the latent mean and components of the batch's objects, each flow coupling's context term
-(:class:`train.frozen_flow.FrozenFlow`), and the vertex subset (body anchors + the BODY_25 regressor's vertices) that
-every step but the silhouette ones skins instead of the full mesh. Early stop: a stage ends when the total loss changed by less than
+built once: the latent mean and components of the batch's objects, the frozen flows with each coupling's
+context term (:class:`train.frozen_flow.FrozenFlow`), the body's rest state, and the vertex subset (body
+anchors + the BODY_25 regressor's vertices) that every step but the silhouette ones skins, in the pelvis
+frame, instead of the full mesh. Early stop: a stage ends when the total loss changed by less than
 ``early_stop_rtol`` (relative) over ``early_stop_patience`` steps; the silhouette window is always run.
 The test is on the batch's total, so once a stage stops early a sample's result depends on its batch
 mates (each sample's terms and gradients are otherwise its own).

@@ -25,7 +25,11 @@ when several bodies share one shape (a mode and its samples, which share β̂).
 Fixed shapes. ``state = body.rest_state(shape)`` computes that shape part once for S shapes that stay
 fixed over many calls (a post-optimisation, where β is not a variable); ``forward(pose, state)`` (and
 ``shape_index`` (B,) as above) then equals ``forward(pose, shape)`` and only poses and skins. A backend
-without a precomputation (the base default) recomputes the shape part from ``state.shape``.
+without a precomputation (the base default) recomputes the shape part from ``state.shape``; anny poses a
+state through a cheaper kinematic chain, equal up to float rounding (``AnnyBody._posed_reduced``).
+
+Pelvis frame. ``pelvis_frame(pose, shape)`` is the body at identity global orientation with the rest pelvis
+at the origin, ``v_local − J0``: the frame of the body anchors, skinned there directly.
 """
 
 from __future__ import annotations
