@@ -341,7 +341,7 @@ def test_repeats_and_shared_factors_change_nothing(d, c):
 
 
 @pytest.mark.parametrize(("d", "c"), CONFIGS, ids=IDS)
-@pytest.mark.parametrize(("blocks", "batch_norm"), [(2, True), (1, True), (3, False)])
+@pytest.mark.parametrize(("blocks", "batch_norm"), [(2, True), (1, True), (3, False), (0, True)])
 def test_frozen_flow_equals_from_noise_with_its_gradients(d, c, blocks, batch_norm):
     """train.frozen_flow.FrozenFlow (context split off, batch norms folded, the last block's second Linear
     merged into the final one, LU + ActNorm inverses as one affine map, a hand-written backward) against the

@@ -286,7 +286,7 @@ def test_silhouette_crop_camera_and_targets():
 
 def test_fast_forms_match_the_plain_ones(setup):
     """The post-optimisation's shortcuts against the plain computations they replace: the flows with their
-    context part split off (train.postopt._FrozenContextFlow) against ``from_noise`` with the full context,
+    context part split off (train.frozen_flow.FrozenFlow) against ``from_noise`` with the full context,
     and the steps that skin only the anchors + BODY_25 vertices against the full mesh (same terms)."""
     from train.postopt import _Problem
 
@@ -321,7 +321,7 @@ def test_fast_forms_match_the_plain_ones(setup):
 
 
 def test_fast_flows_gradients_and_sparse_keypoints(setup):
-    """The split flows' hand-written backward (train.postopt._FrozenLinear) against autograd through the
+    """The frozen flows' hand-written backward (train.frozen_flow._Conditioner) against autograd through the
     flows' own ``from_noise``; the steps' vertex subset is small and their BODY_25 keypoints are the dense
     regressor's on the full mesh within 1 mm (hoi.body.body25.sparse_keypoint_weights)."""
     from hoi.body import body25

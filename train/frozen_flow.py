@@ -24,7 +24,9 @@ rearranges it where the algebra is exact:
   composed once in float64 from the triangular factors (one small product a step instead of two triangular
   solves and two elementwise passes, forward and backward).
 
-The result equals ``flow.from_noise(z, context)`` up to float reassociation. :meth:`FrozenFlow.check`
+The result equals ``flow.from_noise(z, context)`` up to float reassociation (with a bfloat16 ``grad_dtype`` the
+backward's products are rounded to bfloat16: an approximation, measured in tests/test_postopt.py). Like the
+flow, it runs in the flow's dtype with autocast off. :meth:`FrozenFlow.check`
 compares the two on the run's start and, if they differ or the flow is not built the way this module expects,
 falls back to the flow's own ``from_noise``.
 """
@@ -249,7 +251,9 @@ class FrozenFlow:
 
     def from_noise(self, z: Tensor, theta: Tensor | None = None) -> Tensor:
         """z (B, D) → x (B, D); θ (B, 132) for a flow built with ``pose_weight``."""
-        return self._from_noise(z, theta)
+        dtype = self.flow.layers[0].log_scale.dtype
+        with torch.autocast(z.device.type, enabled=False):  # as ConditionalGlow's own precision
+            return self._from_noise(z.to(dtype), None if theta is None else theta.to(dtype))
 
     def _from_noise(self, z: Tensor, theta: Tensor | None, rows: int | None = None) -> Tensor:
         """:meth:`from_noise`; ``rows`` = z holds the first rows of the B contexts only (:meth:`check`)."""

@@ -225,6 +225,8 @@ def evaluate_body(
     input returns NaN outputs (the body model would raise), so the caller's terms turn non-finite and can
     be reported by name.
     """
+    if pelvis_frame and mesh:
+        raise ValueError("evaluate_body: pelvis_frame=True skins the anchors only; pass mesh=False with it")
     rotmats = rot6d_to_matrix(pose.reshape(-1, 22, 6)) if pose.shape[-1] == 132 else pose
     B = rotmats.shape[0]
     finite_shape = isinstance(shape, RestState) or bool(torch.isfinite(shape).all())  # a state is checked

@@ -402,7 +402,7 @@ class _Problem:
         # β is fixed for the run: the body's shape part (blend shapes, rest skeleton) is computed once.
         self.rest = model.body.rest_state(self.shape)
         self.latent_mean, self.latent_comps = model.latent._gather(self.labels, torch.float32)
-        if cfg.reference and cfg.offset_form == "dense_l1" and cfg.recipe == "paper":
+        if cfg.reference and cfg.offset_form == "dense_l1" and cfg.recipe == "paper" and cfg.w_offset > 0:
             # The official decoder: μ (B, 3mn) and C (B, k, 3mn) as dense arrays (spec §3).
             B, k = self.latent_comps.shape[:2]
             self.dense_mean = materialise_offsets(self.latent_mean, self.m).reshape(B, -1)

@@ -168,6 +168,11 @@ class AnnyBody(BodyModel):
                 joint_from_bones[j, bone[label]] = 1.0 / len(labels)
         bone_part = self._bone_parts(driver)
         chain = self._reduced_chain(driver)
+        # The joints are heads of mapped bones, and every mapped bone but the root is driven: all nodes.
+        if not bool(
+            (joint_from_bones.sum(1) - joint_from_bones[:, chain["bones"]].sum(1)).abs().max() < 1e-12
+        ):
+            raise RuntimeError("anny rig: an SMPL joint reads a bone outside the reduced chain")
 
         self.anny = model.to(dtype=dtype)
         segments = [_TPOSE_SEGMENTS.get(joint) for joint in SMPL_JOINT_NAMES]
