@@ -801,7 +801,7 @@ def test_evaluate_body_rest_state(anny):
 
 
 @pytest.mark.parametrize("fixture", ["anny", "anny_native"])
-def test_anny_reduced_chain_equals_anny_kinematics(request, fixture):
+def test_anny_reduced_chain_equals_anny_kinematics(request, fixture, monkeypatch):
     """The fixed-shape (rest state) pose path, a chain over the driven bones only with the bone weights summed
     per node and our skinning layout, against anny's own forward kinematics and skinning over all 104 bones
     (the shape path): same vertices and joints, and the same gradient to the pose."""
@@ -827,14 +827,11 @@ def test_anny_reduced_chain_equals_anny_kinematics(request, fixture):
 
     calls = []
     original = kinematics.forward_kinematic
-    kinematics.forward_kinematic = lambda *a, **k: calls.append(1) or original(*a, **k)
-    try:
-        body(pose, state)
-        assert not calls
-        body(pose, shape)
-        assert calls
-    finally:
-        kinematics.forward_kinematic = original
+    monkeypatch.setattr(kinematics, "forward_kinematic", lambda *a, **k: calls.append(1) or original(*a, **k))
+    body(pose, state)
+    assert not calls
+    body(pose, shape)
+    assert calls
 
 
 @pytest.mark.parametrize("which", ["anny", "smplh"])
