@@ -246,24 +246,18 @@ class AnnyBody(BodyModel):
         per depth d ≥ 1, (first node, end node, (n_d,) parent of each as a position within depth d − 1).
         """
         parents = self.bone_parents
-        is_node = [b == 0 or driver[b] != 0 for b in range(len(parents))]
-
-        def node_of(b: int) -> int:
-            while not is_node[b]:
-                b = parents[b]
-            return b
-
+        node_of = self._nearest_nodes(driver)
         depth, up = {0: 0}, {}
         for b in range(1, len(parents)):  # anny lists parents before children
-            if is_node[b]:
-                up[b] = node_of(parents[b])
+            if node_of[b] == b:
+                up[b] = node_of[parents[b]]
                 depth[b] = depth[up[b]] + 1
         bones = sorted(depth, key=lambda b: (depth[b], b))
         pos = {b: i for i, b in enumerate(bones)}
         first = {d: min(pos[b] for b in bones if depth[b] == d) for d in set(depth.values())}
         of_bone = torch.zeros(len(parents), len(bones), dtype=torch.float64)
         for b in range(len(parents)):
-            of_bone[b, pos[node_of(b)]] = 1.0
+            of_bone[b, pos[node_of[b]]] = 1.0
         levels = []
         for d in range(1, max(depth.values()) + 1):
             level = [b for b in bones if depth[b] == d]
@@ -271,15 +265,21 @@ class AnnyBody(BodyModel):
             levels.append((first[d], first[d] + len(level), local))
         return {"bones": torch.tensor(bones), "of_bone": of_bone, "levels": levels}
 
-    def _bone_parts(self, driver: list[int]) -> Tensor:
-        """(K,) SMPL part of each anny bone: the driver of its nearest driven ancestor (itself included)."""
-        parts = []
+    def _nearest_nodes(self, driver: list[int]) -> list[int]:
+        """(K,) each anny bone's nearest ancestor, itself included, that is driven by an SMPL joint or is the
+        root (bone 0)."""
+        nodes = []
         for b in range(len(self.bone_labels)):
             a = b
             while a > 0 and driver[a] == 0:
                 a = self.bone_parents[a]
-            parts.append(driver[a])  # reaching the root (a == 0) gives 0, the pelvis
-        return torch.tensor(parts, dtype=torch.int64)
+            nodes.append(a)
+        return nodes
+
+    def _bone_parts(self, driver: list[int]) -> Tensor:
+        """(K,) SMPL part of each anny bone: the driver of its nearest driven ancestor (itself included)."""
+        # Reaching the root gives driver 0, the pelvis.
+        return torch.tensor([driver[a] for a in self._nearest_nodes(driver)], dtype=torch.int64)
 
     # ---- shape ----------------------------------------------------------------------------------------
 
