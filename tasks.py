@@ -315,7 +315,7 @@ def latent(c, cfg: LatentTaskConfig):
 
 
 def _pca_config():
-    from train.pca import PcaConfig
+    from train.fit.pca import PcaConfig
 
     return PcaConfig
 
@@ -323,7 +323,7 @@ def _pca_config():
 @config_task(_pca_config(), extra={"k": ("build.k", "latent dimensions (default 32)")})
 def pca(c, cfg):
     """Latent spaces from a source's training instances, with the held-out reconstruction error per object."""
-    from train.pca import format_table, run_pca
+    from train.fit.pca import format_table, run_pca
 
     print(format_table(run_pca(cfg)))
 
@@ -341,7 +341,7 @@ def pca(c, cfg):
 def train(c, config=None, data=None, out=None, resume=False, set_=None):
     """Train StackFLOW on a mix of real and augmented sources (resumable; torchrun for DDP)."""
     from hoi.config import split_overrides
-    from train.cli import train_main
+    from train.fit.run import train_main
 
     sets = split_overrides(set_ or [])
     train_main(config, data or [], out, resume, sets, argv=sys.argv)
@@ -381,7 +381,7 @@ def evaluate(
 ):
     """Evaluate a checkpoint: inference, post-optimisation, Chamfer (cm) per sample and summary tables."""
     from hoi.config import split_overrides
-    from train.evaluate import evaluate_main, format_summary
+    from train.eval.evaluate import evaluate_main, format_summary
 
     summary = evaluate_main(
         checkpoint,
@@ -442,7 +442,7 @@ def reconstruct(
     """Reconstruct one photo: keypoints (given or detected), crop, inference, post-optimisation; writes the
     meshes (PLY, GLB), overlay.png, result.json and report.html."""
     from hoi.config import split_overrides
-    from train.reconstruct import format_result, reconstruct_main
+    from train.eval.reconstruct import format_result, reconstruct_main
 
     if intrinsics is not None:
         intrinsics = tuple(float(v) for v in str(intrinsics).split(","))
@@ -473,7 +473,7 @@ def reconstruct(
 def ablate(c, checkpoint, data, limit=None, out=None, observations="simulated", device="cpu", set_=None):
     """Post-optimisation ablation (paper Table 4 rows + silhouette + release): ablation.md/.json, report.html."""
     from hoi.config import split_overrides
-    from train.ablate import ablate_main
+    from train.eval.ablate import ablate_main
 
     ablate_main(
         checkpoint, data, int(limit) if limit is not None else None, out, observations=observations,
@@ -490,7 +490,7 @@ def ablate(c, checkpoint, data, limit=None, out=None, observations="simulated", 
 )
 def keypoints(c, images, out, pattern="*.jpg"):
     """Detect OpenPose BODY_25 keypoints offline (mediapipe's bundled pose model) and write OpenPose JSON."""
-    from train.detect import detect_folder
+    from train.eval.keypoints import detect_folder
 
     written = detect_folder(images, out, pattern=pattern)
     print(f"wrote {len(written)} keypoint files to {out}")
@@ -508,7 +508,7 @@ def demo(c, quick=False, out=None, set_=None):
     """The main job, end to end on the embedded world: render captured (rig, path-traced) and augmented sets,
     fit the latent space, train two models, evaluate every recipe, write runs/demo/report.html (resumable)."""
     from hoi.config import split_overrides
-    from train.demo import load_demo_config, run_demo
+    from train.demo.run import load_demo_config, run_demo
 
     overrides = split_overrides(set_ or [])
     if out is not None:

@@ -7,7 +7,7 @@ losses read only the 22 joints and the 704 body anchors. ``anchors_704`` times a
 - ``baseline_s``: the full 13,718-vertex mesh for the 24 bodies, shape repeated, indexed afterwards (what
   the training step did before);
 - ``ours_s``: ``vertex_ids`` = the 704 anchors and ``shape_index`` (the 8 distinct shapes' blend shapes
-  and rest skeletons computed once), as ``train.losses.stackflow_terms`` now calls it;
+  and rest skeletons computed once), as ``train.fit.losses.stackflow_terms`` now calls it;
 - ``subset_only_s``: ``vertex_ids`` alone, the shape repeated (what ``shape_index`` adds).
 
 All run in one fresh process with one intra-op thread, interleaved (full, subset, shared, full, …) so

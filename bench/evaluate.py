@@ -133,9 +133,9 @@ def case_prepare(folder: str, quick: bool) -> dict:
 
 
 def _model(folder: str, quick: bool):
-    from train.losses import LossConfig
-    from train.model import ModelConfig
-    from train.stackflow import StackFlow
+    from train.fit.losses import LossConfig
+    from train.model.network import ModelConfig
+    from train.model.stackflow import StackFlow
 
     cfg = ModelConfig(backbone=_sizes(quick)["backbone"])
     torch.manual_seed(0)
@@ -148,8 +148,9 @@ def _batch(model, templates, B: int, quick: bool) -> dict:
 
     from hoi.body.base import BodyOutput
     from hoi.body.body25 import body25
+    from hoi.body.evaluate import evaluate_body
     from hoi.rotations import axis_angle_to_matrix, matrix_to_rot6d
-    from train.losses import evaluate_body, gt_latent_targets
+    from train.fit.losses import gt_latent_targets
 
     rng = np.random.default_rng(5)
     inst = _instances(model.body, B, seed=11)
@@ -214,7 +215,7 @@ def _batch(model, templates, B: int, quick: bool) -> dict:
 
 
 def _load(folder: str, quick: bool, B: int):
-    from train.observations import Observations
+    from train.eval.observations import Observations
 
     dev = _device()
     model = _model(folder, quick)
@@ -248,8 +249,8 @@ def _postopt_case(
     from dataclasses import replace
 
     from hoi.body.proxy import body_proxy
-    from train.evaluate import postopt_config
-    from train.postopt import postoptimise
+    from train.eval.evaluate import postopt_config
+    from train.eval.postopt import postoptimise
 
     z = _sizes(quick)
     if silhouette:  # one renderer thread, as torch has (module docstring); before Mitsuba's first scene
@@ -264,7 +265,7 @@ def _postopt_case(
         cfg, stages=1, steps=z["steps"], early_stop_rtol=0.0, offset_form=offset_form, reference=reference,
         silhouette_steps=z["sil_steps"], silhouette_resolution=z["sil_res"], flow_grad_dtype=grad_dtype,
     )  # fmt: skip
-    # The decimated body is a per-run constant, built once like the evaluator does (train.evaluate).
+    # The decimated body is a per-run constant, built once like the evaluator does (train.eval.evaluate).
     proxy = body_proxy(model.body, cfg.silhouette_body_reduction) if silhouette else None
 
     def run(steps: int | None = None):
@@ -276,7 +277,7 @@ def _postopt_case(
 
 def _floor_case(folder: str, quick):
     """``steps`` forward + backward passes of the body model alone (the mesh and the anchors) at the batch."""
-    from train.losses import evaluate_body
+    from hoi.body.evaluate import evaluate_body
 
     z = _sizes(quick)
     model, _, _, init, _ = _load(folder, quick, z["batch"])
@@ -340,7 +341,7 @@ def run_evaluate(quick: bool = False, mode: str | None = None) -> dict:
         r = run_isolated("bench.evaluate:case_rounds", tmp, mode)
     load_after = machine_load()
     floor, b32, b32_f32, b1, dense, sil = (r[k] for k in ("floor", "b32", "b32_f32", "b1", "dense", "sil"))
-    from train.postopt import PostOptConfig, flow_grad_dtype
+    from train.eval.postopt import PostOptConfig, flow_grad_dtype
 
     grad = str(flow_grad_dtype(PostOptConfig(), _device())).removeprefix("torch.")
     ours, ours_w = b32["s_per_image"], b32["wall_s_per_image"]

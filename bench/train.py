@@ -1,13 +1,13 @@
 """Train suite (``invoke bench --suite train``): the train step, the loader and inference, at the CPU config.
 
 Inputs: a small synthetic set rendered once into a temporary folder (anny body, procedural objects) and
-the latent space fitted on it (:func:`train.pca.run_pca`); every case then runs in its own process with
+the latent space fitted on it (:func:`train.fit.pca.run_pca`); every case then runs in its own process with
 ``configs/train/cpu_small.yaml`` (ResNet-18, 128 px crops, batch 16, small flows).
 
-* ``train_step``: one iteration of :class:`train.trainer.Trainer`'s loop once the batch is loaded
+* ``train_step``: one iteration of :class:`train.fit.trainer.Trainer`'s loop once the batch is loaded
   (``Trainer._train_step``: StackFlow losses, backward, clipping, AdamW, the counters and the log.jsonl line)
   = ``ours_s``, against the raw backbone (the same torchvision ResNet, same batch and resolution: forward, a
-  scalar of the features, backward, and the trainer's AdamW, :func:`train.trainer.build_optimizer`, so both
+  scalar of the features, backward, and the trainer's AdamW, :func:`train.fit.trainer.build_optimizer`, so both
   sides use the same kernel) = ``baseline_s``; ``overhead = ours_s / baseline_s − 1`` (target ≤ 0.30).
   ``backbone_fb_s`` is the backbone's forward + backward alone (no optimiser; ``overhead_vs_fb``).
   ``model_s`` is the model's own step without the trainer (losses, backward, AdamW), so
@@ -40,7 +40,7 @@ def case_prepare(folder: str, quick: bool) -> dict:
     """Render the bench set into ``folder/set`` and fit its latent space (``folder/latent.safetensors``)."""
     from hoi.config import load_config
     from render.pipeline import RenderConfig, render_dataset
-    from train.pca import PcaConfig, run_pca
+    from train.fit.pca import PcaConfig, run_pca
 
     # quick: 16 renders, one batch of the config's 16 (a smaller batch would weigh the flows' and losses' fixed
     # per-op cost more than training does)
@@ -57,7 +57,7 @@ def case_prepare(folder: str, quick: bool) -> dict:
 
 
 def _run_config(folder: str, *extra: str):
-    from train.cli import load_run_config
+    from train.fit.run import load_run_config
 
     return load_run_config(
         CONFIG,
@@ -69,7 +69,7 @@ def _run_config(folder: str, *extra: str):
 def _model_and_batch(folder: str):
     from torch.utils.data import default_collate
 
-    from train.cli import build_run
+    from train.fit.run import build_run
 
     cfg = _run_config(folder)
     model, train_set, _, _ = build_run(cfg)
@@ -85,7 +85,7 @@ def _step_cases(folder: str):
     import torch
     import torchvision
 
-    from train.trainer import Trainer, build_optimizer
+    from train.fit.trainer import Trainer, build_optimizer
 
     cfg, model, train_set, batch = _model_and_batch(folder)
     trainer = Trainer(model, cfg.trainer, train_set, run_dir=Path(folder) / "run", run_config=cfg)
@@ -187,8 +187,8 @@ def case_loader(folder: str, quick: bool) -> dict:
     import torch
     from torch.utils.data import DataLoader
 
-    from train.cli import build_run
-    from train.data import worker_init
+    from train.data.dataset import worker_init
+    from train.fit.run import build_run
 
     cfg = _run_config(folder)
     _, train_set, _, _ = build_run(cfg)

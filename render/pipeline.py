@@ -282,7 +282,7 @@ class InstanceRenderer:
     """
 
     def __init__(self, cfg: RenderConfig, *, source=None, body=None):
-        from render.sources import build_source
+        from render.instance_sources import build_source
 
         # One thread: float reductions then run in one order, so any worker count gives the same bytes.
         torch.set_num_threads(1)
@@ -697,7 +697,7 @@ def _prepare_run(
     Returns the shard's manifest path, the keys already done and the keys still to render.
     """
     from hoi.config import save_config
-    from render.sources import iter_shard
+    from render.instance_sources import iter_shard
 
     source = worker.source if worker else _probe_source(cfg)
     if worker is None and cfg.background_dir:
@@ -811,7 +811,7 @@ def _build_source(cfg: RenderConfig, body, build_source):
 
 
 def _probe_source(cfg: RenderConfig):
-    from render.sources import build_source
+    from render.instance_sources import build_source
 
     return _build_source(cfg, _body(cfg), build_source)
 

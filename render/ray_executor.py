@@ -5,7 +5,7 @@ EGL context, network) and runs one job per call. :func:`drive` keeps two calls i
 hands each result to the driver's ``on_result`` as it comes back, so the driver alone writes the manifest
 or the result rows (a retried call cannot add a line twice), shows progress and builds the summary.
 :func:`render_on_ray` runs the render pipeline's instances this way (one :class:`RenderActor` per CPU);
-``invoke evaluate --executor ray`` runs batches of samples (:mod:`train.evaluate`) and ``bench.render``
+``invoke evaluate --executor ray`` runs batches of samples (:mod:`train.eval.evaluate`) and ``bench.render``
 raster views on the same pieces.
 
 Guarantees, as for the local pipeline: the same bytes (the renderer is the same code with one torch

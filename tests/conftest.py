@@ -38,7 +38,7 @@ def render_tiny_training_set(folder: Path, views: int = 2) -> tuple[Path, Path]:
     """A tiny rendered set (2 instances × ``views``, 96 × 72, seed 3) and its latent space: (data, latent)."""
     from hoi.config import load_config
     from render.pipeline import RenderConfig, render_dataset
-    from train.pca import PcaConfig, run_pca
+    from train.fit.pca import PcaConfig, run_pca
 
     data, latent = folder / "set", folder / "latent.safetensors"
     sets = [

@@ -22,9 +22,9 @@ def make_tiny_setup(root: Path) -> dict:
     from hoi.datasets.suite import SuiteDataset
     from hoi.latent_build import LatentBuildConfig, latent_from_dataset, save_latent
     from render.pipeline import RenderConfig, render_dataset
-    from train.losses import LossConfig
-    from train.model import ModelConfig
-    from train.stackflow import StackFlow
+    from train.fit.losses import LossConfig
+    from train.model.network import ModelConfig
+    from train.model.stackflow import StackFlow
 
     data = root / "data"
     render_dataset(load_config(RenderConfig, None, [f"out={data}", *TINY_RENDER]), progress=False)
@@ -50,7 +50,7 @@ def perturbed_init(samples, model, *, object_shift=(0.05, 0.0, 0.0), object_rot_
     metres) and turned by ``object_rot_deg`` about its y axis, and the body moved by ``body_shift``; γ is the
     GT's encoding, so the decoded offsets are the GT offsets."""
     from hoi.rotations import axis_angle_to_matrix, matrix_to_rot6d
-    from train.losses import gt_latent_targets
+    from train.fit.losses import gt_latent_targets
 
     inst = [s.instance for s in samples]
     f = lambda key: torch.tensor(np.stack([getattr(i, key) for i in inst]), dtype=torch.float32)  # noqa: E731

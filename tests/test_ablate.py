@@ -1,5 +1,5 @@
-"""The ablation (train/ablate.py) on the tiny rendered set, and the evaluation report
-(train/eval_report.py)."""
+"""The ablation (train/eval/ablate.py) on the tiny rendered set, and the evaluation report
+(train/report/evaluation.py)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import json
 import pytest
 from eval_fixtures import make_tiny_setup
 
-from train.ablate import ROWS, ablate
-from train.evaluate import SAMPLES_FILE, EvalConfig, evaluate
+from train.eval.ablate import ROWS, ablate
+from train.eval.evaluate import SAMPLES_FILE, EvalConfig, evaluate
 
 FAST = dict(crop_size=64, chamfer_samples=1000, batch_size=4, limit=2)
 # Few steps; a tiny silhouette so the silhouette row stays cheap.
@@ -46,8 +46,8 @@ def test_ablation_rows_and_files(setup, tmp_path):
 
 
 def test_eval_report(setup, tmp_path):
-    from train.eval_report import report_samples, write_eval_report
-    from train.evaluate import postopt_config
+    from train.eval.evaluate import postopt_config
+    from train.report.evaluation import report_samples, write_eval_report
 
     cfg = EvalConfig(
         **{**FAST, "limit": 3}, recipe="paper", postopt=postopt_config("paper", False, STEPS[:2])
@@ -83,9 +83,9 @@ def test_ablate_main_loads_a_run(setup, tmp_path, capsys):
     from dataclasses import replace
 
     from hoi.config import save_config
-    from train.ablate import ablate_main
-    from train.cli import TrainRunConfig
-    from train.trainer import CHECKPOINT_FORMAT, save_checkpoint
+    from train.eval.ablate import ablate_main
+    from train.fit.run import TrainRunConfig
+    from train.fit.trainer import CHECKPOINT_FORMAT, save_checkpoint
 
     run = tmp_path / "run"
     (run / "checkpoints").mkdir(parents=True)
@@ -109,8 +109,8 @@ def test_eval_report_in_headless_browser(setup, tmp_path):
     view with the best / median / worst meshes."""
     from test_report import _browser, _errors, _wait_for_viewer
 
-    from train.eval_report import write_eval_report
-    from train.evaluate import postopt_config
+    from train.eval.evaluate import postopt_config
+    from train.report.evaluation import write_eval_report
 
     cfg = EvalConfig(**FAST, recipe="paper", postopt=postopt_config("paper", False, STEPS[:2]))
     evaluate(setup["model"], setup["dataset"], cfg, out=tmp_path)

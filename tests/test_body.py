@@ -710,8 +710,8 @@ def test_shape_index_validation(smpl_models):
 
 
 def test_evaluate_body_anchor_subset(smpl_models):
-    """train.losses.evaluate_body: the anchors-only evaluation equals the full-mesh one."""
-    from train.losses import evaluate_body
+    """hoi.body.evaluate.evaluate_body: the anchors-only evaluation equals the full-mesh one."""
+    from hoi.body.evaluate import evaluate_body
 
     body = smpl_models[("smplh", "blend")]
     pose = random_pose(4, seed=31)
@@ -787,8 +787,8 @@ def test_rest_state_validation(anny, smpl_models):
 
 
 def test_evaluate_body_rest_state(anny):
-    """train.losses.evaluate_body with a rest state equals it with the shapes."""
-    from train.losses import evaluate_body
+    """hoi.body.evaluate.evaluate_body with a rest state equals it with the shapes."""
+    from hoi.body.evaluate import evaluate_body
 
     pose = random_pose(3, seed=37)
     shape = torch.from_numpy(np.random.default_rng(38).uniform(0.1, 0.9, (3, 6)))

@@ -68,7 +68,7 @@ def test_truncation_rejects_bad_input():
 
 
 def _keypoints_on_subset(anny, pose, shape, weights) -> torch.Tensor:
-    """BODY_25 from only the vertices ``weights`` reads, skinned alone (as train.postopt does)."""
+    """BODY_25 from only the vertices ``weights`` reads, skinned alone (as train.eval.postopt does)."""
     ids = body25_vertex_ids(anny, keypoint_weights=weights)
     out = anny(pose, shape, vertex_ids=ids)
     return body25(anny, out, vertex_ids=ids, keypoint_weights=weights), ids

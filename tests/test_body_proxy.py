@@ -14,7 +14,7 @@ from hoi.body import build_body_model
 from hoi.body.proxy import body_proxy, decimate
 from hoi.rotations import axis_angle_to_matrix
 from render.silhouette import SilhouetteConfig, SilhouetteRenderer
-from train.postopt import PostOptConfig
+from train.eval.postopt import PostOptConfig
 
 RES = 128
 K = np.array([[190.0, 0.0, 63.5], [0.0, 190.0, 63.5], [0.0, 0.0, 1.0]])  # the body fills ~3/4 of the crop

@@ -8,8 +8,8 @@ import pytest
 import torch
 from conftest import REFERENCE_DEMO, needs_reference_demo
 
-from train.camera import cam_from_pelvis, pelvis_from_cam, project_full, project_local
-from train.crop import (
+from train.data.camera import cam_from_pelvis, pelvis_from_cam, project_full, project_local
+from train.data.crop import (
     CropConfig,
     CropParams,
     box_center_size,

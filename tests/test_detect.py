@@ -1,4 +1,4 @@
-"""train/detect.py: the MediaPipe → BODY_25 mapping, the OpenPose JSON writer, and the detector on a real photo
+"""train/eval/keypoints.py: the MediaPipe → BODY_25 mapping, the OpenPose JSON writer, and the detector on a real photo
 against the OpenPose output shipped with it."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 from conftest import REFERENCE_DEMO, needs_reference_demo
 
 from hoi.datasets.openpose import read_openpose
-from train.detect import body25_from_mediapipe, detect_body25, detect_folder, write_openpose_json
+from train.eval.keypoints import body25_from_mediapipe, detect_body25, detect_folder, write_openpose_json
 
 needs_mediapipe = pytest.mark.skipif(
     importlib.util.find_spec("mediapipe") is None,

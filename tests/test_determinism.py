@@ -150,7 +150,7 @@ def test_path_traced_colour_under_load_is_byte_identical(busy_cpu, tmp_path):
     """The demo's training view 000006/k00 (512×384, 16 spp, the captured rig): with Dr.Jit's default
     threads and another process loading the CPU its colour came out in one of two versions (113 pixels a few
     levels apart; 1 run in 3 measured). Three renders under load must give the same bytes."""
-    from train.demo import _render_config, load_demo_config
+    from train.demo.run import _render_config, load_demo_config
 
     cfg = load_demo_config()
     digests = set()
@@ -217,7 +217,7 @@ def _digest_weights(checkpoint: Path) -> bytes:
 
     import torch
 
-    from train.trainer import load_checkpoint
+    from train.fit.trainer import load_checkpoint
 
     state = load_checkpoint(checkpoint)["model"]
     h = hashlib.sha256()
@@ -230,14 +230,14 @@ def _digest_weights(checkpoint: Path) -> bytes:
 
 # ~30 s on a free 2-core machine: renders a tiny set and trains it three times
 def test_mixed_training_on_single_threaded_workers_is_the_same_bytes_under_load(busy_cpu, tmp_path):
-    """StackFLOW trained on a real + augmented mix (the demo's augmented model) on train.workers' one-thread
+    """StackFLOW trained on a real + augmented mix (the demo's augmented model) on hoi.jobs.processes' one-thread
     processes, two side by side with a busy process beside them, gives bit-identical weights; so does a
     third run alone. (With two intra-op threads the demo's augmented model once parted at step 555.)"""
     from conftest import render_tiny_training_set
 
-    from train.cli import train_main
-    from train.trainer import load_checkpoint
-    from train.workers import run_jobs
+    from hoi.jobs.processes import run_jobs
+    from train.fit.run import train_main
+    from train.fit.trainer import load_checkpoint
 
     data, latent = render_tiny_training_set(tmp_path, views=3)
     config = Path(__file__).parent.parent / "configs" / "train" / "cpu_tiny.yaml"

@@ -1,4 +1,4 @@
-"""The evaluator (train/evaluate.py): GT meshes and metrics against independent computations, per-sample
+"""The evaluator (train/eval/evaluate.py): GT meshes and metrics against independent computations, per-sample
 JSONL and its resume, the summary tables, the recipes end to end, loading a run's checkpoint."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from eval_fixtures import make_tiny_setup
 from scipy.spatial.distance import cdist
 
 from hoi.metrics import sample_surface
-from train.evaluate import (
+from train.eval.evaluate import (
     SAMPLES_FILE,
     SUMMARY_FILE,
     EvalConfig,
@@ -23,7 +23,7 @@ from train.evaluate import (
     suite_samples,
     summarise,
 )
-from train.observations import SimulationConfig
+from train.eval.observations import SimulationConfig
 
 FAST = dict(crop_size=64, chamfer_samples=1500, batch_size=3)
 
@@ -68,7 +68,7 @@ def test_gt_prediction_scores_near_zero_and_metric_is_brute_force(setup, tmp_pat
         for align in ("hoi", "none"):
             assert r["init"][align]["human"] < 2.0 and r["init"][align]["object"] < 1.2, r
     # The Chamfer value against a brute-force (dense distance matrix) computation on the same samples.
-    from train.evaluate import _chamfer
+    from train.eval.evaluate import _chamfer
 
     faces = setup["model"].body.faces.numpy()
     shifted = s.gt_object + np.array([0.03, 0.0, 0.0])
@@ -93,7 +93,7 @@ def test_summary_tables():
     assert s["per_object"]["box"]["init"]["hoi"]["object"]["mean"] == pytest.approx(6.0)
     assert s["seconds_per_image"]["postopt"] == pytest.approx(1.0)
     # The printed table follows the threshold of the summary (one row per subset at the mode).
-    from train.evaluate import format_summary
+    from train.eval.evaluate import format_summary
 
     lines = format_summary(summarise(rows, 0.5)).splitlines()
     assert [line.split()[0] for line in lines[1:3]] == ["all", "visible>0.5"]
@@ -146,8 +146,8 @@ def test_wrong_object_name_is_reported(setup):
 
 def test_evaluate_main_loads_a_run(setup, tmp_path):
     from hoi.config import save_config
-    from train.cli import TrainRunConfig
-    from train.trainer import CHECKPOINT_FORMAT, save_checkpoint
+    from train.fit.run import TrainRunConfig
+    from train.fit.trainer import CHECKPOINT_FORMAT, save_checkpoint
 
     run = tmp_path / "run"
     (run / "checkpoints").mkdir(parents=True)

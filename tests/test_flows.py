@@ -1,4 +1,4 @@
-"""Contract tests of train/flows.py's ConditionalGlow in float64, on both StackFLOW configurations (small hidden).
+"""Contract tests of train/model/flows.py's ConditionalGlow in float64, on both StackFLOW configurations (small hidden).
 
 Each truth is independent of the code under test: autograd's Jacobian for log|det J|, a numeric integral for the
 normalisation, batch statistics for ActNorm's initialisation, a fresh copy for save/load.
@@ -12,7 +12,7 @@ import math
 import pytest
 import torch
 
-from train.flows import ActNorm, ConditionalGlow, from_nflows_state_dict
+from train.model.flows import ActNorm, ConditionalGlow, from_nflows_state_dict
 
 DT = torch.float64
 # (features, context_features): the pose flow (22 × 6D) and the offset flow (PCA γ), with small contexts.
@@ -307,7 +307,7 @@ def test_nflows_state_dict_keys():
 def test_repeats_and_shared_factors_change_nothing(d, c):
     """``from_noise(z, c, repeats=R)`` equals passing ``c.repeat(R, 1)``, and a train step's three calls
     inside ``shared_factors`` give the same values and gradients as three independent calls."""
-    from train.flows import shared_factors
+    from train.model.flows import shared_factors
 
     flow, x, ctx = _ready(d, c)
     flow.eval()
@@ -343,10 +343,10 @@ def test_repeats_and_shared_factors_change_nothing(d, c):
 @pytest.mark.parametrize(("d", "c"), CONFIGS, ids=IDS)
 @pytest.mark.parametrize(("blocks", "batch_norm"), [(2, True), (1, True), (3, False), (0, True)])
 def test_frozen_flow_equals_from_noise_with_its_gradients(d, c, blocks, batch_norm):
-    """train.frozen_flow.FrozenFlow (context split off, batch norms folded, the last block's second Linear
+    """train.model.frozen_flow.FrozenFlow (context split off, batch norms folded, the last block's second Linear
     merged into the final one, LU + ActNorm inverses as one affine map, a hand-written backward) against the
     flow's own ``from_noise`` through autograd: values, and gradients to z and to θ of a context C₀ + θ Wᵀ."""
-    from train.frozen_flow import FrozenFlow
+    from train.model.frozen_flow import FrozenFlow
 
     torch.manual_seed(0)
     flow = ConditionalGlow(d, c, hidden_features=24, num_layers=3, num_blocks_per_layer=blocks,
@@ -400,7 +400,7 @@ def test_frozen_flow_equals_from_noise_with_its_gradients(d, c, blocks, batch_no
 def test_frozen_flow_check_falls_back_when_it_disagrees():
     """FrozenFlow.check compares with the flow's own from_noise and, on a mismatch (here: the flow's weights
     changed after the constants were built), uses from_noise from then on; a flow in training mode is refused."""
-    from train.frozen_flow import FrozenFlow
+    from train.model.frozen_flow import FrozenFlow
 
     flow, _, ctx = _ready(32, 48)
     flow.train()

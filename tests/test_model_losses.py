@@ -13,25 +13,25 @@ import torchvision
 
 from hoi.anchors import AnchorConfig
 from hoi.body import build_body_model
+from hoi.body.evaluate import evaluate_body
 from hoi.instance import HOIInstance
 from hoi.latent import LatentSpaceFormatError
 from hoi.latent_build import LatentBuildConfig, anchors_of, build_latent_space
+from hoi.object_pose import object_pose
 from hoi.objects import make_default_object
 from hoi.rotations import axis_angle_to_matrix, matrix_to_rot6d
-from train.losses import (
+from train.fit.losses import (
     LossConfig,
-    evaluate_body,
     gt_latent_targets,
     keypoint_reprojection,
     object_keypoints_2d,
-    object_pose,
     offset_l1,
     offset_l2,
     stackflow_terms,
     weigh,
 )
-from train.model import BackboneWeightsError, ModelConfig, StackFlowNet
-from train.stackflow import StackFlow
+from train.model.network import BackboneWeightsError, ModelConfig, StackFlowNet
+from train.model.stackflow import StackFlow
 
 OBJECTS = ("basketball", "boxsmall")
 N_PER_OBJECT = 6  # k = N − 1 below: the PCA reproduces every training instance exactly

@@ -1,4 +1,4 @@
-"""Observations (train/observations.py): the real reference-demo files read as they are (spec §15.5 grid
+"""Observations (train/eval/observations.py): the real reference-demo files read as they are (spec §15.5 grid
 checks), simulated observations of a rendered set (grid geometry against the GT pose, determinism per
 seed, the noise models), and clear errors on bad inputs."""
 
@@ -14,7 +14,7 @@ import torch
 from conftest import REFERENCE_DEMO, REFERENCE_EPROPNP, needs_reference_demo
 
 from hoi.config import load_config
-from train.observations import (
+from train.eval.observations import (
     GRID_SIZE,
     Observations,
     SimulationConfig,
@@ -165,7 +165,7 @@ def test_simulated_outliers_and_keypoints(dataset):
 def test_smooth_coordinate_error_has_its_rms_and_correlation(dataset):
     """coord_smooth_m adds a field of that RMS per axis whose neighbouring cells agree (white noise's would
     not), only to the cells that are not outliers, and leaves every other draw as it was."""
-    from train.observations import smooth_field
+    from train.eval.observations import smooth_field
 
     draws = np.stack([smooth_field(np.random.default_rng(i), GRID_SIZE, 8.0, 0.02) for i in range(150)])
     assert draws.shape == (150, GRID_SIZE, GRID_SIZE, 3)

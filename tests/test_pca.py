@@ -1,4 +1,4 @@
-"""``invoke pca`` (train/pca.py): the held-out error against a brute-force dense PCA, its decrease with k,
+"""``invoke pca`` (train/fit/pca.py): the held-out error against a brute-force dense PCA, its decrease with k,
 and the split (disjoint, reproducible, the trainer's rule)."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from hoi.latent import LatentSpace
 from hoi.latent_build import LatentBuildConfig, anchors_of
 from hoi.offsets import materialise_offsets, stack_anchors
 from hoi.rotations import axis_angle_to_matrix
-from train.pca import PcaConfig, format_table, run_pca, split_ids
+from train.fit.pca import PcaConfig, format_table, run_pca, split_ids
 
 ANCHORS = AnchorConfig(body_per_part=2, object_count=8, object_method="random_vertex")
 

@@ -1,4 +1,4 @@
-"""Post-optimisation (train/postopt.py): each recipe recovers a perturbed GT; the offset term alone pulls a
+"""Post-optimisation (train/eval/postopt.py): each recipe recovers a perturbed GT; the offset term alone pulls a
 displaced object back; the silhouette lowers the mask error and its gradient reaches body and object; the
 adaptive λ_coor is bounded on the reference EPro-PnP pickles; configs; early stop; shared human.
 
@@ -16,9 +16,9 @@ from conftest import REFERENCE_DEMO, needs_reference_demo
 from eval_fixtures import make_tiny_setup, perturbed_init
 
 from hoi.metrics import hoi_chamfer
-from train.evaluate import EvalConfig, _collate, postopt_config, suite_samples
-from train.observations import SimulationConfig
-from train.postopt import PostOptConfig, coor_weights, lambda_coor_exp, postoptimise
+from train.eval.evaluate import EvalConfig, _collate, postopt_config, suite_samples
+from train.eval.observations import SimulationConfig
+from train.eval.postopt import PostOptConfig, coor_weights, lambda_coor_exp, postoptimise
 
 NO_POSTERIOR = dict(w_theta_post=0.0, w_gamma_post=0.0, early_stop_patience=1000)
 
@@ -85,7 +85,7 @@ def test_offset_forms_agree_with_brute_force(setup):
     """The factored term is the RMS of the m·n offset differences, the dense one their mean |·| ([exp]),
     also when decoded as the official code does, through the dense 3·m·n × k PCA matrix (``reference``)."""
     from hoi.offsets import materialise_offsets
-    from train.postopt import _Problem
+    from train.eval.postopt import _Problem
 
     model, init = setup["model"], setup["start"]["init"]
     m = model.latent.m
@@ -106,7 +106,7 @@ def test_offset_forms_agree_with_brute_force(setup):
 
 
 def test_silhouette_lowers_mask_error_and_reaches_body_and_object(setup):
-    from train.postopt import _Problem, _Silhouette
+    from train.eval.postopt import _Problem, _Silhouette
 
     model, batch, obs = setup["model"], setup["batch"].copy(), setup["obs"]
     sub = [0]
@@ -192,7 +192,7 @@ def rot6d_matrices(theta: torch.Tensor) -> torch.Tensor:
 
 @needs_reference_demo
 def test_lambda_coor_is_bounded_on_reference_pickles():
-    from train.observations import real_observations
+    from train.eval.observations import real_observations
 
     folder = REFERENCE_DEMO / "multi_objects"
     w = torch.cat([
@@ -230,8 +230,8 @@ def test_real_demo_inputs_through_the_paper_recipe(setup):
     every term stays finite and the data terms drop (the object label is a stand-in: the tiny latent space
     knows only the rendered boxes; x3d carries the keyboard's own template coordinates)."""
     from hoi.datasets.masks import mask_bbox, read_image
-    from train.evaluate import _crop_input
-    from train.observations import real_observations
+    from train.eval.evaluate import _crop_input
+    from train.eval.observations import real_observations
 
     demo = REFERENCE_DEMO / "multi_objects" / "3_4_keyboard_typing_026_3"
     K = np.array([[979.7844, 0, 1018.952], [0, 979.840, 779.486], [0, 0, 1]])
@@ -258,8 +258,8 @@ def test_real_demo_inputs_through_the_paper_recipe(setup):
 def test_silhouette_crop_camera_and_targets():
     """The silhouette crop: K' is K followed by the image → crop affine, the masks' HOI box sits centred
     in the crop at side R / padding, and the cropped targets keep each mask's area and centroid."""
-    from train.observations import Observations
-    from train.postopt import _mask_targets, crop_camera
+    from train.eval.observations import Observations
+    from train.eval.postopt import _mask_targets, crop_camera
 
     K = np.array([[500.0, 0.0, 321.3], [0.0, 480.0, 239.7], [0.0, 0.0, 1.0]])
     person = np.zeros((480, 640), np.float32)
@@ -301,9 +301,9 @@ def test_silhouette_crop_camera_and_targets():
 
 def test_fast_forms_match_the_plain_ones(setup):
     """The post-optimisation's shortcuts against the plain computations they replace: the flows with their
-    context part split off (train.frozen_flow.FrozenFlow) against ``from_noise`` with the full context,
+    context part split off (train.model.frozen_flow.FrozenFlow) against ``from_noise`` with the full context,
     and the steps that skin only the anchors + BODY_25 vertices against the full mesh (same terms)."""
-    from train.postopt import _Problem
+    from train.eval.postopt import _Problem
 
     model = setup["model"]
     was_training = model.training
@@ -346,12 +346,12 @@ def test_fast_forms_match_the_plain_ones(setup):
 
 
 def test_fast_flows_gradients_and_sparse_keypoints(setup):
-    """The frozen flows' hand-written backward (train.frozen_flow._Conditioner) against autograd through the
+    """The frozen flows' hand-written backward (train.model.frozen_flow._Conditioner) against autograd through the
     flows' own ``from_noise``; the steps' vertex subset is small and their BODY_25 keypoints are the dense
     regressor's on the full mesh within 1 mm (hoi.body.body25.sparse_keypoint_weights)."""
     from hoi.body import body25
     from hoi.body.base import BodyOutput
-    from train.postopt import _Problem
+    from train.eval.postopt import _Problem
 
     model = setup["model"]
     was_training = model.training
@@ -396,7 +396,7 @@ def test_reference_computation_matches_the_fast_one(setup):
     baseline of ``bench.evaluate``: whole mesh every step, dense BODY_25 regressor, the flows' own
     from_noise) computes the same terms and gradients as the default fast path, up to float rounding and the
     sparse regressor's ≤ 1 mm, from the same perturbed start."""
-    from train.postopt import _Problem, _weights
+    from train.eval.postopt import _Problem, _weights
 
     model = setup["model"]
     was_training = model.training
@@ -430,7 +430,7 @@ def test_reference_computation_matches_the_fast_one(setup):
 def test_bfloat16_flow_gradients_agree_with_float32(setup):
     """``flow_grad_dtype: bfloat16`` (the flows' backward products in bf16, everything else float32) against
     float32: the same values, gradients within bf16 rounding, and a whole run that ends where float32's does."""
-    from train.postopt import _Problem, flow_grad_dtype
+    from train.eval.postopt import _Problem, flow_grad_dtype
 
     model = setup["model"]
     base = replace(postopt_config("paper"), **NO_POSTERIOR, stages=1, steps=40)
@@ -470,10 +470,10 @@ def test_bfloat16_flow_gradients_agree_with_float32(setup):
 
 
 def test_fused_reprojection_term_matches_autograd_and_finite_differences():
-    """The 2D–3D term's one-pass forward / backward (train.postopt._WeightedReprojectionL1) on the
+    """The 2D–3D term's one-pass forward / backward (train.eval.postopt._WeightedReprojectionL1) on the
     weighted points only (_nonzero_first) equals the autograd form over the whole grid, value and gradient,
     points behind the camera (clamped depth) included; and its gradient passes a finite-difference check."""
-    from train.postopt import _dehomogenise, _nonzero_first, _WeightedReprojectionL1
+    from train.eval.postopt import _dehomogenise, _nonzero_first, _WeightedReprojectionL1
 
     g = torch.Generator().manual_seed(0)
     B, N = 3, 200

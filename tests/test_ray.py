@@ -185,8 +185,8 @@ def eval_run(tmp_path_factory) -> dict:
     from eval_fixtures import make_tiny_setup
 
     from hoi.config import save_config
-    from train.cli import TrainRunConfig
-    from train.trainer import CHECKPOINT_FORMAT, save_checkpoint
+    from train.fit.run import TrainRunConfig
+    from train.fit.trainer import CHECKPOINT_FORMAT, save_checkpoint
 
     root = tmp_path_factory.mktemp("eval")
     setup = make_tiny_setup(root)
@@ -201,7 +201,7 @@ def eval_run(tmp_path_factory) -> dict:
 
 
 def _rows(out: Path) -> dict[str, dict]:
-    from train.evaluate import SAMPLES_FILE, read_rows
+    from train.eval.evaluate import SAMPLES_FILE, read_rows
 
     return read_rows(out / SAMPLES_FILE)
 
@@ -218,7 +218,7 @@ def _same_row(a: dict, b: dict) -> None:
 
 
 def test_evaluate_on_ray_equals_local_names_a_failed_batch_and_resumes(cluster, eval_run, tmp_path):
-    from train.evaluate import evaluate_main
+    from train.eval.evaluate import evaluate_main
 
     ckpt = eval_run["checkpoint"]
     kw = dict(recipe="paper", overrides=["stages=1", "steps=3"], batch_size=2, progress=False)

@@ -1,4 +1,4 @@
-"""``invoke reconstruct`` (train/reconstruct.py) on the reference demo photo, with a tiny untrained model.
+"""``invoke reconstruct`` (train/eval/reconstruct.py) on the reference demo photo, with a tiny untrained model.
 
 No trained weights exist: the model is a tiny StackFLOW whose latent space is fitted on a few instances
 with BEHAVE's ``basketball.ply`` as the template, saved as the trainer saves a checkpoint.
@@ -34,11 +34,11 @@ def run(tmp_path_factory):
     from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
     from hoi.objects import load_object_mesh, make_default_object
     from hoi.rotations import axis_angle_to_matrix
-    from train.cli import TrainRunConfig
-    from train.losses import LossConfig
-    from train.model import ModelConfig
-    from train.stackflow import StackFlow
-    from train.trainer import CHECKPOINT_FORMAT, save_checkpoint
+    from train.fit.losses import LossConfig
+    from train.fit.run import TrainRunConfig
+    from train.fit.trainer import CHECKPOINT_FORMAT, save_checkpoint
+    from train.model.network import ModelConfig
+    from train.model.stackflow import StackFlow
 
     root = tmp_path_factory.mktemp("reconstruct")
     body = build_body_model("anny")
@@ -77,7 +77,7 @@ def test_reconstruct_demo_photo(run, tmp_path):
     import cv2
     import trimesh
 
-    from train.reconstruct import reconstruct_main
+    from train.eval.reconstruct import reconstruct_main
 
     out = tmp_path / "out"
     result = reconstruct_main(
@@ -118,7 +118,7 @@ def test_reconstruct_demo_photo(run, tmp_path):
 def test_reconstruct_with_keypoints_correspondences_masks(run, tmp_path):
     """The multi-object photo's keyboard: OpenPose JSON, the EPro-PnP pickle, both masks, the silhouette;
     the keyboard's template is the procedural stand-in (the BEHAVE mesh is not shipped)."""
-    from train.reconstruct import reconstruct_main
+    from train.eval.reconstruct import reconstruct_main
 
     multi = REFERENCE_DEMO / "multi_objects"
     stem = "3_4_keyboard_typing_026_3"
@@ -138,7 +138,7 @@ def test_reconstruct_with_keypoints_correspondences_masks(run, tmp_path):
 
 
 def _raises(run, tmp_path, exc, match, **kw):
-    from train.reconstruct import reconstruct_main
+    from train.eval.reconstruct import reconstruct_main
 
     args = dict(person_mask=PERSON, keypoints=None, template=PLY, overrides=FAST)
     args.update(kw)
@@ -151,7 +151,7 @@ def _raises(run, tmp_path, exc, match, **kw):
 
 
 def test_bad_inputs(run, tmp_path):
-    from train.detect import write_openpose_json
+    from train.eval.keypoints import write_openpose_json
 
     _raises(run, tmp_path, FileNotFoundError, "mask not found", person_mask=OCC / "missing_mask.jpg")
     empty = tmp_path / "nobody_keypoints.json"

@@ -196,7 +196,7 @@ def _female_behave(tmp_path: Path) -> Path:
 
 def test_behave_source_refits_female_subjects(tmp_path, models, bodies, counted):
     from hoi.datasets.behave import BehaveDataset
-    from train.sources import load_source
+    from train.data.sources import load_source
 
     root = _female_behave(tmp_path)
     body = build_body_model("smplh", model_dir=models, gender="male")
@@ -225,7 +225,7 @@ def test_behave_source_refits_female_subjects(tmp_path, models, bodies, counted)
 
 
 def test_behave_refit_needs_the_female_model(tmp_path, models):
-    from train.sources import load_source
+    from train.data.sources import load_source
 
     root = _female_behave(tmp_path)
     female_body = build_body_model("smplh", model_dir=models, gender="female")

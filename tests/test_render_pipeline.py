@@ -58,7 +58,7 @@ def test_same_seed_same_bytes_with_two_workers(full_run, tmp_path):
 
 
 def test_shards_merged_equal_one_full_run(full_run, tmp_path):
-    from render.sources import iter_shard
+    from render.instance_sources import iter_shard
 
     keys = sorted(
         json.loads(line)["instance_id"] for line in (full_run / "manifest.jsonl").read_text().splitlines()

@@ -21,8 +21,8 @@ def nine(tmp_path_factory):
 
 def _keys(overrides):
     from hoi.body import build_body_model
+    from render.instance_sources import build_source
     from render.pipeline import RenderConfig, _build_source
-    from render.sources import build_source
 
     cfg = load_config(RenderConfig, None, overrides)
     return _build_source(cfg, build_body_model("anny"), build_source).keys()

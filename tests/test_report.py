@@ -17,7 +17,7 @@ import pytest
 import trimesh
 
 from hoi.objects import make_default_object
-from train.report import (
+from train.report.page import (
     ReportTable,
     curves_from_jsonl,
     filter_visible,
@@ -29,7 +29,7 @@ from train.report import (
     side_view,
     write_report,
 )
-from train.viewer import FILL_SHIFT
+from train.report.viewer import FILL_SHIFT
 
 K = np.array([[300.0, 0.0, 160.0], [0.0, 280.0, 120.0], [0.0, 0.0, 1.0]])
 RED, GREEN = (255, 0, 0), (0, 255, 0)
@@ -152,7 +152,7 @@ def test_readme_table_numbers():
 
 
 def test_curves_from_jsonl(tmp_path):
-    # The trainer's records (train.trainer.Trainer._log / _validate_and_keep_best): terms nested in
+    # The trainer's records (train.fit.trainer.Trainer._log / _validate_and_keep_best): terms nested in
     # "losses" (weighted, and raw/…), validation in "metrics", bookkeeping at the top level.
     log = tmp_path / "log.jsonl"
     rows = [{"kind": "start", "step": 0, "epoch": 0, "world_size": 1, "amp": False, "time": 5.0}]

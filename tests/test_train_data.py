@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from hoi.objects import make_default_object
-from train.crop import CropConfig, crop_affine, to_crop_normalised, warp_points
-from train.data import (
+from train.data.crop import CropConfig, crop_affine, to_crop_normalised, warp_points
+from train.data.dataset import (
     KEYPOINTS_FILE,
     DataConfig,
     TrainDataset,
@@ -22,7 +22,7 @@ from train.data import (
     select_alpha_views,
     sources_from_cli,
 )
-from train.sources import Sample, load_source, parse_source
+from train.data.sources import Sample, load_source, parse_source
 
 OBJECTS = (
     "backpack",
@@ -117,7 +117,7 @@ def test_gt_matches_the_renderer_and_the_pelvis_lies_on_the_mask(tiny, anny):
     """Eval crop (rot = 0): 3-D joints projected = the renderer's params.json 2-D joints; the GT pelvis,
     through the camera formula, lands on the person mask in the image and in the crop."""
     from hoi.datasets.suite import SuiteDataset
-    from train.camera import cam_from_pelvis
+    from train.data.camera import cam_from_pelvis
 
     ds = TrainDataset(_cfg(tiny), OBJECTS, body=anny, train=False)
     suite = SuiteDataset(tiny)
@@ -149,7 +149,7 @@ def test_rotation_augmentation_is_consistent(tiny, anny):
     global orientation is premultiplied by R_z(−rot); the rotated 3-D joints projected with the local
     camera match the warped 2-D joints as well as they do without rotation (same crop, rot = 0: the
     draws are the same), and far better than unrotated joints."""
-    from train.camera import cam_from_pelvis, project_local
+    from train.data.camera import cam_from_pelvis, project_local
 
     rotating = TrainDataset(_cfg(tiny, crop=CropConfig(size=64, rotation_prob=1.0)), OBJECTS, body=anny)
     still = TrainDataset(_cfg(tiny, crop=CropConfig(size=64, rotation_prob=0.0)), OBJECTS, body=anny)
@@ -508,7 +508,7 @@ def test_unoccluded_ratio_against_counted_pixels(tmp_path):
     resolution; the person covers its left 30 full-resolution columns, 30×40 = 1,200 pixels."""
     import cv2
 
-    from train.sources import _unoccluded_ratio
+    from train.data.sources import _unoccluded_ratio
 
     full = np.zeros((100, 150), np.uint8)
     full[30:50, 40:80] = 255  # full resolution: rows 60..99, columns 80..159

@@ -23,8 +23,8 @@ from torch import nn
 from torch.nn.utils import clip_grad_norm_
 from torch.utils.data import Dataset, default_collate
 
-from train.run_dir import RunDir
-from train.trainer import EpochBatchSampler, Trainer, TrainerConfig, load_checkpoint
+from train.fit.run_dir import RunDir
+from train.fit.trainer import EpochBatchSampler, Trainer, TrainerConfig, load_checkpoint
 
 HAVE_TENSORBOARDX = importlib.util.find_spec("tensorboardX") is not None
 
@@ -89,7 +89,7 @@ def tiny_config(**kw) -> TrainerConfig:
 
 
 def make_trainer(run: Path | None, cfg: TrainerConfig, **kw) -> Trainer:
-    torch.manual_seed(cfg.seed)  # model init from the base seed, as train.cli does
+    torch.manual_seed(cfg.seed)  # model init from the base seed, as train.fit.run does
     model = TinyModel(nan_at_call=kw.pop("nan_at_call", None))
     return Trainer(model, cfg, TinyData(), val_set=TinyData(16, seed=1), run_dir=run, **kw)
 
@@ -332,7 +332,7 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
 
 @pytest.mark.parametrize("name", ["behave", "behave_aug", "intercap", "cpu_small", "cpu_tiny"])
 def test_shipped_configs_load_with_the_release_schedule(name):
-    from train.cli import load_run_config
+    from train.fit.run import load_run_config
 
     cfg = load_run_config(CONFIGS / f"{name}.yaml")
     schedule = (cfg.trainer.max_epochs, cfg.trainer.drop_lr_at, cfg.losses.trans_begin_epoch)
@@ -349,7 +349,8 @@ def test_shipped_configs_load_with_the_release_schedule(name):
 def test_cli_errors_name_the_key_and_the_missing_latent_file(tmp_path):
     from hoi.config import ConfigError
     from hoi.latent import LatentSpaceFormatError
-    from train.cli import build_run, load_run_config, main, parse_data_specs
+    from train.cli import main
+    from train.fit.run import build_run, load_run_config, parse_data_specs
 
     with pytest.raises(ConfigError, match="lrr"):
         load_run_config(CONFIGS / "cpu_tiny.yaml", ["trainer.lrr=1"])
@@ -368,7 +369,7 @@ def test_cli_errors_name_the_key_and_the_missing_latent_file(tmp_path):
 def test_stackflow_tiny_run_lowers_the_loss(tmp_path):
     from conftest import render_tiny_training_set
 
-    from train.cli import train_main
+    from train.fit.run import train_main
 
     data, latent = render_tiny_training_set(tmp_path)
     run = tmp_path / "run"

@@ -121,8 +121,8 @@ def _same(x: dict, y: dict) -> bool:
 
 
 def test_wds_source_gives_the_folder_batches(runs):
-    from train.data import DataConfig, TrainDataset
-    from train.wds_source import WdsStreamDataset, build_wds_loader
+    from train.data.dataset import DataConfig, TrainDataset
+    from train.data.wds import WdsStreamDataset, build_wds_loader
 
     folder, shards = runs
     conv = shards.parent / "converted"
@@ -155,7 +155,7 @@ def test_wds_source_gives_the_folder_batches(runs):
 
 
 def test_bad_shard_inputs_name_the_file(runs, tmp_path):
-    from train.sources import load_source
+    from train.data.sources import load_source
 
     folder, shards = runs
     with pytest.raises(FileNotFoundError, match="index.json"):

@@ -1,4 +1,4 @@
-"""train.workers: jobs on single-threaded spawned processes, results by name, failures named."""
+"""hoi.jobs.processes: jobs on single-threaded spawned processes, results by name, failures named."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from train.workers import JobError, run_jobs
+from hoi.jobs.processes import JobError, run_jobs
 
 
 def test_jobs_run_single_threaded_and_come_back_by_name():

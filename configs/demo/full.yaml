@@ -1,4 +1,4 @@
-# invoke demo: sized for ≤ 30 min wall and ≤ 8 GB on a 2-core CPU (train/demo.py, DemoConfig).
+# invoke demo: sized for ≤ 30 min wall and ≤ 8 GB on a 2-core CPU (train/demo/run.py, DemoConfig).
 # OUT/stages/*.json record wall and CPU seconds per stage. On a quiet machine: path tracing ~1 s per view at
 # 512×384, 16 spp; a train step (ResNet-18, 128 px, batch 16) ~0.5-0.8 s with loading.
 out: runs/demo

@@ -1,4 +1,4 @@
-# The demo's StackFLOW (invoke demo): CPU-sized, as configs/train/cpu_small.yaml. train/demo.py sets the
+# The demo's StackFLOW (invoke demo): CPU-sized, as configs/train/cpu_small.yaml. train/demo/run.py sets the
 # data (--data real=suite:captured_train [augmented=suite:augmented]), latent=, trainer.max_steps= (the
 # same for both models) and data.aug_ratio= on top of this file. No validation pass: the test set is
 # evaluated once, by the evaluate stage, and never seen while training.

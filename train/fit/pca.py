@@ -2,7 +2,7 @@
 reconstruction error (the official ``extract_pca.py`` step and the error it prints).
 
 * The space is fitted by :func:`hoi.latent_build.build_latent_space` on the **training** instances only.
-* The split is the trainer's (:mod:`train.sources`): ``DIR/split.json`` when present, else a per-instance
+* The split is the trainer's (:mod:`train.data.sources`): ``DIR/split.json`` when present, else a per-instance
   coin from (``seed``, instance id) with probability ``test_fraction`` of being held out. With the same
   ``seed`` and ``test_fraction`` as the train config's ``data:`` section, the latent space never sees
   an instance the trainer holds out.
@@ -22,19 +22,28 @@ The report is written next to the latent file (``latent.safetensors`` → ``late
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated
 
 import torch
 
-from hoi.config import Check, PositiveInt, Seed, config_to_dict
+from hoi.config import Check, ConfigError, PositiveInt, Seed, config_to_dict, load_config
 from hoi.instance import HOIInstance, default_gender
 from hoi.latent import LatentSpace
 from hoi.latent_build import LatentBuildConfig, anchors_of, build_latent_space
 from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
 
-__all__ = ["PcaConfig", "format_table", "heldout_errors", "read_instances", "run_pca", "split_ids"]
+__all__ = [
+    "PcaConfig",
+    "format_table",
+    "heldout_errors",
+    "pca_main",
+    "read_instances",
+    "run_pca",
+    "split_ids",
+]
 
 KINDS = ("suite",)
 
@@ -77,8 +86,8 @@ def read_instances(root: Path) -> dict[str, HOIInstance]:
 
 
 def split_ids(root: Path, ids: list[str], *, seed: int, test_fraction: float) -> tuple[list, list, str]:
-    """(train ids, held-out ids, how) by the trainer's rule (:mod:`train.sources`), both sorted."""
-    from train.sources import suite_split
+    """(train ids, held-out ids, how) by the trainer's rule (:mod:`train.data.sources`), both sorted."""
+    from train.data.sources import suite_split
 
     train, _ = suite_split(root, ids, "train", seed, test_fraction)
     test, note = suite_split(root, ids, "test", seed, test_fraction)
@@ -215,3 +224,24 @@ def format_table(report: dict) -> str:
     lines.append(f"split: {report['split']}; {report['anchors']['m']} × {report['anchors']['n']} anchors")
     lines.append(f"wrote {report['latent']} and {report.get('report', '')}")
     return "\n".join(lines)
+
+
+def pca_main(
+    data: str | Sequence[str] | None,
+    out: str | Path | None = None,
+    overrides: Sequence[str] = (),
+    config_path: str | Path | None = None,
+) -> dict:
+    """Fit the latent spaces on the training instances of ``data`` and print the held-out error table
+    (:func:`train.fit.pca.run_pca`); ``data`` and ``out`` win over the config and the overrides."""
+    cfg = load_config(PcaConfig, config_path, overrides)
+    specs = [data] if isinstance(data, str) else list(data or ())
+    if len(specs) > 1:
+        raise ConfigError(f"--data: invoke pca reads one source, got {specs}")
+    if specs:
+        cfg = replace(cfg, data=specs[0])
+    if out is not None:
+        cfg = replace(cfg, out=Path(out))
+    report = run_pca(cfg)
+    print(format_table(report))
+    return report

@@ -1,6 +1,6 @@
 """The training data: a mix of real and augmented sources → the training batch (spec §5.1, §6.1, §6.4).
 
-* :class:`DataConfig`: the sources (``kind:PATH``, see :mod:`train.sources`) by role, both mixing rules,
+* :class:`DataConfig`: the sources (``kind:PATH``, see :mod:`train.data.sources`) by role, both mixing rules,
   the crop and its augmentation, the visible-ratio filter, the seed and the worker count.
 * Mixing. **Release rule** (``aug_ratio``, spec §6.4): an epoch has as many samples as the real list;
   for each index, with probability ``aug_ratio`` a uniformly drawn augmented sample replaces the real
@@ -35,7 +35,7 @@ import torch
 
 from hoi.config import Check, Fraction, NonNegativeInt, Seed
 from hoi.instance import sample_seed
-from train.crop import (
+from train.data.crop import (
     CropConfig,
     box_center_size,
     colour_scale,
@@ -49,7 +49,7 @@ from train.crop import (
     warp_image,
     warp_points,
 )
-from train.sources import Sample, Source, load_source
+from train.data.sources import Sample, Source, load_source
 
 __all__ = [
     "KEYPOINTS_FILE",
@@ -64,7 +64,7 @@ __all__ = [
     "worker_init",
 ]
 
-KEYPOINTS_FILE = Path(__file__).resolve().parents[1] / "assets" / "object_keypoints.json"
+KEYPOINTS_FILE = Path(__file__).resolve().parents[2] / "assets" / "object_keypoints.json"
 MAX_KEYPOINTS = 16
 
 
@@ -107,7 +107,7 @@ def sources_from_cli(specs) -> dict[str, tuple[str, ...]]:
     every other kind (``suite``, ``wds``, ``official-aug``: rendered data) augmented, as the shipped
     configs file them; a rendered set alone is then the whole epoch ("augmented only").
     """
-    from train.sources import KINDS
+    from train.data.sources import KINDS
 
     roles: dict[str, list[str]] = {"real": [], "augmented": []}
     for spec in specs:
@@ -375,7 +375,7 @@ class TrainDataset(torch.utils.data.Dataset):
     def _read(self, sample: Sample) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         import cv2
 
-        from train.wds_source import read_image  # a file, or a member of a wds: shard
+        from train.data.wds import read_image  # a file, or a member of a wds: shard
 
         bgr = read_image(sample.image_path, cv2.IMREAD_COLOR)
         if bgr is None:

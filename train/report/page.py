@@ -8,7 +8,7 @@ meshes. The evaluator and the trainer produce them; this module only lays them o
 * error histograms and a per-object table from the per-sample records;
 * loss curves, one panel per term (:func:`curves_from_jsonl` reads a trainer's ``log.jsonl``);
 * overlays (best / median / worst, see :func:`pick_best_median_worst` and
-  :func:`train.viewer.overlay_panel`);
+  :func:`train.report.viewer.overlay_panel`);
 * meshes as PLY and GLB beside the report and in an interactive three.js view inlined in the page.
 
 PNGs are written beside the report (``report.md`` links them) and embedded in ``report.html`` as data
@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from hoi.io.atomic import atomic_write_bytes, atomic_write_text
-from train.viewer import Mesh, overlay_meshes, overlay_panel, side_view, three_viewer_html, to_trimesh
+from train.report.viewer import Mesh, overlay_meshes, overlay_panel, side_view, three_viewer_html, to_trimesh
 
 __all__ = [
     "METRICS",
@@ -163,7 +163,7 @@ _NOT_CURVES = frozenset({"step", "epoch", "batch", "time", "world_size", "eta_s"
 
 
 def curves_from_jsonl(path: str | Path, *, raw: bool = False) -> dict[str, list[tuple[float, float]]]:
-    """Loss curves from a trainer's ``log.jsonl`` (:class:`train.trainer.Trainer` writes one JSON object per
+    """Loss curves from a trainer's ``log.jsonl`` (:class:`train.fit.trainer.Trainer` writes one JSON object per
     line: ``{"kind": "train", "step", "losses": {term: value}, "lr", "grad_norm", …}``, and ``{"kind": "val",
     "step", "metrics": {"val/term": value}}``).
 

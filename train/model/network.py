@@ -25,7 +25,7 @@ import torch
 import torchvision
 from torch import Tensor, nn
 
-from train.flows import ConditionalGlow
+from train.model.flows import ConditionalGlow
 
 __all__ = [
     "DEFAULT_INIT_CAM",

@@ -47,7 +47,7 @@ from hoi.config import config_from_dict, config_to_dict
 from hoi.instance import sample_seed
 from hoi.io.atomic import atomic_path, atomic_write_json
 from hoi.io.bounds import read_json
-from train.run_dir import RunDir
+from train.fit.run_dir import RunDir
 
 __all__ = [
     "CHECKPOINT_FORMAT",

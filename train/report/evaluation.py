@@ -1,10 +1,10 @@
 """The evaluation report: ``report.html`` / ``report.md`` in an evaluation folder (issue 9 §5).
 
-Built from what :func:`train.evaluate.evaluate` leaves in the folder, without the model:
+Built from what :func:`train.eval.evaluate.evaluate` leaves in the folder, without the model:
 
 * ``samples.jsonl`` (per-sample Chamfer, cm, ``init`` = network mode and ``post`` = optimised, each
   ``hoi`` aligned and ``none``) → the README-style table (mode / optim × all / visible > 0.3), the
-  per-object table and the error histograms of :mod:`train.report`;
+  per-object table and the error histograms of :mod:`train.report.page`;
 * ``summary.json`` → the notes (recipe, sample count, seconds per image);
 * ``meshes/<sample>.npz`` (the final stage's meshes, K and the input image path) → overlays of the best,
   median and worst samples by the HOI-aligned object error (reconstruction over the input image, plus a
@@ -23,7 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from hoi.io.bounds import read_json
-from train.report import ReportTable, curves_from_jsonl, overlay_panel, pick_best_median_worst, write_report
+from train.report.page import (
+    ReportTable,
+    curves_from_jsonl,
+    overlay_panel,
+    pick_best_median_worst,
+    write_report,
+)
 
 __all__ = ["eval_tables", "overlays_and_meshes", "report_samples", "write_eval_report"]
 
@@ -38,7 +44,7 @@ _PARTS = {
 
 
 def report_samples(rows: list[dict], stage: str | None = None) -> list[dict]:
-    """Evaluator rows → :mod:`train.report`'s per-sample records (``body_cm_aligned`` … in cm) of ``stage``
+    """Evaluator rows → :mod:`train.report.page`'s per-sample records (``body_cm_aligned`` … in cm) of ``stage``
     (``init`` | ``post``; None = ``post`` where present, else ``init``)."""
     out = []
     for r in rows:
@@ -53,7 +59,7 @@ def report_samples(rows: list[dict], stage: str | None = None) -> list[dict]:
 
 def eval_tables(rows: list[dict], *, model: str = "StackFLOW", threshold: float = 0.3) -> ReportTable:
     """The README-style table: one row per (visible filter, stage) with mean ± std cm of each metric."""
-    from train.report import readme_table
+    from train.report.page import readme_table
 
     table_rows = []
     for visible in (False, True):
@@ -70,7 +76,7 @@ def eval_tables(rows: list[dict], *, model: str = "StackFLOW", threshold: float 
 
 
 def _load_rows(path: Path) -> list[dict]:
-    from train.evaluate import read_rows
+    from train.eval.evaluate import read_rows
 
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no per-sample results (run `invoke evaluate` first)")
@@ -79,11 +85,11 @@ def _load_rows(path: Path) -> list[dict]:
 
 def overlays_and_meshes(eval_dir: Path, picks, max_side: int = 768) -> tuple[list[dict], dict]:
     """Overlay panels and meshes of the picked samples ([(label, report record)], e.g.
-    :func:`train.report.pick_best_median_worst`) whose ``eval_dir/meshes/*.npz`` exist."""
+    :func:`train.report.page.pick_best_median_worst`) whose ``eval_dir/meshes/*.npz`` exist."""
     import cv2
 
     from hoi.datasets.masks import read_image
-    from train.evaluate import MESH_DIR, mesh_file
+    from train.eval.evaluate import MESH_DIR, mesh_file
 
     mesh_dir = eval_dir / MESH_DIR
     faces_path = mesh_dir / "body_faces.npy"
@@ -119,7 +125,7 @@ def overlays_and_meshes(eval_dir: Path, picks, max_side: int = 768) -> tuple[lis
 
 def write_eval_report(eval_dir: str | Path, *, run_dir: str | Path | None = None) -> tuple[Path, Path]:
     """Write ``eval_dir/report.html`` and ``report.md`` (module docstring); returns their paths."""
-    from train.evaluate import SAMPLES_FILE, SUMMARY_FILE
+    from train.eval.evaluate import SAMPLES_FILE, SUMMARY_FILE
 
     eval_dir = Path(eval_dir)
     rows = _load_rows(eval_dir / SAMPLES_FILE)

@@ -20,20 +20,14 @@ from torch import Tensor, nn
 
 from hoi.body import build_body_model
 from hoi.body.base import BodyModel
+from hoi.body.evaluate import evaluate_body
 from hoi.latent import LatentSpace, LatentSpaceFormatError
+from hoi.object_pose import object_in_camera, object_pose
 from hoi.rotations import matrix_to_rot6d
-from train.camera import pelvis_from_cam
-from train.flows import shared_factors
-from train.losses import (
-    LossConfig,
-    evaluate_body,
-    gt_latent_targets,
-    object_in_camera,
-    object_pose,
-    stackflow_terms,
-    weigh,
-)
-from train.model import ModelConfig, StackFlowNet
+from train.data.camera import pelvis_from_cam
+from train.fit.losses import LossConfig, gt_latent_targets, stackflow_terms, weigh
+from train.model.flows import shared_factors
+from train.model.network import ModelConfig, StackFlowNet
 
 __all__ = ["StackFlow"]
 

@@ -3,9 +3,9 @@
 ``evaluate(model, data, observations, cfg, out=DIR)`` runs, for every sample of a rendered suite dataset
 (or of a list of prepared :class:`EvalSample`), in batches:
 
-1. inference: the network mode and the closed-form object pose (:meth:`train.stackflow.StackFlow.predict`);
+1. inference: the network mode and the closed-form object pose (:meth:`train.model.stackflow.StackFlow.predict`);
 2. post-optimisation (``cfg.recipe`` = ``paper`` | ``release``; ``none`` skips it) against the
-   observations (:mod:`train.observations`: simulated for rendered sets, or real files);
+   observations (:mod:`train.eval.observations`: simulated for rendered sets, or real files);
 3. metrics: Chamfer in cm for the body and the object, HOI-aligned and not (:func:`hoi.metrics.hoi_chamfer`),
    for the mode (``init``) and the optimised result (``post``).
 
@@ -37,8 +37,8 @@ from hoi.io.atomic import atomic_write_json
 from hoi.io.bounds import read_json
 from hoi.metrics import hoi_chamfer
 from render.ray_executor import PoolActor
-from train.observations import Observations, SimulationConfig, real_observations, simulated_observations
-from train.postopt import PostOptConfig, postoptimise
+from train.eval.observations import Observations, SimulationConfig, real_observations, simulated_observations
+from train.eval.postopt import PostOptConfig, postoptimise
 
 __all__ = [
     "EvalActor",
@@ -58,7 +58,7 @@ __all__ = [
     "summarise",
 ]
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "eval"
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "eval"
 SAMPLES_FILE = "samples.jsonl"
 SUMMARY_FILE = "summary.json"
 CONFIG_FILE = "eval_config.json"
@@ -122,7 +122,7 @@ class EvalSample:
 
 
 def _crop_input(image: np.ndarray, box, K: np.ndarray, cfg: EvalConfig) -> dict:
-    from train.crop import box_center_size, crop_affine, normalise, warp_image
+    from train.data.crop import box_center_size, crop_affine, normalise, warp_image
 
     center, size = box_center_size(box, cfg.crop_padding)
     A = crop_affine(center, size, 0.0, cfg.crop_size)
@@ -544,7 +544,7 @@ def summarise(rows: list[dict], visible_threshold: float = 0.3) -> dict:
 
 def _run_config(checkpoint: Path):
     """The run's ``config.yaml``, next to the checkpoint or one or two folders above it."""
-    from train.cli import load_run_config
+    from train.fit.run import load_run_config
 
     if not checkpoint.is_file():
         raise FileNotFoundError(f"--checkpoint {checkpoint} does not exist")
@@ -560,8 +560,8 @@ def load_model(checkpoint: str | Path, device: str = "cpu"):
     """(StackFlow, run config) from a trainer checkpoint: the run's ``config.yaml`` is looked up next to the
     checkpoint or one or two folders above it."""
     from hoi.instance import default_gender
-    from train.stackflow import StackFlow
-    from train.trainer import load_checkpoint
+    from train.fit.trainer import load_checkpoint
+    from train.model.stackflow import StackFlow
 
     checkpoint = Path(checkpoint)
     cfg = _run_config(checkpoint)
@@ -623,7 +623,7 @@ def evaluate_main(
                                   progress=progress)  # fmt: skip
     else:
         summary = evaluate(model, path, cfg, out=out)
-    from train.eval_report import write_eval_report
+    from train.report.evaluation import write_eval_report
 
     write_eval_report(out, run_dir=checkpoint.parent.parent)
     return summary

@@ -16,7 +16,7 @@ inside (the renderer skips finished instances, the trainer resumes from ``last.p
 1. ``render_train``, ``render_test``, ``render_augmented``;
 2. ``latent``: the latent spaces from the captured train instances (ids recorded in ``OUT/latent.json``);
 3. ``train``: two models, same steps, captured only vs captured + augmented (the release's per-sample
-   replacement, ``aug_ratio``), side by side on one thread each (:mod:`train.workers`: bit-reproducible);
+   replacement, ``aug_ratio``), side by side on one thread each (:mod:`hoi.jobs.processes`: bit-reproducible);
 4. ``evaluate``: both models on the captured test set with simulated observations, per recipe
    (:data:`RECIPES`), the runs again on single-threaded workers;
 5. ``report``: ``OUT/report.html`` (the evaluator's report, summary on top) and ``OUT/results.json``.
@@ -50,7 +50,7 @@ __all__ = [
     "run_demo",
 ]
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "demo"
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "demo"
 
 # name -> (evaluator recipe, silhouette, post-optimisation overrides). Keypoints (L_J) stay on in every
 # optimised recipe; "offset only" drops L_coor, "2D–3D only" drops L_HO-offset (the paper's Table 4).
@@ -266,8 +266,8 @@ def train_data_specs(cfg: DemoConfig, name: str) -> list[str]:
 
 def train_one(cfg: DemoConfig, name: str) -> dict:
     """Train (or resume) model ``name``; run in a single-threaded worker by :func:`stage_train`."""
-    from train.cli import train_main
-    from train.run_dir import RunDir
+    from train.fit.run import train_main
+    from train.fit.run_dir import RunDir
 
     p = demo_paths(cfg)
     run = p["runs"] / name
@@ -316,11 +316,11 @@ def _logged_step(log: Path) -> int:
 
 
 def _run_with_bar(jobs: dict, cfg: DemoConfig, total: int, unit: str, desc: str, done: Callable) -> dict:
-    """:func:`train.workers.run_jobs` under one progress bar of ``total`` ``unit``; ``done(finished_names)``
+    """:func:`hoi.jobs.processes.run_jobs` under one progress bar of ``total`` ``unit``; ``done(finished_names)``
     says how many are done so far (the workers show no bars of their own)."""
     from tqdm.auto import tqdm
 
-    from train.workers import run_jobs
+    from hoi.jobs.processes import run_jobs
 
     bar = tqdm(total=total, unit=unit, desc=desc, dynamic_ncols=True, leave=False, disable=not cfg.progress)
     try:
@@ -330,15 +330,15 @@ def _run_with_bar(jobs: dict, cfg: DemoConfig, total: int, unit: str, desc: str,
 
 
 def _job_records(jobs: dict) -> dict:
-    """:func:`train.workers.run_jobs`' records, flattened: the result plus its worker's cost."""
+    """:func:`hoi.jobs.processes.run_jobs`' records, flattened: the result plus its worker's cost."""
     return {k: {**v["result"], "worker": {n: v[n] for n in ("seconds", "cpu_s", "peak_rss_mb", "threads")}}
             for k, v in jobs.items()}  # fmt: skip
 
 
 def stage_train(cfg: DemoConfig) -> dict:
-    """Both models side by side, each on one core with one thread (:mod:`train.workers`: same bytes every
+    """Both models side by side, each on one core with one thread (:mod:`hoi.jobs.processes`: same bytes every
     run, and more steps per second than one process with two threads); one progress bar for both."""
-    from train.run_dir import RunDir
+    from train.fit.run_dir import RunDir
 
     logs = [RunDir(demo_paths(cfg)["runs"] / name).log for name in MODELS]
     jobs = _run_with_bar(
@@ -363,11 +363,11 @@ def _metric(summary: dict, part: str) -> float | None:
 
 
 def recipe_postopt_config(cfg: DemoConfig, recipe_name: str):
-    """The :class:`train.postopt.PostOptConfig` of one of :data:`RECIPES` (None for ``none``): the recipe's
+    """The :class:`train.eval.postopt.PostOptConfig` of one of :data:`RECIPES` (None for ``none``): the recipe's
     YAML, then the demo's steps and (for the paper recipe and its ablations) ``postopt_overrides``, then the
     recipe's own switches, so that an ablation's ``w_offset=0`` survives the demo's weights. The release
     recipe keeps its own weights: the demo's were chosen for the paper recipe's terms."""
-    from train.evaluate import postopt_config
+    from train.eval.evaluate import postopt_config
 
     recipe, silhouette, extra = RECIPES[recipe_name]
     if recipe == "none":
@@ -380,7 +380,7 @@ def evaluate_one(cfg: DemoConfig, name: str, recipe_name: str) -> dict:
     """Model ``name`` on the captured test set with one recipe, into ``OUT/eval/<name>/<recipe>`` (resumable
     from its ``samples.jsonl``); run in a single-threaded worker by :func:`stage_evaluate`."""
     from hoi.datasets.suite import SuiteDataset
-    from train.evaluate import EvalConfig, evaluate, load_model
+    from train.eval.evaluate import EvalConfig, evaluate, load_model
 
     p = demo_paths(cfg)
     model, run_cfg = load_model(p["runs"] / name / "checkpoints" / "last.pt")
@@ -419,7 +419,7 @@ RECIPE_COST = {
 
 def stage_evaluate(cfg: DemoConfig) -> dict:
     """Each model on the captured test set, simulated observations, one folder per (model, recipe): the
-    runs on single-threaded processes (:mod:`train.workers`), two at a time, longest first."""
+    runs on single-threaded processes (:mod:`hoi.jobs.processes`), two at a time, longest first."""
     runs = sorted(
         ((n, r) for n in MODELS for r in MODEL_RECIPES[n]), key=lambda nr: -RECIPE_COST.get(nr[1], 1.0)
     )
@@ -469,7 +469,7 @@ def paired_difference(base_rows: dict, ours_rows: dict, part: str) -> dict | Non
 
 def with_paired_differences(comp: list[dict], eval_dir: Path) -> list[dict]:
     """Each comparison with its ``paired`` difference (:func:`paired_difference`) from the runs' rows."""
-    from train.evaluate import SAMPLES_FILE, read_rows
+    from train.eval.evaluate import SAMPLES_FILE, read_rows
 
     out = []
     for c in comp:
@@ -515,9 +515,9 @@ def _paired_cell(pd: dict | None) -> str:
 
 
 def stage_report(cfg: DemoConfig, records: dict) -> dict:
-    from train.eval_report import eval_tables, overlays_and_meshes, report_samples
-    from train.evaluate import SAMPLES_FILE, read_rows
-    from train.report import ReportTable, curves_from_jsonl, pick_best_median_worst, write_report
+    from train.eval.evaluate import SAMPLES_FILE, read_rows
+    from train.report.evaluation import eval_tables, overlays_and_meshes, report_samples
+    from train.report.page import ReportTable, curves_from_jsonl, pick_best_median_worst, write_report
 
     p = demo_paths(cfg)
     evaluations = records.get("evaluate", {})

@@ -1,6 +1,6 @@
 """``invoke ablate``: the post-optimisation ablation (paper Table 4) plus the silhouette and release rows.
 
-Rows, each one :func:`train.evaluate.evaluate` run on the same samples into ``out/<row>/``:
+Rows, each one :func:`train.eval.evaluate.evaluate` run on the same samples into ``out/<row>/``:
 
 =================  ==========================================================================
 ``none``           no post-optimisation (the network mode)
@@ -11,7 +11,7 @@ Rows, each one :func:`train.evaluate.evaluate` run on the same samples into ``ou
 ``release``        the release recipe (``configs/eval/release.yaml``)
 =================  ==========================================================================
 
-Weights are switched off through :func:`train.evaluate.postopt_config` overrides (the YAML keys), and the
+Weights are switched off through :func:`train.eval.evaluate.postopt_config` overrides (the YAML keys), and the
 caller's ``overrides`` apply to every row (e.g. ``steps=50``). The table (Chamfer cm, mean ± std, SMPL /
 object, HOI-aligned and not, all samples and visible ratio > 0.3, and seconds per image) is written as
 ``ablation.md``, ``ablation.json`` and ``report.html`` / ``report.md`` in ``out``, and returned.
@@ -42,8 +42,8 @@ def _cell(block: dict | None, align: str, part: str):
 
 
 def ablation_table(results: dict[str, dict], threshold: float = 0.3):
-    """A :class:`train.report.ReportTable` of the rows' summaries (the last stage of each)."""
-    from train.report import ReportTable
+    """A :class:`train.report.page.ReportTable` of the rows' summaries (the last stage of each)."""
+    from train.report.page import ReportTable
 
     columns = ["row", "visible"] + [
         (("HOI aligned" if a == "hoi" else "w/o aligned"), "SMPL" if p == "human" else "Object")
@@ -69,7 +69,7 @@ def ablation_table(results: dict[str, dict], threshold: float = 0.3):
 
 def format_ablation(table) -> str:
     """The table as Markdown (the printed form)."""
-    from train.report import table_md
+    from train.report.page import table_md
 
     return table_md(table)
 
@@ -81,11 +81,11 @@ def _check_rows(rows) -> None:
 
 
 def ablate(model, data, cfg, out: str | Path, *, overrides=(), rows=tuple(ROWS)) -> dict[str, dict]:
-    """Run the ``rows`` (names of :data:`ROWS`) with the base :class:`train.evaluate.EvalConfig` ``cfg``
+    """Run the ``rows`` (names of :data:`ROWS`) with the base :class:`train.eval.evaluate.EvalConfig` ``cfg``
     on ``data`` (a suite dataset); write the table files into ``out``; returns {row: summary}."""
     from hoi.io.atomic import atomic_write_json, atomic_write_text
-    from train.evaluate import evaluate, postopt_config
-    from train.report import write_report
+    from train.eval.evaluate import evaluate, postopt_config
+    from train.report.page import write_report
 
     _check_rows(rows)
     out = Path(out)
@@ -120,7 +120,7 @@ def ablate_main(
 ) -> dict[str, dict]:
     """``invoke ablate``: load the checkpoint and run :func:`ablate` on a suite dataset (``suite:PATH`` or
     PATH); ``out`` defaults to ``<run>/eval/ablation``. Prints the table."""
-    from train.evaluate import EvalConfig, load_model
+    from train.eval.evaluate import EvalConfig, load_model
 
     _check_rows(rows)
     model, run_cfg = load_model(checkpoint, device)

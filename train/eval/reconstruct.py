@@ -3,12 +3,12 @@
 One image, one object category, and what is known about the photo:
 
 1. keypoints: an OpenPose BODY_25 JSON, or (none given, or ``"detect"``) the offline MediaPipe detector
-   (:mod:`train.detect`), restricted to the person-mask box when there is a mask; the detection is saved as
+   (:mod:`train.eval.keypoints`), restricted to the person-mask box when there is a mask; the detection is saved as
    ``keypoints.json`` in OpenPose format;
-2. the crop: the demos' integer crop (:func:`train.crop.demo_box`, side ``int(1.2 · max(w, h))``) of the
+2. the crop: the demos' integer crop (:func:`train.data.crop.demo_box`, side ``int(1.2 · max(w, h))``) of the
    person mask's box (united with the object mask's when given), or of the keypoints' box without masks;
 3. inference (the network mode + the closed-form object pose), then the post-optimisation
-   (:func:`train.postopt.postoptimise`, ``recipe`` paper | release | none) against the observations there
+   (:func:`train.eval.postopt.postoptimise`, ``recipe`` paper | release | none) against the observations there
    are: the keypoints, EPro-PnP correspondences (``correspondences``, a pickle read by the restricted
    unpickler), and the masks (the silhouette term, ``silhouette=True``, needs both);
 4. outputs in ``out``: ``human.ply/.glb``, ``object.ply/.glb`` (camera frame, metres), ``overlay.png``
@@ -114,7 +114,7 @@ def _read_inputs(image, person_mask, object_mask, keypoints, correspondences):
 
 def _detect(rgb: np.ndarray, person_mask, image) -> np.ndarray:
     from hoi.datasets.masks import mask_bbox, read_mask
-    from train.detect import detect_body25
+    from train.eval.keypoints import detect_body25
 
     box = mask_bbox(read_mask(person_mask)) if person_mask is not None else None
     kp = detect_body25(np.ascontiguousarray(rgb[:, :, ::-1]), box=box)
@@ -141,7 +141,7 @@ def _crop_box(obs, image) -> tuple[float, float, float, float]:
 
 
 def _network_input(rgb, box, K, label: int, run_cfg) -> dict:
-    from train.crop import crop_affine, demo_box, normalise, warp_image
+    from train.data.crop import crop_affine, demo_box, normalise, warp_image
 
     crop = run_cfg.data.crop
     (cx, cy), side = demo_box(box, CROP_PADDING)
@@ -159,10 +159,10 @@ def _network_input(rgb, box, K, label: int, run_cfg) -> dict:
 
 
 def _observations(K, rgb, image, keypoints, correspondences, person_mask, object_mask):
-    """(:class:`train.observations.Observations` (B = 1), the detected (25, 3) keypoints or None)."""
+    """(:class:`train.eval.observations.Observations` (B = 1), the detected (25, 3) keypoints or None)."""
     from dataclasses import replace
 
-    from train.observations import real_observations
+    from train.eval.observations import real_observations
 
     height, width = rgb.shape[:2]
     detected = _detect(rgb, person_mask, image) if keypoints in (None, "detect") else None
@@ -199,7 +199,7 @@ def reconstruct_main(
     device: str = "cpu",
 ) -> dict:
     """Reconstruct one photo (module docstring); returns ``result.json``'s content."""
-    from train.evaluate import load_model, postopt_config
+    from train.eval.evaluate import load_model, postopt_config
 
     if recipe not in ("paper", "release", "none"):
         raise ValueError(f"--recipe must be paper, release or none, got {recipe!r}")
@@ -226,7 +226,7 @@ def reconstruct_main(
     seconds = {"inference": time.perf_counter() - t0, "postopt": 0.0, "silhouette": 0.0}
     steps = 0
     if pcfg is not None:
-        from train.postopt import postoptimise
+        from train.eval.postopt import postoptimise
 
         res = postoptimise(
             model, batch, obs, pcfg, init=params, object_meshes={object_name: (tpl.vertices, tpl.faces)}
@@ -267,8 +267,8 @@ def _write_outputs(out: Path, rgb, K, meshes: dict, result: dict, detected) -> N
     """``keypoints.json`` (when detected), ``overlay.png``, ``result.json`` and the report page in ``out``;
     meshes: name → (vertices (V, 3) camera frame, faces, RGB)."""
     from hoi.io.atomic import atomic_write_bytes, atomic_write_json
-    from train.detect import write_openpose_json
-    from train.report import encode_png, overlay_meshes, overlay_panel, write_report
+    from train.eval.keypoints import write_openpose_json
+    from train.report.page import encode_png, overlay_meshes, overlay_panel, write_report
 
     out.mkdir(parents=True, exist_ok=True)
     if detected is not None:

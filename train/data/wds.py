@@ -5,11 +5,11 @@
 pattern of shards in one folder (braces ``shard-{000000..000009}.tar`` and/or a glob ``shard-*.tar``).
 
 * :func:`wds_samples` reads the views' ``params.json`` members (a pass over the tar headers that skips
-  the image data) and gives the same :class:`train.sources.Sample` list as the folder layout: the same
+  the image data) and gives the same :class:`train.data.sources.Sample` list as the folder layout: the same
   sample ids (``<dataset>/<id>/kVV``, the dataset's folder name from the index), split and filter. A
   sample's paths name the member inside its shard (``…/shard-000000.tar/<id>_k00.color.jpg``).
 * :func:`read_image` reads such a member by random access (the tar is uncompressed), so the ordinary
-  map-style :class:`train.data.TrainDataset` trains on shards as it does on folders.
+  map-style :class:`train.data.dataset.TrainDataset` trains on shards as it does on folders.
 * :class:`WdsStreamDataset` streams instead: the shards are dealt to DDP ranks and then to loader workers
   (shard ``i`` of the epoch's seeded shard order goes to rank ``i % world_size``), the samples pass a
   seeded shuffle buffer, and each becomes the batch dict of :class:`TrainDataset`, computed exactly as
@@ -31,8 +31,8 @@ import numpy as np
 import torch
 
 from hoi.instance import sample_seed
-from train.data import DataConfig, TrainDataset, worker_init
-from train.sources import Sample
+from train.data.dataset import DataConfig, TrainDataset, worker_init
+from train.data.sources import Sample
 
 __all__ = ["WdsStreamDataset", "build_wds_loader", "read_image", "resolve_shards", "wds_samples"]
 
@@ -102,7 +102,7 @@ def wds_samples(spec: str, pattern: str, role, split: str, seed: int, test_fract
     from hoi.datasets.suite import params_from_json
     from hoi.templates import TemplateLibrary
     from render.webdataset_io import member_to_file
-    from train.sources import suite_split, view_sample
+    from train.data.sources import suite_split, view_sample
 
     root, index, shards = resolve_shards(spec, pattern)
     dataset = str(index.get("dataset") or root.name)

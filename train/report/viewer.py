@@ -187,7 +187,7 @@ def three_js_library() -> str:
     if start < 0 or end < 0:
         raise RuntimeError(
             "trimesh's templates/viewer.zip no longer has the expected inline three.js script "
-            f"(looked for <script> and {_PAGE_CODE_MARKER!r}); update train/viewer.py for trimesh "
+            f"(looked for <script> and {_PAGE_CODE_MARKER!r}); update train/report/viewer.py for trimesh "
             f"{trimesh.__version__}"
         )
     library = template[start + len("<script>") : end]

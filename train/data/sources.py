@@ -17,7 +17,7 @@ Kinds:
   behaviour before the switch; female shapes come out wrong). The world translation is the fit's in
   both, as in the release. The full object mask is ``k<c>.obj_rend_full`` (full resolution) or
   StackFLOW's half-resolution ``object_coor_maps/…/k<c>.mask_full.jpg``.
-* ``wds:PATH_OR_PATTERN``: WebDataset shards of a suite dataset (:mod:`train.wds_source`): the same
+* ``wds:PATH_OR_PATTERN``: WebDataset shards of a suite dataset (:mod:`train.data.wds`): the same
   samples, ids and split as the folder it came from; read by random access or streamed.
 * ``intercap:ROOT``: real InterCap frames, six cameras, neutral SMPL-X, split from
   ``intercap_split`` (default ``ROOT/intercap_split.json``, StackFLOW's file: the split cannot be
@@ -125,7 +125,7 @@ def parse_source(spec: str) -> tuple[str, Path]:
     if not path:
         raise ValueError(f"data source {spec!r}: empty path")
     p = Path(path).expanduser()
-    if kind == "wds":  # a folder, index.json, shard or shard pattern: checked by train.wds_source
+    if kind == "wds":  # a folder, index.json, shard or shard pattern: checked by train.data.wds
         return kind, p
     if not p.exists():
         raise FileNotFoundError(f"data source {spec!r}: path {p} does not exist")
@@ -162,7 +162,7 @@ def load_source(
     elif kind == "behave":
         samples, templates, notes = _behave(spec, path, role, split, body, behave_gender, refit_cache)
     elif kind == "wds":
-        from train.wds_source import wds_samples
+        from train.data.wds import wds_samples
 
         samples, templates, notes = wds_samples(spec, str(path), role, split, seed, test_fraction)
     else:

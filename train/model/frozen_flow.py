@@ -1,7 +1,7 @@
-"""A :class:`train.flows.ConditionalGlow` frozen for a post-optimisation run: ``from_noise`` from the same
+"""A :class:`train.model.flows.ConditionalGlow` frozen for a post-optimisation run: ``from_noise`` from the same
 weights, with every per-run constant built once and each coupling's conditioner as one autograd node.
 
-Post-optimisation (:mod:`train.postopt`) decodes θ = f_θ(z_θ | c) and γ = f_γ(z_γ | c') and back-propagates
+Post-optimisation (:mod:`train.eval.postopt`) decodes θ = f_θ(z_θ | c) and γ = f_γ(z_γ | c') and back-propagates
 to z every step, with the network frozen and in eval mode. :class:`FrozenFlow` keeps the flow's arithmetic and
 rearranges it where the algebra is exact:
 
@@ -73,7 +73,7 @@ def _transposed(W: Tensor | None, dtype: torch.dtype | None) -> Tensor | None:
 
 
 def _block_constants(block) -> tuple[Tensor, ...]:
-    """(s₁, c₁, W₁, b₁, W₂, b₂) of an eval-mode :class:`train.flows.ResidualBlock`, BN₂ folded into W₁, b₁."""
+    """(s₁, c₁, W₁, b₁, W₂, b₂) of an eval-mode :class:`train.model.flows.ResidualBlock`, BN₂ folded into W₁, b₁."""
     if block.training:
         raise ValueError("the flow is in training mode: dropout and batch statistics are on")
     (n1, n2), (l1, l2) = block.batch_norm_layers, block.linear_layers
@@ -104,7 +104,7 @@ def _inverse_affine(layer) -> tuple[Tensor, Tensor]:
     """The inverse of an ActNorm or LULinear as a row-vector affine map ``z ↦ z A + c``: A (D, D), c (1, D),
     float64. ActNorm: ``(y − shift) e^{−s}``; LU: ``(y − b) W⁻ᵀ`` with ``W = L U``, inverted from its
     triangular factors."""
-    from train.flows import ActNorm
+    from train.model.flows import ActNorm
 
     if isinstance(layer, ActNorm):
         scale = torch.exp(-layer.log_scale.double())
@@ -169,7 +169,7 @@ class _Conditioner(torch.autograd.Function):
 
 
 class FrozenFlow:
-    """``from_noise`` of a frozen, eval-mode :class:`train.flows.ConditionalGlow` whose context is fixed for
+    """``from_noise`` of a frozen, eval-mode :class:`train.model.flows.ConditionalGlow` whose context is fixed for
     the run up to a linear term in θ: ``context = C₀ + θ W_θᵀ`` (the offset flow's ``c + W_θ θ + b_θ + E``;
     ``pose_weight`` W_θ None = the pose flow's constant ``c``). See the module docstring.
 
@@ -199,7 +199,7 @@ class FrozenFlow:
             self.fast = False
 
     def _build(self) -> None:
-        from train.flows import ActNorm, AdditiveCoupling, LULinear
+        from train.model.flows import ActNorm, AdditiveCoupling, LULinear
 
         self.steps: list[tuple[str, object, tuple]] = []  # (kind, layer, its constants), in from_noise order
         thetas = []

@@ -29,7 +29,7 @@ Option ``multi_object`` (spec §11): the batch is one image with one element per
 The network is in eval mode, its features are computed once (or taken from ``init["features"]``) and
 detached, and its parameters are frozen for the duration (restored afterwards). Per-run constants are
 built once: the latent mean and components of the batch's objects, the frozen flows with each coupling's
-context term (:class:`train.frozen_flow.FrozenFlow`), the body's rest state, and the vertex subset (body
+context term (:class:`train.model.frozen_flow.FrozenFlow`), the body's rest state, and the vertex subset (body
 anchors + the BODY_25 regressor's vertices) that every step but the silhouette ones skins, in the pelvis
 frame, instead of the full mesh. Early stop: a stage ends when the total loss changed by less than
 ``early_stop_rtol`` (relative) over ``early_stop_patience`` steps; the silhouette window is always run.
@@ -51,12 +51,13 @@ from torch.autograd.function import once_differentiable
 
 from hoi.body.base import BodyOutput
 from hoi.body.body25 import body25, body25_vertex_ids, sparse_keypoint_weights
+from hoi.body.evaluate import evaluate_body
+from hoi.object_pose import object_in_camera
 from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
 from hoi.rotations import matrix_to_rot6d, rot6d_to_matrix
 from render.silhouette import IntegratorName
-from train.frozen_flow import FrozenFlow
-from train.losses import evaluate_body, object_in_camera
-from train.observations import Observations
+from train.eval.observations import Observations
+from train.model.frozen_flow import FrozenFlow
 
 __all__ = [
     "PostOptConfig",
@@ -167,7 +168,7 @@ class PostOptConfig:
 
 @dataclass
 class PostOptResult:
-    """Optimised parameters (the keys of :meth:`train.stackflow.StackFlow.predict`), per-step term means,
+    """Optimised parameters (the keys of :meth:`train.model.stackflow.StackFlow.predict`), per-step term means,
     steps run and timings (seconds for the whole batch)."""
 
     params: dict[str, Tensor]
@@ -665,10 +666,10 @@ def postoptimise(
     """Optimise one batch.
 
     Args:
-        model: a :class:`train.stackflow.StackFlow` (or anything with ``net``, ``body``, ``latent`` and the
+        model: a :class:`train.model.stackflow.StackFlow` (or anything with ``net``, ``body``, ``latent`` and the
             ``latent_*`` buffers).
         batch: the network input (``image``, ``object_label``; see :meth:`StackFlow.predict`).
-        obs: the observations of the same B images (:mod:`train.observations`).
+        obs: the observations of the same B images (:mod:`train.eval.observations`).
         init: the start (``shape``, ``theta`` (B, 132) or ``pose``, ``t_hoi``, ``R_rel``, ``t_rel``,
             optionally ``gamma`` and ``features``, the backbone's c (B, C) for ``batch["image"]``, which
             saves a second backbone pass); None = the network mode (``model.predict(batch)``).

@@ -5,7 +5,7 @@ runs of the same training part in the last bits after a few hundred steps, and a
 is not reproducible (the demo's augmented model once moved by 1.5 cm of object error between two clean
 runs on byte-identical data). With one thread per process the steps are bit-exact, and two such processes
 side by side also use two cores better than one process with two threads: 60 steps of the demo's model,
-start-up excluded, ran about 20 % faster per step pair that way (train/demo.py).
+start-up excluded, ran about 20 % faster per step pair that way (train/demo/run.py).
 
 :func:`run_jobs` runs named jobs, at most ``workers`` at a time, each in a fresh spawned process with one
 torch, OpenMP, MKL and OpenCV thread. Jobs start in the given order (put the longest first); which slot runs

@@ -1,0 +1,1 @@
+"""After training: observations, post-optimisation, the evaluator, the ablation and one-photo reconstruction."""

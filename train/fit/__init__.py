@@ -1,0 +1,1 @@
+"""Fitting: the latent space (invoke pca), the losses, and the training loop with its collaborators."""

@@ -1,0 +1,218 @@
+"""One training run: its config (:class:`TrainRunConfig`), the model and data it builds, and the fit.
+
+A run config is read from YAML, then ``key=value`` overrides with dotted keys (``trainer.lr=3e-4``,
+``model.backbone=resnet18``, ``data.crop.size=128``). An unknown key fails at once, naming the file and the
+key. ``--data`` replaces the config's sources: each entry is ``kind:PATH`` or ``ROLE=kind:PATH`` (ROLE
+``real`` or ``augmented``); without a role, ``behave``/``intercap`` are real and the rendered kinds
+(``suite``, ``wds``, ``official-aug``) augmented (:func:`train.data.dataset.sources_from_cli`).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import torch
+
+from hoi.config import ConfigError, load_config
+from hoi.object_pose import object_in_camera
+from train.data.dataset import DataConfig
+from train.fit.losses import LossConfig
+from train.fit.run_dir import RunDir
+from train.fit.trainer import FitResult, Trainer, TrainerConfig
+from train.model.network import ModelConfig
+
+__all__ = [
+    "DEFAULT_RUNS",
+    "TrainRunConfig",
+    "build_run",
+    "chamfer_metrics",
+    "load_run_config",
+    "parse_data_specs",
+    "train_main",
+]
+
+DEFAULT_RUNS = Path("out/train")  # RUN = out/train/<config name> unless --out or out= says otherwise
+
+
+@dataclass(frozen=True)
+class TrainRunConfig:
+    """Everything one training run reads (the file ``RUN/config.yaml`` holds it in full)."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    losses: LossConfig = field(default_factory=LossConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    latent: Path | None = None  # latent-space file (invoke pca / invoke latent); required
+    body: str = "anny"  # anny | smpl | smplh | smplx (the latent space must be built on the same body)
+    body_model_dir: Path | None = None  # SMPL-family model files
+    out: Path | None = None  # run folder; --out wins
+
+
+def parse_data_specs(specs: Sequence[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """``[ROLE=]kind:PATH`` entries → (real, augmented) source lists, by the data module's rule
+    (:func:`train.data.dataset.sources_from_cli`); a bad role or kind is a :class:`ConfigError`."""
+    from train.data.dataset import sources_from_cli
+
+    try:
+        roles = sources_from_cli(specs)
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
+    return roles["real"], roles["augmented"]
+
+
+def load_run_config(
+    config_path: str | Path | None, overrides: Sequence[str] = (), data: Sequence[str] = ()
+) -> TrainRunConfig:
+    """The run config: defaults ← YAML ← overrides ← ``--data``."""
+    cfg = load_config(TrainRunConfig, config_path, overrides)
+    if data:
+        real, aug = parse_data_specs(data)
+        cfg = replace(cfg, data=replace(cfg.data, real=real, augmented=aug))
+    return cfg
+
+
+def _rank() -> int:
+    return int(os.environ.get("RANK", "0"))
+
+
+def build_run(cfg: TrainRunConfig):
+    """(model, train set, validation set or None, mix) for a run config. The model is initialised from
+    ``trainer.seed`` (identical on every rank)."""
+    from hoi.instance import default_gender
+    from train.data.dataset import TrainDataset
+    from train.model.stackflow import StackFlow
+
+    if cfg.latent is None:
+        raise ConfigError(
+            "latent: no latent-space file; set latent=FILE in the config or as an override "
+            "(build one with: invoke pca --data SPEC --out FILE)"
+        )
+    torch.manual_seed(cfg.trainer.seed)
+    model = StackFlow.from_config(
+        cfg.model,
+        cfg.losses,
+        cfg.latent,
+        cfg.body,
+        cfg.body_model_dir,
+        body_gender=default_gender(cfg.body),
+    )
+    train_set = TrainDataset(cfg.data, model.object_names, split="train", body=model.body)
+    if not cfg.trainer.val_every:
+        return model, train_set, None, {"train": train_set.describe_mix(), "val": None}
+    try:
+        val_set = TrainDataset(cfg.data, model.object_names, split="test", body=model.body)
+    except ValueError as err:  # e.g. a source whose test split is empty after filtering
+        if _rank() == 0:
+            warnings.warn(f"no validation set ({err}); training without validation", stacklevel=2)
+        val_set = None
+    mix = {"train": train_set.describe_mix(), "val": val_set.describe_mix() if val_set is not None else None}
+    return model, train_set, val_set, mix
+
+
+def chamfer_metrics(dataset, *, samples: int = 2000, seed: int = 7):
+    """``metrics_fn(model, batch)`` for the trainer: per-sample Chamfer distances (cm, HOI-aligned, spec §8)
+    of the mode without post-optimisation against the batch's GT, on ``samples`` surface points per mesh.
+
+    ``dataset`` supplies the object meshes (its sources' template libraries; procedural ones otherwise).
+    """
+    import numpy as np
+
+    from hoi.metrics import hoi_chamfer
+    from hoi.objects import make_default_object
+
+    libraries = [lib for lib in getattr(dataset, "template_libraries", {}).values() if lib is not None]
+    cache: dict = {}
+
+    def template(name: str):
+        if name not in cache:
+            for lib in libraries:
+                try:
+                    cache[name] = lib.get(name) if hasattr(lib, "get") else lib[name]
+                    break
+                except (KeyError, ValueError):
+                    continue
+            else:
+                cache[name] = make_default_object(name)
+        return cache[name]
+
+    @torch.no_grad()
+    def metrics(model, batch) -> dict[str, torch.Tensor]:
+        pred = model.predict(batch)
+        body = model.body
+        pose, shape, t_hoi = batch["pose"].float(), batch["shape"].float(), batch["t_hoi"].float()
+        gt_h = body(pose, shape, t_hoi - body.rest_pelvis(shape)).vertices
+        R_gt, t_gt = object_in_camera(pose[:, 0], t_hoi, batch["R_rel"].float(), batch["t_rel"].float())
+        faces = body.faces.cpu().numpy()
+        human, obj = [], []
+        for i, label in enumerate(batch["object_label"].tolist()):
+            tpl = template(model.object_names[label])
+            v = torch.as_tensor(tpl.vertices, dtype=torch.float32, device=R_gt.device)
+            rec_o = v @ pred["R_obj"][i].T + pred["t_obj"][i]
+            gt_o = v @ R_gt[i].T + t_gt[i]
+            cd = hoi_chamfer(
+                pred["vertices"][i].double().cpu().numpy(),
+                rec_o.double().cpu().numpy(),
+                gt_h[i].double().cpu().numpy(),
+                gt_o.double().cpu().numpy(),
+                faces,
+                np.asarray(tpl.faces),
+                samples=samples,
+                seed=seed,
+            )
+            human.append(cd.human_cm)
+            obj.append(cd.object_cm)
+        return {"chamfer_human_cm": torch.tensor(human), "chamfer_object_cm": torch.tensor(obj)}
+
+    return metrics
+
+
+def train_main(
+    config_path: str | Path | None,
+    data: Sequence[str] = (),
+    out: str | Path | None = None,
+    resume: bool = False,
+    overrides: Sequence[str] = (),
+    *,
+    argv: Sequence[str] | None = None,
+) -> FitResult:
+    """Train (or ``resume``) one run; the run folder is ``out``, else the config's ``out``, else
+    ``out/train/<config name>``. Resuming without ``config_path`` reads ``RUN/config.yaml``."""
+    if config_path is None and resume and out is not None:
+        config_path = RunDir(out).config
+    cfg = load_run_config(config_path, overrides, data)
+    run = Path(out) if out is not None else cfg.out
+    if run is None:
+        run = DEFAULT_RUNS / (Path(config_path).stem if config_path is not None else "default")
+    cfg = replace(cfg, out=run)
+    from train.data.dataset import worker_init
+
+    model, train_set, val_set, mix = build_run(cfg)
+    trainer = Trainer(
+        model,
+        cfg.trainer,
+        train_set,
+        val_set=val_set,
+        run_dir=run,
+        run_config=cfg,
+        mix=mix,
+        argv=list(argv) if argv is not None else None,
+        num_workers=cfg.data.num_workers,
+        worker_init_fn=worker_init if cfg.data.num_workers else None,
+        metrics_fn=chamfer_metrics(val_set)
+        if val_set is not None and cfg.trainer.val_metric_samples
+        else None,
+    )
+    result = trainer.fit(resume=resume)
+    if _rank() == 0:
+        shown = {k: v for k, v in result.last_validation.items() if k == "val/total" or "/metric/" in k}
+        val = ", ".join(f"{k}={v:.4g}" for k, v in sorted(shown.items()))
+        print(
+            f"stopped ({result.stopped_by}) after {result.epoch} epochs, {result.global_step} steps; "
+            f"loss {result.last_losses.get('total', float('nan')):.4g}" + (f"; {val}" if val else "")
+        )
+        print(f"run folder: {run}")
+    return result
