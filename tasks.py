@@ -218,7 +218,7 @@ def _print_summary(title: str, summary: dict) -> None:
 
 
 try:
-    from render.pipeline import RenderConfig
+    from render.config import RenderConfig
 except Exception as _render_import_error:
     _RENDER_IMPORT_ERROR: Exception | None = _render_import_error
 
@@ -260,7 +260,7 @@ def convert(c, src, out, shard_size=256):
 @task(help={"out": "folder whose manifest.shard*.jsonl files are joined into manifest.jsonl"})
 def merge(c, out):
     """Join shard manifests written by `invoke render --shard I/N`."""
-    from render.pipeline import merge_manifests
+    from render.run_folder import merge_manifests
 
     if not str(out).strip():
         raise ValueError("--out: an empty path is not allowed; give the rendered folder")
@@ -381,7 +381,8 @@ def evaluate(
 ):
     """Evaluate a checkpoint: inference, post-optimisation, Chamfer (cm) per sample and summary tables."""
     from hoi.config import split_overrides
-    from train.eval.evaluate import evaluate_main, format_summary
+    from train.eval.evaluate import evaluate_main
+    from train.eval.results import format_summary
 
     summary = evaluate_main(
         checkpoint,

@@ -61,7 +61,9 @@ def case_pipeline_overhead(instances: int, views: int, resolution: int, repeats:
     """
     from bench.harness import machine_load
     from hoi.config import load_config
-    from render.pipeline import InstanceRenderer, RenderConfig, render_dataset
+    from render.config import RenderConfig
+    from render.instance_render import InstanceRenderer
+    from render.pipeline import render_dataset
 
     size = f"resolution=[{resolution},{resolution * 3 // 4}]"
     load_before = machine_load()
@@ -125,7 +127,7 @@ def case_ray_local(resolution: int, workers: int, views: int) -> dict:
 
     import ray
 
-    from render.ray_executor import PoolActor, drive, start_actors
+    from hoi.jobs.ray_pool import PoolActor, drive, start_actors
 
     width, height = int(resolution), round(resolution * 3 / 4)
     ray.init(

@@ -39,7 +39,8 @@ __all__ = ["run_train"]
 def case_prepare(folder: str, quick: bool) -> dict:
     """Render the bench set into ``folder/set`` and fit its latent space (``folder/latent.safetensors``)."""
     from hoi.config import load_config
-    from render.pipeline import RenderConfig, render_dataset
+    from render.config import RenderConfig
+    from render.pipeline import render_dataset
     from train.fit.pca import PcaConfig, run_pca
 
     # quick: 16 renders, one batch of the config's 16 (a smaller batch would weigh the flows' and losses' fixed

@@ -17,7 +17,7 @@ import numpy as np
 from hoi.config import Fraction, Interval, NonNegativeFloat, PositiveInt, Range
 from hoi.datasets.camera import KINECT_INTRINSICS, KINECT_SIZE, kinect_intrinsics
 from render.rig import RigConfig
-from render.scene import Camera
+from render.scene import Camera, look_at
 
 __all__ = [
     "KINECT_INTRINSICS",
@@ -27,12 +27,9 @@ __all__ = [
     "camera_from_params",
     "fill_fraction",
     "kinect_intrinsics",
-    "look_at",
     "sample_view_params",
     "sample_views",
 ]
-
-_WORLD_UP = np.array([0.0, 1.0, 0.0])
 
 
 @dataclass(frozen=True)
@@ -89,29 +86,6 @@ class ViewParams:
     fill: float
     lookat_offset: tuple[float, float, float]
     roll_deg: float
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, *, roll_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """World→camera ``(R_wc (3, 3), t_wc (3,))`` of an OpenCV camera at ``eye`` looking at ``target``.
-
-    With no roll, image x points right and image y down, and world up (+y) projects upwards;
-    ``roll_deg`` then rotates the camera about its optical axis (x_cam ← Rz(roll) x_cam).
-    """
-    eye, target = np.asarray(eye, dtype=np.float64), np.asarray(target, dtype=np.float64)
-    fwd = target - eye
-    if not np.linalg.norm(fwd) > 0:
-        raise ValueError("look_at: eye and target coincide")
-    fwd /= np.linalg.norm(fwd)
-    right = np.cross(fwd, _WORLD_UP)
-    if np.linalg.norm(right) < 1e-9:
-        raise ValueError("look_at: the viewing direction is vertical; the roll is undefined")
-    right /= np.linalg.norm(right)
-    down = np.cross(fwd, right)
-    R = np.stack([right, down, fwd])
-    a = np.deg2rad(roll_deg)
-    roll = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
-    R = roll @ R
-    return R, -R @ eye
 
 
 def fill_fraction(uv: np.ndarray, width: int, height: int) -> float:

@@ -18,7 +18,7 @@ from typing import Annotated
 import numpy as np
 
 from hoi.config import Check, PositiveFloat
-from render.scene import Camera
+from render.scene import Camera, look_at
 
 __all__ = ["RigConfig", "rig_anchor", "rig_camera", "rig_cameras"]
 
@@ -66,7 +66,6 @@ def rig_camera(
     ``R_wc`` depends only on ``cfg`` and ``view``; ``t_wc = -R_wc (anchor + offset_k)``, so the camera
     centre minus :func:`rig_anchor` is the same for every instance.
     """
-    from render.cameras import look_at  # render.cameras imports this module for its config
 
     n = len(cfg.azimuths_deg)
     if not 0 <= view < n:

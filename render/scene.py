@@ -16,12 +16,11 @@ Renderers
 ---------
 Every renderer checks its input with :meth:`Scene.validate` (one contract, one set of error messages),
 then only its own limits (pyrender: 4 lights of each kind; Mitsuba: square pixels). They follow the
-:class:`Renderer` protocol and are built by name with :func:`make_renderer`.
+:class:`Renderer` protocol and are built by name with :func:`render.renderers.make_renderer`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -29,19 +28,22 @@ import numpy as np
 
 __all__ = [
     "FLOOR_DROP",
-    "RENDERERS",
+    "WORLD_UP",
     "Camera",
     "Light",
     "MeshLayer",
     "RenderOutput",
     "Renderer",
     "Scene",
-    "make_renderer",
+    "look_at",
 ]
 
 FLOOR_DROP = 1e-3  # metres
 
 Role = Literal["person", "object"]
+
+
+WORLD_UP = np.array([0.0, 1.0, 0.0])  # world y up (the SMPL canonical frame's)
 
 
 @dataclass(frozen=True)
@@ -64,6 +66,29 @@ class Camera:
     def to_camera(self, points_world: np.ndarray) -> np.ndarray:
         """(N, 3) world → (N, 3) camera frame."""
         return points_world @ self.R_wc.T + self.t_wc
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, *, roll_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """World→camera ``(R_wc (3, 3), t_wc (3,))`` of an OpenCV camera at ``eye`` looking at ``target``.
+
+    With no roll, image x points right and image y down, and world up (+y) projects upwards;
+    ``roll_deg`` then rotates the camera about its optical axis (x_cam ← Rz(roll) x_cam).
+    """
+    eye, target = np.asarray(eye, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    fwd = target - eye
+    if not np.linalg.norm(fwd) > 0:
+        raise ValueError("look_at: eye and target coincide")
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, WORLD_UP)
+    if np.linalg.norm(right) < 1e-9:
+        raise ValueError("look_at: the viewing direction is vertical; the roll is undefined")
+    right /= np.linalg.norm(right)
+    down = np.cross(fwd, right)
+    R = np.stack([right, down, fwd])
+    a = np.deg2rad(roll_deg)
+    roll = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    R = roll @ R
+    return R, -R @ eye
 
 
 @dataclass(frozen=True)
@@ -230,29 +255,3 @@ class Renderer(Protocol):
     def render(self, scene: Scene, *, seed: int | None = None) -> RenderOutput: ...
 
     def close(self) -> None: ...
-
-
-def _raster(*, width: int, height: int, **_) -> Renderer:
-    from render.raster import RasterRenderer
-
-    return RasterRenderer(width=width, height=height)
-
-
-def _pathtrace(*, spp: int, seed: int, **_) -> Renderer:
-    from render.pathtrace import PathTracer
-
-    return PathTracer(spp=spp, seed=seed)
-
-
-# name → factory; each imports its backend only when called (Mitsuba and libLLVM only for pathtrace).
-RENDERERS: dict[str, Callable[..., Renderer]] = {"raster": _raster, "pathtrace": _pathtrace}
-
-
-def make_renderer(name: str, *, width: int, height: int, spp: int = 64, seed: int = 0) -> Renderer:
-    """The renderer called ``name`` (a key of :data:`RENDERERS`) for ``width × height`` views.
-
-    ``spp`` (samples per pixel) and ``seed`` (the default sampling seed) matter to sampling renderers.
-    """
-    if name not in RENDERERS:
-        raise ValueError(f"renderer: expected one of {sorted(RENDERERS)}, got {name!r}")
-    return RENDERERS[name](width=int(width), height=int(height), spp=int(spp), seed=int(seed))

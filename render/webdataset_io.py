@@ -47,10 +47,21 @@ from hoi.datasets.suite import (
     manifest_text,
     read_instance_json,
     read_manifest,
+    shard_manifest_name,
     validate_instance_id,
     view_index,
 )
 from hoi.io.atomic import atomic_path, atomic_write_json, atomic_write_text, fsync_path
+from hoi.jobs.failures import InstanceFailures
+from render.instance_render import (
+    InstanceRenderer,
+    init_worker,
+    probe_source,
+    render_on_ray,
+    run_one,
+    source_object_names,
+)
+from render.run_folder import RUN_FILE, check_paths, check_resume, check_templates_unchanged, run_summary
 
 __all__ = [
     "INDEX_FILE",
@@ -364,9 +375,8 @@ def _prepare_wds_run(cfg, out: Path, worker):
     staged; returns (this shard's groups {shard index: keys}, staging folder, staging manifest, finished
     shard indices, staged entries {key: entry})."""
     from hoi.config import save_config
-    from render import pipeline as P
 
-    source = worker.source if worker else P._probe_source(cfg)
+    source = worker.source if worker else probe_source(cfg)
     keys = [_wds_id(k, where=f"source {cfg.source}") for k in source.keys()]
     N, (si, sn) = cfg.shard_size, cfg.shard
     groups = {j: keys[j * N : (j + 1) * N] for j in range((len(keys) + N - 1) // N) if j % sn == si}
@@ -374,20 +384,20 @@ def _prepare_wds_run(cfg, out: Path, worker):
     suffix = "" if sn == 1 else f".shard{si:03d}-of-{sn:03d}"
     # A folder-layout run in --out counts too: its settings then refuse this layout, naming it.
     started = any(out.glob("shard-*.tar")) or staging.is_dir() or (out / MANIFEST).is_file()
-    run_fp = P._check_resume(out, cfg, suffix, started)
+    run_fp = check_resume(out, cfg, suffix, started)
     templates = source.templates()
     if cfg.source != "synthetic":
-        templates.subset(P._source_object_names(source))
+        templates.subset(source_object_names(source))
     if started:
-        P._check_templates_unchanged(out, templates)
+        check_templates_unchanged(out, templates)
     staging.mkdir(parents=True, exist_ok=True)
     save_config(cfg, out / f"config{suffix}.yaml")
-    atomic_write_json(out / P.RUN_FILE, {"fingerprint": run_fp})
+    atomic_write_json(out / RUN_FILE, {"fingerprint": run_fp})
     templates.save(out)
 
     finished = {j for j in groups if _finished(out, j) is not None}
     # Instances already staged by a killed run (published folder + a line in the staging manifest).
-    smanifest = staging / P.shard_manifest_name(cfg.shard)
+    smanifest = staging / shard_manifest_name(cfg.shard)
     staged = {
         e["instance_id"]: e
         for e in read_manifest(smanifest)
@@ -403,12 +413,10 @@ def render_webdataset(cfg, *, progress: bool = True) -> dict:
     ``shards`` (finished in this run) and ``failed`` ({key: error}, Ray executor) added."""
     from tqdm import tqdm
 
-    from render import pipeline as P
-
-    out = P._check_paths(cfg)
+    out = check_paths(cfg)
     t0 = time.perf_counter()
     local = cfg.executor == "local"
-    worker = P.InstanceRenderer(cfg) if local and cfg.workers <= 1 else None
+    worker = InstanceRenderer(cfg) if local and cfg.workers <= 1 else None
     N, sn = cfg.shard_size, cfg.shard[1]
     groups, staging, smanifest, finished, staged = _prepare_wds_run(cfg, out, worker)
     shard_of = {k: j for j, ks in groups.items() if j not in finished for k in ks}
@@ -442,12 +450,10 @@ def render_webdataset(cfg, *, progress: bool = True) -> dict:
     elif todo and local:
         import multiprocessing as mp
 
-        with mp.get_context("spawn").Pool(cfg.workers, initializer=P._init_worker, initargs=(cfg,)) as pool:
-            for entry in pool.imap_unordered(P._run_one, [(k, str(staging)) for k in todo]):
+        with mp.get_context("spawn").Pool(cfg.workers, initializer=init_worker, initargs=(cfg,)) as pool:
+            for entry in pool.imap_unordered(run_one, [(k, str(staging)) for k in todo]):
                 record(entry)
     elif todo:
-        from render.ray_executor import render_on_ray
-
         failed = render_on_ray(cfg, todo, staging, record, progress=progress)
     bar.close()
     index = write_index(out, out.name, N)
@@ -455,13 +461,11 @@ def render_webdataset(cfg, *, progress: bool = True) -> dict:
     all_entries = [e for j in groups if (r := _finished(out, j)) for e in r["entries"]]
     skipped = sum(len(ks) for ks in groups.values()) - len(todo)
     elapsed = time.perf_counter() - t0
-    summary = P._summary(
+    summary = run_summary(
         replace(cfg, contact_sheet=False), out, all_entries, results, skipped, images, elapsed
     )
     summary.update(shards=len(mine), new_shards=len(packed), failed=failed)
     if failed:
-        from render.ray_executor import InstanceFailures
-
         raise InstanceFailures(failed, summary)
     if sn == 1 and len(mine) == len(groups):  # every shard packed: the staging folder is spent
         shutil.rmtree(staging, ignore_errors=True)

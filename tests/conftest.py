@@ -37,7 +37,8 @@ needs_reference_demo = pytest.mark.skipif(
 def render_tiny_training_set(folder: Path, views: int = 2) -> tuple[Path, Path]:
     """A tiny rendered set (2 instances × ``views``, 96 × 72, seed 3) and its latent space: (data, latent)."""
     from hoi.config import load_config
-    from render.pipeline import RenderConfig, render_dataset
+    from render.config import RenderConfig
+    from render.pipeline import render_dataset
     from train.fit.pca import PcaConfig, run_pca
 
     data, latent = folder / "set", folder / "latent.safetensors"

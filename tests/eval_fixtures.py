@@ -21,7 +21,8 @@ def make_tiny_setup(root: Path) -> dict:
     from hoi.config import load_config
     from hoi.datasets.suite import SuiteDataset
     from hoi.latent_build import LatentBuildConfig, latent_from_dataset, save_latent
-    from render.pipeline import RenderConfig, render_dataset
+    from render.config import RenderConfig
+    from render.pipeline import render_dataset
     from train.fit.losses import LossConfig
     from train.model.network import ModelConfig
     from train.model.stackflow import StackFlow

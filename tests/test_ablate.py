@@ -1,5 +1,5 @@
 """The ablation (train/eval/ablate.py) on the tiny rendered set, and the evaluation report
-(train/report/evaluation.py)."""
+(train/eval/report.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import pytest
 from eval_fixtures import make_tiny_setup
 
 from train.eval.ablate import ROWS, ablate
-from train.eval.evaluate import SAMPLES_FILE, EvalConfig, evaluate
+from train.eval.evaluate import EvalConfig, evaluate
+from train.eval.results import SAMPLES_FILE
 
 FAST = dict(crop_size=64, chamfer_samples=1000, batch_size=4, limit=2)
 # Few steps; a tiny silhouette so the silhouette row stays cheap.
@@ -47,7 +48,7 @@ def test_ablation_rows_and_files(setup, tmp_path):
 
 def test_eval_report(setup, tmp_path):
     from train.eval.evaluate import postopt_config
-    from train.report.evaluation import report_samples, write_eval_report
+    from train.eval.report import report_samples, write_eval_report
 
     cfg = EvalConfig(
         **{**FAST, "limit": 3}, recipe="paper", postopt=postopt_config("paper", False, STEPS[:2])
@@ -110,7 +111,7 @@ def test_eval_report_in_headless_browser(setup, tmp_path):
     from test_report import _browser, _errors, _wait_for_viewer
 
     from train.eval.evaluate import postopt_config
-    from train.report.evaluation import write_eval_report
+    from train.eval.report import write_eval_report
 
     cfg = EvalConfig(**FAST, recipe="paper", postopt=postopt_config("paper", False, STEPS[:2]))
     evaluate(setup["model"], setup["dataset"], cfg, out=tmp_path)

@@ -406,7 +406,8 @@ def traversal(key: str, *, in_instance: bool = False) -> Case:
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory) -> Path:
     from hoi.config import load_config
-    from render.pipeline import RenderConfig, render_dataset
+    from render.config import RenderConfig
+    from render.pipeline import render_dataset
 
     out = tmp_path_factory.mktemp("rendered") / "run"
     render_dataset(load_config(RenderConfig, None, [f"out={out}", *TINY]), progress=False)
@@ -800,7 +801,7 @@ def test_debug_flag_and_env_reraise_in_process(tmp_path, monkeypatch):
 
 def test_cli_help_is_derived_from_the_config():
     from hoi.config import scalar_fields
-    from render.pipeline import RenderConfig
+    from render.config import RenderConfig
 
     helps = {a.name: a.help for a in tasks.render.get_arguments()}
     assert set(scalar_fields(RenderConfig)) | {"config", "set_", "debug"} == set(helps)
@@ -829,7 +830,8 @@ def test_good_flags_still_render(tmp_path, capsys):
 def test_kill_leaves_nothing_half_written_and_resumes(tmp_path):
     from hoi.config import load_config
     from hoi.datasets.suite import SuiteDataset
-    from render.pipeline import RenderConfig, render_dataset
+    from render.config import RenderConfig
+    from render.pipeline import render_dataset
 
     RESULTS["kill-mid-render"] = False
     work = tmp_path / "work"
@@ -837,7 +839,7 @@ def test_kill_leaves_nothing_half_written_and_resumes(tmp_path):
     out = work / "out"
     sets = [f"out={out}", "instances=3", *TINY[1:]]
     script = (
-        "from hoi.config import load_config; from render.pipeline import RenderConfig, render_dataset; "
+        "from hoi.config import load_config; from render.config import RenderConfig; from render.pipeline import render_dataset; "
         f"render_dataset(load_config(RenderConfig, None, {sets!r}), progress=False)"
     )
     with open(tmp_path / "stderr.txt", "w") as log:

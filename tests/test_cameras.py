@@ -15,10 +15,10 @@ from render.cameras import (
     camera_from_params,
     fill_fraction,
     kinect_intrinsics,
-    look_at,
     sample_view_params,
     sample_views,
 )
+from render.scene import look_at
 
 W, H = 256, 192
 

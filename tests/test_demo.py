@@ -46,7 +46,9 @@ def test_rig_extrinsics_are_fixed_relative_to_the_floor_anchor():
 
 
 def test_rig_needs_enough_cameras_and_free_fingerprints_are_unchanged():
-    from render.pipeline import InstanceRenderer, RenderConfig, fingerprint
+    from render.config import RenderConfig
+    from render.instance_render import InstanceRenderer
+    from render.run_folder import fingerprint
 
     free = load_config(RenderConfig, None, [])
     assert not any(k.startswith("cameras.rig") or k == "cameras.mode" for k in fingerprint(free))
@@ -146,7 +148,7 @@ def test_captured_sets_use_the_fixed_rig(demo_data):
 
 
 def test_rig_views_are_deterministic(demo_data, tmp_path):
-    from render.pipeline import InstanceRenderer
+    from render.instance_render import InstanceRenderer
     from train.demo.run import _render_config, demo_paths
 
     p = demo_paths(demo_data)

@@ -22,10 +22,10 @@ import pytest
 import trimesh
 
 from hoi.config import load_config
-from render.cameras import look_at
-from render.pipeline import RenderConfig, render_dataset
+from render.config import RenderConfig
+from render.pipeline import render_dataset
 from render.raster import RasterRenderer
-from render.scene import Camera, Light, MeshLayer, Scene
+from render.scene import Camera, Light, MeshLayer, Scene, look_at
 
 SETTINGS = [
     "instances=3",

@@ -13,17 +13,9 @@ from eval_fixtures import make_tiny_setup
 from scipy.spatial.distance import cdist
 
 from hoi.metrics import sample_surface
-from train.eval.evaluate import (
-    SAMPLES_FILE,
-    SUMMARY_FILE,
-    EvalConfig,
-    evaluate,
-    evaluate_main,
-    postopt_config,
-    suite_samples,
-    summarise,
-)
+from train.eval.evaluate import EvalConfig, evaluate, evaluate_main, postopt_config, suite_samples
 from train.eval.observations import SimulationConfig
+from train.eval.results import SAMPLES_FILE, SUMMARY_FILE, summarise
 
 FAST = dict(crop_size=64, chamfer_samples=1500, batch_size=3)
 
@@ -93,7 +85,7 @@ def test_summary_tables():
     assert s["per_object"]["box"]["init"]["hoi"]["object"]["mean"] == pytest.approx(6.0)
     assert s["seconds_per_image"]["postopt"] == pytest.approx(1.0)
     # The printed table follows the threshold of the summary (one row per subset at the mode).
-    from train.eval.evaluate import format_summary
+    from train.eval.results import format_summary
 
     lines = format_summary(summarise(rows, 0.5)).splitlines()
     assert [line.split()[0] for line in lines[1:3]] == ["all", "visible>0.5"]

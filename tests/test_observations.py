@@ -32,7 +32,8 @@ EXACT = SimulationConfig(seed=3, coord_noise_m=0.0, outlier_fraction=0.0)
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     from hoi.datasets.suite import SuiteDataset
-    from render.pipeline import RenderConfig, render_dataset
+    from render.config import RenderConfig
+    from render.pipeline import render_dataset
 
     out = tmp_path_factory.mktemp("obs") / "data"
     sets = [f"out={out}", "instances=2", "views=2", "resolution=[96,72]", "contact_sheet=false"]

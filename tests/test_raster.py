@@ -8,9 +8,8 @@ import pyrender
 import pytest
 import trimesh
 
-from render.cameras import look_at
 from render.raster import RasterRenderer
-from render.scene import Camera, Light, MeshLayer, Scene
+from render.scene import Camera, Light, MeshLayer, Scene, look_at
 
 W, H = 96, 72
 # A narrower lens than the Kinect's so that 96×72 pixels still resolve the shapes; an off-centre

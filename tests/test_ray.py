@@ -19,8 +19,10 @@ import pytest
 ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'ray==2.60.0')")
 
 from hoi.config import load_config  # noqa: E402
-from render.pipeline import RenderConfig, read_manifest, render_dataset  # noqa: E402
-from render.ray_executor import InstanceFailures  # noqa: E402
+from hoi.jobs.failures import InstanceFailures  # noqa: E402
+from render.config import RenderConfig  # noqa: E402
+from render.pipeline import render_dataset  # noqa: E402
+from render.run_folder import read_manifest  # noqa: E402
 
 SMALL = ["instances=6", "views=1", "resolution=[32,24]", "contact_sheet=false"]
 
@@ -140,7 +142,8 @@ def test_bad_instance_is_named_the_others_finish_then_resume(cluster, local_run,
 _DRIVER = """
 import sys
 from hoi.config import load_config
-from render.pipeline import RenderConfig, render_dataset
+from render.pipeline import render_dataset
+from render.config import RenderConfig  # noqa: E402
 render_dataset(load_config(RenderConfig, None, sys.argv[1:]), progress=False)
 """
 
@@ -201,7 +204,7 @@ def eval_run(tmp_path_factory) -> dict:
 
 
 def _rows(out: Path) -> dict[str, dict]:
-    from train.eval.evaluate import SAMPLES_FILE, read_rows
+    from train.eval.results import SAMPLES_FILE, read_rows
 
     return read_rows(out / SAMPLES_FILE)
 

@@ -20,8 +20,11 @@ from dataset_fixtures import write_behave_fixture, write_intercap_fixture
 
 from hoi.config import ConfigError, load_config
 from hoi.objects import load_object_mesh, make_default_object
+from render.config import RenderConfig
 from render.exr import read_exr
-from render.pipeline import RenderConfig, instance_from_params, merge_manifests, read_manifest, render_dataset
+from render.instance_render import instance_from_params
+from render.pipeline import render_dataset
+from render.run_folder import merge_manifests, read_manifest
 
 SMALL = ["instances=3", "views=2", "resolution=[64,48]", "contact_sheet=false"]
 
@@ -78,7 +81,7 @@ def test_shards_merged_equal_one_full_run(full_run, tmp_path):
 
 def test_resume_after_kill_loses_nothing(full_run, tmp_path):
     code = (
-        "import sys; from hoi.config import load_config; from render.pipeline import RenderConfig, render_dataset\n"
+        "import sys; from hoi.config import load_config; from render.config import RenderConfig; from render.pipeline import render_dataset\n"
         f"render_dataset(load_config(RenderConfig, None, {[f'out={tmp_path}', *SMALL]!r}), progress=False)\n"
     )
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -228,7 +231,7 @@ def test_bad_inputs_give_clear_errors_and_no_partial_instance(tmp_path):
 def test_objects_resting_on_the_floor_render_the_same_bytes_every_time(tmp_path):
     # A pushed bin stands exactly on the floor plane. Drawn there, the floor z-fights with the bin's base
     # and the tie resolves differently from render to render (a few pixels' colour changed between runs).
-    from render.pipeline import InstanceRenderer
+    from render.instance_render import InstanceRenderer
 
     over = ["instances=1", "views=4", "resolution=[96,72]", "seed=7", "contact_sheet=false"]
     over += ["synthetic.interactions=[push]", "synthetic.objects=[trashbin]", f"out={tmp_path}"]
@@ -275,7 +278,7 @@ def _rerender_behave_dataset_gets_its_own_meshes(tmp_path: Path, behave: Path, m
 
 
 def test_path_tracer_seed_is_the_recorded_view_seed(tmp_path):
-    from render.pipeline import InstanceRenderer
+    from render.instance_render import InstanceRenderer
 
     worker = InstanceRenderer(_cfg(tmp_path, "instances=1", "views=2", "visibility_filter=false"))
     seen = []
@@ -295,7 +298,7 @@ def test_an_instance_folder_is_flushed_once_then_published(tmp_path, monkeypatch
     # Durability policy: no file of the private folder is fsynced on its own; the folder is flushed once
     # (one syncfs of its filesystem) before the rename, then the output folder (the rename) is flushed.
     import hoi.io.atomic as A
-    import render.pipeline as P
+    import render.instance_render as P
 
     real_syncfs = A._syncfs()
     if real_syncfs is None:

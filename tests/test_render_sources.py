@@ -12,7 +12,8 @@ TINY = ["views=1", "resolution=[32,24]", "contact_sheet=false", "workers=1"]
 @pytest.fixture(scope="module")
 def nine(tmp_path_factory):
     """A suite dataset of 9 synthetic instances: one more than the synthetic source's default count."""
-    from render.pipeline import RenderConfig, render_dataset
+    from render.config import RenderConfig
+    from render.pipeline import render_dataset
 
     out = tmp_path_factory.mktemp("nine")
     render_dataset(load_config(RenderConfig, None, [f"out={out}", "instances=9", *TINY]), progress=False)
@@ -21,11 +22,12 @@ def nine(tmp_path_factory):
 
 def _keys(overrides):
     from hoi.body import build_body_model
+    from render.config import RenderConfig
+    from render.instance_render import build_render_source
     from render.instance_sources import build_source
-    from render.pipeline import RenderConfig, _build_source
 
     cfg = load_config(RenderConfig, None, overrides)
-    return _build_source(cfg, build_body_model("anny"), build_source).keys()
+    return build_render_source(cfg, build_body_model("anny"), build_source).keys()
 
 
 def test_dataset_source_takes_every_instance_by_default(nine):

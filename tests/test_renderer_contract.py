@@ -13,8 +13,8 @@ import trimesh
 from conftest import ROOT
 
 from hoi.objects import make_default_object
-from render.cameras import kinect_intrinsics, look_at
-from render.scene import Camera, Light, MeshLayer, Scene
+from render.cameras import kinect_intrinsics
+from render.scene import Camera, Light, MeshLayer, Scene, look_at
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +64,7 @@ def test_raster_and_pathtrace_agree(scene):
 def test_make_renderer_builds_each_renderer_by_name(scene):
     from render.pathtrace import PathTracer
     from render.raster import RasterRenderer
-    from render.scene import RENDERERS, make_renderer
+    from render.renderers import RENDERERS, make_renderer
 
     W, H = scene.camera.width, scene.camera.height
     kinds = {"raster": RasterRenderer, "pathtrace": PathTracer}

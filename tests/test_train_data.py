@@ -22,7 +22,8 @@ from train.data.dataset import (
     select_alpha_views,
     sources_from_cli,
 )
-from train.data.sources import Sample, load_source, parse_source
+from train.data.sample import Sample, parse_source
+from train.data.sources import load_source
 
 OBJECTS = (
     "backpack",
@@ -45,7 +46,8 @@ OBJECTS = (
 def tiny(tmp_path_factory) -> Path:
     """3 instances × 2 views at 64×48, suite and official layouts."""
     from hoi.config import load_config
-    from render.pipeline import RenderConfig, render_dataset
+    from render.config import RenderConfig
+    from render.pipeline import render_dataset
 
     out = tmp_path_factory.mktemp("tiny") / "set"
     cfg = load_config(

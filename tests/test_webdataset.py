@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from hoi.config import load_config
-from render.pipeline import RenderConfig, render_dataset
+from render.config import RenderConfig
+from render.pipeline import render_dataset
 from render.webdataset_io import (
     convert_from_webdataset,
     convert_to_webdataset,

@@ -4,7 +4,7 @@ Suite layout (``DIR`` = the render's ``--out``)::
 
     DIR/manifest.jsonl            one JSON object per finished instance, sorted by ``instance_id``
     DIR/manifest.shardIII-of-NNN.jsonl   a shard's manifest until ``invoke merge``
-    DIR/config.yaml               the render config;  DIR/run.json  its fingerprint (see render.pipeline)
+    DIR/config.yaml               the render config;  DIR/run.json  its fingerprint (see render.run_folder)
     DIR/templates.json, DIR/templates/   the object templates (:mod:`hoi.templates`)
     DIR/<id>/instance.json        {"format_version", "instance" (world frame), "gates", "views": ["k00", …]}
     DIR/<id>/kVV_{color.jpg|png, person_mask.png, object_mask.png, object_mask_full.png,

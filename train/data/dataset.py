@@ -49,7 +49,9 @@ from train.data.crop import (
     warp_image,
     warp_points,
 )
-from train.data.sources import Sample, Source, load_source
+from train.data.sample import KINDS, Sample, Source
+from train.data.shards import read_image  # a file, or a member of a wds: shard
+from train.data.sources import load_source
 
 __all__ = [
     "KEYPOINTS_FILE",
@@ -107,7 +109,6 @@ def sources_from_cli(specs) -> dict[str, tuple[str, ...]]:
     every other kind (``suite``, ``wds``, ``official-aug``: rendered data) augmented, as the shipped
     configs file them; a rendered set alone is then the whole epoch ("augmented only").
     """
-    from train.data.sources import KINDS
 
     roles: dict[str, list[str]] = {"real": [], "augmented": []}
     for spec in specs:
@@ -374,8 +375,6 @@ class TrainDataset(torch.utils.data.Dataset):
 
     def _read(self, sample: Sample) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         import cv2
-
-        from train.data.wds import read_image  # a file, or a member of a wds: shard
 
         bgr = read_image(sample.image_path, cv2.IMREAD_COLOR)
         if bgr is None:

@@ -4,11 +4,11 @@
 ``PATH_OR_PATTERN`` is the shard folder (with ``index.json``), its ``index.json``, one ``.tar``, or a
 pattern of shards in one folder (braces ``shard-{000000..000009}.tar`` and/or a glob ``shard-*.tar``).
 
-* :func:`wds_samples` reads the views' ``params.json`` members (a pass over the tar headers that skips
-  the image data) and gives the same :class:`train.data.sources.Sample` list as the folder layout: the same
+* :func:`train.data.shards.wds_samples` reads the views' ``params.json`` members (a pass over the tar headers that skips
+  the image data) and gives the same :class:`train.data.sample.Sample` list as the folder layout: the same
   sample ids (``<dataset>/<id>/kVV``, the dataset's folder name from the index), split and filter. A
   sample's paths name the member inside its shard (``…/shard-000000.tar/<id>_k00.color.jpg``).
-* :func:`read_image` reads such a member by random access (the tar is uncompressed), so the ordinary
+* :func:`train.data.shards.read_image` reads such a member by random access (the tar is uncompressed), so the ordinary
   map-style :class:`train.data.dataset.TrainDataset` trains on shards as it does on folders.
 * :class:`WdsStreamDataset` streams instead: the shards are dealt to DDP ranks and then to loader workers
   (shard ``i`` of the epoch's seeded shard order goes to rank ``i % world_size``), the samples pass a
@@ -21,10 +21,6 @@ pattern of shards in one folder (braces ``shard-{000000..000009}.tar`` and/or a 
 
 from __future__ import annotations
 
-import glob
-import json
-import tarfile
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -32,166 +28,17 @@ import torch
 
 from hoi.instance import sample_seed
 from train.data.dataset import DataConfig, TrainDataset, worker_init
-from train.data.sources import Sample
+from train.data.sample import Sample
+from train.data.shards import (
+    read_image,
+    resolve_shards,
+    wds_samples,
+)
 
 __all__ = ["WdsStreamDataset", "build_wds_loader", "read_image", "resolve_shards", "wds_samples"]
 
 
 # --- shards ----------------------------------------------------------------------------------------------------
-
-
-def resolve_shards(spec: str, pattern: str) -> tuple[Path, dict, list[Path]]:
-    """``(shard folder, its index, the selected shard paths in index order)``; errors name the spec."""
-    from braceexpand import braceexpand
-
-    from render.webdataset_io import INDEX_FILE, read_index
-
-    p = Path(pattern).expanduser()
-    if p.is_dir() or p.name == INDEX_FILE:
-        root = p if p.is_dir() else p.parent
-        index = read_index(root)
-        chosen = [root / s["name"] for s in index["shards"]]
-    else:
-        found = sorted({Path(f) for pat in braceexpand(str(p)) for f in (glob.glob(pat) or [pat])})
-        missing = [f for f in found if not f.is_file()]
-        if missing:
-            raise FileNotFoundError(f"data source {spec!r}: shard {missing[0]} does not exist")
-        roots = {f.parent.resolve() for f in found}
-        if len(roots) != 1:
-            raise ValueError(
-                f"data source {spec!r}: the shards lie in several folders {sorted(map(str, roots))}"
-            )
-        root = found[0].parent
-        index = read_index(root)
-        listed = {s["name"] for s in index["shards"]}
-        extra = [f.name for f in found if f.name not in listed]
-        if extra:
-            raise ValueError(
-                f"data source {spec!r}: {root / extra[0]} is not a finished shard of {root / INDEX_FILE}"
-            )
-        names = {f.name for f in found}
-        chosen = [root / s["name"] for s in index["shards"] if s["name"] in names]
-    if not chosen:
-        raise ValueError(f"data source {spec!r}: no shards selected")
-    for f in chosen:
-        if not f.is_file():
-            raise FileNotFoundError(
-                f"data source {spec!r}: shard {f} (listed in {root / INDEX_FILE}) is missing"
-            )
-    return root, index, chosen
-
-
-def _params_members(shard: Path) -> list[tuple[str, dict]]:
-    """``(member name, parsed JSON)`` of a shard's ``.params.json`` members (other data is skipped)."""
-    out = []
-    try:
-        with tarfile.open(shard, mode="r:") as tar:
-            for info in tar:
-                if info.isreg() and info.name.endswith(".params.json"):
-                    try:
-                        out.append((info.name, json.loads(tar.extractfile(info).read())))
-                    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-                        raise ValueError(f"{shard}: member {info.name}: unreadable JSON ({err})") from None
-    except (tarfile.TarError, EOFError) as err:
-        raise ValueError(f"{shard}: not a readable tar shard ({err})") from None
-    return out
-
-
-def wds_samples(spec: str, pattern: str, role, split: str, seed: int, test_fraction: float):
-    """``(samples, templates, notes)`` of a ``wds:`` source, like the folder layout's (module docstring)."""
-    from hoi.datasets.suite import params_from_json
-    from hoi.templates import TemplateLibrary
-    from render.webdataset_io import member_to_file
-    from train.data.sources import suite_split, view_sample
-
-    root, index, shards = resolve_shards(spec, pattern)
-    dataset = str(index.get("dataset") or root.name)
-    views = []  # (instance, view, shard, key, annotation)
-    for shard in shards:
-        for member, params in _params_members(shard):
-            inst, fname = member_to_file(member, where=str(shard))
-            where = f"{shard}:{member}"
-            views.append(
-                (
-                    inst,
-                    int(fname[1:].split("_")[0]),
-                    shard,
-                    member.partition(".")[0],
-                    params_from_json(params, where=where),
-                )
-            )
-    ids = sorted({v[0] for v in views})
-    chosen, note = suite_split(root, ids, split, seed, test_fraction)
-    color = {}
-    samples = []
-    for inst, v, shard, key, ann in sorted(views, key=lambda t: (t[0], t[1])):
-        if inst not in chosen:
-            continue
-        if shard not in color:
-            color[shard] = _color_ext(shard)
-        samples.append(
-            view_sample(
-                spec,
-                role,
-                inst,
-                v,
-                ann,
-                sample_id=f"{dataset}/{inst}/k{v:02d}",
-                image=shard / f"{key}.color.{color[shard].get(key, 'jpg')}",
-                person_mask=shard / f"{key}.person_mask.png",
-                object_mask=shard / f"{key}.object_mask_full.png",
-            )
-        )
-    templates = TemplateLibrary.load(root)
-    return samples, templates, [note, f"{len(shards)} WebDataset shard(s) of {root}"]
-
-
-def _color_ext(shard: Path) -> dict[str, str]:
-    """key → colour extension (jpg / png) of a shard's colour members."""
-    return {
-        name.partition(".")[0]: name.rsplit(".", 1)[1]
-        for name in _members(shard)
-        if name.partition(".")[2].startswith("color.")
-    }
-
-
-# --- random access ------------------------------------------------------------------------------------------------
-
-_MEMBERS: dict[str, dict[str, tuple[int, int]]] = {}  # per process: shard → member → (data offset, size)
-
-
-def _members(shard: Path) -> dict[str, tuple[int, int]]:
-    key = str(shard)
-    if key not in _MEMBERS:
-        try:
-            with tarfile.open(shard, mode="r:") as tar:
-                _MEMBERS[key] = {i.name: (i.offset_data, i.size) for i in tar if i.isreg()}
-        except (tarfile.TarError, EOFError, OSError) as err:
-            raise ValueError(f"{shard}: not a readable tar shard ({err})") from None
-    return _MEMBERS[key]
-
-
-def member_bytes(path: Path) -> bytes | None:
-    """The bytes of ``…/shard.tar/member`` (None when ``path`` is not inside a ``.tar`` file)."""
-    shard = Path(path).parent
-    if shard.suffix != ".tar" or not shard.is_file():
-        return None
-    where = _members(shard).get(Path(path).name)
-    if where is None:
-        raise ValueError(f"{shard}: no member {Path(path).name!r}")
-    with open(shard, "rb") as fh:
-        fh.seek(where[0])
-        return fh.read(where[1])
-
-
-def read_image(path, flags: int):
-    """``cv2.imread`` for a file or a shard member (``…/shard-000000.tar/<key>.color.jpg``)."""
-    import cv2
-
-    data = member_bytes(Path(path))
-    if data is None:
-        return cv2.imread(str(path), flags)
-    return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
 
 
 # --- streaming ----------------------------------------------------------------------------------------------------

@@ -167,7 +167,7 @@ def _say(msg: str) -> None:
 
 def _render_config(cfg: DemoConfig, which: str):
     """The RenderConfig of ``which`` = captured_train | captured_test | augmented."""
-    from render.pipeline import RenderConfig
+    from render.config import RenderConfig
 
     p = demo_paths(cfg)
     common = [
@@ -380,7 +380,8 @@ def evaluate_one(cfg: DemoConfig, name: str, recipe_name: str) -> dict:
     """Model ``name`` on the captured test set with one recipe, into ``OUT/eval/<name>/<recipe>`` (resumable
     from its ``samples.jsonl``); run in a single-threaded worker by :func:`stage_evaluate`."""
     from hoi.datasets.suite import SuiteDataset
-    from train.eval.evaluate import EvalConfig, evaluate, load_model
+    from train.eval.checkpoint import load_model
+    from train.eval.evaluate import EvalConfig, evaluate
 
     p = demo_paths(cfg)
     model, run_cfg = load_model(p["runs"] / name / "checkpoints" / "last.pt")
@@ -469,7 +470,7 @@ def paired_difference(base_rows: dict, ours_rows: dict, part: str) -> dict | Non
 
 def with_paired_differences(comp: list[dict], eval_dir: Path) -> list[dict]:
     """Each comparison with its ``paired`` difference (:func:`paired_difference`) from the runs' rows."""
-    from train.eval.evaluate import SAMPLES_FILE, read_rows
+    from train.eval.results import SAMPLES_FILE, read_rows
 
     out = []
     for c in comp:
@@ -515,8 +516,8 @@ def _paired_cell(pd: dict | None) -> str:
 
 
 def stage_report(cfg: DemoConfig, records: dict) -> dict:
-    from train.eval.evaluate import SAMPLES_FILE, read_rows
-    from train.report.evaluation import eval_tables, overlays_and_meshes, report_samples
+    from train.eval.report import eval_tables, overlays_and_meshes, report_samples
+    from train.eval.results import SAMPLES_FILE, read_rows
     from train.report.page import ReportTable, curves_from_jsonl, pick_best_median_worst, write_report
 
     p = demo_paths(cfg)

@@ -120,7 +120,8 @@ def ablate_main(
 ) -> dict[str, dict]:
     """``invoke ablate``: load the checkpoint and run :func:`ablate` on a suite dataset (``suite:PATH`` or
     PATH); ``out`` defaults to ``<run>/eval/ablation``. Prints the table."""
-    from train.eval.evaluate import EvalConfig, load_model
+    from train.eval.checkpoint import load_model
+    from train.eval.evaluate import EvalConfig
 
     _check_rows(rows)
     model, run_cfg = load_model(checkpoint, device)

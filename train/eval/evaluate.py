@@ -16,15 +16,13 @@ post-optimisation and its silhouette renders. GT meshes of a suite dataset: the 
 GT camera-frame instance and the dataset's own template under the GT object pose.
 
 :func:`evaluate_on_ray` (``invoke evaluate --executor ray``) runs the same batches as jobs on Ray actors that
-each hold the model once (:mod:`render.ray_executor`); the driver writes the rows, so resume is the same.
+each hold the model once (:mod:`hoi.jobs.ray_pool`); the driver writes the rows, so resume is the same.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import time
-from collections import defaultdict
 from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
@@ -35,10 +33,22 @@ import torch
 
 from hoi.io.atomic import atomic_write_json
 from hoi.io.bounds import read_json
+from hoi.jobs.ray_pool import PoolActor
 from hoi.metrics import hoi_chamfer
-from render.ray_executor import PoolActor
+from train.eval.checkpoint import load_model, model_only, run_config
 from train.eval.observations import Observations, SimulationConfig, real_observations, simulated_observations
 from train.eval.postopt import PostOptConfig, postoptimise
+from train.eval.report import write_eval_report
+from train.eval.results import (
+    MESH_DIR,
+    SAMPLES_FILE,
+    SUMMARY_FILE,
+    append_row,
+    mesh_file,
+    read_rows,
+    summarise,
+    truncate_torn_tail,
+)
 
 __all__ = [
     "EvalActor",
@@ -47,22 +57,14 @@ __all__ = [
     "evaluate",
     "evaluate_main",
     "evaluate_on_ray",
-    "format_summary",
-    "load_model",
-    "mesh_file",
     "postopt_config",
-    "read_rows",
     "sample_id",
     "suite_sample_ids",
     "suite_samples",
-    "summarise",
 ]
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "eval"
-SAMPLES_FILE = "samples.jsonl"
-SUMMARY_FILE = "summary.json"
 CONFIG_FILE = "eval_config.json"
-MESH_DIR = "meshes"  # per-sample predicted meshes (final stage), for the report's overlays
 
 
 @dataclass(frozen=True)
@@ -225,42 +227,6 @@ def _object_vertices(params: dict, i: int, s: EvalSample) -> np.ndarray:
     return s.object_vertices @ R.T + t
 
 
-def read_rows(path: Path) -> dict[str, dict]:
-    """``samples.jsonl`` rows by sample id; a torn last line (a killed run) is dropped, a bad line elsewhere
-    raises ValueError naming ``file:line``."""
-    done: dict[str, dict] = {}
-    if not path.is_file():
-        return done
-    lines = path.read_text(encoding="utf-8").splitlines()
-    for number, line in enumerate(lines, start=1):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            if number == len(lines):
-                break
-            raise ValueError(f"{path}:{number}: not a JSON line") from None
-        done[row["sample_id"]] = row
-    return done
-
-
-def _append(path: Path, row: dict) -> None:
-    with path.open("a", encoding="utf-8") as f:
-        f.write(json.dumps(row) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _truncate_torn_tail(path: Path) -> None:
-    """Cut a torn last line (a run killed mid-append) so that the next append starts a line. One
-    truncate call: rewriting the file instead would lose every row if this run were killed meanwhile."""
-    if path.is_file():
-        data = path.read_bytes()
-        if data and not data.endswith(b"\n"):
-            os.truncate(path, data.rfind(b"\n") + 1)
-
-
 def _check_same_settings(out: Path, cfg: EvalConfig, pcfg: PostOptConfig | None) -> None:
     """``OUT/eval_config.json`` records the settings; resuming with others would mix two evaluations."""
     from hoi.config import config_to_dict
@@ -290,7 +256,7 @@ def _open_out(out: Path, cfg: EvalConfig, pcfg) -> tuple[Path, dict[str, dict]]:
     out.mkdir(parents=True, exist_ok=True)
     rows_path = out / SAMPLES_FILE
     _check_same_settings(out, cfg, pcfg)
-    _truncate_torn_tail(rows_path)
+    truncate_torn_tail(rows_path)
     return rows_path, read_rows(rows_path)
 
 
@@ -332,7 +298,7 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
         for row in _run_batch(model, pending, pcfg, body_faces, cfg, device, mesh_dir, proxy):
             rows.append(row)
             if rows_path is not None:
-                _append(rows_path, row)
+                append_row(rows_path, row)
         pending.clear()
 
     for s in samples:
@@ -346,7 +312,7 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
     return _finish(rows, cfg, pcfg, out)
 
 
-# --- on Ray: batches of samples as jobs on actors that hold the model (render/ray_executor.py) ------------
+# --- on Ray: batches of samples as jobs on actors that hold the model (hoi/jobs/ray_pool.py) ------------
 
 
 class _EvalWorker:
@@ -388,12 +354,13 @@ def evaluate_on_ray(
     equal a local run's up to float noise (actors run one torch thread). The driver appends each finished
     batch's rows to ``OUT/samples.jsonl`` (a killed driver resumes from it, like a local run) and writes the
     summary; a batch that fails is reported by its sample ids and the others go on, then
-    :class:`render.ray_executor.InstanceFailures` is raised (``summary["failed"]``: sample id → error).
+    :class:`hoi.jobs.failures.InstanceFailures` is raised (``summary["failed"]``: sample id → error).
     """
     from tqdm import tqdm
 
     from hoi.datasets.suite import SuiteDataset
-    from render.ray_executor import InstanceFailures, map_on_actors
+    from hoi.jobs.failures import InstanceFailures
+    from hoi.jobs.ray_pool import map_on_actors
 
     out, data = Path(out), str(data)
     pcfg = _resolved_postopt(cfg)
@@ -409,7 +376,7 @@ def evaluate_on_ray(
     def record(_name: str, batch_rows: list[dict]) -> None:
         for row in batch_rows:
             rows[row["sample_id"]] = row
-            _append(rows_path, row)
+            append_row(rows_path, row)
         bar.update(len(batch_rows))
 
     mesh_dir = str(out / MESH_DIR) if cfg.save_meshes else None
@@ -428,11 +395,6 @@ def evaluate_on_ray(
         atomic_write_json(out / SUMMARY_FILE, summary)
         raise InstanceFailures(failed, summary, unit="sample", done="evaluated")
     return summary
-
-
-def mesh_file(mesh_dir: Path, sample_id: str) -> Path:
-    """``meshes/<sample id with / as __>.npz``: one sample's predicted meshes (see :func:`_save_meshes`)."""
-    return Path(mesh_dir) / (sample_id.replace("/", "__") + ".npz")
 
 
 def _save_meshes(mesh_dir: Path, s: EvalSample, human, obj, body_faces, K) -> None:
@@ -503,80 +465,7 @@ def _run_batch(
     return rows
 
 
-def _stats(values: list[float]) -> dict:
-    a = np.asarray(values, dtype=np.float64)
-    a = a[np.isfinite(a)]
-    if a.size == 0:
-        return {"mean": None, "std": None, "n": 0}
-    return {"mean": float(a.mean()), "std": float(a.std()), "n": int(a.size)}
-
-
-def _table(rows: list[dict]) -> dict:
-    out: dict = {}
-    for stage in ("init", "post"):
-        if not rows or stage not in rows[0]:
-            continue
-        out[stage] = {
-            align: {part: _stats([r[stage][align][part] for r in rows]) for part in ("human", "object")}
-            for align in ("hoi", "none")
-        }
-    return out
-
-
-def summarise(rows: list[dict], visible_threshold: float = 0.3) -> dict:
-    """mean ± std (cm) for all rows and those with visible ratio > threshold, overall and per object."""
-    by_object: dict[str, list[dict]] = defaultdict(list)
-    for r in rows:
-        by_object[r["object"]].append(r)
-    visible = [r for r in rows if r["visible_ratio"] > visible_threshold]
-    sec = {k: _stats([r["seconds"][k] for r in rows]) for k in ("inference", "postopt", "silhouette")}
-    return {
-        "samples": len(rows),
-        "all": _table(rows),
-        f"visible>{visible_threshold:g}": _table(visible),
-        "per_object": {name: _table(rs) for name, rs in sorted(by_object.items())},
-        "seconds_per_image": {k: v["mean"] for k, v in sec.items()},
-    }
-
-
 # --- command entry ----------------------------------------------------------------------------------------
-
-
-def _run_config(checkpoint: Path):
-    """The run's ``config.yaml``, next to the checkpoint or one or two folders above it."""
-    from train.fit.run import load_run_config
-
-    if not checkpoint.is_file():
-        raise FileNotFoundError(f"--checkpoint {checkpoint} does not exist")
-    candidates = [checkpoint.parent / "config.yaml", checkpoint.parent.parent / "config.yaml",
-                  checkpoint.parent.parent.parent / "config.yaml"]  # fmt: skip
-    config = next((p for p in candidates if p.is_file()), None)
-    if config is None:
-        raise FileNotFoundError(f"{checkpoint}: no run config.yaml found in {[str(p) for p in candidates]}")
-    return load_run_config(config)
-
-
-def load_model(checkpoint: str | Path, device: str = "cpu"):
-    """(StackFlow, run config) from a trainer checkpoint: the run's ``config.yaml`` is looked up next to the
-    checkpoint or one or two folders above it."""
-    from hoi.instance import default_gender
-    from train.fit.trainer import load_checkpoint
-    from train.model.stackflow import StackFlow
-
-    checkpoint = Path(checkpoint)
-    cfg = _run_config(checkpoint)
-    model = StackFlow.from_config(
-        cfg.model, cfg.losses, cfg.latent, cfg.body, cfg.body_model_dir, body_gender=default_gender(cfg.body)
-    )
-    state = load_checkpoint(checkpoint, map_location=device)
-    if "model" not in state:
-        raise ValueError(f"{checkpoint}: field 'model' (the state dict) is missing")
-    model.load_state_dict(state["model"])
-    return model.to(device).eval(), cfg
-
-
-def _model_only(checkpoint: str, device: str):
-    return load_model(checkpoint, device)[0]
 
 
 def evaluate_main(
@@ -605,7 +494,7 @@ def evaluate_main(
     path = Path(str(data).removeprefix("suite:"))
     checkpoint = Path(checkpoint).resolve()
     if executor == "ray":  # the actors load the model; the driver only needs the run's settings
-        model, run_cfg = None, _run_config(checkpoint)
+        model, run_cfg = None, run_config(checkpoint)
     else:
         model, run_cfg = load_model(checkpoint, device)
     crop = run_cfg.data.crop
@@ -618,40 +507,11 @@ def evaluate_main(
     if out is None:
         out = checkpoint.parent.parent / "eval" / (recipe + ("_sil" if silhouette else ""))
     if model is None:
-        build = partial(_model_only, str(checkpoint), device)
+        build = partial(model_only, str(checkpoint), device)
         summary = evaluate_on_ray(build, path.resolve(), cfg, out=Path(out).resolve(), address=address,
                                   progress=progress)  # fmt: skip
     else:
         summary = evaluate(model, path, cfg, out=out)
-    from train.report.evaluation import write_eval_report
 
     write_eval_report(out, run_dir=checkpoint.parent.parent)
     return summary
-
-
-def format_summary(summary: dict) -> str:
-    """The summary as the official README lays it out: SMPL / object Chamfer (cm, mean ± std), HOI-aligned
-    and without alignment, for all samples and for visible ratio > the threshold (0.3), at the network mode and after
-    post-optimisation; then seconds per image."""
-
-    def cell(stats: dict) -> str:
-        return f"{stats['mean']:6.2f} ± {stats['std']:5.2f}" if stats.get("n") else "      –       "
-
-    lines = [
-        f"{'visible':<12}{'stage':<7}{'HOI aligned SMPL':>18}{'object':>16}{'w/o aligned SMPL':>20}{'object':>16}"
-    ]
-    subsets = ["all", *(k for k in summary if k.startswith("visible>"))]  # the threshold is a setting
-    for subset in subsets:
-        for stage in ("init", "post"):
-            block = summary.get(subset, {}).get(stage)
-            if not block:
-                continue
-            hoi, raw = block["hoi"], block["none"]
-            name = "optim" if stage == "post" else "mode"
-            lines.append(
-                f"{subset:<12}{name:<7}{cell(hoi['human']):>18}{cell(hoi['object']):>16}"
-                f"{cell(raw['human']):>20}{cell(raw['object']):>16}"
-            )
-    sec = summary.get("seconds_per_image", {})
-    lines.append("seconds per image: " + ", ".join(f"{k} {v:.3g}" for k, v in sec.items()))
-    return "\n".join(lines)

@@ -199,7 +199,8 @@ def reconstruct_main(
     device: str = "cpu",
 ) -> dict:
     """Reconstruct one photo (module docstring); returns ``result.json``'s content."""
-    from train.eval.evaluate import load_model, postopt_config
+    from train.eval.checkpoint import load_model
+    from train.eval.evaluate import postopt_config
 
     if recipe not in ("paper", "release", "none"):
         raise ValueError(f"--recipe must be paper, release or none, got {recipe!r}")

@@ -87,7 +87,7 @@ def read_instances(root: Path) -> dict[str, HOIInstance]:
 
 def split_ids(root: Path, ids: list[str], *, seed: int, test_fraction: float) -> tuple[list, list, str]:
     """(train ids, held-out ids, how) by the trainer's rule (:mod:`train.data.sources`), both sorted."""
-    from train.data.sources import suite_split
+    from train.data.sample import suite_split
 
     train, _ = suite_split(root, ids, "train", seed, test_fraction)
     test, note = suite_split(root, ids, "test", seed, test_fraction)

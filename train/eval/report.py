@@ -76,7 +76,7 @@ def eval_tables(rows: list[dict], *, model: str = "StackFLOW", threshold: float 
 
 
 def _load_rows(path: Path) -> list[dict]:
-    from train.eval.evaluate import read_rows
+    from train.eval.results import read_rows
 
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no per-sample results (run `invoke evaluate` first)")
@@ -89,7 +89,7 @@ def overlays_and_meshes(eval_dir: Path, picks, max_side: int = 768) -> tuple[lis
     import cv2
 
     from hoi.datasets.masks import read_image
-    from train.eval.evaluate import MESH_DIR, mesh_file
+    from train.eval.results import MESH_DIR, mesh_file
 
     mesh_dir = eval_dir / MESH_DIR
     faces_path = mesh_dir / "body_faces.npy"
@@ -125,7 +125,7 @@ def overlays_and_meshes(eval_dir: Path, picks, max_side: int = 768) -> tuple[lis
 
 def write_eval_report(eval_dir: str | Path, *, run_dir: str | Path | None = None) -> tuple[Path, Path]:
     """Write ``eval_dir/report.html`` and ``report.md`` (module docstring); returns their paths."""
-    from train.eval.evaluate import SAMPLES_FILE, SUMMARY_FILE
+    from train.eval.results import SAMPLES_FILE, SUMMARY_FILE
 
     eval_dir = Path(eval_dir)
     rows = _load_rows(eval_dir / SAMPLES_FILE)

@@ -1,26 +1,26 @@
-"""``executor=ray``: jobs on Ray actors that each hold one expensive worker object (a renderer, a model).
+"""Jobs on Ray actors that each hold one expensive worker object (a renderer, a model): ``executor=ray``.
 
 :class:`PoolActor` (``num_cpus=1``, or one GPU) builds its worker once when it starts (body model, source,
 EGL context, network) and runs one job per call. :func:`drive` keeps two calls in flight per actor and
 hands each result to the driver's ``on_result`` as it comes back, so the driver alone writes the manifest
 or the result rows (a retried call cannot add a line twice), shows progress and builds the summary.
-:func:`render_on_ray` runs the render pipeline's instances this way (one :class:`RenderActor` per CPU);
-``invoke evaluate --executor ray`` runs batches of samples (:mod:`train.eval.evaluate`) and ``bench.render``
-raster views on the same pieces.
+``invoke render --set executor=ray`` runs instances this way (:func:`render.instance_render.render_on_ray`),
+``invoke evaluate --executor ray`` batches of samples (:mod:`train.eval.evaluate`), and ``bench.render``
+raster views.
 
-Guarantees, as for the local pipeline: the same bytes (the renderer is the same code with one torch
-thread per process; each instance's randomness comes from (seed, instance id)); an actor process that
-dies is restarted and its calls retried (``max_restarts`` / ``max_task_retries``), and the instance's
-temporary folder is cleared by the retry; an actor past its restarts gets no more calls, and what is
-left when every actor is gone is reported as failed; a killed driver takes its actors with it (Ray kills
-the actors of a dead owner) and resumes from the manifest. A job that raises is reported with its key
-(``{key: "ErrorType: message"}``) and the others go on; the render run then raises
-:class:`InstanceFailures` after the manifest and summary are written.
+Guarantees, as for the local pipeline: the same bytes (the worker is the same code with one torch
+thread per process; each job's randomness comes from its seed and key); an actor process that dies is
+restarted and its calls retried (``max_restarts`` / ``max_task_retries``); an actor past its restarts
+gets no more calls, and what is left when every actor is gone is reported as failed; a killed driver
+takes its actors with it (Ray kills the actors of a dead owner) and resumes from what it recorded. A job
+that raises is reported with its key (``{key: "ErrorType: message"}``) and the others go on; the caller
+then raises :class:`hoi.jobs.failures.InstanceFailures` after it has recorded the rest.
 
 ``address``: None starts a local cluster (or uses the one this process already started with
-``ray.init``; never one that ``ray start`` runs on this node), ``auto`` joins the cluster of this node (``ray start --head`` / ``--address``), and
-``HOST:PORT`` a given head node. ``progress``: False keeps the driver quiet (no cluster line, no failure
-lines, Ray's own logs and the workers' output not forwarded); the caller's progress bar follows it too.
+``ray.init``; never one that ``ray start`` runs on this node), ``auto`` joins the cluster of this node
+(``ray start --head`` / ``--address``), and ``HOST:PORT`` a given head node. ``progress``: False keeps the
+driver quiet (no cluster line, no failure lines, Ray's own logs and the workers' output not forwarded).
+Ray itself is imported inside the functions that use it: it is a heavy optional dependency.
 """
 
 from __future__ import annotations
@@ -30,17 +30,12 @@ import os
 import sys
 from collections import deque
 from collections.abc import Callable, Sequence
-from functools import partial
-from pathlib import Path
 
 __all__ = [
-    "InstanceFailures",
     "PoolActor",
-    "RenderActor",
     "connect",
     "drive",
     "map_on_actors",
-    "render_on_ray",
     "start_actors",
 ]
 
@@ -50,22 +45,6 @@ IN_FLIGHT = 2  # calls queued per actor: the next job starts while the driver re
 ACTOR_PROBE_S = (
     120  # how long a failed actor may take to restart (it rebuilds its worker) before it counts as gone
 )
-
-
-class InstanceFailures(RuntimeError):
-    """Some jobs failed (the others finished and were recorded); ``failed`` maps key → error."""
-
-    def __init__(
-        self, failed: dict[str, str], summary: dict | None = None, *, unit: str = "instance",
-        done: str = "rendered",
-    ):  # fmt: skip
-        self.failed, self.summary = dict(failed), summary
-        shown = "; ".join(f"{k}: {v}" for k, v in sorted(failed.items())[:5])
-        more = f" (+{len(failed) - 5} more)" if len(failed) > 5 else ""
-        super().__init__(
-            f"{len(failed)} {unit}(s) failed, the others were {done}: {shown}{more}; "
-            "fix them and run again to resume"
-        )
 
 
 class PoolActor:
@@ -88,19 +67,6 @@ class PoolActor:
             return "ok", getattr(self.worker, method)(*args)
         except Exception as err:  # reported with the job's key by the driver; the run goes on
             return "error", f"{type(err).__name__}: {err}"
-
-
-def _renderer(cfg, factory: Callable | None):
-    from render.pipeline import InstanceRenderer
-
-    return factory(cfg) if factory is not None else InstanceRenderer(cfg)
-
-
-class RenderActor(PoolActor):
-    """One :class:`render.pipeline.InstanceRenderer` (or ``factory(cfg)``) per actor process."""
-
-    def __init__(self, cfg, factory: Callable | None = None):
-        super().__init__(partial(_renderer, cfg, factory))
 
 
 def connect(address: str | None, *, progress: bool = True) -> bool:
@@ -230,22 +196,3 @@ def map_on_actors(
     finally:
         if started:
             ray.shutdown()
-
-
-def render_on_ray(
-    cfg,
-    keys: list[str],
-    out_dir: Path,
-    on_entry: Callable[[dict], None],
-    *,
-    progress: bool = True,
-    factory: Callable | None = None,
-) -> dict[str, str]:
-    """Render ``keys`` into ``out_dir`` on Ray actors; ``on_entry`` (the driver's recorder) gets each
-    finished instance's manifest entry once. ``cfg.workers`` actors (1: one per cluster CPU). Returns
-    ``{key: error}`` of the failed instances."""
-    jobs = [(key, "render", (key, Path(out_dir))) for key in keys]
-    return map_on_actors(
-        RenderActor, (cfg, factory), jobs, lambda _key, entry: on_entry(entry),
-        address=cfg.ray_address, workers=cfg.workers if cfg.workers > 1 else None, progress=progress,
-    )  # fmt: skip
