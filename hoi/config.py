@@ -20,9 +20,14 @@ Ranges live on the field's type, so YAML, flags and ``--set`` all get them::
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import inspect
+import io
 import math
 import re
+import textwrap
+import tokenize
 import types
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -470,11 +475,6 @@ def describe_type(tp: Any) -> str:
 
 def field_comments(cls: type) -> dict[str, str]:
     """The ``# comment`` beside or just above each field line of a dataclass's source (empty if none)."""
-    import ast
-    import inspect
-    import io
-    import textwrap
-    import tokenize
 
     try:
         source = textwrap.dedent(inspect.getsource(cls))

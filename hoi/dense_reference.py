@@ -40,6 +40,7 @@ class DensePCA:
 
 def fit_dense_pca(h: Tensor, o: Tensor, k: int, *, svd_solver: str = "full", seed: int = 0) -> DensePCA:
     """sklearn PCA on materialised offsets of h (N, m, 3), o (N, n, 3)."""
+    # lazy: scikit-learn takes seconds to import; only the dense reference PCA needs it
     from sklearn.decomposition import PCA
 
     x = materialise_offsets(stack_anchors(h, o), h.shape[1]).reshape(h.shape[0], -1).numpy()

@@ -15,6 +15,9 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
+import torch
+
+from hoi.rotations import axis_angle_to_matrix
 
 if TYPE_CHECKING:  # hoi.body imports torch; keep `import hoi.instance` light
     from hoi.body.base import BodyModel, BodyOutput
@@ -165,7 +168,6 @@ def pose_body(body: BodyModel, inst: HOIInstance) -> PosedBody:
 
     The model rotates about the rest pelvis J0, so its ``transl`` is ``t_hoi − J0``.
     """
-    import torch
 
     if inst.body_model != body.name:
         raise ValueError(f"instance {inst.instance_id}: body model {inst.body_model!r}, given {body.name!r}")
@@ -191,9 +193,6 @@ def instance_from_annotation(
     semantics: the model rotates about the rest pelvis); the object pose is made relative to the pelvis
     frame (spec §1). The gender is the annotation's.
     """
-    import torch
-
-    from hoi.rotations import axis_angle_to_matrix
 
     pose_aa = torch.tensor(np.array(ann.pose, dtype=np.float64).reshape(-1, 3)[:22])
     pose = axis_angle_to_matrix(pose_aa).numpy()

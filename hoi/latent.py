@@ -21,8 +21,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+from scipy.linalg.blas import dsymv, dsyrk
+from scipy.sparse.linalg import LinearOperator, eigsh
+from threadpoolctl import threadpool_limits
 from torch import Tensor
 
+from hoi.io.atomic import atomic_path
 from hoi.offsets import difference_adjoint, gram_apply, gram_power, materialise_offsets, stack_anchors
 
 __all__ = ["FORMAT_VERSION", "LatentSpace", "LatentSpaceFormatError", "fit_offset_pca"]
@@ -87,7 +93,6 @@ def _scatter_upper(h: np.ndarray, o: np.ndarray, mean: np.ndarray, chunk: int) -
     flops of ``Zᵀ Z``, which is most of the fit's time. Each chunk is converted into one reused
     float64 buffer (numpy, single-threaded: no thread-pool barriers per elementwise step).
     """
-    from scipy.linalg.blas import dsyrk
 
     N, m = h.shape[:2]
     p = 3 * (m + o.shape[1])
@@ -112,9 +117,6 @@ def _top_eigenpairs(C: np.ndarray, m: int, k: int) -> tuple[Tensor, Tensor]:
     plus two closed-form O(p) whitenings) and O(p·k) workspace; for k close to p a full eigh of the
     explicit ``S`` is used.
     """
-    from scipy.linalg.blas import dsymv
-    from scipy.sparse.linalg import LinearOperator, eigsh
-    from threadpoolctl import threadpool_limits  # a scikit-learn dependency
 
     p = C.shape[0]
 
@@ -219,9 +221,6 @@ class LatentSpace:
 
     def save(self, path: str | Path) -> None:
         """Write one ``.safetensors`` file atomically (:func:`hoi.io.atomic.atomic_path`)."""
-        from safetensors.torch import save_file
-
-        from hoi.io.atomic import atomic_path
 
         path = Path(path)
         tensors = {
@@ -246,7 +245,6 @@ class LatentSpace:
     @classmethod
     def load(cls, path: str | Path) -> LatentSpace:
         """Read a file written by :meth:`save`; any corruption raises :class:`LatentSpaceFormatError`."""
-        from safetensors import safe_open
 
         path = Path(path)
         if not path.is_file():

@@ -18,6 +18,7 @@ import torch
 from hoi.anchors import AnchorConfig, sample_body_anchors, sample_object_anchors
 from hoi.body.base import BodyModel
 from hoi.config import PositiveInt, config_to_dict
+from hoi.datasets.suite import SuiteDataset
 from hoi.instance import HOIInstance, sample_seed
 from hoi.latent import LatentSpace, OffsetPCA, fit_offset_pca
 from hoi.objects import ObjectTemplate
@@ -148,7 +149,6 @@ def latent_from_dataset(
 ) -> tuple[LatentSpace, dict]:
     """The latent space of a dataset written by ``invoke render``: its finished instances (manifest) and
     the templates recorded with it (:meth:`hoi.datasets.suite.SuiteDataset.templates`)."""
-    from hoi.datasets.suite import SuiteDataset
 
     ds = SuiteDataset(dataset_dir)
     keys = ds.instance_ids()

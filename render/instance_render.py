@@ -13,7 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import trimesh
 
+from hoi.body import body25, build_body_model
 from hoi.datasets.suite import (
     INSTANCE_FILE,
     VIEW_KINDS,
@@ -43,6 +45,9 @@ from render.appearance import (
 )
 from render.cameras import kinect_intrinsics, sample_views
 from render.config import RenderConfig
+from render.exr import write_exr
+from render.images import write_image, write_mask
+from render.instance_sources import build_source
 from render.renderers import make_renderer
 from render.rig import rig_camera
 from render.scene import Camera, MeshLayer, RenderOutput, Scene
@@ -78,7 +83,6 @@ class InstanceRenderer:
     """
 
     def __init__(self, cfg: RenderConfig, *, source=None, body=None):
-        from render.instance_sources import build_source
 
         # One thread: float reductions then run in one order, so any worker count gives the same bytes.
         torch.set_num_threads(1)
@@ -110,7 +114,6 @@ class InstanceRenderer:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, ObjectTemplate]:
         """World-frame body vertices (V, 3), body joints (22, 3), BODY_25 keypoints (25, 3), object
         vertices (Vo, 3), and the object template."""
-        from hoi.body import body25
 
         posed = pose_body(self.body, inst)
         with torch.no_grad():
@@ -121,7 +124,6 @@ class InstanceRenderer:
 
     def appearance(self, key: str, inst: HOIInstance) -> _Look:
         """Posed meshes, clothing and object colours, lights: drawn from (seed, "appearance", key)."""
-        import trimesh
 
         cfg = self.cfg
         verts, joints, kp25, obj_verts, tpl = self.meshes(inst)
@@ -350,8 +352,6 @@ def _annotate_and_write(
 def write_view(folder: Path, name: str, out: RenderOutput, params: dict, cfg: RenderConfig) -> None:
     """One view's files into the instance's temporary folder (flushed to disk with the whole folder by
     :func:`flush_folder` before it is published)."""
-    from render.exr import write_exr
-    from render.images import write_image, write_mask
 
     v = view_index(name)
     paths = {kind: folder / view_file(v, kind, color_format=cfg.color_format) for kind in VIEW_KINDS}
@@ -379,7 +379,6 @@ def write_official(out_dir: Path, inst: HOIInstance, views: list[_View]) -> None
     vector and ``body_model`` says which. The folder names come from :func:`official_folder` (plain names)
     and the target is checked to lie inside ``out_dir``.
     """
-    from render.images import write_image, write_mask
 
     target = inside(
         out_dir, out_dir.joinpath("rendered_images", *official_folder(inst)), what="official folder"
@@ -459,14 +458,12 @@ def build_render_source(cfg: RenderConfig, body, build_source):
 
 
 def probe_source(cfg: RenderConfig):
-    from render.instance_sources import build_source
 
     return build_render_source(cfg, _body(cfg), build_source)
 
 
 def _body(cfg: RenderConfig):
     """The configured body model (StackFLOW's defaults: male SMPL-H, neutral SMPL-X)."""
-    from hoi.body import build_body_model
 
     return build_body_model(
         cfg.body, model_dir=cfg.body_model_dir, gender=default_gender(cfg.body, cfg.gender)

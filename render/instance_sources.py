@@ -15,10 +15,12 @@ from typing import Literal, Protocol
 import numpy as np
 
 from hoi.body.base import BodyModel
-from hoi.datasets.behave import HOIAnnotation
+from hoi.datasets.behave import BehaveDataset, HOIAnnotation
+from hoi.datasets.intercap import InterCapDataset
 from hoi.datasets.suite import SuiteDataset, validate_instance_id
 from hoi.instance import HOIInstance, instance_from_annotation, pose_body
 from hoi.templates import TemplateLibrary
+from render.synthetic import SyntheticGenerator
 
 __all__ = ["InstanceSource", "annotation_to_instance", "build_source"]
 
@@ -36,7 +38,6 @@ class InstanceSource(Protocol):
 
 class SyntheticSource:
     def __init__(self, body: BodyModel, count: int, seed: int, cfg, first: int = 0):
-        from render.synthetic import SyntheticGenerator
 
         self.count, self.first = count, first  # ids first … first + count - 1 (disjoint sets)
         self.generator = SyntheticGenerator(body, cfg, seed=seed)
@@ -70,12 +71,8 @@ class AnnotationSource:
 
     def __init__(self, name: str, root: Path, body: BodyModel, split: str | None, count: int | None):
         if name == "behave":
-            from hoi.datasets.behave import BehaveDataset
-
             anns = BehaveDataset(root).annotations(split=split, camera=1, on_missing="skip")
         else:
-            from hoi.datasets.intercap import InterCapDataset
-
             anns = InterCapDataset(root).annotations(camera=1)
         self.body = body
         self.anns: dict[str, HOIAnnotation] = {}

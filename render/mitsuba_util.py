@@ -23,6 +23,7 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
+import torch
 
 from hoi.llvm import LLVMNotFoundError, configure_drjit_llvm
 
@@ -47,13 +48,8 @@ _MAX_ASPECT_MISMATCH = 1e-3
 @functools.cache
 def _choose_variant() -> str:
     candidates = ["llvm_ad_rgb"]
-    try:
-        import torch
-
-        if torch.cuda.is_available():
-            candidates.insert(0, "cuda_ad_rgb")
-    except ImportError:
-        pass
+    if torch.cuda.is_available():
+        candidates.insert(0, "cuda_ad_rgb")
     errors = []
     try:
         configure_drjit_llvm()  # Dr.Jit reads DRJIT_LIBLLVM_PATH when it is first imported, just below
@@ -62,7 +58,7 @@ def _choose_variant() -> str:
             raise
         candidates.remove("llvm_ad_rgb")
         errors.append(f"llvm_ad_rgb: {exc}")
-    import mitsuba as mi
+    import mitsuba as mi  # lazy: Mitsuba (and libLLVM) load only when a path-traced or silhouette render runs
 
     for name in candidates:
         if name not in mi.variants():
@@ -83,7 +79,7 @@ def mitsuba_variant() -> str:
     in our variant are only valid while it is active).
     """
     name = _choose_variant()
-    import mitsuba as mi
+    import mitsuba as mi  # lazy: Mitsuba (and libLLVM) load only when a path-traced or silhouette render runs
 
     if mi.variant() != name:
         mi.set_variant(name)
@@ -93,8 +89,8 @@ def mitsuba_variant() -> str:
 def mitsuba_modules() -> tuple[ModuleType, ModuleType]:
     """``(mitsuba, drjit)`` with our variant set (see :func:`mitsuba_variant`)."""
     mitsuba_variant()
-    import drjit as dr
-    import mitsuba as mi
+    import drjit as dr  # lazy: Dr.Jit (and libLLVM) load only when a Mitsuba render runs
+    import mitsuba as mi  # lazy: Mitsuba (and libLLVM) load only when a path-traced or silhouette render runs
 
     return mi, dr
 

@@ -44,6 +44,8 @@ import os
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")  # headless: must be set before pyrender imports OpenGL
 
+import ctypes
+
 import numpy as np
 import pyrender
 import torch
@@ -210,7 +212,6 @@ def _display_encode(linear) -> np.ndarray:
 
 def _address(handle) -> int | None:
     """The pointer value of an EGL handle (PyOpenGL returns a new ctypes object per call)."""
-    import ctypes
 
     return ctypes.cast(handle, ctypes.c_void_p).value if handle is not None else None
 
@@ -225,6 +226,7 @@ def _release(gl: pyrender.OffscreenRenderer) -> None:
     if platform is None or not hasattr(platform, "_egl_context"):  # not EGL: pyrender's path is safe
         gl.delete()
         return
+    # lazy: OpenGL loads with the raster renderer only
     from OpenGL.EGL import (
         EGL_DRAW,
         EGL_NO_CONTEXT,

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
+import yaml
+
+from hoi.config import config_from_dict, config_to_dict
 from hoi.datasets.suite import (
     FORMAT_VERSION,
     MANIFEST,
@@ -13,7 +17,9 @@ from hoi.datasets.suite import (
 from hoi.datasets.suite import read_manifest as suite_read_manifest
 from hoi.io.atomic import atomic_write_text
 from hoi.io.bounds import read_json
+from hoi.templates import TEMPLATES_FILE, TemplateLibrary
 from render.config import RenderConfig
+from render.images import contact_sheet, mask_overlay, write_image
 
 RUN_FILE = "run.json"
 
@@ -40,7 +46,6 @@ def fingerprint(cfg: RenderConfig) -> dict:
 
     The source root is recorded resolved, so the same folder reached by another path is the same run.
     """
-    from hoi.config import config_to_dict
 
     flat = _flat(config_to_dict(cfg))
     for key in _NOT_FINGERPRINTED:
@@ -59,9 +64,6 @@ def fingerprint(cfg: RenderConfig) -> dict:
 def check_resume(out: Path, cfg: RenderConfig, suffix: str, has_instances: bool) -> dict:
     """The recorded fingerprint must match ``cfg``; a folder of an older version falls back to its
     ``config.yaml``. Raises ValueError naming the keys that differ."""
-    import yaml
-
-    from hoi.config import config_from_dict
 
     want = fingerprint(cfg)
     path = out / RUN_FILE
@@ -105,7 +107,6 @@ def check_resume(out: Path, cfg: RenderConfig, suffix: str, has_instances: bool)
 
 def check_templates_unchanged(out: Path, templates) -> None:
     """A resume must render with the meshes the run started with (a source's scan may have changed)."""
-    from hoi.templates import TEMPLATES_FILE, TemplateLibrary
 
     if not (out / TEMPLATES_FILE).is_file():
         return
@@ -186,9 +187,6 @@ def _counts(entries: list[dict], key: str) -> dict:
 
 def write_contact_sheet(out: Path, entries: list[dict], *, max_instances: int = 8) -> Path:
     """``contact_sheet.png``: colour, mask overlay and depth of the first view of some instances."""
-    import cv2
-
-    from render.images import contact_sheet, mask_overlay, write_image
 
     tiles, labels = [], []
     for e in entries[:max_instances]:

@@ -50,6 +50,7 @@ from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
+import trimesh
 
 from render.mitsuba_util import make_mesh, mitsuba_modules, one_drjit_thread, perspective_sensor
 
@@ -146,7 +147,6 @@ def fold_camera(
 
 def _check_faces(name: str, faces: np.ndarray) -> tuple[np.ndarray, bool]:
     """Validate (F, 3) faces, make their winding consistent; return them and whether the mesh is closed."""
-    import trimesh
 
     faces = np.asarray(faces)
     if (

@@ -32,6 +32,7 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
+from hoi.body.anny_body import ANNY_PHENOTYPE_NAMES
 from hoi.body.base import BodyModel
 from hoi.body.skeleton import SMPL_JOINT_NAMES
 from hoi.config import Interval, NonNegativeFloat, NonNegativeInt, PositiveInt, names_from
@@ -401,8 +402,6 @@ class SyntheticGenerator:
     def _sample_shape(self, rng: np.random.Generator) -> np.ndarray:
         shape = self.body.default_shape(1)[0].double().numpy().copy()
         if self.body.name == "anny":
-            from hoi.body.anny_body import ANNY_PHENOTYPE_NAMES
-
             c = self.cfg
             values = {
                 "gender": rng.uniform(0.0, 1.0),

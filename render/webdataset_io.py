@@ -30,6 +30,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import multiprocessing as mp
 import os
 import re
 import shutil
@@ -38,6 +39,9 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from tqdm import tqdm
+
+from hoi.config import save_config
 from hoi.datasets.suite import (
     INSTANCE_FILE,
     MANIFEST,
@@ -374,7 +378,6 @@ def _prepare_wds_run(cfg, out: Path, worker):
     """Check the source, shard and a resume's settings, write the run's files and reload what a killed run
     staged; returns (this shard's groups {shard index: keys}, staging folder, staging manifest, finished
     shard indices, staged entries {key: entry})."""
-    from hoi.config import save_config
 
     source = worker.source if worker else probe_source(cfg)
     keys = [_wds_id(k, where=f"source {cfg.source}") for k in source.keys()]
@@ -411,7 +414,6 @@ def _prepare_wds_run(cfg, out: Path, worker):
 def render_webdataset(cfg, *, progress: bool = True) -> dict:
     """``render_dataset`` for ``layout=webdataset`` (module docstring); returns the summary, with
     ``shards`` (finished in this run) and ``failed`` ({key: error}, Ray executor) added."""
-    from tqdm import tqdm
 
     out = check_paths(cfg)
     t0 = time.perf_counter()
@@ -448,8 +450,6 @@ def render_webdataset(cfg, *, progress: bool = True) -> dict:
         for k in todo:
             record(worker.render(k, staging))
     elif todo and local:
-        import multiprocessing as mp
-
         with mp.get_context("spawn").Pool(cfg.workers, initializer=init_worker, initargs=(cfg,)) as pool:
             for entry in pool.imap_unordered(run_one, [(k, str(staging)) for k in todo]):
                 record(entry)

@@ -25,9 +25,11 @@ from typing import Literal
 
 import torch
 
+from hoi.body.anny_body import AnnyBody
 from hoi.body.base import BodyModel, BodyOutput
 from hoi.body.body25 import body25, load_body25_regressor
 from hoi.body.skeleton import BODY25_NAMES, SMPL_JOINT_NAMES, SMPL_PARENTS
+from hoi.body.smplx_body import build_smplx_body
 
 __all__ = [
     "BODY25_NAMES",
@@ -70,9 +72,6 @@ def build_body_model(
     if gender not in ("neutral", "male", "female"):
         raise ValueError(f"gender: expected 'neutral', 'male' or 'female', got {gender!r}")
     if name == "anny":
-        from hoi.body.anny_body import AnnyBody
-
         return AnnyBody(gender=gender, dtype=dtype, device=device)
-    from hoi.body.smplx_body import build_smplx_body
 
     return build_smplx_body(name, model_dir, gender=gender, device=device, dtype=dtype)

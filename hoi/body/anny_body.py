@@ -204,6 +204,7 @@ class AnnyBody(BodyModel):
     @staticmethod
     def _load_anny():
         """The anny model (rig and topology "anny"), checked to expose :data:`ANNY_PHENOTYPE_NAMES`."""
+        # lazy: anny builds its model data on first import; only the anny body needs it
         import anny
 
         # Every argument spelled out: they form anny's cache key, so all users share one cache entry.
@@ -296,6 +297,7 @@ class AnnyBody(BodyModel):
 
     def _rest_heads(self, coefficients: Tensor) -> Tensor:
         """(B, K, 3) rest bone heads, canonical frame, metres."""
+        # lazy: anny builds its model data on first import; only the anny body needs it
         from anny.skinning.skinning import apply_linear_blendshape
 
         heads = apply_linear_blendshape(
@@ -344,6 +346,7 @@ class AnnyBody(BodyModel):
         ``vertex_ids`` None gives all V vertices; otherwise only the rows ``vertex_ids`` of the template,
         the blend shapes and the weights take part (anny's ``apply_linear_blendshape`` on the subset).
         """
+        # lazy: anny builds its model data on first import; only the anny body needs it
         from anny.skinning.skinning import apply_linear_blendshape
 
         weights = self.anny.dense_vertex_bone_weights
@@ -407,6 +410,7 @@ class AnnyBody(BodyModel):
 
         anny's own ``forward_kinematic`` over all K bones and its dense skinning: the reference every pose
         goes through except the fixed-shape path (:meth:`_posed_reduced`)."""
+        # lazy: anny builds its model data on first import; only the anny body needs it
         from anny.skinning.skinning import dense_linear_blend_skinning
         from anny.utils.kinematics import forward_kinematic
 

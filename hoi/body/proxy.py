@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import trimesh
 from torch import Tensor
 
 __all__ = ["MeshProxy", "body_proxy", "decimate"]
@@ -69,8 +70,7 @@ def _quadric_collapse(mesh, reduction: float) -> tuple[np.ndarray, np.ndarray]:
     7,618 for any reduction ≥ 0.72. When no setting reaches the target closed, the closed result with the
     fewest faces is returned, with a warning.
     """
-    import fast_simplification
-    import trimesh
+    import fast_simplification  # lazy: the quadric decimation is needed only when the body proxy is built
 
     vertices, faces, closed = mesh.vertices, mesh.faces, mesh.is_watertight
     target = (1.0 - reduction) * len(faces)
@@ -99,7 +99,6 @@ def _quadric_collapse(mesh, reduction: float) -> tuple[np.ndarray, np.ndarray]:
 def decimate(vertices: np.ndarray, faces: np.ndarray, reduction: float) -> MeshProxy:
     """The proxy of a mesh: ``vertices`` (V, 3) its rest pose, ``faces`` (F, 3); ``reduction`` in [0, 1)
     the fraction of faces to remove (0 = the mesh itself, identity weights)."""
-    import trimesh
 
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)

@@ -207,6 +207,7 @@ def _fill_unused(arrays: dict[str, np.ndarray], name: SmplName) -> dict[str, np.
 def _build_layer(
     name: SmplName, arrays: dict[str, np.ndarray], path: Path, gender: Gender, dtype: torch.dtype
 ):
+    # lazy: smplx serves the SMPL-family bodies only (the user's licensed model files)
     import smplx
     from smplx.utils import Struct
 
@@ -310,6 +311,7 @@ class SMPLXBody(BodyModel):
         and only the 21 body joints' rows of ``posedirs`` are kept. The shaped rest joints and vertices
         are computed once per row of ``shape`` and gathered by ``shape_index``.
         """
+        # lazy: smplx serves the SMPL-family bodies only (the user's licensed model files)
         from smplx.lbs import batch_rigid_transform, blend_shapes
 
         layer = self.layer
@@ -345,6 +347,7 @@ class SMPLXBody(BodyModel):
 
 
 def _vertex_ids(name: SmplName) -> dict[str, int]:
+    # lazy: smplx serves the SMPL-family bodies only (the user's licensed model files)
     from smplx.vertex_ids import vertex_ids
 
     return vertex_ids["smplx" if name == "smplx" else "smplh"]

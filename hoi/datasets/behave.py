@@ -34,6 +34,7 @@ from hoi.datasets.camera import (
     object_world_to_camera,
     smpl_world_to_camera,
 )
+from hoi.datasets.masks import find_mask
 from hoi.io.bounds import PICKLE_LIMITS, FileLimitError
 from hoi.io.bounds import read_json as bounded_read_json
 from hoi.io.safe_pickle import safe_load_pickle
@@ -749,7 +750,6 @@ class BehaveDataset:
 
     def object_mask_path(self, sequence: str, frame: str, k: int) -> Path:
         """Visible-object mask without extension (the old name ``k<k>.obj_mask`` if only that exists)."""
-        from hoi.datasets.masks import find_mask
 
         frame_dir = self.frame_dir(sequence, frame)
         new, old = frame_dir / f"k{k}.obj_rend_mask", frame_dir / f"k{k}.obj_mask"

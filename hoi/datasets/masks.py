@@ -8,7 +8,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
+from PIL import Image
 
 __all__ = ["MASK_THRESHOLD", "find_mask", "image_size", "mask_bbox", "read_image", "read_mask"]
 
@@ -32,18 +34,9 @@ def find_mask(path: str | Path) -> Path | None:
     return None
 
 
-def _cv2():
-    # OpenCV only when an image is read, so that importing hoi needs no image library.
-    try:
-        import cv2
-    except ImportError as err:  # pragma: no cover - opencv is a declared dependency
-        raise ImportError("reading masks needs OpenCV: pip install opencv-python-headless") from err
-    return cv2
-
-
 def _decode(path: Path, flags: int) -> np.ndarray:
     # np.fromfile + imdecode: cv2.imread silently returns None and mishandles some non-ASCII paths.
-    image = _cv2().imdecode(np.fromfile(path, dtype=np.uint8), flags)
+    image = cv2.imdecode(np.fromfile(path, dtype=np.uint8), flags)
     if image is None:
         raise ValueError(f"{path}: cannot decode image")
     return image
@@ -59,7 +52,7 @@ def read_mask(path: str | Path) -> np.ndarray:
     if found is None:
         tried = ", ".join(str(p) for p in _candidates(Path(path)))
         raise FileNotFoundError(f"mask not found; tried {tried}")
-    return _decode(found, _cv2().IMREAD_GRAYSCALE) > MASK_THRESHOLD
+    return _decode(found, cv2.IMREAD_GRAYSCALE) > MASK_THRESHOLD
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -67,13 +60,11 @@ def read_image(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"image {path} does not exist")
-    cv2 = _cv2()
     return cv2.cvtColor(_decode(path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 def image_size(path: str | Path) -> tuple[int, int]:
     """``(width, height)`` in pixels of a JPEG/PNG, read from the header without decoding pixels."""
-    from PIL import Image  # header-only read; cv2 has no such call
 
     path = Path(path)
     if not path.is_file():

@@ -34,10 +34,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from hoi.body import body25
+from hoi.datasets.camera import KINECT
+from hoi.datasets.masks import mask_bbox, read_mask
 from hoi.instance import HOIInstance, default_gender, pose_body, relative_object_pose
 from hoi.io.bounds import FileLimitError
 from hoi.io.bounds import read_json as bounded_read_json
+from hoi.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from hoi.templates import TemplateLibrary
 
 __all__ = [
     "FORMAT_VERSION",
@@ -331,9 +337,6 @@ def _field(d: dict, key: str, types, where: str):
 
 def params_to_json(a: ViewAnnotation) -> dict:
     """``params.json`` content (current :data:`FORMAT_VERSION`) of one view."""
-    import torch
-
-    from hoi.rotations import matrix_to_axis_angle
 
     ci = a.instance
     R_obj, t_obj = ci.object_pose()
@@ -479,7 +482,6 @@ class SuiteDataset:
 
     def templates(self):
         """The :class:`hoi.templates.TemplateLibrary` recorded with the dataset."""
-        from hoi.templates import TemplateLibrary
 
         return TemplateLibrary.load(self.root)
 
@@ -510,7 +512,6 @@ def official_folder(inst: HOIInstance) -> tuple[str, str, str]:
 
 
 def _mask_box(mask: np.ndarray) -> Box | None:
-    from hoi.datasets.masks import mask_bbox
 
     return mask_bbox(mask) if mask.any() else None
 
@@ -568,9 +569,6 @@ class OfficialAugDataset:
         ``transl`` is smplx's (pelvis = J0(β) + transl) unless the file says ``transl_is_pelvis``; J0 then
         needs ``body=`` of the file's ``body_model``.
         """
-        import torch
-
-        from hoi.rotations import axis_angle_to_matrix
 
         path = self._folder(key) / f"{view_name(view)}_params.json"
         d = _read_json(path)
@@ -615,10 +613,6 @@ class OfficialAugDataset:
         )
 
     def view(self, key: str, view: int) -> ViewAnnotation:
-        import torch
-
-        from hoi.datasets.camera import KINECT
-        from hoi.datasets.masks import read_mask
 
         inst = self.view_instance(key, view)
         person_path, object_path = self.mask_paths(key, view)
@@ -630,8 +624,6 @@ class OfficialAugDataset:
         j2d = np.full((22, 2), np.nan)
         k2d = np.full((25, 2), np.nan)
         if self.body is not None and self.body.name == inst.body_model:
-            from hoi.body import body25
-
             posed = pose_body(self.body, inst)
             j2d = _project(K, posed.joints)
             with torch.no_grad():

@@ -7,6 +7,7 @@ failure while writing removes the temporary file and leaves the target untouched
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import functools
 import json
 import os
@@ -122,7 +123,6 @@ def atomic_write_json(path: str | Path, obj: Any, *, indent: int | None = 2) -> 
 @functools.cache
 def _syncfs():
     """libc's ``syncfs`` (Linux), or None where there is none."""
-    import ctypes
 
     try:
         return getattr(ctypes.CDLL(None, use_errno=True), "syncfs", None)

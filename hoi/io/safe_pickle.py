@@ -16,6 +16,7 @@ against :class:`hoi.io.bounds.Limits` (depth, elements, array bytes) before it i
 
 from __future__ import annotations
 
+import _codecs
 import collections
 import importlib
 import io
@@ -55,7 +56,6 @@ def _numpy_core(submodule: str) -> Any:
 def _allowed_globals() -> dict[tuple[str, str], Any]:
     multiarray = _numpy_core("multiarray")
     numeric = _numpy_core("numeric")
-    import _codecs
 
     table: dict[tuple[str, str], Any] = {
         ("numpy", "ndarray"): np.ndarray,

@@ -52,10 +52,10 @@ def _die_with_parent() -> None:
 
 def _one_thread() -> None:
     """One thread for every numeric library (the environment variables are already set by the parent)."""
-    import torch
+    import torch  # lazy: imported in the worker, after its thread limits are set
 
     torch.set_num_threads(1)
-    try:
+    try:  # lazy: imported in the worker, after its thread limits are set
         import cv2
 
         cv2.setNumThreads(1)
@@ -79,7 +79,7 @@ def _worker(conn, fn: Callable, args: tuple) -> None:
 
 def _timed(fn: Callable, args: tuple) -> dict[str, Any]:
     """Run one job; its result with its wall and CPU seconds and its process's peak RSS (MB)."""
-    import torch
+    import torch  # lazy: imported in the worker, after its thread limits are set
 
     t0, r0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF)
     result = fn(*args)

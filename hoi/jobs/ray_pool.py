@@ -31,6 +31,8 @@ import sys
 from collections import deque
 from collections.abc import Callable, Sequence
 
+from tqdm import tqdm
+
 __all__ = [
     "PoolActor",
     "connect",
@@ -71,7 +73,7 @@ class PoolActor:
 
 def connect(address: str | None, *, progress: bool = True) -> bool:
     """Connect to (or start) the cluster; True when this call started it (and should shut it down)."""
-    import ray
+    import ray  # lazy: Ray is a heavy optional dependency (executor=ray only)
 
     if ray.is_initialized():
         return False
@@ -95,7 +97,7 @@ def start_actors(
     actor_cls: type, init_args: tuple, n: int | None = None, *, gpus: float = 0.0, progress: bool = False
 ) -> list:
     """``n`` actors ``actor_cls(*init_args)`` (default: one per cluster CPU, or per GPU with ``gpus``)."""
-    import ray
+    import ray  # lazy: Ray is a heavy optional dependency (executor=ray only)
 
     res = ray.cluster_resources()
     if gpus and res.get("GPU", 0) < gpus:  # the actors would wait for a GPU forever
@@ -111,7 +113,6 @@ def start_actors(
 
 
 def _say(message: str) -> None:
-    from tqdm import tqdm
 
     tqdm.write(message, file=sys.stderr)  # above the caller's bar, not through it
 
@@ -126,8 +127,8 @@ def drive(
     """Run each job ``(key, method, args)`` as ``actor.call(method, *args)``, :data:`IN_FLIGHT` per actor;
     ``on_result(key, result)`` gets each finished job once, in the order they finish. Returns
     ``{key: error}`` of the jobs that raised, or whose actor kept dying."""
-    import ray
-    from ray.exceptions import RayError
+    import ray  # lazy: Ray is a heavy optional dependency (executor=ray only)
+    from ray.exceptions import RayError  # lazy: Ray is a heavy optional dependency (executor=ray only)
 
     queue, pending, failed = deque(jobs), {}, {}
     dead: set[int] = set()  # actors past their restarts: a call to one fails at once, so none is sent
@@ -183,7 +184,7 @@ def map_on_actors(
 ) -> dict[str, str]:
     """Connect, start ``workers`` actors, :func:`drive` the jobs, then stop the actors (and the cluster
     when this call started it). Returns ``{key: error}`` of the failed jobs."""
-    import ray
+    import ray  # lazy: Ray is a heavy optional dependency (executor=ray only)
 
     started = connect(address, progress=progress)
     try:

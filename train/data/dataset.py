@@ -30,11 +30,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
+import cv2
 import numpy as np
 import torch
+from torch.utils.data import DataLoader, DistributedSampler
 
+from hoi.body import build_body_model
 from hoi.config import Check, Fraction, NonNegativeInt, Seed
 from hoi.instance import sample_seed
+from hoi.templates import TemplateLibrary
+from render.appearance import BackgroundFolder
 from train.data.crop import (
     CropConfig,
     box_center_size,
@@ -230,7 +235,6 @@ class TrainDataset(torch.utils.data.Dataset):
         train: bool | None = None,
         epoch: int = 0,
     ):
-        import cv2
 
         # cv2's thread pool does not survive fork: a DataLoader worker forked after the parent ran a
         # parallel cv2 call deadlocks in warpAffine. The loader's parallelism is its worker processes.
@@ -282,8 +286,6 @@ class TrainDataset(torch.utils.data.Dataset):
         self._keypoints: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
         self._backgrounds = None
         if cfg.background_dir is not None:
-            from render.appearance import BackgroundFolder
-
             self._backgrounds = BackgroundFolder(cfg.background_dir)
 
     @property
@@ -312,8 +314,6 @@ class TrainDataset(torch.utils.data.Dataset):
                 raise ValueError(
                     f"data: the sources hold {model} bodies; pass the {model} body model (body=)"
                 )
-            from hoi.body import build_body_model
-
             body = build_body_model("anny")
         if body.name != model:
             raise ValueError(f"data: the sources hold {model} bodies, but the body model is {body.name!r}")
@@ -364,8 +364,6 @@ class TrainDataset(torch.utils.data.Dataset):
         if key not in self._keypoints:
             lib = self.template_libraries.get(sample.source)
             if lib is None:
-                from hoi.templates import TemplateLibrary
-
                 lib = self.template_libraries[sample.source] = TemplateLibrary()
             tpl = lib.get(sample.instance.object_name)
             self._keypoints[key] = object_keypoints(
@@ -374,7 +372,6 @@ class TrainDataset(torch.utils.data.Dataset):
         return self._keypoints[key]
 
     def _read(self, sample: Sample) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-        import cv2
 
         bgr = read_image(sample.image_path, cv2.IMREAD_COLOR)
         if bgr is None:
@@ -394,7 +391,6 @@ class TrainDataset(torch.utils.data.Dataset):
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), person, full
 
     def __getitem__(self, index: int) -> dict:
-        import cv2
 
         cfg, S = self.cfg.crop, self.cfg.crop.size
         sample = self.pick(int(index))
@@ -467,7 +463,6 @@ def _project(K: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def worker_init(_: int) -> None:
     """DataLoader ``worker_init_fn``: one torch and one cv2 thread per worker process."""
-    import cv2
 
     torch.set_num_threads(1)  # the workers share the cores with the train step
     cv2.setNumThreads(1)
@@ -493,7 +488,6 @@ def build_loader(
     Each rank sees a disjoint share of the epoch. Call again (or ``loader.dataset.set_epoch`` and
     ``loader.sampler.set_epoch``) for the next epoch.
     """
-    from torch.utils.data import DataLoader, DistributedSampler
 
     if dataset is None:
         if object_names is None:

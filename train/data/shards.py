@@ -7,16 +7,18 @@ import json
 import tarfile
 from pathlib import Path
 
+import cv2
 import numpy as np
+from braceexpand import braceexpand
 
+from hoi.datasets.suite import params_from_json
+from hoi.templates import TemplateLibrary
+from render.webdataset_io import INDEX_FILE, member_to_file, read_index
 from train.data.sample import suite_split, view_sample
 
 
 def resolve_shards(spec: str, pattern: str) -> tuple[Path, dict, list[Path]]:
     """``(shard folder, its index, the selected shard paths in index order)``; errors name the spec."""
-    from braceexpand import braceexpand
-
-    from render.webdataset_io import INDEX_FILE, read_index
 
     p = Path(pattern).expanduser()
     if p.is_dir() or p.name == INDEX_FILE:
@@ -71,9 +73,6 @@ def _params_members(shard: Path) -> list[tuple[str, dict]]:
 
 def wds_samples(spec: str, pattern: str, role, split: str, seed: int, test_fraction: float):
     """``(samples, templates, notes)`` of a ``wds:`` source, like the folder layout's (module docstring)."""
-    from hoi.datasets.suite import params_from_json
-    from hoi.templates import TemplateLibrary
-    from render.webdataset_io import member_to_file
 
     root, index, shards = resolve_shards(spec, pattern)
     dataset = str(index.get("dataset") or root.name)
@@ -155,7 +154,6 @@ def member_bytes(path: Path) -> bytes | None:
 
 def read_image(path, flags: int):
     """``cv2.imread`` for a file or a shard member (``…/shard-000000.tar/<key>.color.jpg``)."""
-    import cv2
 
     data = member_bytes(Path(path))
     if data is None:

@@ -35,8 +35,18 @@ import json
 from pathlib import Path
 from typing import Literal
 
+import cv2
 import numpy as np
+import torch
 
+from hoi.body.refit import cached_refit
+from hoi.body.smplx_body import SMPLXBody, resolve_model_file
+from hoi.datasets.behave import BehaveDataset
+from hoi.datasets.intercap import InterCapDataset, parse_intercap_sequence
+from hoi.datasets.masks import find_mask, read_mask
+from hoi.datasets.suite import OfficialAugDataset, SuiteDataset
+from hoi.instance import instance_from_annotation
+from hoi.templates import TemplateLibrary
 from train.data.sample import KINDS, Role, Sample, Source, parse_source, suite_split, view_sample
 from train.data.shards import wds_samples
 
@@ -111,7 +121,6 @@ def load_source(
 
 
 def _suite(spec, path, role, split, seed, test_fraction):
-    from hoi.datasets.suite import SuiteDataset
 
     ds = SuiteDataset(path)
     ids = ds.instance_ids()
@@ -145,7 +154,6 @@ def _suite(spec, path, role, split, seed, test_fraction):
 
 
 def _official(spec, path, role, split, body):
-    from hoi.datasets.suite import OfficialAugDataset
 
     ds = OfficialAugDataset(path, body=body)
     samples = []
@@ -183,7 +191,6 @@ def _need_body(spec: str, body, name: str):
 
 def _mask(path: Path) -> np.ndarray:
     """(H, W) bool mask (:func:`hoi.datasets.masks.read_mask`); a missing or broken file is a ValueError."""
-    from hoi.datasets.masks import read_mask
 
     try:
         return read_mask(path)
@@ -203,7 +210,6 @@ def _visible_ratio(visible: Path | None, full: Path, full_scale: float) -> float
 def _unoccluded_ratio(full: Path, person: Path, full_scale: float) -> float:
     """1 − |amodal object ∩ person| / |amodal object| (masks > 127, at the person mask's full resolution):
     StackFLOW's visible ratio where a dataset has no visible object mask (InterCap, BEHAVE-Ext; spec §8)."""
-    import cv2
 
     obj, per = _mask(full), _mask(person)
     if obj.shape != per.shape:  # the amodal mask is stored at 1 / full_scale: nearest upsampling
@@ -219,7 +225,6 @@ def _unoccluded_ratio(full: Path, person: Path, full_scale: float) -> float:
 
 def _camera_sample(spec, role, ann, body, sample_id, person, full, scale, visible, templates, *,
                    occluder: Path | None = None):  # fmt: skip
-    from hoi.instance import instance_from_annotation
 
     inst = instance_from_annotation(ann, body, sample_id.replace("/", "_"), source=ann.dataset)
     inst = inst.in_frame(ann.R_wc, ann.t_wc)
@@ -249,7 +254,6 @@ def _camera_sample(spec, role, ann, body, sample_id, person, full, scale, visibl
 
 
 def _mesh_templates(paths: dict[str, Path]):
-    from hoi.templates import TemplateLibrary
 
     lib = TemplateLibrary(procedural_fallback=False)
     for name, p in paths.items():
@@ -258,8 +262,6 @@ def _mesh_templates(paths: dict[str, Path]):
 
 
 def _behave(spec, path, role, split, body, behave_gender, refit_cache):
-    from hoi.datasets.behave import BehaveDataset
-    from hoi.datasets.masks import find_mask
 
     _need_body(spec, body, "smplh")
     if behave_gender not in BEHAVE_GENDERS:
@@ -310,7 +312,6 @@ def _female_refit(spec, anns, body, cache: Path) -> tuple[dict[str, np.ndarray],
 
     Ranks that load the source together all compute a missing entry (the refit is deterministic) and
     write the cache atomically: the last complete file wins, none is ever half-written."""
-    from hoi.body.refit import cached_refit
 
     frames = {f"{a.sequence}/{a.frame}": a for a in anns if a.gender == "female"}
     if not frames:
@@ -336,9 +337,6 @@ def _female_refit(spec, anns, body, cache: Path) -> tuple[dict[str, np.ndarray],
 
 def _female_smplh(spec, body, count: int):
     """The female SMPL-H (float64) next to the male model file of ``body``; clear errors when it cannot be."""
-    import torch
-
-    from hoi.body.smplx_body import SMPLXBody, resolve_model_file
 
     model_file, gender = getattr(body, "model_file", None), getattr(body, "gender", None)
     switch = "or set data.behave_gender: fit_betas to use the fitted betas unchanged"
@@ -360,7 +358,6 @@ def _female_smplh(spec, body, count: int):
 
 
 def _intercap(spec, path, role, split, body, split_file):
-    from hoi.datasets.intercap import InterCapDataset, parse_intercap_sequence
 
     _need_body(spec, body, "smplx")
     split_path = Path(split_file) if split_file is not None else path / "intercap_split.json"

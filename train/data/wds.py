@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import cv2
 import numpy as np
 import torch
 
@@ -124,7 +125,6 @@ class WdsStreamDataset(TrainDataset, torch.utils.data.IterableDataset):
         return self.samples[index]
 
     def _read(self, sample: Sample):
-        import cv2
 
         if self._current is None:  # random access (e.g. dataset[i] outside the stream)
             return super()._read(sample)
@@ -144,7 +144,7 @@ class WdsStreamDataset(TrainDataset, torch.utils.data.IterableDataset):
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), person, full
 
     def __iter__(self):
-        import webdataset as wds
+        import webdataset as wds  # lazy: webdataset is a heavy optional dependency (the streamed wds: loader only)
 
         info = torch.utils.data.get_worker_info()
         wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)

@@ -27,8 +27,10 @@ inside (the renderer skips finished instances, the trainer resumes from ``last.p
 from __future__ import annotations
 
 import json
+import math
 import os
 import resource
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -36,9 +38,25 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
+from tqdm.auto import tqdm
+
+from hoi.body import build_body_model
 from hoi.config import Check, ConfigError, NonNegativeInt, PositiveInt, Seed, config_to_dict, load_config
+from hoi.datasets.suite import SuiteDataset
+from hoi.instance import default_gender
 from hoi.io.atomic import atomic_write_json
 from hoi.io.bounds import read_json
+from hoi.jobs.processes import run_jobs
+from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
+from render.config import RenderConfig
+from render.pipeline import render_dataset
+from train.eval.checkpoint import load_model
+from train.eval.evaluate import EvalConfig, evaluate, postopt_config
+from train.eval.report import eval_tables, overlays_and_meshes, report_samples
+from train.eval.results import SAMPLES_FILE, read_rows
+from train.fit.run import train_main
+from train.fit.run_dir import RunDir
+from train.report.page import ReportTable, curves_from_jsonl, pick_best_median_worst, write_report
 
 __all__ = [
     "COMPARISONS",
@@ -167,7 +185,6 @@ def _say(msg: str) -> None:
 
 def _render_config(cfg: DemoConfig, which: str):
     """The RenderConfig of ``which`` = captured_train | captured_test | augmented."""
-    from render.config import RenderConfig
 
     p = demo_paths(cfg)
     common = [
@@ -193,8 +210,6 @@ def _render_config(cfg: DemoConfig, which: str):
 def _render(cfg: DemoConfig, which: str, split: str) -> dict:
     """Render (or resume) one set, then its ``split.json``: every instance in ``split``, so the trainer's
     and the latent fit's split of it is the demo's, not a seeded coin."""
-    from hoi.datasets.suite import SuiteDataset
-    from render.pipeline import render_dataset
 
     rcfg = _render_config(cfg, which)
     summary = render_dataset(rcfg, progress=cfg.progress)
@@ -224,7 +239,6 @@ def stage_render_augmented(cfg: DemoConfig) -> dict:
 
 def train_instance_ids(folder: str | Path) -> list[str]:
     """The ``train`` ids of a demo set's ``split.json`` (finished instances only)."""
-    from hoi.datasets.suite import SuiteDataset
 
     folder = Path(folder)
     split = read_json(folder / "split.json")
@@ -234,10 +248,6 @@ def train_instance_ids(folder: str | Path) -> list[str]:
 
 def stage_latent(cfg: DemoConfig) -> dict:
     """Fit the per-object latent spaces on the captured TRAIN instances; record the ids used."""
-    from hoi.body import build_body_model
-    from hoi.datasets.suite import SuiteDataset
-    from hoi.instance import default_gender
-    from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
 
     p = demo_paths(cfg)
     ds = SuiteDataset(p["captured_train"])
@@ -266,8 +276,6 @@ def train_data_specs(cfg: DemoConfig, name: str) -> list[str]:
 
 def train_one(cfg: DemoConfig, name: str) -> dict:
     """Train (or resume) model ``name``; run in a single-threaded worker by :func:`stage_train`."""
-    from train.fit.run import train_main
-    from train.fit.run_dir import RunDir
 
     p = demo_paths(cfg)
     run = p["runs"] / name
@@ -285,8 +293,6 @@ def train_one(cfg: DemoConfig, name: str) -> dict:
     if resume:
         _say(f"train {name}: resuming from {RunDir(run).last_checkpoint}")
     elif run.exists():  # killed before its first checkpoint: nothing to continue, start it again
-        import shutil
-
         shutil.rmtree(run)
     result = train_main(cfg.train_config, data=data, out=run, resume=resume, overrides=overrides)
     return {
@@ -318,9 +324,6 @@ def _logged_step(log: Path) -> int:
 def _run_with_bar(jobs: dict, cfg: DemoConfig, total: int, unit: str, desc: str, done: Callable) -> dict:
     """:func:`hoi.jobs.processes.run_jobs` under one progress bar of ``total`` ``unit``; ``done(finished_names)``
     says how many are done so far (the workers show no bars of their own)."""
-    from tqdm.auto import tqdm
-
-    from hoi.jobs.processes import run_jobs
 
     bar = tqdm(total=total, unit=unit, desc=desc, dynamic_ncols=True, leave=False, disable=not cfg.progress)
     try:
@@ -338,7 +341,6 @@ def _job_records(jobs: dict) -> dict:
 def stage_train(cfg: DemoConfig) -> dict:
     """Both models side by side, each on one core with one thread (:mod:`hoi.jobs.processes`: same bytes every
     run, and more steps per second than one process with two threads); one progress bar for both."""
-    from train.fit.run_dir import RunDir
 
     logs = [RunDir(demo_paths(cfg)["runs"] / name).log for name in MODELS]
     jobs = _run_with_bar(
@@ -367,7 +369,6 @@ def recipe_postopt_config(cfg: DemoConfig, recipe_name: str):
     YAML, then the demo's steps and (for the paper recipe and its ablations) ``postopt_overrides``, then the
     recipe's own switches, so that an ablation's ``w_offset=0`` survives the demo's weights. The release
     recipe keeps its own weights: the demo's were chosen for the paper recipe's terms."""
-    from train.eval.evaluate import postopt_config
 
     recipe, silhouette, extra = RECIPES[recipe_name]
     if recipe == "none":
@@ -379,9 +380,6 @@ def recipe_postopt_config(cfg: DemoConfig, recipe_name: str):
 def evaluate_one(cfg: DemoConfig, name: str, recipe_name: str) -> dict:
     """Model ``name`` on the captured test set with one recipe, into ``OUT/eval/<name>/<recipe>`` (resumable
     from its ``samples.jsonl``); run in a single-threaded worker by :func:`stage_evaluate`."""
-    from hoi.datasets.suite import SuiteDataset
-    from train.eval.checkpoint import load_model
-    from train.eval.evaluate import EvalConfig, evaluate
 
     p = demo_paths(cfg)
     model, run_cfg = load_model(p["runs"] / name / "checkpoints" / "last.pt")
@@ -454,7 +452,6 @@ def paired_difference(base_rows: dict, ours_rows: dict, part: str) -> dict | Non
     (after post-optimisation, else the network mode): ``{"mean", "se", "n", "ours_better"}`` over the views
     both runs hold with finite values (``se`` None for one view), or None without any. The means of a
     comparison can differ by less than the views' spread; this says by how many standard errors."""
-    import math
 
     def value(row: dict) -> float:
         return float((row.get("post") or row["init"])["hoi"][part])
@@ -470,7 +467,6 @@ def paired_difference(base_rows: dict, ours_rows: dict, part: str) -> dict | Non
 
 def with_paired_differences(comp: list[dict], eval_dir: Path) -> list[dict]:
     """Each comparison with its ``paired`` difference (:func:`paired_difference`) from the runs' rows."""
-    from train.eval.results import SAMPLES_FILE, read_rows
 
     out = []
     for c in comp:
@@ -516,9 +512,6 @@ def _paired_cell(pd: dict | None) -> str:
 
 
 def stage_report(cfg: DemoConfig, records: dict) -> dict:
-    from train.eval.report import eval_tables, overlays_and_meshes, report_samples
-    from train.eval.results import SAMPLES_FILE, read_rows
-    from train.report.page import ReportTable, curves_from_jsonl, pick_best_median_worst, write_report
 
     p = demo_paths(cfg)
     evaluations = records.get("evaluate", {})

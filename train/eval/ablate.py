@@ -22,6 +22,11 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+from hoi.io.atomic import atomic_write_json, atomic_write_text
+from train.eval.checkpoint import load_model
+from train.eval.evaluate import EvalConfig, evaluate, postopt_config
+from train.report.page import ReportTable, table_md, write_report
+
 __all__ = ["ROWS", "ablate", "ablate_main", "ablation_table", "format_ablation"]
 
 # name → (label, recipe, silhouette, overrides of the recipe's YAML)
@@ -43,7 +48,6 @@ def _cell(block: dict | None, align: str, part: str):
 
 def ablation_table(results: dict[str, dict], threshold: float = 0.3):
     """A :class:`train.report.page.ReportTable` of the rows' summaries (the last stage of each)."""
-    from train.report.page import ReportTable
 
     columns = ["row", "visible"] + [
         (("HOI aligned" if a == "hoi" else "w/o aligned"), "SMPL" if p == "human" else "Object")
@@ -69,7 +73,6 @@ def ablation_table(results: dict[str, dict], threshold: float = 0.3):
 
 def format_ablation(table) -> str:
     """The table as Markdown (the printed form)."""
-    from train.report.page import table_md
 
     return table_md(table)
 
@@ -83,9 +86,6 @@ def _check_rows(rows) -> None:
 def ablate(model, data, cfg, out: str | Path, *, overrides=(), rows=tuple(ROWS)) -> dict[str, dict]:
     """Run the ``rows`` (names of :data:`ROWS`) with the base :class:`train.eval.evaluate.EvalConfig` ``cfg``
     on ``data`` (a suite dataset); write the table files into ``out``; returns {row: summary}."""
-    from hoi.io.atomic import atomic_write_json, atomic_write_text
-    from train.eval.evaluate import evaluate, postopt_config
-    from train.report.page import write_report
 
     _check_rows(rows)
     out = Path(out)
@@ -120,8 +120,6 @@ def ablate_main(
 ) -> dict[str, dict]:
     """``invoke ablate``: load the checkpoint and run :func:`ablate` on a suite dataset (``suite:PATH`` or
     PATH); ``out`` defaults to ``<run>/eval/ablation``. Prints the table."""
-    from train.eval.checkpoint import load_model
-    from train.eval.evaluate import EvalConfig
 
     _check_rows(rows)
     model, run_cfg = load_model(checkpoint, device)

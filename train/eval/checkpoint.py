@@ -4,12 +4,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from hoi.instance import default_gender
+from train.fit.run import load_run_config
+from train.fit.trainer import load_checkpoint
+from train.model.stackflow import StackFlow
+
 __all__ = ["load_model", "model_only", "run_config"]
 
 
 def run_config(checkpoint: Path):
     """The run's ``config.yaml``, next to the checkpoint or one or two folders above it."""
-    from train.fit.run import load_run_config
 
     if not checkpoint.is_file():
         raise FileNotFoundError(f"--checkpoint {checkpoint} does not exist")
@@ -24,9 +28,6 @@ def run_config(checkpoint: Path):
 def load_model(checkpoint: str | Path, device: str = "cpu"):
     """(StackFlow, run config) from a trainer checkpoint: the run's ``config.yaml`` is looked up next to the
     checkpoint or one or two folders above it."""
-    from hoi.instance import default_gender
-    from train.fit.trainer import load_checkpoint
-    from train.model.stackflow import StackFlow
 
     checkpoint = Path(checkpoint)
     cfg = run_config(checkpoint)

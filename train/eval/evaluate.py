@@ -21,6 +21,7 @@ each hold the model once (:mod:`hoi.jobs.ray_pool`); the driver writes the rows,
 
 from __future__ import annotations
 
+import io
 import json
 import time
 from dataclasses import dataclass, field, replace
@@ -30,11 +31,19 @@ from typing import Literal
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
-from hoi.io.atomic import atomic_write_json
+from hoi.body.proxy import body_proxy
+from hoi.config import config_to_dict, load_config
+from hoi.datasets.masks import read_image
+from hoi.datasets.suite import SuiteDataset
+from hoi.instance import pose_body
+from hoi.io.atomic import atomic_write_bytes, atomic_write_json
 from hoi.io.bounds import read_json
-from hoi.jobs.ray_pool import PoolActor
+from hoi.jobs.failures import InstanceFailures
+from hoi.jobs.ray_pool import PoolActor, map_on_actors
 from hoi.metrics import hoi_chamfer
+from train.data.crop import box_center_size, crop_affine, normalise, warp_image
 from train.eval.checkpoint import load_model, model_only, run_config
 from train.eval.observations import Observations, SimulationConfig, real_observations, simulated_observations
 from train.eval.postopt import PostOptConfig, postoptimise
@@ -98,7 +107,6 @@ class EvalConfig:
 
 def postopt_config(recipe: str, silhouette: bool = False, overrides=()) -> PostOptConfig:
     """The recipe's YAML (``configs/eval/<recipe>.yaml``) + ``key=value`` overrides."""
-    from hoi.config import load_config
 
     path = CONFIG_DIR / f"{recipe}.yaml"
     if not path.is_file():
@@ -124,7 +132,6 @@ class EvalSample:
 
 
 def _crop_input(image: np.ndarray, box, K: np.ndarray, cfg: EvalConfig) -> dict:
-    from train.data.crop import box_center_size, crop_affine, normalise, warp_image
 
     center, size = box_center_size(box, cfg.crop_padding)
     A = crop_affine(center, size, 0.0, cfg.crop_size)
@@ -163,8 +170,6 @@ def suite_samples(dataset, body, object_names, cfg: EvalConfig, *, skip=frozense
 
 
 def _suite_sample(dataset, templates, key: str, view: int, body, object_names, cfg: EvalConfig) -> EvalSample:
-    from hoi.datasets.masks import read_image
-    from hoi.instance import pose_body
 
     ann = dataset.view(key, view)
     inst = ann.instance
@@ -229,7 +234,6 @@ def _object_vertices(params: dict, i: int, s: EvalSample) -> np.ndarray:
 
 def _check_same_settings(out: Path, cfg: EvalConfig, pcfg: PostOptConfig | None) -> None:
     """``OUT/eval_config.json`` records the settings; resuming with others would mix two evaluations."""
-    from hoi.config import config_to_dict
 
     settings = json.loads(json.dumps(config_to_dict(replace(cfg, postopt=pcfg, limit=None)), default=str))
     path = out / CONFIG_FILE
@@ -274,7 +278,6 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
     (an iterable of :class:`EvalSample`, ``data`` then ignored). Returns the summary (see module docstring);
     with ``out``, writes ``samples.jsonl`` (resumable) and ``summary.json``.
     """
-    from hoi.datasets.suite import SuiteDataset
 
     device = torch.device(cfg.device)
     model.to(device).eval()
@@ -319,7 +322,6 @@ class _EvalWorker:
     """What one Ray actor holds for its life: the model (with its body model) and the dataset."""
 
     def __init__(self, build_model, data: str, cfg: EvalConfig, pcfg, mesh_dir: str | None):
-        from hoi.datasets.suite import SuiteDataset
 
         self.cfg, self.pcfg = cfg, pcfg
         self.device = torch.device(cfg.device)
@@ -356,11 +358,6 @@ def evaluate_on_ray(
     summary; a batch that fails is reported by its sample ids and the others go on, then
     :class:`hoi.jobs.failures.InstanceFailures` is raised (``summary["failed"]``: sample id → error).
     """
-    from tqdm import tqdm
-
-    from hoi.datasets.suite import SuiteDataset
-    from hoi.jobs.failures import InstanceFailures
-    from hoi.jobs.ray_pool import map_on_actors
 
     out, data = Path(out), str(data)
     pcfg = _resolved_postopt(cfg)
@@ -400,9 +397,6 @@ def evaluate_on_ray(
 def _save_meshes(mesh_dir: Path, s: EvalSample, human, obj, body_faces, K) -> None:
     """The final stage's meshes (camera frame, float32), the object faces, K and the input image path:
     what the report needs to draw the sample without the model (~0.1–0.2 MB per sample, compressed)."""
-    import io
-
-    from hoi.io.atomic import atomic_write_bytes
 
     mesh_dir.mkdir(parents=True, exist_ok=True)
     faces = mesh_dir / "body_faces.npy"
@@ -424,7 +418,6 @@ def _silhouette_proxy(model, pcfg):
     mesh)."""
     if pcfg is None or not pcfg.silhouette or pcfg.silhouette_body_reduction == 0:
         return None
-    from hoi.body.proxy import body_proxy
 
     return body_proxy(model.body, pcfg.silhouette_body_reduction)
 

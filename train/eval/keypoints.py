@@ -70,7 +70,7 @@ class Body25Detector:
     """
 
     def __init__(self, *, min_detection_confidence: float = 0.5):
-        try:
+        try:  # lazy: mediapipe is a heavy optional dependency (the keypoint detector only)
             from mediapipe.python.solutions import pose as mp_pose
         except ImportError as err:
             raise ImportError(

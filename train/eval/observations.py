@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch import Tensor
@@ -33,6 +34,7 @@ from hoi.datasets.epropnp import read_epropnp
 from hoi.datasets.masks import read_image, read_mask
 from hoi.datasets.openpose import read_openpose
 from hoi.instance import sample_seed
+from render.exr import read_exr
 
 __all__ = [
     "GRID_SIZE",
@@ -307,7 +309,6 @@ def smooth_field(rng: np.random.Generator, size: int, cells: float, rms: float) 
     ``rms`` on each axis at every cell (its mean over the grid included: a smooth error is partly a constant
     offset). The noise is drawn on a grid padded by 3σ and cropped, so the edges are not reflections, and
     scaled by the kernel's own gain, not by the draw's, so one draw's RMS varies as a random field's does."""
-    import cv2
 
     pad = int(np.ceil(3 * cells))
     kernel = cv2.getGaussianKernel(2 * pad + 1, cells, cv2.CV_64F)
@@ -319,7 +320,6 @@ def smooth_field(rng: np.random.Generator, size: int, cells: float, rms: float) 
 
 def simulate_mask(mask: np.ndarray, cfg: SimulationConfig, rng: np.random.Generator) -> np.ndarray:
     """(H, W) bool → the same with pixels near the boundary flipped at random."""
-    import cv2
 
     if cfg.mask_boundary_px == 0 or cfg.mask_flip == 0:
         return mask.copy()
@@ -338,7 +338,6 @@ def simulated_observations(
     Parts switched off are None. The draws come from ``sample_seed(cfg.seed, "observations", key, view)``,
     so a sample's observations do not depend on the order or the batch it is evaluated in.
     """
-    from render.exr import read_exr
 
     ann = dataset.view(key, view)
     rng = np.random.default_rng(sample_seed(cfg.seed, "observations", key, int(view)))

@@ -44,6 +44,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Literal, get_args
 
+import cv2
 import numpy as np
 import torch
 from torch import Tensor
@@ -52,10 +53,12 @@ from torch.autograd.function import once_differentiable
 from hoi.body.base import BodyOutput
 from hoi.body.body25 import body25, body25_vertex_ids, sparse_keypoint_weights
 from hoi.body.evaluate import evaluate_body
+from hoi.body.proxy import body_proxy
+from hoi.datasets.masks import mask_bbox
 from hoi.object_pose import object_in_camera
 from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
 from hoi.rotations import matrix_to_rot6d, rot6d_to_matrix
-from render.silhouette import IntegratorName
+from render.silhouette import IntegratorName, SilhouetteConfig, SilhouetteRenderer
 from train.eval.observations import Observations
 from train.model.frozen_flow import FrozenFlow
 
@@ -330,9 +333,6 @@ def crop_camera(box, K: np.ndarray, resolution: int, padding: float) -> tuple[np
 
 def _mask_targets(obs: Observations, cfg: PostOptConfig) -> tuple[Tensor, Tensor]:
     """(B, 3, 3) crop intrinsics and (B, 2, R, R) cropped (person, object) masks for the silhouette term."""
-    import cv2
-
-    from hoi.datasets.masks import mask_bbox
 
     if obs.person_mask is None or obs.object_mask is None:
         raise ValueError("postopt.silhouette needs person_mask and object_mask observations; one is missing")
@@ -587,8 +587,6 @@ class _Silhouette:
     def __init__(
         self, model, obs: Observations, labels: Tensor, object_meshes: dict, cfg: PostOptConfig, proxy=None
     ):
-        from hoi.body.proxy import body_proxy
-        from render.silhouette import SilhouetteConfig, SilhouetteRenderer
 
         self.K, self.target = _mask_targets(obs, cfg)
         res = cfg.silhouette_resolution

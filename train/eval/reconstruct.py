@@ -27,10 +27,23 @@ scaled to the image size. Every input is read and checked before anything is wri
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
+
+from hoi.datasets.masks import find_mask, mask_bbox, read_image, read_mask
+from hoi.io.atomic import atomic_write_bytes, atomic_write_json
+from hoi.objects import DEFAULT_OBJECTS, load_object_mesh, make_default_object
+from train.data.crop import crop_affine, demo_box, normalise, warp_image
+from train.eval.checkpoint import load_model
+from train.eval.evaluate import postopt_config
+from train.eval.keypoints import detect_body25, write_openpose_json
+from train.eval.observations import real_observations
+from train.eval.postopt import postoptimise
+from train.report.page import encode_png, overlay_meshes, overlay_panel, write_report
 
 __all__ = ["BEHAVE_INTRINSICS", "default_intrinsics", "format_result", "reconstruct_main", "resolve_template"]
 
@@ -56,7 +69,6 @@ def resolve_template(model, object_name: str, template: str | Path | None = None
     its vertices at the latent's object-anchor indices must be the latent's anchors (within ``tol`` m).
     Raises KeyError for a name the model does not know, ValueError for a template that does not match.
     """
-    from hoi.objects import DEFAULT_OBJECTS, load_object_mesh, make_default_object
 
     names = list(model.object_names)
     if object_name not in names:
@@ -93,7 +105,6 @@ def resolve_template(model, object_name: str, template: str | Path | None = None
 
 def _read_inputs(image, person_mask, object_mask, keypoints, correspondences):
     """Decode the image and check every input file exists before the (slow) model load."""
-    from hoi.datasets.masks import find_mask, read_image
 
     image = Path(image)
     if not image.is_file():
@@ -113,8 +124,6 @@ def _read_inputs(image, person_mask, object_mask, keypoints, correspondences):
 
 
 def _detect(rgb: np.ndarray, person_mask, image) -> np.ndarray:
-    from hoi.datasets.masks import mask_bbox, read_mask
-    from train.eval.keypoints import detect_body25
 
     box = mask_bbox(read_mask(person_mask)) if person_mask is not None else None
     kp = detect_body25(np.ascontiguousarray(rgb[:, :, ::-1]), box=box)
@@ -125,7 +134,6 @@ def _detect(rgb: np.ndarray, person_mask, image) -> np.ndarray:
 
 def _crop_box(obs, image) -> tuple[float, float, float, float]:
     """xyxy box to crop: the masks' union, else the keypoints' box."""
-    from hoi.datasets.masks import mask_bbox
 
     masks = [m[0].numpy() > 0.5 for m in (obs.person_mask, obs.object_mask) if m is not None]
     if masks:
@@ -141,7 +149,6 @@ def _crop_box(obs, image) -> tuple[float, float, float, float]:
 
 
 def _network_input(rgb, box, K, label: int, run_cfg) -> dict:
-    from train.data.crop import crop_affine, demo_box, normalise, warp_image
 
     crop = run_cfg.data.crop
     (cx, cy), side = demo_box(box, CROP_PADDING)
@@ -160,9 +167,6 @@ def _network_input(rgb, box, K, label: int, run_cfg) -> dict:
 
 def _observations(K, rgb, image, keypoints, correspondences, person_mask, object_mask):
     """(:class:`train.eval.observations.Observations` (B = 1), the detected (25, 3) keypoints or None)."""
-    from dataclasses import replace
-
-    from train.eval.observations import real_observations
 
     height, width = rgb.shape[:2]
     detected = _detect(rgb, person_mask, image) if keypoints in (None, "detect") else None
@@ -199,8 +203,6 @@ def reconstruct_main(
     device: str = "cpu",
 ) -> dict:
     """Reconstruct one photo (module docstring); returns ``result.json``'s content."""
-    from train.eval.checkpoint import load_model
-    from train.eval.evaluate import postopt_config
 
     if recipe not in ("paper", "release", "none"):
         raise ValueError(f"--recipe must be paper, release or none, got {recipe!r}")
@@ -227,8 +229,6 @@ def reconstruct_main(
     seconds = {"inference": time.perf_counter() - t0, "postopt": 0.0, "silhouette": 0.0}
     steps = 0
     if pcfg is not None:
-        from train.eval.postopt import postoptimise
-
         res = postoptimise(
             model, batch, obs, pcfg, init=params, object_meshes={object_name: (tpl.vertices, tpl.faces)}
         )
@@ -267,9 +267,6 @@ def reconstruct_main(
 def _write_outputs(out: Path, rgb, K, meshes: dict, result: dict, detected) -> None:
     """``keypoints.json`` (when detected), ``overlay.png``, ``result.json`` and the report page in ``out``;
     meshes: name → (vertices (V, 3) camera frame, faces, RGB)."""
-    from hoi.io.atomic import atomic_write_bytes, atomic_write_json
-    from train.eval.keypoints import write_openpose_json
-    from train.report.page import encode_png, overlay_meshes, overlay_panel, write_report
 
     out.mkdir(parents=True, exist_ok=True)
     if detected is not None:
@@ -297,7 +294,6 @@ def _write_outputs(out: Path, rgb, K, meshes: dict, result: dict, detected) -> N
 
 def _small(rgb: np.ndarray, K: np.ndarray, max_side: int = 768) -> tuple[np.ndarray, np.ndarray]:
     """The image at most ``max_side`` px high for the report (and K to match)."""
-    import cv2
 
     s = min(1.0, max_side / rgb.shape[0])
     if s == 1.0:

@@ -20,14 +20,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
+from hoi.datasets.masks import read_image
 from hoi.io.bounds import read_json
+from train.eval.results import MESH_DIR, SAMPLES_FILE, SUMMARY_FILE, mesh_file, read_rows
 from train.report.page import (
     ReportTable,
     curves_from_jsonl,
     overlay_panel,
     pick_best_median_worst,
+    readme_table,
     write_report,
 )
 
@@ -59,7 +63,6 @@ def report_samples(rows: list[dict], stage: str | None = None) -> list[dict]:
 
 def eval_tables(rows: list[dict], *, model: str = "StackFLOW", threshold: float = 0.3) -> ReportTable:
     """The README-style table: one row per (visible filter, stage) with mean ± std cm of each metric."""
-    from train.report.page import readme_table
 
     table_rows = []
     for visible in (False, True):
@@ -76,7 +79,6 @@ def eval_tables(rows: list[dict], *, model: str = "StackFLOW", threshold: float 
 
 
 def _load_rows(path: Path) -> list[dict]:
-    from train.eval.results import read_rows
 
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no per-sample results (run `invoke evaluate` first)")
@@ -86,10 +88,6 @@ def _load_rows(path: Path) -> list[dict]:
 def overlays_and_meshes(eval_dir: Path, picks, max_side: int = 768) -> tuple[list[dict], dict]:
     """Overlay panels and meshes of the picked samples ([(label, report record)], e.g.
     :func:`train.report.page.pick_best_median_worst`) whose ``eval_dir/meshes/*.npz`` exist."""
-    import cv2
-
-    from hoi.datasets.masks import read_image
-    from train.eval.results import MESH_DIR, mesh_file
 
     mesh_dir = eval_dir / MESH_DIR
     faces_path = mesh_dir / "body_faces.npy"
@@ -125,7 +123,6 @@ def overlays_and_meshes(eval_dir: Path, picks, max_side: int = 768) -> tuple[lis
 
 def write_eval_report(eval_dir: str | Path, *, run_dir: str | Path | None = None) -> tuple[Path, Path]:
     """Write ``eval_dir/report.html`` and ``report.md`` (module docstring); returns their paths."""
-    from train.eval.results import SAMPLES_FILE, SUMMARY_FILE
 
     eval_dir = Path(eval_dir)
     rows = _load_rows(eval_dir / SAMPLES_FILE)

@@ -29,11 +29,17 @@ from typing import Annotated
 
 import torch
 
+from hoi.body import build_body_model
 from hoi.config import Check, ConfigError, PositiveInt, Seed, config_to_dict, load_config
+from hoi.datasets.suite import SuiteDataset
 from hoi.instance import HOIInstance, default_gender
+from hoi.io.atomic import atomic_write_json
 from hoi.latent import LatentSpace
 from hoi.latent_build import LatentBuildConfig, anchors_of, build_latent_space
+from hoi.objects import load_object_mesh
 from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
+from hoi.templates import TemplateLibrary
+from train.data.sample import suite_split
 
 __all__ = [
     "PcaConfig",
@@ -79,7 +85,6 @@ def _parse(spec: str) -> Path:
 
 def read_instances(root: Path) -> dict[str, HOIInstance]:
     """``{instance id: world-frame instance}`` of the finished instances of a suite dataset."""
-    from hoi.datasets.suite import SuiteDataset
 
     ds = SuiteDataset(root)
     return {key: ds.instance(key) for key in ds.instance_ids()}
@@ -87,7 +92,6 @@ def read_instances(root: Path) -> dict[str, HOIInstance]:
 
 def split_ids(root: Path, ids: list[str], *, seed: int, test_fraction: float) -> tuple[list, list, str]:
     """(train ids, held-out ids, how) by the trainer's rule (:mod:`train.data.sources`), both sorted."""
-    from train.data.sample import suite_split
 
     train, _ = suite_split(root, ids, "train", seed, test_fraction)
     test, note = suite_split(root, ids, "test", seed, test_fraction)
@@ -100,14 +104,11 @@ def split_ids(root: Path, ids: list[str], *, seed: int, test_fraction: float) ->
 
 def _templates(cfg: PcaConfig, root: Path, names: list[str]) -> dict:
     if cfg.templates is not None:
-        from hoi.objects import load_object_mesh
-
         if not Path(cfg.templates).is_dir():
             raise ValueError(
                 f"templates: {cfg.templates} is not a folder; give a folder of <object>.ply files"
             )
         return {n: load_object_mesh(Path(cfg.templates) / f"{n}.ply", name=n) for n in names}
-    from hoi.templates import TemplateLibrary
 
     return TemplateLibrary.load(root).subset(names)
 
@@ -155,8 +156,6 @@ def heldout_errors(
 def run_pca(cfg: PcaConfig) -> dict:
     """Fit on the training instances, save the latent space, measure the held-out error; returns the report
     (also written as JSON next to the latent file)."""
-    from hoi.body import build_body_model
-    from hoi.io.atomic import atomic_write_json
 
     root = _parse(cfg.data)
     out = _latent_path(cfg, root)

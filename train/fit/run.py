@@ -15,15 +15,20 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from hoi.config import ConfigError, load_config
+from hoi.instance import default_gender
+from hoi.metrics import hoi_chamfer
 from hoi.object_pose import object_in_camera
-from train.data.dataset import DataConfig
+from hoi.objects import make_default_object
+from train.data.dataset import DataConfig, TrainDataset, sources_from_cli, worker_init
 from train.fit.losses import LossConfig
 from train.fit.run_dir import RunDir
 from train.fit.trainer import FitResult, Trainer, TrainerConfig
 from train.model.network import ModelConfig
+from train.model.stackflow import StackFlow
 
 __all__ = [
     "DEFAULT_RUNS",
@@ -55,7 +60,6 @@ class TrainRunConfig:
 def parse_data_specs(specs: Sequence[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """``[ROLE=]kind:PATH`` entries → (real, augmented) source lists, by the data module's rule
     (:func:`train.data.dataset.sources_from_cli`); a bad role or kind is a :class:`ConfigError`."""
-    from train.data.dataset import sources_from_cli
 
     try:
         roles = sources_from_cli(specs)
@@ -82,9 +86,6 @@ def _rank() -> int:
 def build_run(cfg: TrainRunConfig):
     """(model, train set, validation set or None, mix) for a run config. The model is initialised from
     ``trainer.seed`` (identical on every rank)."""
-    from hoi.instance import default_gender
-    from train.data.dataset import TrainDataset
-    from train.model.stackflow import StackFlow
 
     if cfg.latent is None:
         raise ConfigError(
@@ -119,10 +120,6 @@ def chamfer_metrics(dataset, *, samples: int = 2000, seed: int = 7):
 
     ``dataset`` supplies the object meshes (its sources' template libraries; procedural ones otherwise).
     """
-    import numpy as np
-
-    from hoi.metrics import hoi_chamfer
-    from hoi.objects import make_default_object
 
     libraries = [lib for lib in getattr(dataset, "template_libraries", {}).values() if lib is not None]
     cache: dict = {}
@@ -188,7 +185,6 @@ def train_main(
     if run is None:
         run = DEFAULT_RUNS / (Path(config_path).stem if config_path is not None else "default")
     cfg = replace(cfg, out=run)
-    from train.data.dataset import worker_init
 
     model, train_set, val_set, mix = build_run(cfg)
     trainer = Trainer(

@@ -24,6 +24,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import torch
 import yaml
 
 from hoi.io.atomic import atomic_write_json, atomic_write_text
@@ -91,8 +92,6 @@ def environment() -> dict[str, Any]:
         "git_dirty": _git_dirty(Path(__file__).resolve().parent),
     }
     try:
-        import torch
-
         env["cuda"] = torch.version.cuda
         env["devices"] = (
             [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]

@@ -42,6 +42,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, Sampler
+from tqdm.auto import tqdm
 
 from hoi.config import config_from_dict, config_to_dict
 from hoi.instance import sample_seed
@@ -776,7 +777,6 @@ class Trainer:
     def _progress_bar(self, total: int):
         if not (self.config.progress and self.is_main):
             return None
-        from tqdm.auto import tqdm
 
         return tqdm(
             total=self._batches_per_epoch,

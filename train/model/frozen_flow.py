@@ -37,6 +37,8 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from train.model.flows import ActNorm, AdditiveCoupling, LULinear
+
 __all__ = ["FrozenFlow"]
 
 
@@ -104,7 +106,6 @@ def _inverse_affine(layer) -> tuple[Tensor, Tensor]:
     """The inverse of an ActNorm or LULinear as a row-vector affine map ``z ↦ z A + c``: A (D, D), c (1, D),
     float64. ActNorm: ``(y − shift) e^{−s}``; LU: ``(y − b) W⁻ᵀ`` with ``W = L U``, inverted from its
     triangular factors."""
-    from train.model.flows import ActNorm
 
     if isinstance(layer, ActNorm):
         scale = torch.exp(-layer.log_scale.double())
@@ -199,7 +200,6 @@ class FrozenFlow:
             self.fast = False
 
     def _build(self) -> None:
-        from train.model.flows import ActNorm, AdditiveCoupling, LULinear
 
         self.steps: list[tuple[str, object, tuple]] = []  # (kind, layer, its constants), in from_noise order
         thetas = []

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from hoi.io.atomic import atomic_write_bytes, atomic_write_text
@@ -207,10 +208,10 @@ def curves_from_jsonl(path: str | Path, *, raw: bool = False) -> dict[str, list[
 
 
 def _pyplot():
-    import matplotlib
+    import matplotlib  # lazy: matplotlib takes seconds to import; only the report's plots need it
 
     matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib takes seconds to import; only the report's plots need it
 
     return plt
 
@@ -285,7 +286,6 @@ def _curve_figure(curves: Curves | Mapping[str, Curves]) -> bytes | None:
 
 def encode_png(image: np.ndarray) -> bytes:
     """(H, W, 3) uint8 RGB → PNG bytes."""
-    import cv2
 
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:

@@ -19,6 +19,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 import trimesh
+from trimesh import resources, util
 
 __all__ = ["Mesh", "overlay_meshes", "overlay_panel", "side_view", "three_viewer_html", "to_trimesh"]
 
@@ -178,7 +179,6 @@ _REQUIRED = ("THREE.WebGLRenderer", "THREE.TrackballControls", "THREE.GLTFLoader
 @functools.cache
 def three_js_library() -> str:
     """three.js (with TrackballControls and GLTFLoader) as inlined in trimesh's installed viewer template."""
-    from trimesh import resources, util
 
     archive = util.decompress(resources.get_bytes("templates/viewer.zip"), file_type="zip")
     template = archive["viewer.html.template"].read().decode("utf-8")
