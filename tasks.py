@@ -351,7 +351,7 @@ def train(c, config=None, data=None, out=None, resume=False, set_=None):
     help={
         "checkpoint": "a training checkpoint (RUN_DIR/checkpoints/best.pt or last.pt)",
         "data": "the test set: suite:DIR (a dataset written by `invoke render`)",
-        "recipe": "post-optimisation: paper (spec §7.2) | release (spec §7.1) | none (network mode only)",
+        "recipe": "post-optimisation: paper (docs/method.md §7.2) | release (docs/method.md §7.1) | none (network mode only)",
         "silhouette": "add the Mitsuba silhouette term in the late stage",
         "observations": "simulated (from the rendered ground truth, seeded) | real (files beside the images)",
         "limit": "evaluate at most this many samples",

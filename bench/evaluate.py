@@ -1,4 +1,4 @@
-"""Evaluate suite (``invoke bench --suite evaluate``): the post-optimisation's speed, as ratios (issue 9).
+"""Evaluate suite (``invoke bench --suite evaluate``): the post-optimisation's speed, as ratios.
 
 Inputs are synthetic and seeded, written once by :func:`case_prepare`: a StackFLOW with the release's
 network sizes (ResNet-50, flows 1024 × 4 × 2; random weights) on the anny body and a latent space of the

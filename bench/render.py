@@ -152,7 +152,7 @@ def case_ray_local(resolution: int, workers: int, views: int) -> dict:
 
 def _ray_local_vs(baseline: dict, views: int) -> dict:
     """``ray_local_w2`` (256 px, 2 workers) and its images/s over ``baseline``'s, from the same bench run
-    (issue 11: within 25 % of ``raster_256_w2``, i.e. ``vs_raster_256_w2`` ≥ 0.75)."""
+    (the goal: within 25 % of ``raster_256_w2``, i.e. ``vs_raster_256_w2`` ≥ 0.75)."""
     case = run_isolated("bench.render:case_ray_local", 256, 2, views)
     return {**case, "vs_raster_256_w2": case["images_per_s"] / baseline["images_per_s"]}
 
@@ -180,7 +180,7 @@ def run_render(*, quick: bool = False) -> dict:
     res["raster_512_w1"] = run_isolated("bench.render:case_raster", 512, 1, views)
     res["raster_raw_256"] = run_isolated("bench.render:case_raster_raw", 256, views)
     res["raster_256_w1_breakdown"] = run_isolated("bench.render:case_raster_breakdown", 256, views)
-    # Images per second of the full renderer over plain colour + depth passes per second (issue 11 §3: goal
+    # Images per second of the full renderer over plain colour + depth passes per second (goal
     # >= 0.5). The breakdown case's `efficiency` is the same ratio from interleaved timings in one process.
     res["raster_efficiency"] = {
         "efficiency": res["raster_256_w1"]["images_per_s"] / res["raster_raw_256"]["passes_per_s"],

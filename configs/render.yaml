@@ -1,6 +1,6 @@
 # invoke render defaults (render.config.RenderConfig). Flags and key=value overrides win.
-# Follows the paper for the view count (12 virtual views per instance, spec §10); intrinsics are the
-# Kinect ones of the official augmented data (spec §9.9), scaled to the resolution.
+# Follows the paper for the view count (12 virtual views per instance, docs/method.md §10); intrinsics are the
+# Kinect ones of the official augmented data (docs/method.md §9.9), scaled to the resolution.
 source: synthetic
 out: out/render
 body: anny

@@ -1,4 +1,4 @@
-"""Anchor sampling (spec §2): body anchors per part, object anchors evenly over the surface.
+"""Anchor sampling (docs/method.md §2): body anchors per part, object anchors evenly over the surface.
 
 * Body: for each of the 22 parts in SMPL joint order, ``per_part`` vertices of that part drawn **with
   replacement** (duplicates possible, as in the official code), flattened part-major.

@@ -1,7 +1,7 @@
 """Plain dense reference of the offset latent space, for tests and benchmarks only.
 
 It materialises the (N, 3·m·n) offsets and runs ``sklearn.decomposition.PCA`` on them, as the
-official ``extract_pca.py`` does (spec §3). Memory grows as N·m·n: never use it in the pipeline.
+official ``extract_pca.py`` does (docs/method.md §3). Memory grows as N·m·n: never use it in the pipeline.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The HOI instance (spec §1) and how it composes into a frame.
+"""The HOI instance (docs/method.md §1) and how it composes into a frame.
 
 An instance holds the body model name, shape, pose (22 rotations: [0] the global orientation
 ``R_hoi``, [1:] the 21 body joints), the pelvis position ``t_hoi``, the object name and the object
@@ -123,7 +123,7 @@ class HOIInstance:
 
 
 def relative_object_pose(R_hoi, t_hoi, R_obj, t_obj) -> tuple[np.ndarray, np.ndarray]:
-    """GT relative pose (spec §1): ``R_rel = R_hoiᵀ R_obj``, ``t_rel = R_hoiᵀ (t_obj − t_hoi)``."""
+    """GT relative pose (docs/method.md §1): ``R_rel = R_hoiᵀ R_obj``, ``t_rel = R_hoiᵀ (t_obj − t_hoi)``."""
     R_hoi = np.asarray(R_hoi)
     return R_hoi.T @ np.asarray(R_obj), R_hoi.T @ (np.asarray(t_obj) - np.asarray(t_hoi))
 
@@ -143,7 +143,7 @@ def sample_seed(global_seed: int, *keys: int | str) -> int:
 def default_gender(body_model: str, gender: str | None = None) -> str:
     """The body-model gender used when none is given: male SMPL-H (as StackFLOW does), neutral otherwise.
 
-    The one place this rule lives (spec §1; the official augmented data also treats gender as male).
+    The one place this rule lives (docs/method.md §1; the official augmented data also treats gender as male).
     """
     if gender is not None:
         return gender
@@ -191,7 +191,7 @@ def instance_from_annotation(
 
     The first 22 joints of ``ann.pose`` become rotation matrices; ``t_hoi = J0(β) + transl`` (smplx
     semantics: the model rotates about the rest pelvis); the object pose is made relative to the pelvis
-    frame (spec §1). The gender is the annotation's.
+    frame (docs/method.md §1). The gender is the annotation's.
     """
 
     pose_aa = torch.tensor(np.array(ann.pose, dtype=np.float64).reshape(-1, 3)[:22])

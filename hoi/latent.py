@@ -1,4 +1,4 @@
-"""The HO-offset latent space γ (spec §3), fitted, stored and used in anchor space.
+"""The HO-offset latent space γ (docs/method.md §3), fitted, stored and used in anchor space.
 
 StackFLOW runs PCA on the 3·m·n-dimensional offset vectors ``x = D y`` (135,168 numbers at 704 × 64).
 Every offset vector lies in the range of ``D``, so the PCA is solved exactly in the 3(m + n)-dim
@@ -20,9 +20,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import safetensors.torch
 import torch
 from safetensors import safe_open
-from safetensors.torch import save_file
 from scipy.linalg.blas import dsymv, dsyrk
 from scipy.sparse.linalg import LinearOperator, eigsh
 from threadpoolctl import threadpool_limits
@@ -240,7 +240,7 @@ class LatentSpace:
         }
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp:  # fsynced, renamed; a failure leaves no temporary file
-            save_file(tensors, str(tmp), metadata=header)
+            safetensors.torch.save_file(tensors, str(tmp), metadata=header)
 
     @classmethod
     def load(cls, path: str | Path) -> LatentSpace:

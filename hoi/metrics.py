@@ -1,10 +1,10 @@
-"""Evaluation metrics (spec §8): Chamfer distance with and without HOI alignment.
+"""Evaluation metrics (docs/method.md §8): Chamfer distance with and without HOI alignment.
 
 Per mesh: 10,000 area-uniform surface samples (trimesh), the **sum** of the two directional mean
 nearest-neighbour distances (not squared), in metres; reported here in **cm**. "HOI aligned" fits one
 similarity Procrustes from the reconstruction to the GT on the concatenated human + object vertices
 (falling back to the human vertices when the counts differ) and applies it to both meshes.
-Sampling is seeded per call, unlike the official code (spec §13).
+Sampling is seeded per call, unlike the official code (docs/method.md §13).
 """
 
 from __future__ import annotations

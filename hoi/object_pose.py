@@ -1,7 +1,7 @@
-"""Closed-form object pose (R_rel, t_rel) from offsets (spec §4, "decode_object_RT").
+"""Closed-form object pose (R_rel, t_rel) from offsets (docs/method.md §4, "decode_object_RT").
 
 Every body anchor i proposes ``P_ij = h_i + d_ij`` for object anchor j. Kabsch on all m·n pairs with
-uniform weights equals Kabsch on the n per-anchor means ``P̄_j = mean_i P_ij`` (spec §4.4). With a
+uniform weights equals Kabsch on the n per-anchor means ``P̄_j = mean_i P_ij`` (docs/method.md §4.4). With a
 factored decode ``d̂_ij = ô_j − ĥ_i`` this mean is ``h̄ − mean(ĥ) + ô_j``: n pairs, no m·n tensor.
 """
 
@@ -43,7 +43,7 @@ def object_pose_from_offsets(h: Tensor, d: Tensor, q: Tensor) -> tuple[Tensor, T
 def object_pose(
     latent: LatentSpace, gamma: Tensor, labels: Tensor, h: Tensor, *, y_hat: Tensor | None = None
 ) -> tuple[Tensor, Tensor]:
-    """Closed-form (R_rel (B, 3, 3), t_rel (B, 3)) from γ (B, k) and the body anchors h (B, m, 3) (spec §4).
+    """Closed-form (R_rel (B, 3, 3), t_rel (B, 3)) from γ (B, k) and the body anchors h (B, m, 3) (docs/method.md §4).
 
     ``y_hat``: ``latent.decode(gamma, labels)`` (B, m + n, 3) if the caller has it already. Non-finite inputs
     give NaN outputs instead of an SVD error.

@@ -1,11 +1,11 @@
 """Object templates: procedural defaults that resemble BEHAVE's objects, and user meshes.
 
-Every template is mean-centred on load (spec §0): ``vertices ← vertices − mean(vertices)``, and all
+Every template is mean-centred on load (docs/method.md §0): ``vertices ← vertices − mean(vertices)``, and all
 object poses refer to the centred copy. ``offset`` keeps the removed mean so that a BEHAVE-style fit
 (which acts on the centred template) can be related back to the file on disk.
 
 The defaults are built from trimesh primitives, unioned with manifold3d so they are watertight, and
-subdivided to edges of at most ``max_edge`` metres so that vertex-indexed anchors (spec §2: the first
+subdivided to edges of at most ``max_edge`` metres so that vertex-indexed anchors (docs/method.md §2: the first
 vertex of each sampled face) are spread over the surface, as on BEHAVE's ~500-vertex scans.
 """
 
@@ -62,7 +62,7 @@ def load_object_mesh(path: str | Path, name: str | None = None) -> ObjectTemplat
     if path.suffix.lower() == ".obj":
         _check_obj_vertices(path)
     try:
-        # process=False: keep vertex order and duplicates, since anchors are vertex indices (spec §1.10).
+        # process=False: keep vertex order and duplicates, since anchors are vertex indices (docs/method.md §1.10).
         mesh = trimesh.load(str(path), force="mesh", process=False)
     except Exception as err:
         raise ValueError(f"{path}: cannot read mesh ({type(err).__name__}: {err})") from err

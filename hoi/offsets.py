@@ -1,7 +1,7 @@
 """Human–object offsets in factored form.
 
 The offsets of one instance are ``d_ij = o_j − h_i`` for ``m`` body anchors ``h`` and ``n`` object
-anchors ``o`` (spec §3, layout ``[i][j][xyz]``). Stacking the anchors as ``y = (h, o)`` of shape
+anchors ``o`` (docs/method.md §3, layout ``[i][j][xyz]``). Stacking the anchors as ``y = (h, o)`` of shape
 ``(m + n, 3)``, the offset vector is ``x = D y`` for a fixed difference operator ``D`` that acts on
 each coordinate alike. Its Gram matrix ``G = DᵀD`` has a closed form,
 

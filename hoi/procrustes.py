@@ -1,6 +1,6 @@
 """Closed-form rigid (Kabsch) and similarity (Umeyama) alignment, batched and differentiable.
 
-Solved in float64 (spec §4: the 3×3 SVD is ill-conditioned in float32) and cast back. Torch has a
+Solved in float64 (docs/method.md §4: the 3×3 SVD is ill-conditioned in float32) and cast back. Torch has a
 batched differentiable SVD; no library offers a weighted, batched, reflection-safe Kabsch with
 autograd, so the few lines live here.
 """

@@ -1,6 +1,6 @@
 """Rotation conversions, all through roma.
 
-6D ("rot6d") follows the official StackFLOW / pytorch3d convention (spec §0): the six numbers are
+6D ("rot6d") follows the official StackFLOW / pytorch3d convention (docs/method.md §0): the six numbers are
 the **first two rows** of the matrix, ``[R00 R01 R02 R10 R11 R12]``, and decoding Gram–Schmidt
 orthonormalises those rows. roma's ``special_gramschmidt`` works on columns, hence the transposes.
 Rotation matrices act on column vectors (``x' = R x``).

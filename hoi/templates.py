@@ -5,7 +5,7 @@ A template is either **procedural** (built by name, :func:`hoi.objects.make_defa
 stored with a rendered dataset as ``templates.json``, and user meshes are copied into the dataset's
 ``templates/`` folder, so the dataset is self-contained: a later reader (``--source dataset``, ``invoke
 latent``, the trainer, the evaluator) gets the same vertices in the same order — which matters, since
-anchors are vertex indices (spec §2).
+anchors are vertex indices (docs/method.md §2).
 
 ``templates.json``::
 

@@ -1,4 +1,4 @@
-"""Kinect intrinsics and free-viewport camera sampling around a human-object pair (spec §0, §9.9, §10).
+"""Kinect intrinsics and free-viewport camera sampling around a human-object pair (docs/method.md §0, §9.9, §10).
 
 World frame: metres, y up. A view is given by :class:`ViewParams` (azimuth, elevation, fill fraction,
 look-at offset, roll); :func:`camera_from_params` turns it into an OpenCV :class:`~render.scene.Camera`

@@ -1,4 +1,6 @@
-"""The settings of one ``invoke render`` run (:class:`RenderConfig`), saved as ``config.yaml`` in its output folder."""
+"""The settings of one ``invoke render`` run (:class:`RenderConfig`), saved as ``config.yaml`` in its output
+folder; ``configs/render.yaml`` holds the defaults.
+"""
 
 from __future__ import annotations
 
@@ -25,7 +27,9 @@ class RenderConfig:
     split: str | None = None  # behave: 'train' / 'test' / None (all)
     body: Literal["anny", "smplh", "smplx"] = "anny"
     body_model_dir: Path | None = None  # folder with the SMPL-H / SMPL-X .npz model files
-    gender: Literal["neutral", "male", "female"] | None = None  # None: male SMPL-H, neutral SMPL-X (spec §1)
+    gender: Literal["neutral", "male", "female"] | None = (
+        None  # None: male SMPL-H, neutral SMPL-X (docs/method.md §1)
+    )
     # synthetic: this many (None = 8); dataset / behave / intercap: at most this many (None = all of them)
     instances: PositiveInt | None = None
     first_instance: NonNegativeInt = 0  # synthetic: ids start here (a disjoint set: --set first_instance=N)

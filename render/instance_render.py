@@ -1,4 +1,10 @@
-"""One instance at a time: source → scene → render → write (:class:`InstanceRenderer`), in this process, a worker pool or a Ray actor."""
+"""One instance at a time: source → scene → render → write (:class:`InstanceRenderer`).
+
+The same renderer runs in this process, in each worker of a spawn pool (:func:`init_worker`,
+:func:`run_one`) or on a Ray actor (:class:`RenderActor`, :func:`render_on_ray`); each instance's
+randomness comes from (seed, instance id[, view]), so where it runs changes no byte. Files go into a
+hidden temporary folder that is renamed into place when the instance is complete.
+"""
 
 from __future__ import annotations
 
@@ -371,7 +377,7 @@ def write_view(folder: Path, name: str, out: RenderOutput, params: dict, cfg: Re
 
 
 def write_official(out_dir: Path, inst: HOIInstance, views: list[_View]) -> None:
-    """Mirror into StackFLOW's augmented layout (spec §10): rendered_images/<seq>/<frame>/<avatar>/k??_*,
+    """Mirror into StackFLOW's augmented layout (docs/method.md §10): rendered_images/<seq>/<frame>/<avatar>/k??_*,
     from the views held in memory.
 
     ``smplh_params.pose`` is 24×3 axis-angle (22 joints + 2 zero hand joints) and ``transl`` is the

@@ -19,7 +19,8 @@ stops, naming the keys. An instance whose views were all dropped is not recorded
 The file layout is :mod:`hoi.datasets.suite` (names, manifest, ``instance.json``, ``params.json``), the
 object meshes are :mod:`hoi.templates` (stored with the dataset). Instance ids are checked to be plain
 names, and every path deleted or replaced is checked to lie inside ``--out``.
-:class:`InstanceRenderer` renders one instance at a time (benches and tests drive it directly).
+This module drives the run; :class:`render.instance_render.InstanceRenderer` renders one instance at a time
+(benches and tests drive it directly), :mod:`render.run_folder` keeps the folder's bookkeeping.
 """
 
 from __future__ import annotations

@@ -1,4 +1,6 @@
-"""A render run's folder: the settings fingerprint that decides its bytes, resume checks, the manifest and the summary."""
+"""A render run's folder: the settings that decide its bytes (:func:`fingerprint`, ``run.json``), the checks
+a resume must pass, the manifest, the contact sheet and the run's summary.
+"""
 
 from __future__ import annotations
 

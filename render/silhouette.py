@@ -23,7 +23,7 @@ backward runs*, so wrapping it with ``dr.wrap`` gives wrong gradients once the s
 (the next batch element, a second call) before ``loss.backward()``. :class:`_SilhouetteFunction` keeps
 the vertices of every call and sets them again in its backward pass.
 
-Cost (issue 9, measured in README): per element and call, the acceleration structure that Mitsuba
+Cost (measured in docs/benchmarks.md): per element and call, the acceleration structure that Mitsuba
 rebuilds whenever vertices change (Embree, high quality; linear in triangles, ~2 µs each on one core, so batching
 elements into one scene would not make it cheaper), the ray-tracing kernels, and the Python tracing of
 the integrator (kernels themselves come from Dr.Jit's cache). Five measures cut it: only the
@@ -71,7 +71,7 @@ class SilhouetteConfig:
     ``spp`` is the primal's samples per pixel (the covered fractions); ``spp_grad`` the gradient pass's
     silhouette-edge samples per pixel (None = ``spp``). The gradient pass samples points on the meshes'
     silhouette edges only, so far fewer of them than primal samples give a good gradient (measured in
-    tests/test_silhouette.py and README, issue 9). ``integrator``: ``emission_projective`` (ours, the
+    tests/test_silhouette.py and docs/benchmarks.md). ``integrator``: ``emission_projective`` (ours, the
     fastest), or Mitsuba's ``direct_projective`` or ``prb_projective`` (at depth 1); all three render the
     same image and gradient.
     """
@@ -206,7 +206,7 @@ def _register_emission_integrator() -> str:
     ``sample`` is one ray cast and one emitter lookup. ``prb_projective`` at ``max_depth`` 1 computes the
     same values (bit for bit, tests/test_silhouette.py), but it traces a symbolic loop with BSDF and emitter
     sampling. At depth 1 that work is masked off, yet an LLVM kernel still runs it for every lane, and its
-    Python tracing is repeated per element and step (its cost: README, issue 9). Only the primal and the
+    Python tracing is repeated per element and step (its cost: docs/benchmarks.md). Only the primal and the
     primarily visible silhouette are implemented, the two that :class:`SilhouetteRenderer` uses
     (``sppc = sppi = 0``).
     """

@@ -1,6 +1,6 @@
-"""Fabricated BEHAVE and InterCap roots that copy the real on-disk layout (spec datasets.md §5).
+"""Fabricated BEHAVE and InterCap roots that copy the real on-disk layout (spec docs/datasets.md §5).
 
-Nothing here is dataset content: numbers are the public, real-like constants that the spec quotes (camera
+Nothing here is dataset content: numbers are the public, real-like constants that docs/datasets.md quotes (camera
 extrinsics of one BEHAVE date, one SMPL-H fit, InterCap camera 2, …) and the meshes are tiny cones placed
 away from the origin, so that a reader which forgets to centre a template, or centres it on the bounding
 box instead of the vertex mean, gives visibly wrong poses.
@@ -25,7 +25,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 # ---------------------------------------------------------------------------------------------------------
-# BEHAVE constants (datasets.md §1, §5.1)
+# BEHAVE constants (docs/datasets.md §1, §5.1)
 
 BEHAVE_SEQUENCE = "Date03_Sub03_chairwood_sit"
 BEHAVE_FRAMES = ("t0003.000", "t0004.000")
@@ -77,7 +77,7 @@ def _ry(deg: float) -> np.ndarray:
     return Rotation.from_euler("y", deg, degrees=True).as_matrix()
 
 
-# camera k → world (config.json), ProciGen's BEHAVE date rounded (datasets.md §1.7); k1 = world.
+# camera k → world (config.json), ProciGen's BEHAVE date rounded (docs/datasets.md §1.7); k1 = world.
 BEHAVE_EXTRINSICS: dict[int, tuple[np.ndarray, np.ndarray]] = {
     0: (_ry(-96.0), np.array([2.403, 0.001, 2.338])),
     1: (np.eye(3), np.zeros(3)),
@@ -130,7 +130,7 @@ BEHAVE_PERSON_BOX = behave_person_box(1)
 BEHAVE_OBJECT_BOX = behave_object_box(1)
 
 # ---------------------------------------------------------------------------------------------------------
-# InterCap constants (datasets.md §2, §5.3)
+# InterCap constants (docs/datasets.md §2, §5.3)
 
 INTERCAP_SEQUENCE = "01_01_0"
 INTERCAP_FRAMES = ("00000", "00001")
@@ -497,7 +497,7 @@ def _behave_stackflow(root: Path, seq: str, frame: str) -> None:
 
 
 def write_behave_fixture(root: Path, *, variants: set[str] | frozenset[str] = frozenset()) -> Path:
-    """Write a BEHAVE root at ``root`` (datasets.md §5.1; one sequence, 2 frames, 4 Kinects) and return it.
+    """Write a BEHAVE root at ``root`` (docs/datasets.md §5.1; one sequence, 2 frames, 4 Kinects) and return it.
 
     ``variants`` ⊆ :data:`BEHAVE_VARIANTS` adds the robustness cases of §5.1.8 and the add-ons of §5.2/§5.4.
     """
@@ -597,7 +597,7 @@ def intercap_res2_transl() -> np.ndarray:
 
 
 def write_intercap_fixture(root: Path, *, variants: set[str] | frozenset[str] = frozenset()) -> Path:
-    """Write an InterCap root at ``root`` (datasets.md §5.3; sequence 01_01_0, 2 frames, 6 cameras).
+    """Write an InterCap root at ``root`` (docs/datasets.md §5.3; sequence 01_01_0, 2 frames, 6 cameras).
 
     ``variants`` ⊆ :data:`INTERCAP_VARIANTS` (container variants of ``res_2``/``res.pkl``, StackFLOW files).
     """

@@ -1,4 +1,4 @@
-"""A catalogue of bad inputs (issue 7): each gets a one-line error naming the file or key, and leaves nothing.
+"""A catalogue of bad inputs: each gets a one-line error naming the file or key, and leaves nothing.
 
 Every case builds its bad input in a fresh folder, snapshots the whole tree, runs, and checks:
 * the exit status (2, for a task) or the exception type (for a library call);

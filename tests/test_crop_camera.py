@@ -1,4 +1,4 @@
-"""The crop camera (spec §5.3, §15.3), the crop warp and its targets (§5.1, §6.1), the demo crop (§15.4)."""
+"""The crop camera (docs/method.md §5.3, §15.3), the crop warp and its targets (§5.1, §6.1), the demo crop (§15.4)."""
 
 from __future__ import annotations
 
@@ -85,7 +85,7 @@ def test_project_local_puts_pelvis_at_tx_ty():
     assert torch.allclose((full - center) / size[:, None], cam[:, 1:], atol=1e-9, rtol=0)
 
 
-# --- the crop numbers of the reference demo (spec §15.4) ------------------------------------------------------
+# --- the crop numbers of the reference demo (docs/method.md §15.4) ------------------------------------------------------
 
 
 @needs_reference_demo
@@ -176,7 +176,7 @@ def test_image_content_follows_the_points_and_turns_by_minus_rot():
 
 
 def test_rotated_pelvis_is_the_warped_pelvis():
-    """t' (spec §6.1) gives, through the camera formula, the crop position of the warped pelvis."""
+    """t' (docs/method.md §6.1) gives, through the camera formula, the crop position of the warped pelvis."""
     K, pelvis, rel, R0 = _scene()
     crop = CropParams(np.array([1150.0, 700.0]), 640.0, -17.0)
     _, _, t_rot = rotate_targets(R0, rel, pelvis, K, crop)
@@ -210,7 +210,7 @@ def test_rotated_joints_through_local_camera_match_warped_joints():
     """Rotation consistency (rot ≠ 0): R_z(−rot) on the 3-D joints ≈ the image rotation of the crop.
 
     Exact (1e-9) where the local camera is exact: box side = S, box centre = principal point, fx = fy.
-    Otherwise the local camera is an approximation (spec §5.3: its depth is the true depth × box/S, the
+    Otherwise the local camera is an approximation (docs/method.md §5.3: its depth is the true depth × box/S, the
     crop is off-axis, fx ≠ fy), already at rot = 0: for a body of ±0.5 m × ±0.5 m × ±0.15 m at 3 m in a
     640 px box it is ~0.02 crop units. The rotation must add nothing to it beyond second order
     (tolerance: 25 % of the rot = 0 error, plus 1e-3), while the wrong rotation sign is ≥ 5× off.

@@ -1,4 +1,4 @@
-"""Dataset readers on the reference-demo files and on fabricated BEHAVE / InterCap roots (datasets.md §5).
+"""Dataset readers on the reference-demo files and on fabricated BEHAVE / InterCap roots (docs/datasets.md §5).
 
 Truths used: numbers measured on the reference demo (shared/reference-demo/README.md), the constants the
 fixture writer put on disk (tests/dataset_fixtures.py), meshes the fixture posed independently

@@ -1,4 +1,4 @@
-"""Latent space built from HOI instances on the anny body: a PCA + Kabsch round trip (spec §15.1)."""
+"""Latent space built from HOI instances on the anny body: a PCA + Kabsch round trip (docs/method.md §15.1)."""
 
 from __future__ import annotations
 

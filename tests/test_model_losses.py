@@ -1,4 +1,4 @@
-"""StackFLOW model and losses (spec §5, §6.2): GT-consistent predictions cost nothing, the offset losses match
+"""StackFLOW model and losses (docs/method.md §5, §6.2): GT-consistent predictions cost nothing, the offset losses match
 dense references, object reprojection matches a hand computation, gradients reach every parameter and (by
 finite differences) the body-model input through the Kabsch, and the file-loading errors are clear."""
 

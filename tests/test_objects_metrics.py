@@ -48,7 +48,7 @@ def test_reference_basketball_ply_loads_and_centres():
     raw = trimesh.load(str(path), process=False)
     obj = load_object_mesh(path)
     assert obj.vertices.shape == (508, 3) and obj.faces.shape == (1000, 3)
-    np.testing.assert_allclose(obj.offset, [0.5526, 1.1407, 0.6387], atol=1e-3)  # spec §9.5
+    np.testing.assert_allclose(obj.offset, [0.5526, 1.1407, 0.6387], atol=1e-3)  # docs/method.md §9.5
     np.testing.assert_allclose(obj.vertices + obj.offset, raw.vertices, atol=1e-6)  # order kept
     np.testing.assert_allclose(obj.extent, [0.2405, 0.2520, 0.2405], atol=1e-3)
     assert obj.mesh.area == pytest.approx(0.1835, abs=1e-3)

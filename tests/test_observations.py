@@ -1,4 +1,4 @@
-"""Observations (train/eval/observations.py): the real reference-demo files read as they are (spec §15.5 grid
+"""Observations (train/eval/observations.py): the real reference-demo files read as they are (docs/method.md §15.5 grid
 checks), simulated observations of a rendered set (grid geometry against the GT pose, determinism per
 seed, the noise models), and clear errors on bad inputs."""
 

@@ -200,7 +200,7 @@ def test_lambda_coor_is_bounded_on_reference_pickles():
         for o in ("keyboard", "stool", "tablesmall")
     ])  # fmt: skip
     lam = lambda_coor_exp(w)
-    assert (lam > 50).all() and lam.max() > 1e4  # spec §7.2's warning holds: 10²–10⁵
+    assert (lam > 50).all() and lam.max() > 1e4  # docs/method.md §7.2's warning holds: 10²–10⁵
     # The default: a per-sample rescale of w2d to mean 1, so the term's overall weight is 1 on every file
     # (the relative trust of the cells is kept).
     normalised = coor_weights(w, PostOptConfig())

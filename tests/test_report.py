@@ -136,7 +136,7 @@ def test_readme_table_numbers():
     samples = _samples()
     visible = filter_visible(samples, 0.3)
     assert 0 < len(visible) < len(samples)
-    # spec §8 drops ratios below 0.3 (and NaN): exactly 0.3 stays
+    # docs/method.md §8 drops ratios below 0.3 (and NaN): exactly 0.3 stays
     edge = [{"visible_ratio": r} for r in (0.29, 0.3, 0.31, float("nan"))]
     assert [s["visible_ratio"] for s in filter_visible(edge, 0.3)] == [0.3, 0.31]
     table = readme_table("t", [("StackFLOW", "all", False, samples), ("StackFLOW", ">0.3", True, visible)])

@@ -1,4 +1,4 @@
-"""hoi.io: the allowlist unpickler (datasets.md §4) and atomic writes."""
+"""hoi.io: the allowlist unpickler (docs/datasets.md §4) and atomic writes."""
 
 from __future__ import annotations
 
@@ -285,7 +285,7 @@ def test_bombs_are_refused_quickly_naming_the_file(tmp_path, payload, message):
 
 
 def test_limits_pass_documented_dataset_shapes():
-    # datasets.md §3: a StackFLOW annotation list (dict of per-sample lists of arrays, depth 3) and a PCA
+    # docs/datasets.md §3: a StackFLOW annotation list (dict of per-sample lists of arrays, depth 3) and a PCA
     # model (135,168-dim offsets × 32 components, float64); arrays shared between samples stay shared.
     shared = np.zeros((22, 3), np.float32)
     annotations = {

@@ -412,7 +412,7 @@ def test_fused_mse_equals_render_then_loss():
 
 def test_few_gradient_samples_agree_with_a_high_spp_reference():
     """The gradient pass samples silhouette edges only, so at post-optimisation's 128² and 1 edge sample
-    per pixel (README, issue 9) one render's gradient of an MSE (person translation, object rotation)
+    per pixel (docs/benchmarks.md) one render's gradient of an MSE (person translation, object rotation)
     already points where the 64-spp one does: cosine >= 0.9 for each of four seeds against the mean of four
     64/64-spp gradients. A wrong sign or a missing occlusion term gives a cosine far below that."""
     person, obj, vp0, vo0, axis = _gradient_setup()

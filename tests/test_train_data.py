@@ -1,4 +1,4 @@
-"""Training data: sources, mixing rules, the batch on a tiny rendered set, keypoints, errors (spec §5.1, §6)."""
+"""Training data: sources, mixing rules, the batch on a tiny rendered set, keypoints, errors (docs/method.md §5.1, §6)."""
 
 from __future__ import annotations
 
@@ -479,7 +479,7 @@ def test_intercap_source_on_the_fixture(tmp_path):
     src = load_source(f"intercap:{root}", "real", split="test", body=body, min_visible_ratio=0.0)
     # The fixture has StackFLOW's person and half-resolution full masks for camera 1 only.
     assert src.before_filter == 2 and {s.view for s in src.samples} == {1}
-    # Visible ratio = 1 − |amodal ∩ person| / |amodal| (spec §8): the half-resolution amodal box
+    # Visible ratio = 1 − |amodal ∩ person| / |amodal| (docs/method.md §8): the half-resolution amodal box
     # (400, 300)-(520, 420) is (800, 600)-(1040, 840) at full resolution, inside the person box: 0.
     assert all(s.visible_ratio == 0.0 for s in src.samples)
     assert all(s.object_mask_scale == 2.0 and s.instance.body_model == "smplx" for s in src.samples)

@@ -337,7 +337,7 @@ def test_shipped_configs_load_with_the_release_schedule(name):
     cfg = load_run_config(CONFIGS / f"{name}.yaml")
     schedule = (cfg.trainer.max_epochs, cfg.trainer.drop_lr_at, cfg.losses.trans_begin_epoch)
     expected = {"behave": (200, 180, 30), "behave_aug": (200, 180, 30), "intercap": (40, 30, 10)}
-    if name in expected:  # spec §6.3
+    if name in expected:  # docs/method.md §6.3
         assert schedule == expected[name]
         assert (cfg.trainer.lr, cfg.trainer.weight_decay, cfg.trainer.grad_clip) == (1e-4, 1e-4, 10.0)
         assert (cfg.trainer.batch_size, cfg.trainer.seed, cfg.model.backbone) == (32, 7, "resnet50")

@@ -1,4 +1,4 @@
-# Post-optimisation, paper recipe (spec §7.2, [exp] joint_optimize_hoi.py): z_θ, z_γ, t_hoi, R_rel, t_rel.
+# Post-optimisation, paper recipe (docs/method.md §7.2, [exp] joint_optimize_hoi.py): z_θ, z_γ, t_hoi, R_rel, t_rel.
 recipe: paper
 lr: 0.01
 stages: 2

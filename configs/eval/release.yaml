@@ -1,4 +1,4 @@
-# Post-optimisation, release recipe (spec §7.1, [rel] stackflow/utils/optimization.py, BEHAVE values).
+# Post-optimisation, release recipe (docs/method.md §7.1, [rel] stackflow/utils/optimization.py, BEHAVE values).
 recipe: release
 lr: 0.04
 stages: 2

@@ -1,11 +1,11 @@
-# StackFLOW on BEHAVE, as the release code trains it ([rel] configs/behave.yaml; spec §6.2, §6.3).
+# StackFLOW on BEHAVE, as the release code trains it ([rel] configs/behave.yaml; docs/method.md §6.2, §6.3).
 #
 # Follows the release code: AdamW (lr 1e-4, weight decay 1e-4), gradient clipping at 10, batch 32 with
 # drop_last, seed 7, 200 epochs with the lr ×0.1 once at epoch 180, the translation loss only for
 # epochs > 30, the release loss weights below, ResNet-50 + 1×1 conv, head hidden 2048, flows 4 × hidden 1024
 # with 2 residual blocks, 2 flow samples per image, the release's L1 offset loss.
 #
-# Where the paper differs (spec §6.3, §12), these keys give the paper's version:
+# Where the paper differs (docs/method.md §6.3, §12), these keys give the paper's version:
 #   trainer.max_epochs=128 trainer.drop_lr_at=120 trainer.weight_decay=0 trainer.grad_clip=0  (120 + 8 epochs)
 #   losses.offset_loss=paper_l2  losses.loss_gamma_expectation=…  (the paper's L_off and E[‖γ − γ_gt‖₁])
 #   model.feature_conv=false model.head_hidden=1024  ([exp] architecture, the paper's 77 M parameters)

@@ -1,4 +1,4 @@
-# StackFLOW on BEHAVE + the free-viewport augmented set ([rel] configs/behave_aug.yaml; spec §6.3, §6.4, §10).
+# StackFLOW on BEHAVE + the free-viewport augmented set ([rel] configs/behave_aug.yaml; docs/method.md §6.3, §6.4, §10).
 #
 # As behave.yaml, plus the release's mixing rule: each sample is replaced, with probability aug_ratio 0.5, by
 # a uniformly drawn augmented one (an epoch keeps the length of the real list). The paper's rule instead keeps
@@ -9,7 +9,7 @@
 # epochs > 30, the release loss weights below, ResNet-50 + 1×1 conv, head hidden 2048, flows 4 × hidden 1024
 # with 2 residual blocks, 2 flow samples per image, the release's L1 offset loss.
 #
-# Where the paper differs (spec §6.3, §12), these keys give the paper's version:
+# Where the paper differs (docs/method.md §6.3, §12), these keys give the paper's version:
 #   trainer.max_epochs=128 trainer.drop_lr_at=120 trainer.weight_decay=0 trainer.grad_clip=0  (120 + 8 epochs)
 #   losses.offset_loss=paper_l2  losses.loss_gamma_expectation=…  (the paper's L_off and E[‖γ − γ_gt‖₁])
 #   model.feature_conv=false model.head_hidden=1024  ([exp] architecture, the paper's 77 M parameters)

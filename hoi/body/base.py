@@ -158,7 +158,7 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
         """(B, 3) pelvis joint J0 of the shaped body at identity pose and zero translation, metres.
 
         It is the pivot of the global orientation, needed e.g. for the exact world -> camera conversion
-        ``t' = R_c^T (t + J0 - T_c) - J0`` (spec §1). ``shape=None`` gives the default shape, B = 1.
+        ``t' = R_c^T (t + J0 - T_c) - J0`` (docs/method.md §1). ``shape=None`` gives the default shape, B = 1.
         """
         shape = self._check_shape(shape, batch_size=None)
         return self._rest_pelvis(shape)
@@ -208,7 +208,7 @@ class BodyModel(torch.nn.Module, metaclass=abc.ABCMeta):
         shape_index: Tensor | None = None,
     ) -> BodyOutput:
         """The body in its pelvis frame: posed by ``pose[:, 1:]`` with identity global orientation, the rest
-        pelvis J0 at the origin, ``v_local − J0`` (the frame of the body anchors, spec §3).
+        pelvis J0 at the origin, ``v_local − J0`` (the frame of the body anchors, docs/method.md §3).
 
         Equal to ``R0ᵀ (forward(pose, shape).vertices − J0)`` for any global orientation ``pose[:, 0]`` (which
         does not enter), without rotating the vertices to the world and back. Arguments as :meth:`forward`.

@@ -1,4 +1,4 @@
-"""OpenPose BODY_25 3D keypoints from a posed body (spec §7.1, §9.1-9.2).
+"""OpenPose BODY_25 3D keypoints from a posed body (docs/method.md §7.1, §9.1-9.2).
 
 With EasyMocap's vertex regressor (``J_regressor_body25_smplh.txt`` / ``_smplx.txt``) the keypoints are
 ``J_reg (25, V) @ vertices``, as StackFLOW's post-optimisation does. Without one (e.g. for anny, or when the

@@ -65,7 +65,7 @@ BODY25_NAMES: tuple[str, ...] = (
     "right_small_toe",
     "right_heel",
 )
-"""OpenPose BODY_25 keypoint order (spec §9.1)."""
+"""OpenPose BODY_25 keypoint order (docs/method.md §9.1)."""
 
 BODY25_FROM_SMPL: dict[int, int] = {
     1: SMPL_JOINT_NAMES.index("neck"),

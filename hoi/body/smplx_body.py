@@ -2,7 +2,7 @@
 
 The bodies come from smplx's ``SMPLLayer`` / ``SMPLHLayer`` / ``SMPLXLayer`` (rotation-matrix input), with
 10 betas and identity (flat) hand, jaw and eye rotations. Joints are smplx's ``joints[:, :22]``, parts the
-argmax over the first 22 columns of the skinning ``weights`` (spec §2). Frame: SMPL's own canonical
+argmax over the first 22 columns of the skinning ``weights`` (docs/method.md §2). Frame: SMPL's own canonical
 frame (metres, y up, facing +z).
 
 Model files. Only ``.npz`` is accepted, read with ``np.load(allow_pickle=False)``: MPI's ``.pkl`` files

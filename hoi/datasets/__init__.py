@@ -1,7 +1,7 @@
 """Readers for BEHAVE, BEHAVE-30fps and InterCap, and for the files StackFLOW derives from them.
 
 Outputs are numpy arrays and frozen dataclasses; every path is an argument. See
-``shared/spec/datasets.md`` for the layouts these follow.
+docs/datasets.md for the layouts these follow.
 """
 
 from __future__ import annotations

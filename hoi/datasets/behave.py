@@ -1,6 +1,6 @@
 """BEHAVE (Bhatnagar et al., CVPR 2022) reader: layout, calibration, fits, 30 fps parameters, image ids.
 
-Layout and conventions follow ``shared/spec/datasets.md`` §1 (section numbers below refer to it):
+Layout and conventions follow docs/datasets.md §1 (section numbers below refer to it):
 
 * world frame = colour camera of Kinect 1; ``config.json`` maps camera k → world (§1.7);
 * SMPL-H fits ``person/fit02/person_fit.pkl`` = ``{pose (156,), betas (10,), trans (3,)}`` in the world

@@ -3,13 +3,13 @@
 Every camera here is OpenCV-style (x right, y down, z forward), metres, column vectors. The suite
 stores one direction only, **world → camera**: ``x_cam = R_wc · x_world + t_wc``.
 
-* BEHAVE ``config.json`` holds camera → world: ``x_world = R_k · x_k + t_k`` (datasets.md §1.7), so
+* BEHAVE ``config.json`` holds camera → world: ``x_world = R_k · x_k + t_k`` (docs/datasets.md §1.7), so
   ``R_wc = R_kᵀ``, ``t_wc = −R_kᵀ t_k``.
 * InterCap ``Color*.json`` holds world → camera with a Rodrigues vector: ``x_cam = Rod(R) · x_world + T``
-  (datasets.md §2.2), so ``R_wc = Rod(R)``, ``t_wc = T``.
+  (docs/datasets.md §2.2), so ``R_wc = Rod(R)``, ``t_wc = T``.
 
 SMPL-family models rotate the body about the rest pelvis J0, not about the origin, so a rigid change of
-frame moves ``transl`` by an extra ``(R_wc − I) J0`` (stackflow.md §1, datasets.md §1.8).
+frame moves ``transl`` by an extra ``(R_wc − I) J0`` (stackflow.md §1, docs/datasets.md §1.8).
 """
 
 from __future__ import annotations
@@ -60,9 +60,9 @@ class Intrinsics:
         return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, int(width), int(height))
 
 
-# The fixed Kinect camera of the demo and of StackFLOW's augmented data (spec §9.9, §10).
+# The fixed Kinect camera of the demo and of StackFLOW's augmented data (docs/method.md §9.9, §10).
 KINECT_SIZE = (2048, 1536)  # (width, height) in pixels of the intrinsics below
-KINECT_INTRINSICS = (1018.952, 779.486, 979.7844, 979.840)  # (cx, cy, fx, fy), spec §9.9
+KINECT_INTRINSICS = (1018.952, 779.486, 979.7844, 979.840)  # (cx, cy, fx, fy), docs/method.md §9.9
 KINECT = Intrinsics(
     fx=KINECT_INTRINSICS[2],
     fy=KINECT_INTRINSICS[3],
@@ -76,7 +76,7 @@ KINECT = Intrinsics(
 def kinect_intrinsics(width: int, height: int) -> np.ndarray:
     """(3, 3) K of the fixed BEHAVE-augmentation Kinect camera at ``width × height`` pixels.
 
-    x terms scale by ``width / 2048`` and y terms by ``height / 1536`` (as the spec halves K for
+    x terms scale by ``width / 2048`` and y terms by ``height / 1536`` (as docs/datasets.md halves K for
     half-resolution images); a size that is not 4:3 therefore gives non-square pixels.
     """
     if int(width) <= 0 or int(height) <= 0:
@@ -149,7 +149,7 @@ def smpl_world_to_camera(
     ``R_g' = R_wc R_g`` and ``t' = R_wc (t + J0) + t_wc − J0``.
 
     ``exact=False`` reproduces the official BEHAVE/StackFLOW preprocessing, which **omits the J0
-    term**: ``t' = R_wc t + t_wc`` (stackflow.md §1; datasets.md §1.8). Its bodies are off by
+    term**: ``t' = R_wc t + t_wc`` (stackflow.md §1; docs/datasets.md §1.8). Its bodies are off by
     ``(R_wc − I) J0`` (centimetres for a side Kinect); use it only to match StackFLOW's annotation files.
 
     Args:

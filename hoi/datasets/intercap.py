@@ -1,6 +1,6 @@
 """InterCap (Huang et al., GCPR 2022) reader: layout, calibration sets, SMPL-X and object fits, image ids.
 
-Layout and conventions follow ``shared/spec/datasets.md`` §2 (section numbers below refer to it):
+Layout and conventions follow docs/datasets.md §2 (section numbers below refer to it):
 
 * world = colour camera 1; ``Data/calibration_<set>/Color[_c].json`` maps world → camera c:
   ``x_cam = Rod(R) x_world + T`` (§2.2) — the opposite direction from BEHAVE;

@@ -1,6 +1,6 @@
 """Binary masks of BEHAVE / InterCap / StackFLOW: 8-bit grey JPEG or PNG, foreground = value > 127.
 
-JPEG ringing makes values near 0/255 noisy, hence the threshold (datasets.md §1.6). The 30 fps downloads
+JPEG ringing makes values near 0/255 noisy, hence the threshold (docs/datasets.md §1.6). The 30 fps downloads
 are PNG while the 1 fps ones are JPEG, so a mask is looked up as ``.png`` first, then ``.jpg``.
 """
 

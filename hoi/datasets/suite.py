@@ -18,7 +18,7 @@ Format versions: 1 (the first release) stored the view's seed in ``seed`` and no
 instance's own seed or source; 2 adds ``instance_seed`` and ``source`` so that the round trip is exact.
 Both are read.
 
-The official augmented layout (spec stackflow.md §10, datasets.md §3.7) is read by
+The official augmented layout (spec stackflow.md §10, docs/datasets.md §3.7) is read by
 :class:`OfficialAugDataset`.
 
 Instance ids become folder names, so every id that enters (manifest, ``instance.json``, a source) is
@@ -486,7 +486,7 @@ class SuiteDataset:
         return TemplateLibrary.load(self.root)
 
 
-# --- the official augmented layout (spec §10) ---------------------------------------------------------------
+# --- the official augmented layout (docs/method.md §10) ---------------------------------------------------------------
 
 
 def official_folder(inst: HOIInstance) -> tuple[str, str, str]:
@@ -517,12 +517,12 @@ def _mask_box(mask: np.ndarray) -> Box | None:
 
 
 class OfficialAugDataset:
-    """StackFLOW's ``rendered_images/<seq>/<frame>/<avatar>/kVV_*`` augmented data (spec §10).
+    """StackFLOW's ``rendered_images/<seq>/<frame>/<avatar>/kVV_*`` augmented data (docs/method.md §10).
 
     ``root`` is the BEHAVE root (or any folder) holding ``rendered_images/``, or that folder itself.
     Views carry the fixed Kinect intrinsics scaled to the mask size, R_wc = I (the params are in the render
     camera), boxes from the masks (``object_mask`` is the amodal mask there), and a visible ratio
-    estimated as the share of the object mask not covered by the person mask. Gender is male (spec §10).
+    estimated as the share of the object mask not covered by the person mask. Gender is male (docs/method.md §10).
 
     ``body`` (male SMPL-H for the official data): needed to turn the official ``transl`` (smplx
     semantics, pelvis = J0 + transl) into the pelvis, and to project the 2-D joints; without it, only

@@ -6,7 +6,7 @@ parser's stack. :func:`check_tree` walks a loaded object as the tree a consumer 
 references counted each time they are reached) and stops at the first limit; :func:`read_json` reads a
 JSON file under the same limits. Every error is a :class:`FileLimitError` (a ValueError) naming the file.
 
-The defaults pass every real and documented dataset file (spec datasets.md: the deepest is a StackFLOW
+The defaults pass every real and documented dataset file (docs/datasets.md: the deepest is a StackFLOW
 annotation list, depth 3; the largest arrays are PCA components, 135,168 × 32 doubles) with a wide margin.
 """
 

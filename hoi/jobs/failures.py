@@ -1,4 +1,6 @@
-"""Jobs that failed while the others finished: one error that names them, raised after the results are recorded."""
+"""Jobs that failed while the others finished: one error that names them, raised after the results are
+recorded (a local render pool, Ray actors, the evaluator on Ray).
+"""
 
 from __future__ import annotations
 

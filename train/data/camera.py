@@ -1,4 +1,4 @@
-"""The head's weak-perspective camera (spec §5.3): crop camera (s, tx, ty) ↔ camera-frame pelvis.
+"""The head's weak-perspective camera (docs/method.md §5.3): crop camera (s, tx, ty) ↔ camera-frame pelvis.
 
 ``cam = (s, tx, ty)``: ``(tx, ty)`` is the pelvis position in crop-normalised coordinates (units of the
 box side, relative to the box centre, so the crop spans [−0.5, 0.5]) and ``s`` a scale with
@@ -11,7 +11,7 @@ box side, relative to the box centre, so the crop spans [−0.5, 0.5]) and ``s``
   ``(fx/S, fy/S)``, principal point 0, S = the release's 256. Root-relative, camera-oriented points
   project to crop-normalised 2-D and the pelvis lands exactly at ``(tx, ty)``. The virtual depth
   ``fx/(S·s)`` is the true depth times ``box_size/S``, so perspective is only approximated, and the crop
-  rotation is not modelled (the targets are rotated instead, spec §6.1).
+  rotation is not modelled (the targets are rotated instead, docs/method.md §6.1).
 
 ε = 1e-9 is added to every denominator, as in the release. All functions are batched torch and
 differentiable; they keep the dtype of their inputs.

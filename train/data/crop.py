@@ -1,4 +1,4 @@
-"""The network's input crop and the targets that follow it (spec §5.1, §6.1).
+"""The network's input crop and the targets that follow it (docs/method.md §5.1, §6.1).
 
 * HOI box: the union of the person-mask box and the full (amodal) object-mask box, pixels > 127;
   ``box_size = max(w, h) · 1.2``, centre = box centre (:func:`hoi_box`, :func:`box_center_size`). The
@@ -54,7 +54,7 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225])
 
 @dataclass(frozen=True)
 class CropConfig:
-    """Crop and augmentation settings (spec §5.1 defaults)."""
+    """Crop and augmentation settings (docs/method.md §5.1 defaults)."""
 
     size: ImageSide = 256  # S, the patch side in pixels
     padding: PositiveFloat = 1.2  # box_size = max(w, h) · padding (hoi_img_padding_ratio 0.2)
@@ -114,7 +114,7 @@ def box_center_size(box, padding: float = 1.2) -> tuple[np.ndarray, float]:
 
 
 def demo_box(box, padding: float = 1.2) -> tuple[tuple[int, int], int]:
-    """The demos' integer crop (spec §5.1): side ``int(padding · max(w, h))``, centre truncated to int."""
+    """The demos' integer crop (docs/method.md §5.1): side ``int(padding · max(w, h))``, centre truncated to int."""
     x1, y1, x2, y2 = (float(v) for v in box)
     return (int((x1 + x2) / 2), int((y1 + y2) / 2)), int(padding * max(x2 - x1, y2 - y1))
 
@@ -188,7 +188,7 @@ def to_crop_normalised(patch_points: np.ndarray, out_size: int) -> np.ndarray:
 
 
 def rot_z(angle_rad: float) -> np.ndarray:
-    """R_z(a) = [[cos a, −sin a, 0], [sin a, cos a, 0], [0, 0, 1]] (spec §6.1)."""
+    """R_z(a) = [[cos a, −sin a, 0], [sin a, cos a, 0], [0, 0, 1]] (docs/method.md §6.1)."""
     c, s = np.cos(angle_rad), np.sin(angle_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
@@ -196,7 +196,7 @@ def rot_z(angle_rad: float) -> np.ndarray:
 def rotate_targets(
     global_orient: np.ndarray, joints_rel: np.ndarray, t_hoi: np.ndarray, K: np.ndarray, crop: CropParams
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Targets under the crop rotation (spec §6.1): ``(R_z(−rot) R0, joints_rel R_z(−rot)ᵀ, t')``.
+    """Targets under the crop rotation (docs/method.md §6.1): ``(R_z(−rot) R0, joints_rel R_z(−rot)ᵀ, t')``.
 
     global_orient (3, 3) camera frame; joints_rel (N, 3) root-relative, camera orientation;
     t_hoi (3,) camera pelvis. ``t'``: the pelvis's projection rotated by −rot about the (jittered) box
@@ -236,7 +236,7 @@ def normalise(patch_rgb: np.ndarray, *, release: bool = False) -> np.ndarray:
     """(S, S, 3) RGB in 0–255 → (3, S, S) float32.
 
     Standard ImageNet: ``(x/255 − mean)/std``. ``release=True``: the release's ``(x − mean)/std`` on
-    0–255 values without /255 (spec §5.1), which the official checkpoints expect.
+    0–255 values without /255 (docs/method.md §5.1), which the official checkpoints expect.
     """
     x = patch_rgb.astype(np.float32)
     if not release:

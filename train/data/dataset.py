@@ -1,10 +1,10 @@
-"""The training data: a mix of real and augmented sources → the training batch (spec §5.1, §6.1, §6.4).
+"""The training data: a mix of real and augmented sources → the training batch (docs/method.md §5.1, §6.1, §6.4).
 
 * :class:`DataConfig`: the sources (``kind:PATH``, see :mod:`train.data.sources`) by role, both mixing rules,
   the crop and its augmentation, the visible-ratio filter, the seed and the worker count.
-* Mixing. **Release rule** (``aug_ratio``, spec §6.4): an epoch has as many samples as the real list;
+* Mixing. **Release rule** (``aug_ratio``, docs/method.md §6.4): an epoch has as many samples as the real list;
   for each index, with probability ``aug_ratio`` a uniformly drawn augmented sample replaces the real
-  one. **Paper rule** (``alpha_views``, spec §10): keep ``n`` views per augmented instance, those with
+  one. **Paper rule** (``alpha_views``, docs/method.md §10): keep ``n`` views per augmented instance, those with
   ``(view + 1) % k == 0`` for ``k = V / n`` (V = views per instance; 2, 3, 4, 6, 12 of 12 give α =
   0.17 … 1). Without real sources the epoch is the augmented list itself; without augmented sources,
   the real list.

@@ -1,4 +1,7 @@
-"""One training sample (:class:`Sample`: a source, an instance, a view, in the camera frame), a source's sample list (:class:`Source`), and the rules every reader shares: ``kind:PATH`` specs and the suite-dataset split."""
+"""One training sample (:class:`Sample`: a source, an instance, a view, in the camera frame), a source's
+sample list (:class:`Source`), and the rules every reader shares: ``kind:PATH`` specs and the suite
+dataset's train / test split.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,6 @@
-"""Reading WebDataset shards of a suite dataset (the ``wds:PATH_OR_PATTERN`` source): the shard list, the samples from the views' ``params.json`` members, and images by random access."""
+"""Reading WebDataset shards of a suite dataset (the ``wds:PATH_OR_PATTERN`` source): the shard list, the
+samples from the views' ``params.json`` members, and images by random access into the uncompressed tars.
+"""
 
 from __future__ import annotations
 

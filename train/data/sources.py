@@ -9,7 +9,7 @@ Kinds:
 * ``official-aug:DIR``: StackFLOW's ``rendered_images/`` layout (:class:`OfficialAugDataset`); training
   data only (its ``test`` split is empty).
 * ``behave:ROOT``: real BEHAVE frames, all Kinects, official ``split.json`` split; the male SMPL-H body
-  for every subject (spec §1). ``behave_gender`` (``data.behave_gender``) says what the female subjects
+  for every subject (docs/method.md §1). ``behave_gender`` (``data.behave_gender``) says what the female subjects
   (6, 7, 8) get: ``male_refit`` (default, the release's protocol: StackFLOW's ``smplh_betas_male``) their
   fitted female betas re-fitted to the male model (:mod:`hoi.body.refit`; needs ``SMPLH_FEMALE.npz``
   next to the male model file), once per frame and cached in ``refit_cache`` (default
@@ -21,7 +21,7 @@ Kinds:
   samples, ids and split as the folder it came from; read by random access or streamed.
 * ``intercap:ROOT``: real InterCap frames, six cameras, neutral SMPL-X, split from
   ``intercap_split`` (default ``ROOT/intercap_split.json``, StackFLOW's file: the split cannot be
-  re-derived, datasets.md §2.6); full masks ``object_coor_maps/…/obj_full_mask/<frame>.jpg`` (half res).
+  re-derived, docs/datasets.md §2.6); full masks ``object_coor_maps/…/obj_full_mask/<frame>.jpg`` (half res).
 
 A :class:`Sample` is one (source, instance, view) with its image and mask paths and the instance in
 the camera frame. Samples below ``min_visible_ratio`` are dropped; a source left empty raises an error
@@ -209,7 +209,7 @@ def _visible_ratio(visible: Path | None, full: Path, full_scale: float) -> float
 
 def _unoccluded_ratio(full: Path, person: Path, full_scale: float) -> float:
     """1 − |amodal object ∩ person| / |amodal object| (masks > 127, at the person mask's full resolution):
-    StackFLOW's visible ratio where a dataset has no visible object mask (InterCap, BEHAVE-Ext; spec §8)."""
+    StackFLOW's visible ratio where a dataset has no visible object mask (InterCap, BEHAVE-Ext; docs/method.md §8)."""
 
     obj, per = _mask(full), _mask(person)
     if obj.shape != per.shape:  # the amodal mask is stored at 1 / full_scale: nearest upsampling
@@ -364,7 +364,7 @@ def _intercap(spec, path, role, split, body, split_file):
     if not split_path.is_file():
         raise FileNotFoundError(
             f"data source {spec!r}: no InterCap split file {split_path}; the official split cannot be "
-            "re-derived (datasets.md §2.6): put StackFLOW's intercap_split.json there or set data.intercap_split"
+            "re-derived (docs/datasets.md §2.6): put StackFLOW's intercap_split.json there or set data.intercap_split"
         )
     try:
         sequences = json.loads(split_path.read_text())[split]
@@ -389,7 +389,7 @@ def _intercap(spec, path, role, split, body, split_file):
             )
     notes = [
         f"split {split_path.name} ({split}), cameras 1-6, neutral SMPL-X, visible ratio = 1 − amodal object ∩ "
-        "person mask (spec §8)"
+        "person mask (docs/method.md §8)"
     ]
     if skipped:
         notes.append(f"{skipped} frames skipped: no person mask or full object mask")

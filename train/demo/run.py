@@ -1,4 +1,4 @@
-"""``invoke demo``: the main job end to end on the embedded stand-in for BEHAVE (issue 10).
+"""``invoke demo``: the main job end to end on the embedded stand-in for BEHAVE.
 
 The paper trains on real captures (BEHAVE: four fixed Kinects) plus free-viewport renders of the same
 instances. The demo rebuilds that structure from synthetic instances only:

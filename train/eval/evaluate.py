@@ -1,4 +1,4 @@
-"""The evaluator (spec §8): inference, optional post-optimisation, Chamfer metrics, per-sample JSONL.
+"""The evaluator (docs/method.md §8): inference, optional post-optimisation, Chamfer metrics, per-sample JSONL.
 
 ``evaluate(model, data, observations, cfg, out=DIR)`` runs, for every sample of a rendered suite dataset
 (or of a list of prepared :class:`EvalSample`), in batches:

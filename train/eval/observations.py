@@ -1,4 +1,4 @@
-"""What the post-optimisation fits against: 2D keypoints, 2D–3D object correspondences, masks (spec §7, §9).
+"""What the post-optimisation fits against: 2D keypoints, 2D–3D object correspondences, masks (docs/method.md §7, §9).
 
 :class:`Observations` holds one batch of them as tensors:
 
@@ -45,7 +45,7 @@ __all__ = [
     "simulated_observations",
 ]
 
-GRID_SIZE = 64  # EPro-PnP's output map is 64 × 64 (spec §9.3)
+GRID_SIZE = 64  # EPro-PnP's output map is 64 × 64 (docs/method.md §9.3)
 GRID_PAD = 1.5  # crop side = 1.5 · max side of the object box (EPro-PnP's pad ratio)
 
 
@@ -206,7 +206,7 @@ class SimulationConfig:
 
     Keypoints: GT BODY_25 + N(0, keypoint_noise_px²) per axis; each joint dropped (confidence 0) with
     ``keypoint_dropout``; kept ones get a confidence U(confidence_range) (OpenPose's demo range).
-    Grid: 64 × 64 grid over the square crop of side 1.5 · max side of the amodal object box (spec §9.3);
+    Grid: 64 × 64 grid over the square crop of side 1.5 · max side of the amodal object box (docs/method.md §9.3);
     x3d = the rendered object-coordinate map at the nearest pixel + N(0, coord_noise_m²); a fraction
     ``outlier_fraction`` of the on-object cells gets a uniform point of the template's box instead, and
     the others a smooth error field of RMS ``coord_smooth_m`` (:func:`smooth_field`);
@@ -251,7 +251,7 @@ def epropnp_grid(object_box, size: int = GRID_SIZE, pad: float = GRID_PAD) -> np
     """(size², 2) pixel centres of EPro-PnP's grid over an inclusive xyxy object box.
 
     Side ``s = pad · max(x2 − x1, y2 − y1)``, origin ``(x0, y0)`` = box centre − s/2; cell (r, c) =
-    ``(x0 + c·s/size, y0 + r·s/size)``, row-major with y outer (spec §9.3).
+    ``(x0 + c·s/size, y0 + r·s/size)``, row-major with y outer (docs/method.md §9.3).
     """
     x1, y1, x2, y2 = (float(v) for v in object_box)
     s = pad * max(x2 - x1, y2 - y1)

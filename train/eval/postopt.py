@@ -1,8 +1,8 @@
-"""Post-optimisation of a StackFLOW prediction against image observations (spec §7), batched over images.
+"""Post-optimisation of a StackFLOW prediction against image observations (docs/method.md §7), batched over images.
 
 Two recipes, chosen by :attr:`PostOptConfig.recipe`:
 
-* ``paper`` (spec §7.2, [exp] ``joint_optimize_hoi.py``): variables z_θ (132), z_γ (k), the camera pelvis
+* ``paper`` (docs/method.md §7.2, [exp] ``joint_optimize_hoi.py``): variables z_θ (132), z_γ (k), the camera pelvis
   ``t_hoi``, ``R_rel`` (6D) and ``t_rel``; θ = f_θ(z_θ | c) and γ = f_γ(z_γ | c + Wθ + E). Terms:
   ``offset`` L_HO-offset between the actual anchors of the current body + object and the decoded anchors of
   γ, in the factored form (:func:`hoi.offsets.offset_loss`; no 3·m·n tensor), reported as the RMS offset
@@ -11,7 +11,7 @@ Two recipes, chosen by :attr:`PostOptConfig.recipe`:
   of the BODY_25 keypoints projected with the full K; ``coor`` the 2D–3D correspondence L1 in pixels with
   the adaptive weight (:func:`coor_weights`); ``theta_post`` mean z_θ², ``gamma_post`` mean z_γ². Weights
   are divided by ``1 + decay·it`` in stage ``it`` (decay 1 = [exp]).
-* ``release`` (spec §7.1, [rel] ``optimization.py``): explicit 6D body pose and global orientation,
+* ``release`` (docs/method.md §7.1, [rel] ``optimization.py``): explicit 6D body pose and global orientation,
   ``t_hoi``, ``R_rel`` (6D), ``t_rel``; the posterior terms take z through the *inverse* flows
   (z_θ = f_θ⁻¹(θ | c), z_γ = f_γ⁻¹(PCA-encode(current offsets) | …)); raw w2d; decay 10; Adam 4e-2, 2×150.
 
@@ -23,7 +23,7 @@ as a decimated proxy of its mesh (``silhouette_body_reduction``: at 128² the ou
 per-step cost falls with the triangles). Its gradient reaches the body (through the vertices) and the object
 pose.
 
-Option ``multi_object`` (spec §11): the batch is one image with one element per object; one shared human
+Option ``multi_object`` (docs/method.md §11): the batch is one image with one element per object; one shared human
 (element 0's variables broadcast to every element) and one (R_rel, t_rel) per element.
 
 The network is in eval mode, its features are computed once (or taken from ``init["features"]``) and
@@ -96,7 +96,7 @@ class PostOptConfig:
     w_theta_post: float = 0.1  # [paper] λ^θ_post ([exp] had 1)
     w_gamma_post: float = 1.0  # [paper] λ^γ_post ([exp] had 0.1)
     coor_weighting: CoorWeighting = "normalised"
-    lambda_k1: float = 15.0  # λ_coor = exp((Σw − k1) / k2), spec §7.2
+    lambda_k1: float = 15.0  # λ_coor = exp((Σw − k1) / k2), docs/method.md §7.2
     lambda_k2: float = 10.0
     lambda_max: float = 10.0  # exp_clamped: λ_coor ≤ this
     fixed: tuple[str, ...] = ()  # variables kept at their initial value (ablations, tests)
@@ -215,7 +215,7 @@ def coor_weights(w2d: Tensor, cfg: PostOptConfig) -> Tensor:
     """Effective per-axis weights (B, N, 2) of the 2D–3D term.
 
     * ``exp``: ``λ_coor · w2d`` as in [exp]. On the released EPro-PnP outputs Σw2d ≈ 60–135, so λ_coor is
-      10²–10⁵ (spec §7.2): the term then swamps every other one and Adam's first steps throw the object.
+      10²–10⁵ (docs/method.md §7.2): the term then swamps every other one and Adam's first steps throw the object.
     * ``exp_clamped``: the same with λ_coor ≤ ``lambda_max``.
     * ``normalised`` (default): ``w2d / mean(w2d)`` per sample, so the term is the w2d-weighted mean pixel
       error, whatever EPro-PnP's global scale. This keeps what the weights say (which cells to trust,
@@ -387,7 +387,7 @@ class _Problem:
             else matrix_to_rot6d(init["pose"]).reshape(self.B, 132)
         )
         self.n_body = 1 if cfg.multi_object else self.B
-        if cfg.multi_object:  # spec §11: element 0's betas and pose are every element's (one human)
+        if cfg.multi_object:  # docs/method.md §11: element 0's betas and pose are every element's (one human)
             self.shape = self.shape[:1].repeat(self.B, 1)
             theta0 = theta0[:1].repeat(self.B, 1)
         self.q = model.latent_object_anchors[self.labels].float()
@@ -408,7 +408,7 @@ class _Problem:
         self.rest = model.body.rest_state(self.shape)
         self.latent_mean, self.latent_comps = model.latent._gather(self.labels, torch.float32)
         if cfg.reference and cfg.offset_form == "dense_l1" and cfg.recipe == "paper" and cfg.w_offset > 0:
-            # The official decoder: μ (B, 3mn) and C (B, k, 3mn) as dense arrays (spec §3).
+            # The official decoder: μ (B, 3mn) and C (B, k, 3mn) as dense arrays (docs/method.md §3).
             B, k = self.latent_comps.shape[:2]
             self.dense_mean = materialise_offsets(self.latent_mean, self.m).reshape(B, -1)
             self.dense_comps = materialise_offsets(self.latent_comps, self.m).reshape(B, k, -1)
@@ -579,7 +579,7 @@ class _Silhouette:
     gradient pass while its scene is still built (one acceleration-structure build per element and
     step instead of two), with ``silhouette_spp_grad`` silhouette-edge samples per pixel (default 1;
     the primal keeps ``silhouette_spp``) and the ``silhouette_integrator`` (default the one-ray
-    ``emission_projective``): measured in README, issue 9.
+    ``emission_projective``): measured in docs/benchmarks.md.
     The body is drawn as its decimated proxy (``silhouette_body_reduction``, :mod:`hoi.body.proxy`), whose
     vertices are fixed linear combinations of the skinned mesh's, so the gradient reaches the body as before.
     """

@@ -1,4 +1,4 @@
-"""``invoke reconstruct``: the official demo for one real photo (spec §11, issue 9 §6).
+"""``invoke reconstruct``: the official demo for one real photo (docs/method.md §11).
 
 One image, one object category, and what is known about the photo:
 
@@ -47,10 +47,10 @@ from train.report.page import encode_png, overlay_meshes, overlay_panel, write_r
 
 __all__ = ["BEHAVE_INTRINSICS", "default_intrinsics", "format_result", "reconstruct_main", "resolve_template"]
 
-# The demos' fixed Kinect Azure intrinsics at 2048 × 1536 (fx, fy, cx, cy), shared/reference-demo/README.md.
+# The demos' fixed Kinect Azure intrinsics at 2048 × 1536 (fx, fy, cx, cy), as docs/datasets.md states them.
 BEHAVE_INTRINSICS = (979.7844, 979.840, 1018.952, 779.486)
 BEHAVE_SIZE = (2048, 1536)
-CROP_PADDING = 1.2  # the demos' box side factor (spec §5.1)
+CROP_PADDING = 1.2  # the demos' box side factor (docs/method.md §5.1)
 HUMAN_RGB = (0.55, 0.7, 0.95)
 OBJECT_RGB = (0.95, 0.6, 0.3)
 

@@ -1,4 +1,4 @@
-"""The evaluation report: ``report.html`` / ``report.md`` in an evaluation folder (issue 9 §5).
+"""The evaluation report: ``report.html`` / ``report.md`` in an evaluation folder.
 
 Built from what :func:`train.eval.evaluate.evaluate` leaves in the folder, without the model:
 

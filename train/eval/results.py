@@ -1,4 +1,6 @@
-"""The evaluation folder's files: one ``samples.jsonl`` row per sample (appended, torn tails dropped on resume), ``summary.json`` with its tables, and the per-sample meshes' names."""
+"""The evaluation folder's files: one ``samples.jsonl`` row per sample (appended; a torn last line is dropped
+on resume), ``summary.json`` with its README-style tables, and the per-sample meshes' names.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""StackFLOW's training losses (spec §6.2), as pure functions of (prediction, target).
+"""StackFLOW's training losses (docs/method.md §6.2), as pure functions of (prediction, target).
 
 Every release-code term is here with the release weight as its default (:class:`LossConfig`, one YAML key
 per weight, named as in [rel] ``Model.loss_weights``), plus two options:
@@ -16,7 +16,7 @@ model, the Kabsch SVD and the reparameterised flow samples.
 
 Frames: ``pose`` (B, 22, 3, 3) with [0] the global orientation in the camera frame; 3-D joints root-relative
 in camera orientation; 2-D targets crop-normalised (``/S − 0.5``); object poses ``R_rel, t_rel`` relative
-to the pelvis frame (spec §1).
+to the pelvis frame (docs/method.md §1).
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ class LossConfig:
     offset_loss: Literal["release_l1", "paper_l2"] = "release_l1"
     # samples per dense-offset chunk of the L1 offset loss; 2 keeps a chunk (~1 MB at 704 × 64) in cache
     offset_chunk: int = 2
-    # The 2-D losses' local camera (spec §5.3): "release" uses the fixed virtual crop of 256 px, whose depth
+    # The 2-D losses' local camera (docs/method.md §5.3): "release" uses the fixed virtual crop of 256 px, whose depth
     # is the true depth × box_size/256 (fine for BEHAVE's ~900 px boxes); "box" uses the crop's own box
     # size, i.e. the true depth, which small renders need (a 60 px box at "release" is 4× too shallow).
     local_camera: Literal["release", "box"] = "release"
@@ -192,7 +192,7 @@ def gt_latent_targets(
     t_rel: Tensor,
     labels: Tensor,
 ) -> tuple[Tensor, Tensor]:
-    """GT latent γ_gt (B, k) and GT anchors y_gt (B, m + n, 3) (spec §6.2 ``loss_gamma``).
+    """GT latent γ_gt (B, k) and GT anchors y_gt (B, m + n, 3) (docs/method.md §6.2 ``loss_gamma``).
 
     h from the GT body (identity orientation, pelvis at the origin), ``o = R_rel q + t_rel`` with q the
     centred-template object anchors, ``γ = encode(h, o)``; ``D y_gt`` are the exact GT offsets.

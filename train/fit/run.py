@@ -115,7 +115,7 @@ def build_run(cfg: TrainRunConfig):
 
 
 def chamfer_metrics(dataset, *, samples: int = 2000, seed: int = 7):
-    """``metrics_fn(model, batch)`` for the trainer: per-sample Chamfer distances (cm, HOI-aligned, spec §8)
+    """``metrics_fn(model, batch)`` for the trainer: per-sample Chamfer distances (cm, HOI-aligned, docs/method.md §8)
     of the mode without post-optimisation against the batch's GT, on ``samples`` surface points per mesh.
 
     ``dataset`` supplies the object meshes (its sources' template libraries; procedural ones otherwise).

@@ -1,4 +1,4 @@
-"""Conditional Glow for StackFLOW's two flows (spec §5.4): pose θ | c (D = 132) and offsets γ | c' (D = 32).
+"""Conditional Glow for StackFLOW's two flows (docs/method.md §5.4): pose θ | c (D = 132) and offsets γ | c' (D = 32).
 
 Written here rather than composed from a library: nflows 0.14's packaging pulls in tensorboard, whose protobuf
 clashes with mediapipe's protobuf < 5 (the evaluator's keypoint detector), and it lacks the ProHMR fork's
@@ -307,7 +307,7 @@ class ConditionalGlow(nn.Module):
     @contextlib.contextmanager
     def _own_precision(self, x: Tensor):
         # Under AMP the flow still runs in its parameters' dtype: half-precision log-densities summed over 132
-        # dimensions are too coarse, and the flows are ~1 % of the network's FLOPs (spec §5.6).
+        # dimensions are too coarse, and the flows are ~1 % of the network's FLOPs (docs/method.md §5.6).
         dtype = self.layers[0].log_scale.dtype
         with torch.autocast(x.device.type, enabled=False):
             yield lambda t: t.to(dtype)

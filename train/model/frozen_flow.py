@@ -14,7 +14,7 @@ rearranges it where the algebra is exact:
 * **The last block's second Linear** feeds only the net's final Linear (the residual stream ends there), so
   ``W_f (t + W₂ a + b₂) + b_f = W_f t + (W_f W₂) a + (W_f b₂ + b_f)``: a (D_T × H) product replaces an H × H one.
   With the release sizes (H = 1024, 2 blocks) that removes one of the four H² products of every coupling,
-  forward and backward, and those products are most of a post-optimisation step (issue 9).
+  forward and backward, and those products are most of a post-optimisation step (docs/benchmarks.md).
 * **One node per coupling** (:class:`_Conditioner`): the forward keeps the ReLU outputs only, the backward
   runs the transposed products and the ReLU masks by hand (no parameter gradients: the weights are frozen).
   Activations are (features, batch) so that every product is ``W @ x`` with W as stored, and the backward

@@ -1,4 +1,4 @@
-"""The StackFLOW network (spec §5): ResNet features, the β/camera head and the two stacked conditional flows.
+"""The StackFLOW network (docs/method.md §5): ResNet features, the β/camera head and the two stacked conditional flows.
 
 ``image (B, 3, S, S)`` → backbone (torchvision ResNet up to global pooling) → 1×1 conv → feature
 ``c (B, C)``. The head maps ``c`` to the body shape and the crop camera ``(s, tx, ty)``; the pose flow models
@@ -40,7 +40,7 @@ Backbone = Literal["resnet18", "resnet34", "resnet50"]
 FEATURE_DIMS: dict[str, int] = {"resnet18": 512, "resnet34": 512, "resnet50": 2048}
 POSE_DIM = 22 * 6  # 132: 22 joints × rows-convention 6D
 
-# s is the crop camera's scale: the pelvis depth is z = fx / (box_size · s) (spec §5.3). A box of
+# s is the crop camera's scale: the pelvis depth is z = fx / (box_size · s) (docs/method.md §5.3). A box of
 # box_size pixels at depth z spans box_size · z / fx metres, so s = 1 / (metric side of the padded HOI box):
 # it does not depend on the focal length or the distance. A BEHAVE-like crop (a standing person with an
 # object, HOI box about 1.85 m high, padded by 1.2) gives s = 1 / (1.2 · 1.85 m) ≈ 0.45; with a Kinect
@@ -51,7 +51,7 @@ RELEASE_INIT_CAM: tuple[float, float, float] = (0.0, 0.75, 2.0)  # [rel] BEHAVE'
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Network architecture (spec §5); the defaults are the release's ResNet-50 model ([rel])."""
+    """Network architecture (docs/method.md §5); the defaults are the release's ResNet-50 model ([rel])."""
 
     backbone: Backbone = "resnet50"
     backbone_weights: Path | None = None  # local torchvision-layout state dict (fc.* ignored); None = random
@@ -137,7 +137,7 @@ def load_backbone_weights(net: nn.Module, path: Path, name: str) -> None:
 
 
 class StackFlowNet(nn.Module):
-    """Backbone, head and the two conditional Glow flows (spec §5.2–5.4).
+    """Backbone, head and the two conditional Glow flows (docs/method.md §5.2–5.4).
 
     Args:
         cfg: the architecture.
@@ -198,7 +198,7 @@ class StackFlowNet(nn.Module):
         return f
 
     def head(self, c: Tensor) -> tuple[Tensor, Tensor]:
-        """c (B, C) → shape (B, shape_dim), cam (B, 3) = (s, tx, ty) of the crop camera (spec §5.3)."""
+        """c (B, C) → shape (B, shape_dim), cam (B, 3) = (s, tx, ty) of the crop camera (docs/method.md §5.3)."""
         o = self.head_mlp(c)
         return self.shape_init + o[:, : self.shape_dim], self.cam_init + o[:, self.shape_dim :]
 

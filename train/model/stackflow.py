@@ -1,4 +1,4 @@
-"""The model object the trainer drives: the network, the body model and the latent space (spec §5–§6).
+"""The model object the trainer drives: the network, the body model and the latent space (docs/method.md §5–§6).
 
 ``StackFlow.training_losses(batch, epoch=, generator=)`` returns the weighted loss terms by name, ``total``
 and the unweighted values under ``raw/``; ``forward`` is the same call, so DDP's gradient hooks run.

@@ -134,7 +134,7 @@ def readme_table(
 
 def filter_visible(samples: Sequence[Mapping[str, Any]], threshold: float) -> list[Mapping[str, Any]]:
     """The samples with ``visible_ratio ≥ threshold`` (the README's "visible > 0.3" rows): the official
-    evaluation drops frames whose ratio is below 0.3 (spec §8), and NaN, so a ratio of exactly 0.3 stays."""
+    evaluation drops frames whose ratio is below 0.3 (docs/method.md §8), and NaN, so a ratio of exactly 0.3 stays."""
     return [s for s in samples if float(s["visible_ratio"]) >= threshold]
 
 
