@@ -84,8 +84,8 @@ def test_ablate_main_loads_a_run(setup, tmp_path, capsys):
 
     from hoi.config import save_config
     from train.eval.ablate import ablate_main
+    from train.fit.checkpoints import CHECKPOINT_FORMAT, save_checkpoint
     from train.fit.run import TrainRunConfig
-    from train.fit.trainer import CHECKPOINT_FORMAT, save_checkpoint
 
     run = tmp_path / "run"
     (run / "checkpoints").mkdir(parents=True)

@@ -217,7 +217,7 @@ def _digest_weights(checkpoint: Path) -> bytes:
 
     import torch
 
-    from train.fit.trainer import load_checkpoint
+    from train.fit.checkpoints import load_checkpoint
 
     state = load_checkpoint(checkpoint)["model"]
     h = hashlib.sha256()
@@ -236,8 +236,8 @@ def test_mixed_training_on_single_threaded_workers_is_the_same_bytes_under_load(
     from conftest import render_tiny_training_set
 
     from hoi.jobs.processes import run_jobs
+    from train.fit.checkpoints import load_checkpoint
     from train.fit.run import train_main
-    from train.fit.trainer import load_checkpoint
 
     data, latent = render_tiny_training_set(tmp_path, views=3)
     config = Path(__file__).parent.parent / "configs" / "train" / "cpu_tiny.yaml"

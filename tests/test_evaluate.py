@@ -146,8 +146,8 @@ def test_wrong_object_name_is_reported(setup):
 
 def test_evaluate_main_loads_a_run(setup, tmp_path):
     from hoi.config import save_config
+    from train.fit.checkpoints import CHECKPOINT_FORMAT, save_checkpoint
     from train.fit.run import TrainRunConfig
-    from train.fit.trainer import CHECKPOINT_FORMAT, save_checkpoint
 
     run = tmp_path / "run"
     (run / "checkpoints").mkdir(parents=True)

@@ -185,8 +185,8 @@ def eval_run(tmp_path_factory) -> dict:
     from eval_fixtures import make_tiny_setup
 
     from hoi.config import save_config
+    from train.fit.checkpoints import CHECKPOINT_FORMAT, save_checkpoint
     from train.fit.run import TrainRunConfig
-    from train.fit.trainer import CHECKPOINT_FORMAT, save_checkpoint
 
     root = tmp_path_factory.mktemp("eval")
     setup = make_tiny_setup(root)

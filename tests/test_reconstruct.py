@@ -34,9 +34,9 @@ def run(tmp_path_factory):
     from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
     from hoi.objects import load_object_mesh, make_default_object
     from hoi.rotations import axis_angle_to_matrix
+    from train.fit.checkpoints import CHECKPOINT_FORMAT, save_checkpoint
     from train.fit.losses import LossConfig
     from train.fit.run import TrainRunConfig
-    from train.fit.trainer import CHECKPOINT_FORMAT, save_checkpoint
     from train.model.network import ModelConfig
     from train.model.stackflow import StackFlow
 

@@ -23,8 +23,9 @@ from torch import nn
 from torch.nn.utils import clip_grad_norm_
 from torch.utils.data import Dataset, default_collate
 
+from train.fit.checkpoints import load_checkpoint
 from train.fit.run_dir import RunDir
-from train.fit.trainer import EpochBatchSampler, Trainer, TrainerConfig, load_checkpoint
+from train.fit.trainer import EpochBatchSampler, Trainer, TrainerConfig
 
 HAVE_TENSORBOARDX = importlib.util.find_spec("tensorboardX") is not None
 

@@ -560,7 +560,7 @@ def load_model(checkpoint: str | Path, device: str = "cpu"):
     """(StackFlow, run config) from a trainer checkpoint: the run's ``config.yaml`` is looked up next to the
     checkpoint or one or two folders above it."""
     from hoi.instance import default_gender
-    from train.fit.trainer import load_checkpoint
+    from train.fit.checkpoints import load_checkpoint
     from train.model.stackflow import StackFlow
 
     checkpoint = Path(checkpoint)

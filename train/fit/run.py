@@ -18,18 +18,17 @@ from pathlib import Path
 import torch
 
 from hoi.config import ConfigError, load_config
-from hoi.object_pose import object_in_camera
 from train.data.dataset import DataConfig
 from train.fit.losses import LossConfig
 from train.fit.run_dir import RunDir
 from train.fit.trainer import FitResult, Trainer, TrainerConfig
+from train.fit.validation import chamfer_metrics
 from train.model.network import ModelConfig
 
 __all__ = [
     "DEFAULT_RUNS",
     "TrainRunConfig",
     "build_run",
-    "chamfer_metrics",
     "load_run_config",
     "parse_data_specs",
     "train_main",
@@ -111,63 +110,6 @@ def build_run(cfg: TrainRunConfig):
         val_set = None
     mix = {"train": train_set.describe_mix(), "val": val_set.describe_mix() if val_set is not None else None}
     return model, train_set, val_set, mix
-
-
-def chamfer_metrics(dataset, *, samples: int = 2000, seed: int = 7):
-    """``metrics_fn(model, batch)`` for the trainer: per-sample Chamfer distances (cm, HOI-aligned, spec §8)
-    of the mode without post-optimisation against the batch's GT, on ``samples`` surface points per mesh.
-
-    ``dataset`` supplies the object meshes (its sources' template libraries; procedural ones otherwise).
-    """
-    import numpy as np
-
-    from hoi.metrics import hoi_chamfer
-    from hoi.objects import make_default_object
-
-    libraries = [lib for lib in getattr(dataset, "template_libraries", {}).values() if lib is not None]
-    cache: dict = {}
-
-    def template(name: str):
-        if name not in cache:
-            for lib in libraries:
-                try:
-                    cache[name] = lib.get(name) if hasattr(lib, "get") else lib[name]
-                    break
-                except (KeyError, ValueError):
-                    continue
-            else:
-                cache[name] = make_default_object(name)
-        return cache[name]
-
-    @torch.no_grad()
-    def metrics(model, batch) -> dict[str, torch.Tensor]:
-        pred = model.predict(batch)
-        body = model.body
-        pose, shape, t_hoi = batch["pose"].float(), batch["shape"].float(), batch["t_hoi"].float()
-        gt_h = body(pose, shape, t_hoi - body.rest_pelvis(shape)).vertices
-        R_gt, t_gt = object_in_camera(pose[:, 0], t_hoi, batch["R_rel"].float(), batch["t_rel"].float())
-        faces = body.faces.cpu().numpy()
-        human, obj = [], []
-        for i, label in enumerate(batch["object_label"].tolist()):
-            tpl = template(model.object_names[label])
-            v = torch.as_tensor(tpl.vertices, dtype=torch.float32, device=R_gt.device)
-            rec_o = v @ pred["R_obj"][i].T + pred["t_obj"][i]
-            gt_o = v @ R_gt[i].T + t_gt[i]
-            cd = hoi_chamfer(
-                pred["vertices"][i].double().cpu().numpy(),
-                rec_o.double().cpu().numpy(),
-                gt_h[i].double().cpu().numpy(),
-                gt_o.double().cpu().numpy(),
-                faces,
-                np.asarray(tpl.faces),
-                samples=samples,
-                seed=seed,
-            )
-            human.append(cd.human_cm)
-            obj.append(cd.object_cm)
-        return {"chamfer_human_cm": torch.tensor(human), "chamfer_object_cm": torch.tensor(obj)}
-
-    return metrics
 
 
 def train_main(

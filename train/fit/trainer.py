@@ -6,8 +6,12 @@ The trainer drives any ``nn.Module`` with ``training_losses(batch, *, epoch, gen
 without post-optimisation) is averaged over ``val_metric_samples`` validation samples.
 
 :meth:`Trainer.fit` reads as its stages: build (device, process group, optimiser, run folder) → resume →
-loop over epochs (set the lr → steps: forward, non-finite check, backward, clip, update → log → checkpoint
-→ validate → best). Checkpoints are written before validation, so a failing validation leaves them.
+loop over epochs (set the lr → steps: forward, non-finite check, backward, clip, update → after-step hooks:
+log, mid-epoch checkpoint) → at each epoch's end: checkpoint → validate → best. Checkpoints are written
+before validation, so a failing validation leaves them. Its collaborators, one idea each:
+:mod:`train.fit.distributed` (processes, DDP, collectives), :mod:`train.fit.checkpoints` (what a
+checkpoint holds, RNG states, resume), :mod:`train.fit.logs` (log.jsonl, TensorBoard, progress bar) and
+:mod:`train.fit.validation` (the validation pass, the best rule, the Chamfer metric).
 
 Determinism and resume: the data order of each epoch comes from (seed, epoch)
 (:class:`EpochBatchSampler`), DataLoader workers get their seeds from a generator seeded the same way,
@@ -25,43 +29,53 @@ GPUs), each rank reads its slice of the epoch's order, and only rank 0 writes. `
 from __future__ import annotations
 
 import contextlib
-import functools
 import json
 import math
-import os
-import random
-import time
 import warnings
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
 import torch
-import torch.distributed as dist
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, Sampler
+from tqdm.auto import tqdm
 
 from hoi.config import config_from_dict, config_to_dict
 from hoi.instance import sample_seed
-from hoi.io.atomic import atomic_path, atomic_write_json
-from hoi.io.bounds import read_json
+from train.fit.batches import count_samples, to_device
+from train.fit.checkpoints import Position, RunRecord, TrainingObjects, resume, seed_process, write_checkpoint
+from train.fit.distributed import (
+    Processes,
+    broadcast_from_rank0,
+    end_processes,
+    loss_module,
+    mean_over_ranks,
+    raise_with_rank0,
+    start_processes,
+)
+from train.fit.logs import (
+    RunLog,
+    StepTimer,
+    progress_bar,
+    show_step,
+    start_line,
+    start_record,
+    train_record,
+    val_record,
+)
 from train.fit.run_dir import RunDir
+from train.fit.validation import improves, metric_function, validate, write_best_record
 
 __all__ = [
-    "CHECKPOINT_FORMAT",
     "EpochBatchSampler",
     "FitResult",
     "Trainer",
     "TrainerConfig",
     "build_optimizer",
-    "load_checkpoint",
-    "save_checkpoint",
     "trainer_config_from_checkpoint",
 ]
-
-CHECKPOINT_FORMAT = 1
 
 
 @dataclass(frozen=True)
@@ -120,6 +134,17 @@ class TrainerConfig:
         dropped = self.drop_lr_at is not None and epoch >= self.drop_lr_at
         return base * (self.lr_drop_factor if dropped else 1.0)
 
+    def total_steps(self, batches_per_epoch: int) -> int:
+        """The run's steps in all: ``max_epochs`` epochs, or ``max_steps`` if sooner."""
+        total = self.max_epochs * batches_per_epoch
+        return total if self.max_steps is None else min(total, self.max_steps)
+
+
+def trainer_config_from_checkpoint(state: Mapping[str, Any]) -> TrainerConfig:
+    """The :class:`TrainerConfig` a checkpoint was written with (its ``trainer_config`` JSON)."""
+    # Here, not in train.fit.checkpoints: that module cannot import TrainerConfig without an import cycle.
+    return config_from_dict(TrainerConfig, json.loads(state["trainer_config"]), source="checkpoint")
+
 
 @dataclass(frozen=True)
 class FitResult:
@@ -133,7 +158,7 @@ class FitResult:
     stopped_by: Literal["max_epochs", "max_steps"]
 
 
-# --- data order ------------------------------------------------------------------------------------------
+# --- data order and loaders -------------------------------------------------------------------------------
 
 
 class EpochBatchSampler(Sampler[list[int]]):
@@ -198,125 +223,76 @@ class EpochBatchSampler(Sampler[list[int]]):
         return max(self.batches_per_epoch() - self.skip, 0)
 
 
-# --- checkpoints ------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Loaders:
+    """A run's DataLoaders: the data module's choices (workers, their init, collate) and orders from the seed."""
 
+    train_set: Dataset
+    val_set: Dataset | None
+    collate_fn: Callable | None
+    num_workers: int
+    worker_init_fn: Callable[[int], None] | None
+    config: TrainerConfig  # batch_size (per rank), drop_last, seed
+    procs: Processes
 
-def save_checkpoint(path: str | Path, state: Mapping[str, Any]) -> None:
-    """``torch.save`` to a temporary file in the same folder, fsync, ``os.replace``: never half-written."""
-    with atomic_path(path) as tmp:
-        torch.save(dict(state), tmp)
-
-
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Load a trainer checkpoint with ``weights_only=True``; errors name the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # torch raises several types for truncated or foreign files
-        raise ValueError(f"checkpoint {path} is not a readable torch file ({err})") from err
-    if not isinstance(state, dict) or "format_version" not in state:
-        raise ValueError(f"checkpoint {path} is not a trainer checkpoint (no format_version)")
-    if state["format_version"] != CHECKPOINT_FORMAT:
-        raise ValueError(
-            f"checkpoint {path} has format {state['format_version']}, this trainer reads {CHECKPOINT_FORMAT}"
+    def train(self, epoch: int, skip: int) -> tuple[DataLoader, int]:
+        """(the rest of ``epoch`` for this rank, after its first ``skip`` batches; its batches in all)."""
+        cfg = self.config
+        if hasattr(self.train_set, "set_epoch"):  # per-sample augmentation seeds from (seed, epoch, index)
+            self.train_set.set_epoch(epoch)
+        rank, world_size = self.procs.rank, self.procs.world_size
+        sampler = EpochBatchSampler(
+            len(self.train_set),
+            cfg.batch_size,
+            seed=cfg.seed,
+            epoch=epoch,
+            rank=rank,
+            world_size=world_size,
+            drop_last=cfg.drop_last,
+            skip=skip,
         )
-    return state
+        batches = sampler.batches_per_epoch()
+        if batches == 0:
+            raise ValueError(
+                f"the training set has {len(self.train_set)} samples: not one batch of {cfg.batch_size} "
+                f"per process ({world_size} processes, drop_last={cfg.drop_last})"
+            )
+        # Worker seeds come from this generator, not from the global RNG (which the checkpoint restores).
+        g = torch.Generator().manual_seed(sample_seed(cfg.seed, "workers", epoch, rank, skip))
+        return self._loader(self.train_set, sampler, g, pin_memory=self.procs.device.type == "cuda"), batches
+
+    def val(self, epoch: int) -> DataLoader:
+        """The validation set in a fixed order (every sample, none dropped), this rank's slice."""
+        cfg = self.config
+        sampler = EpochBatchSampler(
+            len(self.val_set),
+            cfg.batch_size,
+            seed=cfg.seed,
+            epoch=0,
+            rank=self.procs.rank,
+            world_size=self.procs.world_size,
+            shuffle=False,
+            drop_last=False,
+        )
+        g = torch.Generator().manual_seed(sample_seed(cfg.seed, "val-workers", epoch))
+        return self._loader(self.val_set, sampler, g)
+
+    def _loader(
+        self, dataset: Dataset, sampler: EpochBatchSampler, g: torch.Generator, *, pin_memory: bool = False
+    ) -> DataLoader:
+        return DataLoader(
+            dataset,
+            batch_sampler=sampler,
+            num_workers=self.num_workers,
+            worker_init_fn=self.worker_init_fn,
+            collate_fn=self.collate_fn,
+            pin_memory=pin_memory,
+            generator=g,
+            persistent_workers=False,
+        )
 
 
-def _rng_state(loss_generator: torch.Generator) -> dict[str, Any]:
-    """Every RNG of this process, as tensors, lists and numbers (loadable with weights_only=True)."""
-    # The legacy global numpy RNG is saved because libraries (and user datasets) may draw from it.
-    name, keys, pos, has_gauss, gauss = np.random.get_state()  # noqa: NPY002
-    version, py_state, py_gauss = random.getstate()
-    return {
-        "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-        "numpy": {
-            "name": name,
-            "keys": torch.from_numpy(keys.astype(np.int64)),
-            "pos": int(pos),
-            "has_gauss": int(has_gauss),
-            "gauss": float(gauss),
-        },
-        "python": {"version": version, "state": list(py_state), "gauss": py_gauss},
-        "loss_generator": loss_generator.get_state(),
-    }
-
-
-def _set_rng_state(state: Mapping[str, Any], loss_generator: torch.Generator) -> None:
-    torch.set_rng_state(state["torch"])
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-    n = state["numpy"]
-    np.random.set_state(  # noqa: NPY002
-        (n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"])
-    )
-    p = state["python"]
-    random.setstate((p["version"], tuple(p["state"]), p["gauss"]))
-    loss_generator.set_state(state["loss_generator"])
-
-
-def _seed_process(seed: int) -> None:
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)  # noqa: NPY002 - the legacy global RNG, for code that uses it
-    random.seed(seed)
-
-
-# --- helpers ------------------------------------------------------------------------------------------------
-
-
-class _LossModule(nn.Module):
-    """Routes ``training_losses`` through ``forward`` so that DDP's gradient hooks see the call."""
-
-    def __init__(self, model: nn.Module):
-        super().__init__()
-        self.model = model
-
-    def forward(self, batch: Any, epoch: int, generator: torch.Generator | None) -> dict[str, Tensor]:
-        return self.model.training_losses(batch, epoch=epoch, generator=generator)
-
-
-def _to_device(batch: Any, device: torch.device) -> Any:
-    if isinstance(batch, Tensor):
-        return batch.to(device, non_blocking=True)
-    if isinstance(batch, Mapping):
-        return {k: _to_device(v, device) for k, v in batch.items()}
-    if isinstance(batch, (list, tuple)) and batch and isinstance(batch[0], Tensor):
-        return type(batch)(_to_device(v, device) for v in batch)
-    return batch
-
-
-def _batch_size(batch: Any) -> int:
-    if isinstance(batch, Tensor):
-        return int(batch.shape[0])
-    if isinstance(batch, Mapping):
-        for v in batch.values():
-            if isinstance(v, Tensor) and v.ndim > 0:
-                return int(v.shape[0])
-            if isinstance(v, (list, tuple)):
-                return len(v)
-    if isinstance(batch, (list, tuple)) and batch:
-        return _batch_size(batch[0])
-    raise TypeError(f"cannot tell the batch size of a {type(batch).__name__}")
-
-
-def _resolve_device(kind: str, local_rank: int) -> torch.device:
-    if kind == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("trainer.device=cuda, but torch sees no CUDA device; use device=cpu or auto")
-    if kind == "cuda" or (kind == "auto" and torch.cuda.is_available()):
-        torch.cuda.set_device(local_rank)
-        return torch.device("cuda", local_rank)
-    return torch.device("cpu")
-
-
-def _format_eta(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "?"
-    seconds = int(seconds)
-    h, rem = divmod(seconds, 3600)
-    return f"{h}:{rem // 60:02d}:{rem % 60:02d}"
+# --- optimisation -----------------------------------------------------------------------------------------
 
 
 def build_optimizer(params: list[nn.Parameter], config: TrainerConfig) -> torch.optim.AdamW:
@@ -348,6 +324,70 @@ def _clip_gradients(params: list[nn.Parameter], max_norm: float) -> Tensor:
     if max_norm > 0 and bool(max_norm / (total + 1e-6) < 1.0):
         torch.nn.utils.clip_grads_with_norm_(params, max_norm, total)
     return total
+
+
+# --- build ------------------------------------------------------------------------------------------------
+
+
+def _mixed_precision(
+    cfg: TrainerConfig, device: torch.device
+) -> tuple[bool, torch.dtype, torch.amp.GradScaler]:
+    """(autocast on?, its dtype, the grad scaler): CUDA only; the scaler is on only for float16."""
+    amp = cfg.amp and device.type == "cuda"
+    if cfg.amp and not amp:  # stacklevel: the caller of Trainer.fit (_mixed_precision ← _build ← fit)
+        warnings.warn("trainer.amp is CUDA only; training in float32 on the CPU", stacklevel=4)
+    amp_dtype = torch.bfloat16 if cfg.amp_dtype == "bfloat16" else torch.float16
+    return amp, amp_dtype, torch.amp.GradScaler("cuda", enabled=amp and amp_dtype == torch.float16)
+
+
+def _prepare_run_dir(
+    run_dir: RunDir | None,
+    procs: Processes,
+    *,
+    config: Mapping[str, Any],
+    mix: Mapping[str, Any] | None,
+    argv: list[str] | None,
+    resume: bool,
+) -> None:
+    """Rank 0 prepares the run folder (:meth:`RunDir.prepare`); if that fails, every rank raises."""
+    error: BaseException | None = None
+    if procs.is_main and run_dir is not None:
+        try:
+            run_dir.prepare(config=config, mix=mix, argv=argv, resume=resume)
+        except (OSError, ValueError) as err:
+            error = err
+    raise_with_rank0(error, procs, doing="prepare the run folder")
+
+
+# --- non-finite steps -------------------------------------------------------------------------------------
+
+
+def _non_finite_terms(values: Mapping[str, float]) -> str | None:
+    """``None`` if every term is finite; else the term that broke (not only the sum) and all the terms."""
+    bad = [k for k, v in values.items() if not math.isfinite(v)]
+    if not bad:
+        return None
+    named = [k for k in bad if k != "total"] or bad
+    terms = ", ".join(f"{k}={v:.6g}" for k, v in values.items())
+    return (
+        f"term {named[0]!r} = {values[named[0]]}"
+        + (f" (also non-finite: {named[1:]})" if len(named) > 1 else "")
+        + f"; all terms: {terms}"
+    )
+
+
+def _first_non_finite_grad(model: nn.Module) -> str:
+    for name, p in model.named_parameters():
+        if p.grad is not None and not torch.isfinite(p.grad).all():
+            return name
+    return "(no parameter: the norm itself overflowed)"
+
+
+def _checkpoint_note(run_dir: RunDir | None) -> str:
+    """What a failing step says about the checkpoint it leaves."""
+    if run_dir is not None and run_dir.last_checkpoint.is_file():
+        return f"the last good checkpoint is kept: {run_dir.last_checkpoint}"
+    return "no checkpoint was written before this step"
 
 
 # --- the trainer ------------------------------------------------------------------------------------------
@@ -405,163 +445,66 @@ class Trainer:
         self.last_validation: dict[str, float] = {}
         self._built = False
         self._sync_after_step = False  # DDP, fresh start: rank 0's parameters after the first step
-        # step timing for images/s and the ETA (reset by the loop; _batches_per_epoch set per epoch's loader)
-        self._train_seconds, self._steps_timed, self._tick = 0.0, 0, time.perf_counter()
-        self._batches_per_epoch = 0
+        self.run_log = RunLog()  # rank 0 opens it (_open_writers)
+        self._timer = StepTimer()  # for images/s and the ETA; reset by the loop
+        self._batches_per_epoch = 0  # set by each epoch's loader
 
-    # --- stage 1: build ----------------------------------------------------------------------------------
+    # --- stage 1: build -----------------------------------------------------------------------------------
 
     def _build(self, resume: bool) -> None:
+        """Processes and device, mixed precision, the (DDP-wrapped) losses, AdamW, the RNGs, the run folder."""
         cfg = self.config
-        self.world_size = int(os.environ.get("WORLD_SIZE", "1"))
-        self._own_group = False
-        if self.world_size > 1 and not dist.is_initialized():
-            local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-            self.device = _resolve_device(cfg.device, local_rank)
-            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
-            self._own_group = True
-        else:
-            self.device = _resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
-        self.distributed = dist.is_initialized() and dist.get_world_size() > 1
-        self.rank = dist.get_rank() if self.distributed else 0
-        self.world_size = dist.get_world_size() if self.distributed else 1
-        self.is_main = self.rank == 0
-
-        self.amp = cfg.amp and self.device.type == "cuda"
-        if cfg.amp and not self.amp:
-            warnings.warn("trainer.amp is CUDA only; training in float32 on the CPU", stacklevel=3)
-        self.amp_dtype = torch.bfloat16 if cfg.amp_dtype == "bfloat16" else torch.float16
-        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp and self.amp_dtype == torch.float16)
-
-        self.model.to(self.device)
-        self.loss_module: nn.Module = _LossModule(self.model)
-        if self.distributed:
-            self.loss_module = nn.parallel.DistributedDataParallel(
-                self.loss_module,
-                device_ids=[self.device.index] if self.device.type == "cuda" else None,
-                find_unused_parameters=cfg.find_unused_parameters,
-            )
+        self.procs: Processes = start_processes(cfg.device)
+        device = self.procs.device
+        self.amp, self.amp_dtype, self.scaler = _mixed_precision(cfg, device)
+        self.model.to(device)
+        self.loss_module = loss_module(
+            self.model, self.procs, find_unused_parameters=cfg.find_unused_parameters
+        )
         self._params = [p for p in self.model.parameters() if p.requires_grad]  # built once, not per step
         self.optimizer = build_optimizer(self._params, cfg)
         # Every rank draws different dropout / flow samples, from one base seed (model init used the base
         # seed itself, identical on all ranks, before the trainer was built).
-        _seed_process(sample_seed(cfg.seed, "rank", self.rank))
-        self.loss_generator = torch.Generator(device=self.device)
-        self.loss_generator.manual_seed(sample_seed(cfg.seed, "loss", self.rank))
-
-        self._log_file = None
-        self._tb = None
-        error: BaseException | None = None
-        if self.is_main and self.run_dir is not None:
-            try:
-                self.run_dir.prepare(config=self.run_config, mix=self.mix, argv=self.argv, resume=resume)
-            except (OSError, ValueError) as err:
-                error = err
-        if self.distributed:  # the other ranks must stop too, not wait for rank 0 in the first collective
-            flag = [repr(error) if error is not None else None]
-            dist.broadcast_object_list(flag, src=0)
-            if flag[0] is not None and error is None:
-                raise RuntimeError(f"rank 0 could not prepare the run folder: {flag[0]}")
-        if error is not None:
-            raise error
+        seed_process(sample_seed(cfg.seed, "rank", self.procs.rank))
+        self.loss_generator = torch.Generator(device=device)
+        self.loss_generator.manual_seed(sample_seed(cfg.seed, "loss", self.procs.rank))
+        self._loaders = _Loaders(
+            self.train_set,
+            self.val_set,
+            collate_fn=self.collate_fn,
+            num_workers=self.num_workers,
+            worker_init_fn=self.worker_init_fn,
+            config=cfg,
+            procs=self.procs,
+        )
+        _prepare_run_dir(
+            self.run_dir, self.procs, config=self.run_config, mix=self.mix, argv=self.argv, resume=resume
+        )
         self._built = True
 
     def _open_writers(self) -> None:
-        if not (self.is_main and self.run_dir is not None):
-            return
-        self.run_dir.truncate_log(self.global_step)
-        self._log_file = open(self.run_dir.log, "a", buffering=1)  # closed in fit()
-        if self.config.tensorboard:
-            try:  # tensorboardX, not tensorboard: that one pins a protobuf that mediapipe rejects
-                from tensorboardX import SummaryWriter
-            except ImportError as err:
-                raise ImportError(
-                    "trainer.tensorboard=true needs tensorboardX: pip install tensorboardX "
-                    "(or set trainer.tensorboard=false)"
-                ) from err
-            self._tb = SummaryWriter(str(self.run_dir.tb), purge_step=self.global_step or None)
+        if self.procs.is_main and self.run_dir is not None:
+            self.run_log.open(self.run_dir, self.global_step, tensorboard=self.config.tensorboard)
 
     def _close_writers(self) -> None:
-        if self._log_file is not None:
-            self._log_file.close()
-            self._log_file = None
-        if self._tb is not None:
-            self._tb.close()
-            self._tb = None
+        self.run_log.close()
 
-    # --- stage 2: resume ---------------------------------------------------------------------------------
-
-    def _checkpoint_state(self) -> dict[str, Any]:
-        rng = _rng_state(self.loss_generator)
-        if self.distributed:
-            gathered: list[Any] = [None] * self.world_size
-            dist.all_gather_object(gathered, rng)
-            rngs = gathered
-        else:
-            rngs = [rng]
-        return {
-            "format_version": CHECKPOINT_FORMAT,
-            "epoch": self.epoch,
-            "batch_in_epoch": self.batch_in_epoch,
-            "global_step": self.global_step,
-            "world_size": self.world_size,
-            "model": self.model.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else {},
-            "base_lr": self.base_lr,
-            "best": {"metric": self.config.best_metric, "value": self.best},
-            "rng": rngs,  # one entry per rank
-            "trainer_config": json.dumps(config_to_dict(self.config)),
-            "run_config": json.dumps(self.run_config, default=str),
-            "mix": json.dumps(self.mix, default=str),
-        }
-
-    def _write_checkpoint(self, *, best: bool = False) -> None:
-        """Save last.pt (and best.pt); every rank calls this (the RNG states are gathered), rank 0 writes."""
-        if self.run_dir is None:
-            return
-        state = self._checkpoint_state()
-        if self.is_main:
-            save_checkpoint(self.run_dir.best_checkpoint if best else self.run_dir.last_checkpoint, state)
+    # --- stage 2: resume ----------------------------------------------------------------------------------
 
     def _resume(self) -> None:
-        path = self.run_dir.last_checkpoint if self.run_dir is not None else None
-        if path is None:
+        if self.run_dir is None:
             raise ValueError("resume needs a run folder (run_dir)")
-        state = load_checkpoint(path)  # on the CPU: RNG states must stay CPU tensors; the rest is copied
-        try:
-            self.model.load_state_dict(state["model"])
-        except RuntimeError as err:
-            raise ValueError(f"checkpoint {path}: the model does not fit it ({err})") from err
-        self.optimizer.load_state_dict(state["optimizer"])  # restores lr and weight decay, not the config's
-        if state["scaler"] and self.scaler.is_enabled():
-            self.scaler.load_state_dict(state["scaler"])
-        self.epoch, self.batch_in_epoch = int(state["epoch"]), int(state["batch_in_epoch"])
-        self.global_step, self.base_lr = int(state["global_step"]), float(state["base_lr"])
-        if self.base_lr != self.config.lr and self.is_main:
-            warnings.warn(
-                f"trainer.lr={self.config.lr:g} differs from the checkpoint's {self.base_lr:g}; the checkpoint's "
-                "learning rate (and optimiser state) is kept, so the run continues exactly",
-                stacklevel=3,
-            )
-        self.best = state["best"]["value"]
-        record = self.run_dir.best_record
-        if record.is_file():  # validation after the last checkpoint may have found a better value
-            self.best = read_json(record).get("value", self.best)
-        if len(state["rng"]) == self.world_size:
-            _set_rng_state(state["rng"][self.rank], self.loss_generator)
-        else:
-            warnings.warn(
-                f"checkpoint {path} was written by {len(state['rng'])} processes, this run has "
-                f"{self.world_size}: the RNGs are reseeded, so the run continues but not bit for bit",
-                stacklevel=3,
-            )
-            _seed_process(sample_seed(self.config.seed, "rank", self.rank, self.global_step))
-            self.loss_generator.manual_seed(
-                sample_seed(self.config.seed, "loss", self.rank, self.global_step)
-            )
+        at = resume(self.run_dir, self._objects(), self.procs, lr=self.config.lr, seed=self.config.seed)
+        self.epoch, self.batch_in_epoch, self.global_step = at.epoch, at.batch_in_epoch, at.global_step
+        self.base_lr, self.best = at.base_lr, at.best
 
-    # --- stage 3: the loop -------------------------------------------------------------------------------
+    def _position(self) -> Position:
+        return Position(self.epoch, self.batch_in_epoch, self.global_step, self.base_lr, self.best)
+
+    def _objects(self) -> TrainingObjects:
+        return TrainingObjects(self.model, self.optimizer, self.scaler, self.loss_generator)
+
+    # --- stage 3: the loop --------------------------------------------------------------------------------
 
     def fit(self, *, resume: bool = False) -> FitResult:
         """Train until ``max_epochs`` (or ``max_steps``); with ``resume``, continue from RUN/checkpoints/last.pt."""
@@ -572,12 +515,12 @@ class Trainer:
             if resume:
                 self._resume()
             self._open_writers()
-            self._log_start(resume)
+            if self.procs.is_main:
+                self._log_start(resume)
             stopped_by = self._loop()
         finally:
             self._close_writers()
-            if self._own_group:
-                dist.destroy_process_group()
+            end_processes(self.procs)
         return FitResult(
             global_step=self.global_step,
             epoch=self.epoch,
@@ -587,10 +530,16 @@ class Trainer:
             stopped_by=stopped_by,
         )
 
+    def _log_start(self, resume: bool) -> None:
+        """Echo the run (device, processes, mix) in the log and on the console."""
+        at, run_root = self._position(), self.run_dir.root if self.run_dir is not None else None
+        self._log(start_record(at, self.procs, resume=resume, amp=self.amp, mix=self.mix), prefix="run")
+        print(start_line(at, self.procs, resume=resume, mix=self.mix, run_root=run_root), flush=True)
+
     def _loop(self) -> Literal["max_epochs", "max_steps"]:
         cfg = self.config
-        self._sync_after_step = self.global_step == 0 and self.distributed
-        self._train_seconds, self._steps_timed = 0.0, 0
+        self._sync_after_step = self.global_step == 0 and self.procs.distributed
+        self._timer = StepTimer()
         while self.epoch < cfg.max_epochs:
             if cfg.max_steps is not None and self.global_step >= cfg.max_steps:
                 return "max_steps"
@@ -610,47 +559,17 @@ class Trainer:
         return "max_epochs"
 
     def _train_loader(self) -> DataLoader:
-        cfg = self.config
-        if hasattr(self.train_set, "set_epoch"):  # per-sample augmentation seeds from (seed, epoch, index)
-            self.train_set.set_epoch(self.epoch)
-        sampler = EpochBatchSampler(
-            len(self.train_set),
-            cfg.batch_size,
-            seed=cfg.seed,
-            epoch=self.epoch,
-            rank=self.rank,
-            world_size=self.world_size,
-            drop_last=cfg.drop_last,
-            skip=self.batch_in_epoch,
-        )
-        self._batches_per_epoch = sampler.batches_per_epoch()
-        if self._batches_per_epoch == 0:
-            raise ValueError(
-                f"the training set has {len(self.train_set)} samples: not one batch of {cfg.batch_size} "
-                f"per process ({self.world_size} processes, drop_last={cfg.drop_last})"
-            )
-        # Worker seeds come from this generator, not from the global RNG (which the checkpoint restores).
-        g = torch.Generator().manual_seed(
-            sample_seed(cfg.seed, "workers", self.epoch, self.rank, self.batch_in_epoch)
-        )
-        return DataLoader(
-            self.train_set,
-            batch_sampler=sampler,
-            num_workers=self.num_workers,
-            worker_init_fn=self.worker_init_fn,
-            collate_fn=self.collate_fn,
-            pin_memory=self.device.type == "cuda",
-            generator=g,
-            persistent_workers=False,
-        )
+        loader, self._batches_per_epoch = self._loaders.train(self.epoch, skip=self.batch_in_epoch)
+        return loader
 
     def _train_epoch(self) -> bool:
         """Run the rest of ``self.epoch``; False if ``max_steps`` stopped it early."""
         cfg = self.config
         loader = self._train_loader()
-        bar = self._progress_bar(len(loader))
+        show = cfg.progress and self.procs.is_main
+        bar = progress_bar(self._batches_per_epoch, len(loader), self.epoch, cfg.max_epochs) if show else None
         try:
-            self._tick = time.perf_counter()
+            self._timer.restart()
             for batch in loader:
                 self._train_step(batch, bar)
                 if cfg.checkpoint_every_steps and self.global_step % cfg.checkpoint_every_steps == 0:
@@ -662,21 +581,18 @@ class Trainer:
                 bar.close()
         return True
 
-    def _train_step(self, batch: Any, bar) -> None:
-        """One step and its bookkeeping (counters, images/s and ETA, the log line): what a loop iteration costs
-        once the batch is loaded (``bench.train`` times this)."""
+    def _train_step(self, batch: Any, bar: tqdm | None) -> None:
+        """One step and its bookkeeping (counters, images/s and ETA, the log line):
+        what a loop iteration costs once the batch is loaded (``bench.train`` times this)."""
         losses = self._step(batch)
         self.global_step += 1
         self.batch_in_epoch += 1
-        now = time.perf_counter()
-        self._train_seconds += now - self._tick  # since the last step: includes waiting for the loader
-        self._tick = now
-        self._after_step(losses, _batch_size(batch), bar)
+        self._timer.lap()  # since the last step: includes waiting for the loader
+        self._after_step(losses, count_samples(batch), bar)
 
     def _step(self, batch: Any) -> dict[str, float]:
         """One optimisation step; returns the terms (averaged over ranks). Raises on a non-finite loss."""
-        cfg = self.config
-        batch = _to_device(batch, self.device)
+        batch = to_device(batch, self.procs.device)
         autocast = (
             torch.autocast(device_type="cuda", dtype=self.amp_dtype) if self.amp else contextlib.nullcontext()
         )
@@ -684,258 +600,83 @@ class Trainer:
             losses = self.loss_module(batch, self.epoch, self.loss_generator)
         if "total" not in losses:
             raise KeyError(f"training_losses returned no 'total' term (got {sorted(losses)})")
-        values = self._reduce_terms(losses)
-        self._check_finite(values)
+        values = mean_over_ranks(losses, self.procs)
+        bad = _non_finite_terms(values)
+        if bad is not None:
+            raise self._non_finite("loss", bad)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(losses["total"]).backward()
         self.scaler.unscale_(self.optimizer)
-        grad_norm = float(_clip_gradients(self._params, cfg.grad_clip))
-        if not math.isfinite(grad_norm) and not self.scaler.is_enabled():
-            raise FloatingPointError(
-                f"non-finite gradient at step {self.global_step + 1} (epoch {self.epoch}, batch "
-                f"{self.batch_in_epoch}): first in {self._first_bad_grad()}; {self._checkpoint_note()}"
-            )
+        grad_norm = float(_clip_gradients(self._params, self.config.grad_clip))
+        if not math.isfinite(grad_norm) and not self.scaler.is_enabled():  # float16's scaler skips the step
+            raise self._non_finite("gradient", f"first in {_first_non_finite_grad(self.model)}")
         self.scaler.step(self.optimizer)
         self.scaler.update()
         if self._sync_after_step:
-            self._broadcast_from_rank0()
+            # Data-dependent initialisations (ActNorm) ran on each rank's own first batch; make rank 0's the
+            # replicas' common start. Gradients were averaged, so the optimiser states already agree.
+            broadcast_from_rank0(self.model)
             self._sync_after_step = False
         values["grad_norm"] = grad_norm
         return values
 
-    def _reduce_terms(self, losses: Mapping[str, Tensor]) -> dict[str, float]:
-        """Detach every scalar term to a float, averaged over ranks (one collective for all terms)."""
-        names = [k for k, v in losses.items() if isinstance(v, Tensor) and v.numel() == 1]
-        vec = torch.stack([losses[k].detach().float().reshape(()) for k in names])
-        if self.distributed:
-            dist.all_reduce(vec)
-            vec /= self.world_size
-        return dict(zip(names, vec.tolist()))
+    def _non_finite(self, what: str, detail: str) -> FloatingPointError:
+        """The error of a step that broke: which step, what broke, and the checkpoint it leaves."""
+        where = f"step {self.global_step + 1} (epoch {self.epoch}, batch {self.batch_in_epoch})"
+        return FloatingPointError(f"non-finite {what} at {where}: {detail}; {_checkpoint_note(self.run_dir)}")
 
-    def _check_finite(self, values: Mapping[str, float]) -> None:
-        bad = [k for k, v in values.items() if not math.isfinite(v)]
-        if not bad:
-            return
-        named = [k for k in bad if k != "total"] or bad  # the term that broke, not only the sum
-        terms = ", ".join(f"{k}={v:.6g}" for k, v in values.items())
-        raise FloatingPointError(
-            f"non-finite loss at step {self.global_step + 1} (epoch {self.epoch}, batch {self.batch_in_epoch}): "
-            f"term {named[0]!r} = {values[named[0]]}"
-            + (f" (also non-finite: {named[1:]})" if len(named) > 1 else "")
-            + f"; all terms: {terms}; {self._checkpoint_note()}"
-        )
+    # --- stage 4: after-step hooks, checkpoints, validation -----------------------------------------------
 
-    def _checkpoint_note(self) -> str:
-        if self.run_dir is not None and self.run_dir.last_checkpoint.is_file():
-            return f"the last good checkpoint is kept: {self.run_dir.last_checkpoint}"
-        return "no checkpoint was written before this step"
-
-    def _first_bad_grad(self) -> str:
-        for name, p in self.model.named_parameters():
-            if p.grad is not None and not torch.isfinite(p.grad).all():
-                return name
-        return "(no parameter: the norm itself overflowed)"
-
-    def _broadcast_from_rank0(self) -> None:
-        # Data-dependent initialisations (ActNorm) ran on each rank's own first batch; make rank 0's the
-        # replicas' common start. Gradients were averaged, so the optimiser states already agree.
-        with torch.no_grad():
-            for t in [*self.model.parameters(), *self.model.buffers()]:
-                dist.broadcast(t.data, src=0)
-
-    # --- logging -------------------------------------------------------------------------------------------
-
-    def _log_start(self, resume: bool) -> None:
-        """Echo the run (device, processes, mix) in the log and on the console."""
-        if not self.is_main:
-            return
-        record = {
-            "kind": "resume" if resume else "start",
-            "step": self.global_step,
-            "epoch": self.epoch,
-            "batch": self.batch_in_epoch,
-            "device": str(self.device),
-            "world_size": self.world_size,
-            "amp": self.amp,
-            "mix": self.mix,
-            "time": time.time(),
-        }
-        self._write_record(record, prefix="run")
-        mix = ""
-        if self.mix:
-            train = self.mix.get("train", self.mix)
-            counts = train.get("counts") if isinstance(train, Mapping) else None
-            mix = f"; data {train.get('rule', '?')} {counts}" if counts else ""
-        where = f" into {self.run_dir.root}" if self.run_dir is not None else ""
-        print(
-            f"{'resuming' if resume else 'training'}{where} at epoch {self.epoch}, step {self.global_step} "
-            f"on {self.device} × {self.world_size}{mix}",
-            flush=True,
-        )
-
-    def _progress_bar(self, total: int):
-        if not (self.config.progress and self.is_main):
-            return None
-        from tqdm.auto import tqdm
-
-        return tqdm(
-            total=self._batches_per_epoch,
-            initial=self._batches_per_epoch - total,
-            desc=f"epoch {self.epoch + 1}/{self.config.max_epochs}",
-            unit="step",
-            dynamic_ncols=True,
-            leave=False,
-        )
-
-    def _after_step(self, values: dict[str, float], batch_size: int, bar) -> None:
+    def _after_step(self, values: dict[str, float], n: int, bar: tqdm | None) -> None:
+        """The progress bar's step (loss, images/s, ETA) and, every ``log_every`` steps, the log line."""
         cfg = self.config
         self.last_losses = values
-        self._steps_timed += 1
-        step_s = self._train_seconds / self._steps_timed
-        images_per_s = batch_size * self.world_size / step_s
-        total_steps = cfg.max_epochs * self._batches_per_epoch
-        if cfg.max_steps is not None:
-            total_steps = min(total_steps, cfg.max_steps)
-        eta = (total_steps - self.global_step) * step_s
+        step_s = self._timer.step_s()
+        images_per_s = n * self.procs.world_size / step_s
+        eta = (cfg.total_steps(self._batches_per_epoch) - self.global_step) * step_s
         if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{values['total']:.4g}", img_s=f"{images_per_s:.1f}", eta=_format_eta(eta))
-        if self.global_step % cfg.log_every:
+            show_step(bar, loss=values["total"], images_per_s=images_per_s, eta_s=eta)
+        if self.global_step % cfg.log_every == 0:
+            lr = self.optimizer.param_groups[0]["lr"]
+            record = train_record(
+                self._position(), lr=lr, values=values, images_per_s=images_per_s, eta_s=eta
+            )
+            self._log(record, "train")
+
+    def _log(self, record: dict[str, Any], prefix: str) -> None:
+        self.run_log.write(record, prefix=prefix, step=self.global_step)
+
+    def _write_checkpoint(self, *, best: bool = False) -> None:
+        """Save last.pt (or best.pt); every rank calls this (the RNG states are gathered), rank 0 writes."""
+        if self.run_dir is None:
             return
-        record = {
-            "kind": "train",
-            "step": self.global_step,
-            "epoch": self.epoch,
-            "batch": self.batch_in_epoch,
-            "lr": self.optimizer.param_groups[0]["lr"],
-            "losses": {k: v for k, v in values.items() if k != "grad_norm"},
-            "grad_norm": values["grad_norm"],
-            "images_per_s": images_per_s,
-            "eta_s": eta,
-            "time": time.time(),
-        }
-        self._write_record(record, prefix="train")
+        record = RunRecord(config_to_dict(self.config), self.run_config, self.mix, self.config.best_metric)
+        path = self.run_dir.best_checkpoint if best else self.run_dir.last_checkpoint
+        write_checkpoint(path, self._position(), self._objects(), record, self.procs)
 
-    def _write_record(self, record: dict[str, Any], *, prefix: str) -> None:
-        if self._log_file is not None:
-            self._log_file.write(json.dumps(record, allow_nan=True) + "\n")
-        if self._tb is not None:
-            scalars = {**record.get("losses", {}), **record.get("metrics", {})}
-            for key in ("lr", "grad_norm", "images_per_s"):
-                if key in record:
-                    scalars[key] = record[key]
-            for k, v in scalars.items():
-                self._tb.add_scalar(f"{prefix}/{k}", v, self.global_step)
-
-    # --- validation and best ------------------------------------------------------------------------------
-
-    @torch.no_grad()
     def validate(self) -> dict[str, float]:
-        """Mean loss terms over ≤ val_batches batches and model.validation_metrics over ≤ val_metric_samples.
-
-        Deterministic: a fixed order and a loss generator seeded from (seed, epoch); all ranks take part
-        (each its slice, sums reduced at the end); the model's train/eval mode is restored.
-        """
+        """Mean loss terms over ≤ val_batches batches and validation metrics over ≤ val_metric_samples
+        samples (:func:`train.fit.validation.validate`); every rank must call this."""
         cfg = self.config
-        was_training = self.model.training
-        self.model.eval()
-        sampler = EpochBatchSampler(
-            len(self.val_set),
-            cfg.batch_size,
+        return validate(
+            self.model,
+            self._loaders.val(self.epoch),
             seed=cfg.seed,
-            epoch=0,
-            rank=self.rank,
-            world_size=self.world_size,
-            shuffle=False,
-            drop_last=False,
+            epoch=self.epoch,
+            batch_in_epoch=self.batch_in_epoch,
+            metric_fn=metric_function(self.model, self.metrics_fn),
+            val_batches=cfg.val_batches,
+            val_metric_samples=cfg.val_metric_samples,
+            procs=self.procs,
         )
-        loader = DataLoader(
-            self.val_set,
-            batch_sampler=sampler,
-            num_workers=self.num_workers,
-            worker_init_fn=self.worker_init_fn,
-            collate_fn=self.collate_fn,
-            generator=torch.Generator().manual_seed(sample_seed(cfg.seed, "val-workers", self.epoch)),
-        )
-        gen = torch.Generator(device=self.device).manual_seed(
-            sample_seed(cfg.seed, "val", self.epoch, self.rank)
-        )
-        metric_fn = getattr(self.model, "validation_metrics", None)
-        if self.metrics_fn is not None:
-            metric_fn = functools.partial(self.metrics_fn, self.model)
-        sums: dict[str, float] = {}
-        counts: dict[str, float] = {}
-        max_batches = math.ceil(cfg.val_batches / self.world_size)
-        metric_budget = math.ceil(cfg.val_metric_samples / self.world_size)
-        # The loss weights of the epoch just trained: at an epoch boundary self.epoch already counts it, and
-        # an epoch-dependent weight (loss_trans after trans_begin_epoch) must switch on in step with training.
-        loss_epoch = self.epoch - 1 if self.epoch > 0 and self.batch_in_epoch == 0 else self.epoch
-        for i, batch in enumerate(loader):
-            if i >= max_batches:
-                break
-            batch = _to_device(batch, self.device)
-            n = _batch_size(batch)
-            losses = self.model.training_losses(batch, epoch=loss_epoch, generator=gen)
-            for k, v in losses.items():
-                if isinstance(v, Tensor) and v.numel() == 1:
-                    sums[k] = sums.get(k, 0.0) + float(v) * n
-                    counts[k] = counts.get(k, 0.0) + n
-            if callable(metric_fn) and metric_budget > 0:
-                for k, v in metric_fn(batch).items():
-                    v = v.detach().float().reshape(-1)
-                    if v.numel() == 1:  # a batch mean
-                        sums[f"metric/{k}"] = sums.get(f"metric/{k}", 0.0) + float(v) * n
-                        counts[f"metric/{k}"] = counts.get(f"metric/{k}", 0.0) + n
-                    else:
-                        take = v[:metric_budget]
-                        sums[f"metric/{k}"] = sums.get(f"metric/{k}", 0.0) + float(take.sum())
-                        counts[f"metric/{k}"] = counts.get(f"metric/{k}", 0.0) + take.numel()
-                metric_budget -= n
-        names = sorted(sums)
-        if self.distributed:  # every rank must hold the same keys: the model is the same on all
-            vec = torch.tensor([[sums[k], counts[k]] for k in names], dtype=torch.float64, device=self.device)
-            dist.all_reduce(vec)
-            sums = {k: float(vec[j, 0]) for j, k in enumerate(names)}
-            counts = {k: float(vec[j, 1]) for j, k in enumerate(names)}
-        self.model.train(was_training)
-        # loss terms as val/<term> (val/total, …), metrics as val/metric/<name>
-        return {f"val/{k}": sums[k] / counts[k] for k in names if counts[k]}
 
     def _validate_and_keep_best(self) -> None:
         cfg = self.config
         record = self.validate()
         self.last_validation = record
-        self._write_record(
-            {
-                "kind": "val",
-                "step": self.global_step,
-                "epoch": self.epoch,
-                "metrics": record,
-                "time": time.time(),
-            },
-            prefix="val",
-        )
-        if cfg.best_metric not in record:
-            raise KeyError(
-                f"trainer.best_metric={cfg.best_metric!r} is not in the validation record; it has {sorted(record)}"
-            )
-        value = record[cfg.best_metric]
-        better = self.best is None or (value < self.best if cfg.best_mode == "min" else value > self.best)
-        if better and math.isfinite(value):
-            self.best = value
+        self._log(val_record(step=self.global_step, epoch=self.epoch, metrics=record), "val")
+        if improves(record, metric=cfg.best_metric, mode=cfg.best_mode, best=self.best):
+            self.best = record[cfg.best_metric]
             self._write_checkpoint(best=True)
-            if self.is_main and self.run_dir is not None:
-                atomic_write_json(
-                    self.run_dir.best_record,
-                    {
-                        "metric": cfg.best_metric,
-                        "value": value,
-                        "epoch": self.epoch,
-                        "step": self.global_step,
-                    },
-                )
-
-
-def trainer_config_from_checkpoint(state: Mapping[str, Any]) -> TrainerConfig:
-    """The :class:`TrainerConfig` a checkpoint was written with."""
-    return config_from_dict(TrainerConfig, json.loads(state["trainer_config"]), source="checkpoint")
+            if self.procs.is_main and self.run_dir is not None:
+                write_best_record(self.run_dir.best_record, cfg.best_metric, self._position())
