@@ -62,7 +62,7 @@ def load_object_mesh(path: str | Path, name: str | None = None) -> ObjectTemplat
     if path.suffix.lower() == ".obj":
         _check_obj_vertices(path)
     try:
-        # process=False: keep vertex order and duplicates, since anchors are vertex indices (docs/method.md §1.10).
+        # process=False: keep vertex order and duplicates, since anchors are vertex indices (docs/datasets.md §1.10).
         mesh = trimesh.load(str(path), force="mesh", process=False)
     except Exception as err:
         raise ValueError(f"{path}: cannot read mesh ({type(err).__name__}: {err})") from err

@@ -86,7 +86,7 @@ BEHAVE_OBJECTS: tuple[str, ...] = (
     "yogaball",
     "yogamat",
 )
-"""The 20 objects, alphabetical = StackFLOW's label index (§1.10)."""
+"""The 20 objects, alphabetical = StackFLOW's label index (docs/datasets.md §1.10)."""
 
 BEHAVE_OBJECT_DIR_ALIASES: dict[str, str] = {
     "chairwood": "chair",

@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from hoi.instance import default_gender
+from train.fit.checkpoints import load_checkpoint
 from train.fit.run import load_run_config
-from train.fit.trainer import load_checkpoint
 from train.model.stackflow import StackFlow
 
 __all__ = ["load_model", "model_only", "run_config"]
