@@ -1,4 +1,4 @@
-"""The training loop (spec §6.3): AdamW, gradient clipping, one learning-rate drop, exact resume, DDP.
+"""The training loop (docs/method.md §6.3): AdamW, gradient clipping, one learning-rate drop, exact resume, DDP.
 
 The trainer drives any ``nn.Module`` with ``training_losses(batch, *, epoch, generator) -> dict[str, Tensor]``
 (weighted scalar terms by name plus ``"total"``; ``"raw/…"`` entries are logged, not summed). An optional
@@ -80,7 +80,7 @@ __all__ = [
 
 @dataclass(frozen=True)
 class TrainerConfig:
-    """Optimisation, logging and checkpointing; the defaults are the release's (spec §6.3)."""
+    """Optimisation, logging and checkpointing; the defaults are the release's (docs/method.md §6.3)."""
 
     lr: float = 1e-4  # AdamW
     weight_decay: float = 1e-4

@@ -1,4 +1,4 @@
-"""The validation pass, the best-checkpoint rule, and the release's validation metric (Chamfer, spec §8).
+"""The validation pass, the best-checkpoint rule, and the release's validation metric (Chamfer, docs/method.md §8).
 
 A pass averages the model's loss terms over ≤ ``val_batches`` batches and its metrics (``metrics_fn`` or
 ``model.validation_metrics``) over ≤ ``val_metric_samples`` samples, both split over the ranks. It is
@@ -141,7 +141,7 @@ def write_best_record(path: Path, metric: str, position: Position) -> None:
 
 
 def chamfer_metrics(dataset, *, samples: int = 2000, seed: int = 7):
-    """``metrics_fn(model, batch)`` for the trainer: per-sample Chamfer distances (cm, HOI-aligned, spec §8)
+    """``metrics_fn(model, batch)`` for the trainer: per-sample Chamfer distances (cm, HOI-aligned, docs/method.md §8)
     of the mode without post-optimisation against the batch's GT, on ``samples`` surface points per mesh.
 
     ``dataset`` supplies the object meshes (its sources' template libraries; procedural ones otherwise).
