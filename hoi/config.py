@@ -500,16 +500,22 @@ def field_comments(cls: type) -> dict[str, str]:
 
 
 def field_help(cls: type) -> dict[str, str]:
-    """``--flag`` help for each scalar field: type and range, default, and the field's comment."""
+    """``--flag`` help for each scalar field: type and range, default (or ``required``), and the field's
+    comment."""
     comments = field_comments(cls)
-    defaults = config_to_dict(cls())
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     out = {}
     for name, tp in scalar_fields(cls).items():
-        default = defaults[name]
-        shown = ",".join(map(str, default)) if isinstance(default, list) else default
-        if isinstance(shown, bool) or shown is None:
-            shown = {True: "true", False: "false", None: "null"}[shown]
-        text = f"{describe_type(tp)}; default {shown}"
+        f = fields[name]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if default is dataclasses.MISSING:
+            text = f"{describe_type(tp)}; required"
+        else:
+            default = config_to_dict(default)
+            shown = (",".join(map(str, default)) or "[]") if isinstance(default, list) else default
+            if isinstance(shown, bool) or shown is None:
+                shown = {True: "true", False: "false", None: "null"}[shown]
+            text = f"{describe_type(tp)}; default {shown}"
         out[name] = f"{text}. {comments[name]}" if comments.get(name) else text
     return out
 

@@ -24,6 +24,7 @@ from hoi.objects import ObjectTemplate
 
 __all__ = [
     "LatentBuildConfig",
+    "LatentTaskConfig",
     "anchors_of",
     "build_latent_space",
     "latent_from_dataset",
@@ -36,7 +37,7 @@ __all__ = [
 class LatentBuildConfig:
     """k latent dimensions (32 in [rel]), the anchor layout, and the per-object instance cap."""
 
-    k: PositiveInt = 32
+    k: PositiveInt = 32  # latent dimensions
     anchors: AnchorConfig = field(default_factory=AnchorConfig)
     max_instances: PositiveInt = 30_000
     batch: PositiveInt = 64
@@ -159,6 +160,22 @@ def latent_from_dataset(
     instances = [ds.instance(k) for k in keys]
     templates = ds.templates().subset(i.object_name for i in instances)
     return build_latent_space(instances, body, templates, build_cfg)
+
+
+@dataclass(frozen=True)
+class LatentTaskConfig:
+    """``invoke latent``: which dataset, which body model, and the build settings.
+
+    The object templates are the ones recorded with the dataset (``templates.json``; procedural ones for
+    datasets written before it existed), so the latent space indexes the same meshes the renders used.
+    """
+
+    # a dataset written by `invoke render` (its manifest and instance.json files)
+    dataset: Path = Path("out/render")
+    out: Path = Path("out/latent.safetensors")  # output .safetensors file
+    body: str = "anny"  # anny | smplh | smplx
+    body_model_dir: Path | None = None  # folder with the SMPL-H / SMPL-X .npz model files
+    build: LatentBuildConfig = field(default_factory=LatentBuildConfig)
 
 
 def save_latent(space: LatentSpace, path: str | Path) -> Path:

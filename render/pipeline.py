@@ -79,6 +79,7 @@ from render.synthetic import SyntheticConfig
 
 __all__ = [
     "InstanceRenderer",
+    "MergeTask",
     "RenderConfig",
     "fingerprint",
     "merge_manifests",
@@ -876,3 +877,10 @@ def merge_manifests(out: str | Path) -> Path:
     path = out / MANIFEST
     atomic_write_text(path, manifest_text(list(merged.values())))
     return path
+
+
+@dataclass(frozen=True)
+class MergeTask:
+    """``invoke merge``: the rendered folder whose shard manifests are joined (:func:`merge_manifests`)."""
+
+    out: Path  # folder whose manifest.shard*.jsonl files are joined into manifest.jsonl

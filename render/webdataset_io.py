@@ -35,9 +35,10 @@ import re
 import shutil
 import tarfile
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+from hoi.config import PositiveInt
 from hoi.datasets.suite import (
     INSTANCE_FILE,
     MANIFEST,
@@ -55,6 +56,7 @@ from hoi.io.atomic import atomic_path, atomic_write_json, atomic_write_text, fsy
 __all__ = [
     "INDEX_FILE",
     "WDS_FORMAT",
+    "ConvertTask",
     "convert",
     "convert_from_webdataset",
     "convert_to_webdataset",
@@ -341,6 +343,16 @@ def convert(src: str | Path, out: str | Path, *, shard_size: int = 256) -> str:
     index = convert_to_webdataset(src, out, shard_size)
     c = index["counts"]
     return f"wrote {c['shards']} shard(s), {c['instances']} instances, {c['samples']} samples to {out}"
+
+
+@dataclass(frozen=True)
+class ConvertTask:
+    """``invoke convert SRC OUT``: the dataset, the new folder, and the shard size (:func:`convert` takes the
+    same names)."""
+
+    src: Path  # a folder dataset (manifest.jsonl) or a WebDataset folder (index.json)
+    out: Path  # the converted dataset (a new folder)
+    shard_size: PositiveInt = 256  # instances per tar shard when converting to WebDataset
 
 
 # --- render --------------------------------------------------------------------------------------------------

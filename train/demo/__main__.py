@@ -1,4 +1,4 @@
-"""``python -m train.demo [--quick] [key=value …]``."""
+"""``python -m train.demo [--quick] [--out DIR] [--set key=value …]``: the flags of ``invoke demo``."""
 
 import sys
 

@@ -26,25 +26,38 @@ inside (the renderer skips finished instances, the trainer resumes from ``last.p
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import resource
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
 
-from hoi.config import Check, ConfigError, NonNegativeInt, PositiveInt, Seed, config_to_dict, load_config
+from hoi.cli import add_flags, exit_status, option_flags, parse_flags
+from hoi.config import (
+    Check,
+    ConfigError,
+    NonNegativeInt,
+    PositiveInt,
+    Seed,
+    config_to_dict,
+    flag_overrides,
+    load_config,
+)
 from hoi.io.atomic import atomic_write_json
 from hoi.io.bounds import read_json
 
 __all__ = [
     "COMPARISONS",
+    "DEMO_FLAGS",
     "RECIPES",
     "STAGES",
     "DemoConfig",
+    "DemoTask",
+    "demo_config",
     "demo_paths",
     "load_demo_config",
     "run_demo",
@@ -671,13 +684,33 @@ def _print_table(results: dict) -> None:
     print(f"wall {results['wall_s']:.0f} s, peak RSS {results['peak_rss_mb']:.0f} MB")
 
 
+@dataclass(frozen=True)
+class DemoTask:
+    """``invoke demo`` / ``python -m train.demo``: the sizes, the output folder, ``--set`` overrides of the
+    DemoConfig (:func:`demo_config`)."""
+
+    # the smoke-test sizes (configs/demo/quick.yaml, about a minute): every stage runs, every file is written
+    quick: bool = False
+    out: Path | None = None  # output folder (default runs/demo, or runs/demo-quick with --quick)
+    overrides: tuple[str, ...] = ()  # key=value override of any DemoConfig field (configs/demo/full.yaml)
+
+
+DEMO_FLAGS = option_flags(DemoTask, set_target="overrides")
+
+
+def demo_config(task: DemoTask) -> DemoConfig:
+    """The sizes file, then the overrides, then ``--out``."""
+    out = flag_overrides(DemoConfig, {"out": task.out}) if task.out is not None else []
+    return load_demo_config(task.quick, [*task.overrides, *out])
+
+
 def main(argv=None) -> int:
-    """``python -m train.demo [--quick] [key=value …]``."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    quick = "--quick" in args
-    cfg = load_demo_config(quick, [a for a in args if a != "--quick"])
-    run_demo(cfg)
-    return 0
+    """``python -m train.demo``, with the flags of ``invoke demo``."""
+    parser = add_flags(
+        argparse.ArgumentParser(prog="python -m train.demo", description=__doc__.split("\n")[0]), DEMO_FLAGS
+    )
+    args = parse_flags(parser, argv)
+    return exit_status(lambda: run_demo(demo_config(DEMO_FLAGS.from_namespace(args))), debug=args.debug)
 
 
 if __name__ == "__main__":

@@ -19,10 +19,13 @@ object, HOI-aligned and not, all samples and visible ratio > 0.3, and seconds pe
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Literal
 
-__all__ = ["ROWS", "ablate", "ablate_main", "ablation_table", "format_ablation"]
+from hoi.config import PositiveInt
+
+__all__ = ["ROWS", "AblateTask", "ablate", "ablate_main", "ablation_table", "format_ablation"]
 
 # name → (label, recipe, silhouette, overrides of the recipe's YAML)
 ROWS: dict[str, tuple[str, str, bool, tuple[str, ...]]] = {
@@ -105,6 +108,20 @@ def ablate(model, data, cfg, out: str | Path, *, overrides=(), rows=tuple(ROWS))
     )  # fmt: skip
     write_report(out, title="Post-optimisation ablation", tables=[table], samples=[])
     return results
+
+
+@dataclass(frozen=True)
+class AblateTask:
+    """``invoke ablate``: which checkpoint on which test set, and where (:func:`ablate_main` takes the same
+    names)."""
+
+    checkpoint: Path  # a training checkpoint (RUN_DIR/checkpoints/best.pt or last.pt)
+    data: str  # the test set: suite:DIR (a dataset written by `invoke render`)
+    limit: PositiveInt | None = None  # evaluate at most this many samples per row
+    out: Path | None = None  # output folder (default RUN_DIR/eval/ablation)
+    observations: Literal["simulated", "real"] = "simulated"
+    device: str = "cpu"  # cpu | cuda
+    overrides: tuple[str, ...] = ()  # key=value override applied to every row's post-optimisation YAML
 
 
 def ablate_main(

@@ -33,6 +33,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from hoi.config import PositiveInt
 from hoi.io.atomic import atomic_write_json
 from hoi.io.bounds import read_json
 from hoi.metrics import hoi_chamfer
@@ -44,6 +45,7 @@ __all__ = [
     "EvalActor",
     "EvalConfig",
     "EvalSample",
+    "EvaluateTask",
     "evaluate",
     "evaluate_main",
     "evaluate_on_ray",
@@ -577,6 +579,30 @@ def load_model(checkpoint: str | Path, device: str = "cpu"):
 
 def _model_only(checkpoint: str, device: str):
     return load_model(checkpoint, device)[0]
+
+
+@dataclass(frozen=True)
+class EvaluateTask:
+    """``invoke evaluate``: which checkpoint on which test set, with which recipe, where and how
+    (:func:`evaluate_main` takes the same names)."""
+
+    checkpoint: Path  # a training checkpoint (RUN_DIR/checkpoints/best.pt or last.pt)
+    data: str  # the test set: suite:DIR (a dataset written by `invoke render`)
+    # post-optimisation: paper (spec §7.2) | release (spec §7.1) | none (network mode only)
+    recipe: Literal["paper", "release", "none"] = "paper"
+    silhouette: bool = False  # add the Mitsuba silhouette term in the late stage
+    # simulated (from the rendered ground truth, seeded) | real (files beside the images)
+    observations: Literal["simulated", "real"] = "simulated"
+    limit: PositiveInt | None = None  # evaluate at most this many samples
+    out: Path | None = None  # output folder (default RUN_DIR/eval/<recipe>[_sil])
+    device: str = "cpu"  # cpu | cuda
+    batch_size: PositiveInt = 8  # samples per batch; with --executor ray, one batch is one Ray task
+    # local (this process) | ray (batches on Ray actors, one model per worker)
+    executor: Literal["local", "ray"] = "local"
+    # with --executor ray: none starts a local cluster; auto joins this node's; or HOST:PORT
+    address: str | None = None
+    # key=value override of the recipe's post-optimisation YAML (configs/eval/)
+    overrides: tuple[str, ...] = ()
 
 
 def evaluate_main(

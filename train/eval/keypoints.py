@@ -11,6 +11,7 @@ MediaPipe does not have, get confidence 0. Confidences are MediaPipe's per-landm
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -22,6 +23,7 @@ from hoi.io.atomic import atomic_write_json
 __all__ = [
     "BODY25_FROM_MEDIAPIPE",
     "Body25Detector",
+    "KeypointsTask",
     "body25_from_mediapipe",
     "detect_body25",
     "detect_folder",
@@ -128,6 +130,16 @@ def detect_body25(
     """One image through a fresh :class:`Body25Detector`: BODY_25 (25, 3) ``(x, y, confidence)`` pixels."""
     with Body25Detector(min_detection_confidence=min_detection_confidence) as detect:
         return detect(image_bgr, box=box)
+
+
+@dataclass(frozen=True)
+class KeypointsTask:
+    """``invoke keypoints``: which photos, and where their keypoint files go (:func:`detect_folder` takes
+    the same names)."""
+
+    images: Path  # folder of photos (*.jpg, *.png)
+    out: Path  # folder for the OpenPose-format <stem>_keypoints.json files
+    pattern: str = "*.jpg"  # glob of the photos inside --images
 
 
 def detect_folder(images: str | Path, out: str | Path, *, pattern: str = "*.jpg") -> list[Path]:

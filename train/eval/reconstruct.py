@@ -27,12 +27,21 @@ scaled to the image size. Every input is read and checked before anything is wri
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
 
-__all__ = ["BEHAVE_INTRINSICS", "default_intrinsics", "format_result", "reconstruct_main", "resolve_template"]
+__all__ = [
+    "BEHAVE_INTRINSICS",
+    "ReconstructTask",
+    "default_intrinsics",
+    "format_result",
+    "reconstruct_main",
+    "resolve_template",
+]
 
 # The demos' fixed Kinect Azure intrinsics at 2048 × 1536 (fx, fy, cx, cy), shared/reference-demo/README.md.
 BEHAVE_INTRINSICS = (979.7844, 979.840, 1018.952, 779.486)
@@ -179,6 +188,30 @@ def _observations(K, rgb, image, keypoints, correspondences, person_mask, object
     if detected is not None:
         obs = replace(obs, keypoints=torch.as_tensor(detected, dtype=torch.float32)[None])
     return obs, detected
+
+
+@dataclass(frozen=True)
+class ReconstructTask:
+    """``invoke reconstruct``: one photo, its object, what else is known about the photo, and the recipe."""
+
+    checkpoint: Path  # a training checkpoint (RUN_DIR/checkpoints/best.pt or last.pt)
+    image: Path  # the photo (JPEG/PNG)
+    object_: str  # the object category, one of the model's latent space
+    # the object's mesh (PLY/OBJ) the latent space was built on (default: the procedural one)
+    template: Path | None = None
+    # person mask (8-bit, > 127 = person); crops the photo and feeds the silhouette term
+    person_mask: Path | None = None
+    object_mask: Path | None = None  # visible-object mask (8-bit)
+    keypoints: str | None = None  # OpenPose BODY_25 JSON, or 'detect' (the default: run the offline detector)
+    correspondences: Path | None = None  # EPro-PnP pickle {x3d, x2d, w2d} of the object
+    out: Path | None = None  # output folder (default out/reconstruct/<image stem>)
+    recipe: Literal["paper", "release", "none"] = "paper"  # post-optimisation
+    silhouette: bool = False  # add the silhouette term (needs both masks)
+    # fx,fy,cx,cy in pixels (default: BEHAVE's Kinect intrinsics scaled to the image)
+    intrinsics: tuple[float, float, float, float] | None = None
+    device: str = "cpu"  # cpu | cuda
+    # key=value override of the recipe's post-optimisation YAML (configs/eval/)
+    overrides: tuple[str, ...] = ()
 
 
 def reconstruct_main(

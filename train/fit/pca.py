@@ -22,14 +22,13 @@ The report is written next to the latent file (``latent.safetensors`` → ``late
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
 
 import torch
 
-from hoi.config import Check, ConfigError, PositiveInt, Seed, config_to_dict, load_config
+from hoi.config import Check, PositiveInt, Seed, config_to_dict
 from hoi.instance import HOIInstance, default_gender
 from hoi.latent import LatentSpace
 from hoi.latent_build import LatentBuildConfig, anchors_of, build_latent_space
@@ -39,7 +38,6 @@ __all__ = [
     "PcaConfig",
     "format_table",
     "heldout_errors",
-    "pca_main",
     "read_instances",
     "run_pca",
     "split_ids",
@@ -224,24 +222,3 @@ def format_table(report: dict) -> str:
     lines.append(f"split: {report['split']}; {report['anchors']['m']} × {report['anchors']['n']} anchors")
     lines.append(f"wrote {report['latent']} and {report.get('report', '')}")
     return "\n".join(lines)
-
-
-def pca_main(
-    data: str | Sequence[str] | None,
-    out: str | Path | None = None,
-    overrides: Sequence[str] = (),
-    config_path: str | Path | None = None,
-) -> dict:
-    """Fit the latent spaces on the training instances of ``data`` and print the held-out error table
-    (:func:`train.fit.pca.run_pca`); ``data`` and ``out`` win over the config and the overrides."""
-    cfg = load_config(PcaConfig, config_path, overrides)
-    specs = [data] if isinstance(data, str) else list(data or ())
-    if len(specs) > 1:
-        raise ConfigError(f"--data: invoke pca reads one source, got {specs}")
-    if specs:
-        cfg = replace(cfg, data=specs[0])
-    if out is not None:
-        cfg = replace(cfg, out=Path(out))
-    report = run_pca(cfg)
-    print(format_table(report))
-    return report

@@ -28,6 +28,7 @@ from train.model.network import ModelConfig
 __all__ = [
     "DEFAULT_RUNS",
     "TrainRunConfig",
+    "TrainTask",
     "build_run",
     "chamfer_metrics",
     "load_run_config",
@@ -168,6 +169,21 @@ def chamfer_metrics(dataset, *, samples: int = 2000, seed: int = 7):
         return {"chamfer_human_cm": torch.tensor(human), "chamfer_object_cm": torch.tensor(obj)}
 
     return metrics
+
+
+@dataclass(frozen=True)
+class TrainTask:
+    """``invoke train`` / ``python -m train.cli train``: the run config, the data, the run folder, and
+    ``--set`` overrides of the run config."""
+
+    # YAML train config (configs/train/NAME.yaml: behave, behave_aug, intercap, cpu_small, cpu_tiny)
+    config: Path | None = None
+    # a source [real=|augmented=]kind:PATH (behave:, intercap:, suite:, wds:, official-aug:), not the config's
+    data: tuple[str, ...] = ()
+    out: Path | None = None  # run folder (default: the config's out, else out/train/<config name>)
+    resume: bool = False  # continue the run in --out exactly where it stopped
+    # key=value override of any TrainRunConfig field (e.g. trainer.max_epochs=3)
+    overrides: tuple[str, ...] = ()
 
 
 def train_main(
