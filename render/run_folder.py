@@ -4,6 +4,7 @@ a resume must pass, the manifest, the contact sheet and the run's summary.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -228,3 +229,10 @@ def merge_manifests(out: str | Path) -> Path:
     path = out / MANIFEST
     atomic_write_text(path, manifest_text(list(merged.values())))
     return path
+
+
+@dataclass(frozen=True)
+class MergeTask:
+    """``invoke merge``: the rendered folder whose shard manifests are joined (:func:`merge_manifests`)."""
+
+    out: Path  # folder whose manifest.shard*.jsonl files are joined into manifest.jsonl

@@ -36,12 +36,12 @@ import re
 import shutil
 import tarfile
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from tqdm import tqdm
 
-from hoi.config import save_config
+from hoi.config import PositiveInt, save_config
 from hoi.datasets.suite import (
     INSTANCE_FILE,
     MANIFEST,
@@ -70,6 +70,7 @@ from render.run_folder import RUN_FILE, check_paths, check_resume, check_templat
 __all__ = [
     "INDEX_FILE",
     "WDS_FORMAT",
+    "ConvertTask",
     "convert",
     "convert_from_webdataset",
     "convert_to_webdataset",
@@ -356,6 +357,16 @@ def convert(src: str | Path, out: str | Path, *, shard_size: int = 256) -> str:
     index = convert_to_webdataset(src, out, shard_size)
     c = index["counts"]
     return f"wrote {c['shards']} shard(s), {c['instances']} instances, {c['samples']} samples to {out}"
+
+
+@dataclass(frozen=True)
+class ConvertTask:
+    """``invoke convert SRC OUT``: the dataset, the new folder, and the shard size (:func:`convert` takes the
+    same names)."""
+
+    src: Path  # a folder dataset (manifest.jsonl) or a WebDataset folder (index.json)
+    out: Path  # the converted dataset (a new folder)
+    shard_size: PositiveInt = 256  # instances per tar shard when converting to WebDataset
 
 
 # --- render --------------------------------------------------------------------------------------------------

@@ -34,7 +34,7 @@ import torch
 from tqdm import tqdm
 
 from hoi.body.proxy import body_proxy
-from hoi.config import config_to_dict, load_config
+from hoi.config import PositiveInt, config_to_dict, load_config
 from hoi.datasets.masks import read_image
 from hoi.datasets.suite import SuiteDataset
 from hoi.instance import pose_body
@@ -63,6 +63,7 @@ __all__ = [
     "EvalActor",
     "EvalConfig",
     "EvalSample",
+    "EvaluateTask",
     "evaluate",
     "evaluate_main",
     "evaluate_on_ray",
@@ -459,6 +460,30 @@ def _run_batch(
 
 
 # --- command entry ----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EvaluateTask:
+    """``invoke evaluate``: which checkpoint on which test set, with which recipe, where and how
+    (:func:`evaluate_main` takes the same names)."""
+
+    checkpoint: Path  # a training checkpoint (RUN_DIR/checkpoints/best.pt or last.pt)
+    data: str  # the test set: suite:DIR (a dataset written by `invoke render`)
+    # post-optimisation: paper (docs/method.md §7.2) | release (docs/method.md §7.1) | none (network mode only)
+    recipe: Literal["paper", "release", "none"] = "paper"
+    silhouette: bool = False  # add the Mitsuba silhouette term in the late stage
+    # simulated (from the rendered ground truth, seeded) | real (files beside the images)
+    observations: Literal["simulated", "real"] = "simulated"
+    limit: PositiveInt | None = None  # evaluate at most this many samples
+    out: Path | None = None  # output folder (default RUN_DIR/eval/<recipe>[_sil])
+    device: str = "cpu"  # cpu | cuda
+    batch_size: PositiveInt = 8  # samples per batch; with --executor ray, one batch is one Ray task
+    # local (this process) | ray (batches on Ray actors, one model per worker)
+    executor: Literal["local", "ray"] = "local"
+    # with --executor ray: none starts a local cluster; auto joins this node's; or HOST:PORT
+    address: str | None = None
+    # key=value override of the recipe's post-optimisation YAML (configs/eval/)
+    overrides: tuple[str, ...] = ()
 
 
 def evaluate_main(

@@ -30,6 +30,7 @@ from train.model.stackflow import StackFlow
 __all__ = [
     "DEFAULT_RUNS",
     "TrainRunConfig",
+    "TrainTask",
     "build_run",
     "load_run_config",
     "parse_data_specs",
@@ -108,6 +109,21 @@ def build_run(cfg: TrainRunConfig):
         val_set = None
     mix = {"train": train_set.describe_mix(), "val": val_set.describe_mix() if val_set is not None else None}
     return model, train_set, val_set, mix
+
+
+@dataclass(frozen=True)
+class TrainTask:
+    """``invoke train`` / ``python -m train.cli train``: the run config, the data, the run folder, and
+    ``--set`` overrides of the run config."""
+
+    # YAML train config (configs/train/NAME.yaml: behave, behave_aug, intercap, cpu_small, cpu_tiny)
+    config: Path | None = None
+    # a source [real=|augmented=]kind:PATH (behave:, intercap:, suite:, wds:, official-aug:), not the config's
+    data: tuple[str, ...] = ()
+    out: Path | None = None  # run folder (default: the config's out, else out/train/<config name>)
+    resume: bool = False  # continue the run in --out exactly where it stopped
+    # key=value override of any TrainRunConfig field (e.g. trainer.max_epochs=3)
+    overrides: tuple[str, ...] = ()
 
 
 def train_main(
