@@ -23,7 +23,8 @@ from render.run_folder import MergeTask, merge_manifests
 from render.webdataset_io import ConvertTask
 from render.webdataset_io import convert as convert_dataset
 from train.cli import PCA_FLAGS, TRAIN_FLAGS, run_train
-from train.demo.run import DEMO_FLAGS, DemoTask, demo_config, run_demo
+from train.demo.config import DEMO_FLAGS, DemoTask, demo_config
+from train.demo.run import run_demo
 from train.eval.ablate import AblateTask, ablate_main
 from train.eval.evaluate import EvaluateTask, evaluate_main
 from train.eval.keypoints import KeypointsTask, detect_folder

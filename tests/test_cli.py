@@ -253,7 +253,7 @@ def test_demo_task_and_module_build_the_same_config(monkeypatch, tmp_path):
     assert train.demo.run.main(["--quick", "train_steps=3", "--out", str(out)]) == 0
     assert train.demo.run.main(["--quick", "--set", "train_steps=3", "--out", str(out)]) == 0
     assert configs[0] == configs[1] == configs[2]
-    quick = train.demo.run.load_demo_config(quick=True, overrides=["train_steps=3"])
+    quick = train.demo.config.load_demo_config(quick=True, overrides=["train_steps=3"])
     assert configs[0] == dataclasses.replace(quick, out=out) and quick.train_steps == 3
 
 

@@ -61,7 +61,8 @@ def test_rig_needs_enough_cameras_and_free_fingerprints_are_unchanged():
 @pytest.fixture(scope="module")
 def demo_data(tmp_path_factory):
     """The demo's data and latent stages at tiny sizes."""
-    from train.demo.run import DemoConfig, run_demo
+    from train.demo.config import DemoConfig
+    from train.demo.run import run_demo
 
     out = tmp_path_factory.mktemp("demo")
     cfg = DemoConfig(
@@ -84,7 +85,8 @@ def test_demo_sets_are_disjoint_and_the_latent_space_saw_train_only(demo_data):
     from hoi.body import build_body_model
     from hoi.latent import LatentSpace
     from hoi.latent_build import LatentBuildConfig, build_latent_space
-    from train.demo.run import demo_paths, train_data_specs
+    from train.demo.config import demo_paths
+    from train.demo.stages import train_data_specs
 
     p = demo_paths(demo_data)
     train, train_views = _views(p["captured_train"])
@@ -128,7 +130,7 @@ def test_demo_sets_are_disjoint_and_the_latent_space_saw_train_only(demo_data):
 
 
 def test_captured_sets_use_the_fixed_rig(demo_data):
-    from train.demo.run import demo_paths
+    from train.demo.config import demo_paths
 
     p = demo_paths(demo_data)
     cams: dict[int, list[np.ndarray]] = {}
@@ -149,10 +151,11 @@ def test_captured_sets_use_the_fixed_rig(demo_data):
 
 def test_rig_views_are_deterministic(demo_data, tmp_path):
     from render.instance_render import InstanceRenderer
-    from train.demo.run import _render_config, demo_paths
+    from train.demo.config import demo_paths
+    from train.demo.stages import render_config
 
     p = demo_paths(demo_data)
-    rcfg = _render_config(demo_data, "captured_test")
+    rcfg = render_config(demo_data, "captured_test")
     key = sorted(x.name for x in p["captured_test"].iterdir() if x.is_dir())[0]
     InstanceRenderer(rcfg).render(key, tmp_path)
     for v in range(4):
@@ -172,7 +175,8 @@ def test_demo_refuses_a_folder_with_other_settings(demo_data):
 def test_recipes_keep_their_switches_over_the_demo_weights():
     """Each ablation's switch wins over the demo's post-optimisation overrides (the full config raises
     w_offset well above the YAML's 1)."""
-    from train.demo.run import RECIPES, load_demo_config, recipe_postopt_config
+    from train.demo.config import RECIPES, load_demo_config
+    from train.demo.stages import recipe_postopt_config
     from train.eval.evaluate import postopt_config
 
     cfg = load_demo_config()
@@ -196,7 +200,8 @@ def test_recipes_keep_their_switches_over_the_demo_weights():
 def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path):
     """`invoke demo --quick` end to end: every stage runs and every file is written (the comparisons are
     not meaningful at this size, so only their presence and form are checked). `invoke test --fast` skips it."""
-    from train.demo.run import STAGES, load_demo_config, run_demo
+    from train.demo.config import STAGES, load_demo_config
+    from train.demo.run import run_demo
 
     out = tmp_path / "demo"
     results = run_demo(load_demo_config(quick=True, overrides=[f"out={out}"]))
@@ -242,7 +247,7 @@ def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path):
 def test_paired_difference_is_the_mean_and_standard_error_of_per_view_differences():
     """Against numpy on made-up rows: only views both runs hold, the stage after post-optimisation where a
     row has one (else the network mode), ours − baseline."""
-    from train.demo.run import paired_difference
+    from train.demo.findings import paired_difference
 
     rng = np.random.default_rng(0)
     base, ours, want = {}, {}, []

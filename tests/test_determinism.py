@@ -150,12 +150,13 @@ def test_path_traced_colour_under_load_is_byte_identical(busy_cpu, tmp_path):
     """The demo's training view 000006/k00 (512×384, 16 spp, the captured rig): with Dr.Jit's default
     threads and another process loading the CPU its colour came out in one of two versions (113 pixels a few
     levels apart; 1 run in 3 measured). Three renders under load must give the same bytes."""
-    from train.demo.run import _render_config, load_demo_config
+    from train.demo.config import load_demo_config
+    from train.demo.stages import render_config
 
     cfg = load_demo_config()
     digests = set()
     for i in range(3):
-        rc = replace(_render_config(cfg, "captured_train"), out=tmp_path / f"r{i}", first_instance=6,
+        rc = replace(render_config(cfg, "captured_train"), out=tmp_path / f"r{i}", first_instance=6,
                      instances=1, workers=1, contact_sheet=False)  # fmt: skip
         render_dataset(rc, progress=False)
         assert busy_cpu.poll() is None, "the load helper died: the test would not be under load"
