@@ -1,4 +1,4 @@
-"""Fabricated BEHAVE and InterCap roots that copy the real on-disk layout (spec docs/datasets.md §5).
+"""Fabricated BEHAVE and InterCap roots that copy the real on-disk layout (docs/datasets.md §5).
 
 Nothing here is dataset content: numbers are the public, real-like constants that docs/datasets.md quotes (camera
 extrinsics of one BEHAVE date, one SMPL-H fit, InterCap camera 2, …) and the meshes are tiny cones placed

@@ -1,7 +1,7 @@
 """Dataset readers on the reference-demo files and on fabricated BEHAVE / InterCap roots (docs/datasets.md §5).
 
-Truths used: numbers measured on the reference demo (shared/reference-demo/README.md), the constants the
-fixture writer put on disk (tests/dataset_fixtures.py), meshes the fixture posed independently
+Truths used: numbers measured on the reference demo (a real BEHAVE photo with its OpenPose, EPro-PnP and mask
+files), the constants the fixture writer put on disk (tests/dataset_fixtures.py), meshes the fixture posed independently
 (``chair_fit.ply``, ``_second_obj.ply``), and brute-force point transforms for the camera conventions.
 """
 

@@ -1,6 +1,6 @@
 """The documentation holds together: every link in README.md and docs/ resolves to a file of the repository,
 every section the code cites (``docs/method.md §7.2``) exists, and the code cites nothing outside the
-repository (no ``docs/method.md §``, no issue numbers, no ``shared/`` path).
+repository (no citation of an outside specification, no issue numbers, no ``shared/`` path).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CODE = ("hoi", "render", "train", "tasks.py")
+CODE = ("hoi", "render", "train", "bench", "configs", "assets", "tasks.py")
 LINK = re.compile(r"(?<!!)\[[^\]]*\]\(([^)\s]+)\)|!\[[^\]]*\]\(([^)\s]+)\)")
 CITED = re.compile(
     r"docs/(method|datasets)\.md`*\s*§(\d+(?:\.\d+)*)((?:(?:,\s*|\s+and\s+|\s*/\s*|–)§?\d+(?:\.\d+)*)*)"
@@ -93,10 +93,11 @@ def test_every_cited_section_exists():
 
 
 def test_the_code_cites_nothing_outside_the_repository():
-    pattern = re.compile("spec" + r" §|\bissue \d|shared/spec|\.\./shared")
+    pattern = re.compile("spec" + r" §|spec docs|stackflow\.md|\bissue \d|shared/spec|\.\./shared")
     hits = [
         f"{p.relative_to(ROOT)}:{i}: {line.strip()}"
-        for p in _tracked(*[f"{c}/*.py" if not c.endswith(".py") else c for c in CODE])
+        for p in _tracked(*[c if c.endswith(".py") else f"{c}/*" for c in CODE])
+        if p.suffix in (".py", ".md", ".yaml", ".json", ".txt")
         for i, line in enumerate(p.read_text().splitlines(), 1)
         if pattern.search(line)
     ]

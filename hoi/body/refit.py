@@ -1,6 +1,6 @@
 """Re-fit shape coefficients from one body model to another, and a per-frame file cache of the results.
 
-StackFLOW's release trains BEHAVE with the **male** SMPL-H for every subject (spec stackflow.md §1). The
+StackFLOW's release trains BEHAVE with the **male** SMPL-H for every subject (docs/method.md §1). The
 female subjects' (6, 7, 8) fitted betas belong to the female model, so the release re-fits them: male
 betas start from the female ones and Adam (lr 0.1, 100 steps) minimises, per body,
 

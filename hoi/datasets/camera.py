@@ -9,7 +9,7 @@ stores one direction only, **world → camera**: ``x_cam = R_wc · x_world + t_w
   (docs/datasets.md §2.2), so ``R_wc = Rod(R)``, ``t_wc = T``.
 
 SMPL-family models rotate the body about the rest pelvis J0, not about the origin, so a rigid change of
-frame moves ``transl`` by an extra ``(R_wc − I) J0`` (stackflow.md §1, docs/datasets.md §1.8).
+frame moves ``transl`` by an extra ``(R_wc − I) J0`` (docs/method.md §1, docs/datasets.md §1.8).
 """
 
 from __future__ import annotations
@@ -149,7 +149,7 @@ def smpl_world_to_camera(
     ``R_g' = R_wc R_g`` and ``t' = R_wc (t + J0) + t_wc − J0``.
 
     ``exact=False`` reproduces the official BEHAVE/StackFLOW preprocessing, which **omits the J0
-    term**: ``t' = R_wc t + t_wc`` (stackflow.md §1; docs/datasets.md §1.8). Its bodies are off by
+    term**: ``t' = R_wc t + t_wc`` (docs/method.md §1; docs/datasets.md §1.8). Its bodies are off by
     ``(R_wc − I) J0`` (centimetres for a side Kinect); use it only to match StackFLOW's annotation files.
 
     Args:

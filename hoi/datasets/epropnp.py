@@ -1,6 +1,6 @@
 """StackFLOW's EPro-PnP 2D–3D correspondences and GT coordinate maps.
 
-Formats: stackflow.md §9.3, docs/datasets.md §3.3–3.4.
+Formats: docs/method.md §9.3, docs/datasets.md §3.3–3.4.
 
 * ``*.object_coor.<obj>.pkl`` (demo) / ``epro_pnp/<seq>/<frame>/k<c>.obj_coor.pkl`` (datasets):
   ``{x3d (4096, 3), x2d (4096, 2), w2d (4096, 2)[, pose_opt (7,)]}`` float32.

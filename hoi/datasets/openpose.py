@@ -1,4 +1,4 @@
-"""OpenPose 1.3 keypoint JSON → BODY_25 array (stackflow.md §9.1, docs/datasets.md §3.5).
+"""OpenPose 1.3 keypoint JSON → BODY_25 array (docs/method.md §9.1, docs/datasets.md §3.5).
 
 BODY_25 order: 0 nose, 1 neck, 2–4 right shoulder/elbow/wrist, 5–7 left shoulder/elbow/wrist, 8 mid-hip,
 9–11 right hip/knee/ankle, 12–14 left hip/knee/ankle, 15/16 right/left eye, 17/18 right/left ear,

@@ -18,7 +18,7 @@ Format versions: 1 (the first release) stored the view's seed in ``seed`` and no
 instance's own seed or source; 2 adds ``instance_seed`` and ``source`` so that the round trip is exact.
 Both are read.
 
-The official augmented layout (spec stackflow.md §10, docs/datasets.md §3.7) is read by
+The official augmented layout (docs/method.md §10, docs/datasets.md §3.7) is read by
 :class:`OfficialAugDataset`.
 
 Instance ids become folder names, so every id that enters (manifest, ``instance.json``, a source) is

@@ -1,4 +1,4 @@
-"""Restricted unpickling for dataset and derived files (spec docs/datasets.md §4).
+"""Restricted unpickling for dataset and derived files (docs/datasets.md §4).
 
 Every dataset pickle we need (BEHAVE fits, InterCap ``res_*.pkl``, StackFLOW lists, EPro-PnP outputs)
 holds only builtins containers, numbers, strings and numpy arrays/scalars. :class:`SafeUnpickler`
@@ -71,7 +71,7 @@ def _allowed_globals() -> dict[tuple[str, str], Any]:
 
 
 ALLOWED_GLOBALS: frozenset[tuple[str, str]] = frozenset(_allowed_globals())
-"""The (module, name) pairs a dataset pickle may reference (spec docs/datasets.md §4)."""
+"""The (module, name) pairs a dataset pickle may reference (docs/datasets.md §4)."""
 
 
 class _CheckedArray(np.ndarray):
