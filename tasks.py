@@ -2,17 +2,19 @@
 
 Each task is a short wrapper over the module that does the work (in ``hoi/``, ``render/``, ``train/`` and
 ``bench/``). Its flags are the fields of a typed dataclass in that module, help included, and errors are
-one line naming the file, key or flag (:mod:`hoi.cli`: ``config_task``); ``test``, ``lint``, ``format``
-and ``bench`` are plain tasks. The tasks with a module entry point (``train``, ``pca``: ``python -m
+one line naming the file, key or flag (:mod:`hoi.cli`: ``config_task``); ``lint`` and ``format`` take no
+flags. The tasks with a module entry point (``train``, ``pca``: ``python -m
 train.cli``; ``demo``: ``python -m train.demo``) take their flags from there, so both take the same ones.
 """
 
 from __future__ import annotations
 
-import importlib
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
+from bench.harness import print_table, run_suite, write_results
 from hoi.body import build_body_model
 from hoi.cli import as_kwargs, check_output_file, config_task, option_flags, task
 from hoi.instance import default_gender
@@ -33,39 +35,36 @@ from train.eval.results import format_summary
 from train.fit.pca import PcaConfig, format_table, run_pca
 from train.fit.run import TrainTask
 
-ROOT = Path(__file__).resolve().parent
-
 # --- plain tasks: the checks and the benchmarks --------------------------------------------------------------
 
 
-@task(
-    help={
-        "slow": "also run tests marked slow (skipped by default)",
-        "fast": "skip the end-to-end smoke test (`invoke demo --quick`, marked e2e) for quick loops",
-        "k": "only tests matching this pytest -k expression",
-        "lint": "run ruff (lint + format check) first (default: yes)",
-    }
-)
-def test(c, slow=False, fast=False, k="", lint=True):
+@dataclass(frozen=True)
+class TestTask:
+    """``invoke test``: which tests, and whether ruff runs first."""
+
+    slow: bool = False  # also run tests marked slow (skipped by default)
+    fast: bool = False  # skip the end-to-end tests (marked e2e: the quick demo, the README's quick starts)
+    k: str | None = None  # only tests matching this pytest -k expression
+    lint: bool = True  # run ruff (lint + format check) first
+
+
+@config_task(option_flags(TestTask))
+def test(c, opts: TestTask):
     """Lint with ruff, then run the test suite (pytest)."""
-    if lint:
-        c.run("ruff check .", pty=False)
-        c.run("ruff format --check .", pty=False)
-    args = ["pytest", "-q"]
-    skip = [] if slow else ["slow"]
-    if fast:
-        skip.append("e2e")
-    args += ["-m", repr(" and ".join(f"not {m}" for m in skip))] if skip else ["-m", "''"]
-    if k:
-        args += ["-k", repr(k)]
+    if opts.lint:
+        lint(c)
+    skip = [m for m, on in (("slow", not opts.slow), ("e2e", opts.fast)) if on]
+    args = ["pytest", "-q", "-m", repr(" and ".join(f"not {m}" for m in skip)) if skip else "''"]
+    if opts.k:
+        args += ["-k", repr(opts.k)]
     c.run(" ".join(args), pty=False)
 
 
 @task
 def lint(c):
     """ruff check + ruff format --check."""
-    c.run("ruff check .")
-    c.run("ruff format --check .")
+    c.run("ruff check .", pty=False)
+    c.run("ruff format --check .", pty=False)
 
 
 @task(name="format")
@@ -75,40 +74,22 @@ def format_(c):
     c.run("ruff format .")
 
 
-BENCH_SUITES = {
-    "render": ("bench.render", "run_render"),
-    "train": ("bench.train", "run_train"),
-    "body": ("bench.body", "run_body"),
-    "evaluate": ("bench.evaluate", "run_evaluate"),
-}
+@dataclass(frozen=True)
+class BenchTask:
+    """``invoke bench``: one suite, at full or smoke-test sizes."""
+
+    suite: Literal["core", "render", "train", "body", "evaluate"] = "core"
+    quick: bool = False  # small sizes, to check that the benchmark runs (figures not comparable)
+    out: Path = Path("bench/results")  # results folder
 
 
-@task(
-    help={
-        "suite": "core (offsets / latent space / Kabsch), render, train, body or evaluate",
-        "quick": "small sizes, to check that the benchmark runs (figures not comparable)",
-        "out": "results folder (default bench/results)",
-    }
-)
-def bench(c, suite="core", quick=False, out="bench/results"):
+@config_task(option_flags(BenchTask))
+def bench(c, opts: BenchTask):
     """Benchmarks as ratios against a baseline in the same run; prints a table, writes SUITE.json."""
-    # bench/ is a folder beside the packages, not an installed one; a suite's module is imported on demand
-    sys.path.insert(0, str(ROOT))
-    from bench.harness import print_table, write_results
-
-    if suite == "core":
-        from bench.core import run_core
-
-        sizes = dict(instances=600, instances_large=2000, repeats=3) if quick else {}
-        results = run_core(**sizes)
-    elif suite in BENCH_SUITES:
-        module, function = BENCH_SUITES[suite]
-        results = getattr(importlib.import_module(module), function)(quick=quick)
-    else:
-        raise ValueError(f"--suite: unknown suite {suite!r}; choose from: core, {', '.join(BENCH_SUITES)}")
-    path = Path(out) / f"{suite}.json"
+    results = run_suite(opts.suite, quick=opts.quick)
+    path = opts.out / f"{opts.suite}.json"
     write_results(results, path)
-    print_table(f"bench --suite {suite}" + (" (quick)" if quick else ""), results)
+    print_table(f"bench --suite {opts.suite}" + (" (quick)" if opts.quick else ""), results)
     print(f"\nwrote {path}")
 
 

@@ -159,13 +159,20 @@ def cases_small(batch: int = 32, repeats: int = 20) -> dict:
 
 
 def run_core(
-    *, instances: int = 5000, instances_large: int = 30000, repeats: int = 20, fit_repeats: int = 3
+    *,
+    quick: bool = False,
+    instances: int = 5000,
+    instances_large: int = 30000,
+    repeats: int = 20,
+    fit_repeats: int = 3,
 ) -> dict:
-    """All core cases; returns {case: entry}.
+    """All core cases; returns {case: entry}. ``quick``: 600 / 2,000 instances and 3 repeats.
 
     ``pca_fit`` is the best of ``fit_repeats`` fresh processes per method, run alternately (ours, dense,
     ours, …) so that both see the same machine load; the 1-minute load average around it is recorded.
     """
+    if quick:
+        instances, instances_large, repeats = 600, 2000, 3
     results: dict = {}
     with tempfile.TemporaryDirectory(prefix="bench-core-") as tmp:
         h, o = make_anchors(instances, seed=0)

@@ -10,6 +10,7 @@ of a large benchmark process reported the parent's size as its own peak.
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import resource
@@ -128,3 +129,13 @@ def print_table(title: str, results: dict) -> None:
                 f"{'–':>18}" if v is None else f"{v:>18.4g}" if isinstance(v, (int, float)) else f"{v!s:>18}"
             )
         print(f"{name:<22}" + "".join(cells))
+
+
+SUITES = ("core", "render", "train", "body", "evaluate")  # bench/<suite>.py, each with run_<suite>(quick=)
+
+
+def run_suite(suite: str, *, quick: bool = False) -> dict:
+    """Every case of one suite ({case: entry}); ``quick``: small sizes, to check that it runs."""
+    if suite not in SUITES:
+        raise ValueError(f"--suite: unknown suite {suite!r}; choose from: {', '.join(SUITES)}")
+    return getattr(importlib.import_module(f"bench.{suite}"), f"run_{suite}")(quick=quick)

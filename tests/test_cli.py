@@ -26,7 +26,7 @@ from hoi.cli import DEBUG_HELP  # noqa: E402
 from hoi.config import field_comments  # noqa: E402
 from train.fit.run import TrainTask  # noqa: E402
 
-PLAIN = {"test", "lint", "format", "bench"}  # tasks with hand-written flags of their own
+PLAIN = {"lint", "format"}  # the two tasks without flags
 COLLECTION = invoke.Collection.from_module(tasks)
 DERIVED = sorted(set(COLLECTION.task_names) - PLAIN)
 TINY = ROOT / "configs" / "train" / "cpu_tiny.yaml"
@@ -89,7 +89,7 @@ def _squeeze(text: str) -> str:
 
 def test_every_task_but_the_plain_ones_has_derived_flags():
     assert set(DERIVED) == {
-        "render", "merge", "convert", "latent", "pca", "train",
+        "test", "bench", "render", "merge", "convert", "latent", "pca", "train",
         "evaluate", "reconstruct", "ablate", "keypoints", "demo",
     }  # fmt: skip
     for name in PLAIN:
