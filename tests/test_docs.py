@@ -102,3 +102,38 @@ def test_the_code_cites_nothing_outside_the_repository():
         if pattern.search(line)
     ]
     assert hits == []
+
+
+def named_paths(text: str) -> set[str]:
+    """The repository paths (``train/fit/trainer.py``) and modules (``train.fit.trainer``) a text names in code
+    spans, placeholders (``SUITE``, ``<name>``, ``*``) left out."""
+    paths = set(re.findall(r"`((?:hoi|render|train|bench|tests|configs|assets)/[\w/.\-]*\w)`", text))
+    paths = {p for p in paths if not re.search(r"[A-Z]{3,}|[*<{]", p)}
+    modules = set(re.findall(r"`((?:hoi|render|train)(?:\.\w+)+)`", text))
+    modules = {m for m in modules if m.rsplit(".", 1)[1] not in ("json", "yaml", "jsonl", "md")}  # files
+    return paths | {m.replace(".", "/") for m in modules}
+
+
+def _exists(name: str) -> bool:
+    """A path, or a module path whose leading part is a module or package (the rest an attribute)."""
+    if (ROOT / name).exists():
+        return True
+    parts = name.split("/")
+    return any(
+        (ROOT / Path(*parts[:i])).with_suffix(".py").is_file()
+        or (ROOT / Path(*parts[:i]) / "__init__.py").is_file()
+        for i in range(len(parts), 1, -1)
+    )
+
+
+def test_every_file_and_module_the_docs_name_exists():
+    # datasets.md and method.md name the datasets' files and the official code's keys, not this repository's.
+    pages = [ROOT / "README.md", ROOT / "assets" / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    missing = [
+        f"{page.relative_to(ROOT)}: {name}"
+        for page in pages
+        if page.name not in ("datasets.md", "method.md")
+        for name in sorted(named_paths(page.read_text()))
+        if not _exists(name)
+    ]
+    assert missing == []
