@@ -22,10 +22,11 @@ into ``argparse`` arguments, so an invoke task and its module entry point cannot
 entry points also take bare ``key=value`` words as ``--set`` items.
 
 **Errors are one line.** Any exception becomes ``error: <file, key or flag>: <what is wrong>; <what to do>``
-on stderr (:func:`error_line`) and exit status 2 (130 when interrupted). A bad option names its flag
-(``--limit: 0 is out of range; allowed >= 1``); a bad config value names the file and the key, since it may
-come from the file, ``--set`` or a flag. ``--debug`` (or ``STACKFLOW_DEBUG=1``) lets the exception through
-with its traceback instead. A failed shell command of a task (``c.run``) keeps invoke's own report.
+on stderr (:func:`error_line`) and exit status 2 (130 when interrupted: the line names the command that
+continues, the same one unless a task gives another as the ``KeyboardInterrupt``'s argument, as ``train``
+does: ``--resume``). A bad option names its flag (``--limit: 0 is out of range; allowed >= 1``); a bad
+config value names the file and the key, since it may come from the file, ``--set`` or a flag. ``--debug``
+(or ``STACKFLOW_DEBUG=1``) lets the exception through with its traceback instead. A failed shell command of a task (``c.run``) keeps invoke's own report.
 """
 
 from __future__ import annotations
@@ -82,6 +83,9 @@ SET_HELP = f"key=value override of any config field, YAML value (e.g. cameras.fi
 # Errors a user can fix from the message alone; anything else is a bug and says so.
 _USER_ERRORS = (ValueError, OSError, RuntimeError)
 
+# What to run after Ctrl-C, for the tasks that continue by rerunning (render, evaluate) or start again.
+_AFTER_INTERRUPT = "rerun the same command to continue where it stopped"
+
 # Long flags only: invoke's automatic short flags gave `render` a `-h` (for --shard) that shadowed help.
 _invoke_task = functools.partial(invoke.task, auto_shortflags=False)
 
@@ -96,7 +100,9 @@ def error_line(err: BaseException) -> str:
     elif isinstance(err, SystemExit):
         text = str(err.code)
     elif isinstance(err, KeyboardInterrupt):
-        text = "interrupted; rerun the same command to resume where it stopped"
+        # A task whose rerun is not the same command (train: --resume) says what to run as the argument.
+        what = str(err.args[0]) if err.args and str(err.args[0]) else _AFTER_INTERRUPT
+        text = f"interrupted; {what}"
     elif isinstance(err, MemoryError):
         text = "out of memory; use smaller sizes (resolution, instances, workers)"
     elif isinstance(err, KeyError) and err.args and isinstance(err.args[0], str) and " " in err.args[0]:

@@ -6,7 +6,9 @@ Every case builds its bad input in a fresh folder, snapshots the whole tree, run
 * that nothing was created, changed or deleted anywhere in the tree (outside ``--out`` and inside it).
 
 Tasks are called in-process (``tasks.render(c, ...)`` raises ``invoke.Exit``); a handful of real
-``invoke`` subprocesses prove the exit status, the single stderr line and the ``--debug`` traceback.
+``invoke`` subprocesses prove the exit status, the single stderr line and the ``--debug`` traceback. The
+training-run cases drive the trainer with a linear model (the run folder's rules are the trainer's): there,
+"nothing changed" is the point, since a refused resume must leave the run folder byte for byte.
 ``SCORE`` at the end prints "N of M bad inputs answered with a one-line error and nothing left".
 """
 
@@ -26,7 +28,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from dataset_fixtures import write_ply
+from torch import nn
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -43,6 +47,9 @@ from hoi.io import UnsafePickleError, safe_load_pickle  # noqa: E402
 from hoi.io.bounds import FileLimitError  # noqa: E402
 from hoi.latent import LatentSpace  # noqa: E402
 from hoi.objects import load_object_mesh  # noqa: E402
+from train.fit.checkpoints import load_checkpoint, save_checkpoint  # noqa: E402
+from train.fit.run_dir import RunDir  # noqa: E402
+from train.fit.trainer import Trainer, TrainerConfig  # noqa: E402
 
 TINY = ["instances=1", "views=1", "resolution=[32,24]", "contact_sheet=false"]
 TASK = "task"  # expected outcome of a task call: invoke.Exit with code 2
@@ -427,6 +434,68 @@ def resume(names: str, *sets: str, corrupt: str | None = None, **flags) -> Case:
     return Case(make, RESUME)
 
 
+# Training runs: a linear model the trainer drives (the run folder's rules are the trainer's, not StackFLOW's) --
+
+
+class _Linear(nn.Module):
+    """``width`` outputs of a linear map pulled to 0; ``nan``: the first step's loss is NaN (a start that
+    fails before its first checkpoint)."""
+
+    def __init__(self, width: int = 2, nan: bool = False):
+        super().__init__()
+        self.lin, self.nan = nn.Linear(3, width), nan
+
+    def training_losses(self, batch, *, epoch: int, generator) -> dict:
+        total = (self.lin(batch["x"]) ** 2).mean()
+        return {"total": total * float("nan") if self.nan else total}
+
+
+def _trainer(run: Path, *, width: int = 2, nan: bool = False, epochs: int = 1, mix=None) -> Trainer:
+    torch.manual_seed(0)
+    data = [{"x": torch.randn(3)} for _ in range(8)]
+    cfg = TrainerConfig(batch_size=4, max_epochs=epochs, drop_lr_at=None, val_every=0, progress=False)
+    return Trainer(_Linear(width, nan), cfg, data, run_dir=run, mix=mix, argv=["train", "--out", str(run)])
+
+
+def _failed_start(run: Path, **kw) -> Path:
+    """The folder a fresh start leaves when its first step fails: metadata and a log, no checkpoint."""
+    with pytest.raises(FloatingPointError, match="no checkpoint was written"):
+        _trainer(run, nan=True, **kw).fit()
+    return run
+
+
+def _no_optimizer(run: Path) -> None:
+    state = load_checkpoint(run / "checkpoints" / "last.pt")
+    del state["optimizer"]
+    save_checkpoint(run / "checkpoints" / "last.pt", state)
+
+
+def train_resume(damage: Callable[[Path], object] | None = None, *, width: int = 2) -> Case:
+    """A finished tiny run, perhaps damaged, then a refused ``fit(resume=True)`` with other settings (two
+    epochs, so config.yaml would change): the whole folder must be left as it was."""
+
+    def make(work: Path):
+        run = work / "run"
+        _trainer(run).fit()
+        if damage is not None:
+            damage(run)
+        return (lambda: _trainer(run, width=width, epochs=2).fit(resume=True)), str(
+            run / "checkpoints" / "last.pt"
+        )
+
+    return Case(make, ValueError)
+
+
+def train_task_resume(folder: str) -> Case:
+    """``invoke train --resume`` on a folder that holds no run: nothing to resume, naming last.pt."""
+
+    def make(work: Path):
+        run = _failed_start(work / "run") if folder == "failed" else work / folder
+        return _task(tasks.train, out=str(run), resume=True), str(run / "checkpoints" / "last.pt")
+
+    return Case(make)
+
+
 # --- the catalogue ------------------------------------------------------------------------------------------
 
 CASES: dict[str, Case] = {
@@ -699,6 +768,21 @@ CASES: dict[str, Case] = {
     "resume-ratio": resume("min_visible_ratio", min_visible_ratio="0.2"),
     "resume-layout": resume("layout", layout="official"),
     "resume-run-json-corrupt": resume("run.json", corrupt="run.json"),
+    # training runs: a refused resume leaves the folder byte for byte; a folder without a checkpoint is no run
+    "train-resume-model-does-not-fit": train_resume(width=3),
+    "train-resume-last-pt-garbage": train_resume(
+        lambda run: (run / "checkpoints" / "last.pt").write_bytes(b"x" * 64)
+    ),
+    "train-resume-last-pt-no-optimizer": train_resume(_no_optimizer),
+    "train-fresh-start-into-a-run": Case(
+        lambda w: (
+            (_trainer(w / "run").fit(), lambda: _trainer(w / "run").fit())[1],
+            str(w / "run" / "checkpoints" / "last.pt"),
+        ),
+        FileExistsError,
+    ),
+    "train-task-resume-failed-start": train_task_resume("failed"),
+    "train-task-resume-no-folder": train_task_resume("absent"),
 }
 
 RESULTS: dict[str, bool] = {}
@@ -822,6 +906,77 @@ def test_good_flags_still_render(tmp_path, capsys):
     assert (cfg["resolution"], cfg["seed"], cfg["contact_sheet"]) == ([32, 24], 3, False)
     assert (cfg["cameras"]["fill"], cfg["min_visible_ratio"]) == ([0.5, 0.7], 0.2)
     assert "render summary" in capsys.readouterr().out
+
+
+# --- training runs: a failed start is no run; Ctrl-C names the command that continues ----------------------
+
+
+def test_a_failed_start_is_replaced_by_the_next_fresh_start(tmp_path):
+    """A start that failed before its first checkpoint leaves no run: --resume says so (a case above), and a
+    fresh start reuses the folder, replacing what the failed one wrote (its log, its mix)."""
+    RESULTS["train-fresh-start-after-failed-start"] = False
+    run = _failed_start(tmp_path / "run", mix={"sources": ["failed"]})
+    rd = RunDir(run)
+    assert not rd.holds_run() and rd.log.is_file() and rd.mix.is_file()
+    (run / "notes.txt").write_text("mine")  # not a run file: kept
+    result = _trainer(run).fit()
+    assert result.global_step == 2 and rd.last_checkpoint.is_file()
+    records = [json.loads(line) for line in rd.log.read_text().splitlines()]
+    assert [r["kind"] for r in records].count("start") == 1, records
+    assert not rd.mix.exists(), "the failed start's mix.json is left"
+    assert rd.command.read_text().count("\n") == 1 and (run / "notes.txt").read_text() == "mine"
+    # the same log as a start in a new folder
+    fresh = tmp_path / "fresh"
+    _trainer(fresh).fit()
+    strip = lambda r: {k: v for k, v in r.items() if k not in ("images_per_s", "eta_s", "time", "run")}  # noqa: E731
+    again = [json.loads(line) for line in RunDir(fresh).log.read_text().splitlines()]
+    assert [strip(r) for r in records if r["kind"] == "train"] == [
+        strip(r) for r in again if r["kind"] == "train"
+    ]
+    RESULTS["train-fresh-start-after-failed-start"] = True
+
+
+def _interrupted(monkeypatch, checkpoint: bool):
+    """``train_main`` stood in for by one interrupted after (or before) writing its first checkpoint."""
+
+    def interrupted(config, data, out, resume, overrides, *, argv):
+        if checkpoint:
+            (Path(out) / "checkpoints").mkdir(parents=True, exist_ok=True)
+            (Path(out) / "checkpoints" / "last.pt").write_bytes(b"")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("train.cli.train_main", interrupted)
+
+
+def _exit(call) -> invoke.Exit:
+    with pytest.raises(invoke.Exit) as info:
+        call()
+    assert info.value.code == 130 and "\n" not in info.value.message
+    return info.value
+
+
+def test_interrupt_names_the_command_that_continues(tmp_path, monkeypatch):
+    RESULTS["train-interrupt-message"] = False
+    monkeypatch.delenv("STACKFLOW_DEBUG", raising=False)
+    run = tmp_path / "run"
+    c = invoke.Context()
+    _interrupted(monkeypatch, checkpoint=False)
+    msg = _exit(lambda: tasks.train(c, out=str(run))).message
+    assert msg.startswith("error: interrupted; no checkpoint was written yet; rerun the same command"), msg
+    assert "--resume" not in msg
+    _interrupted(monkeypatch, checkpoint=True)
+    msg = _exit(lambda: tasks.train(c, out=str(run))).message
+    last = str(run / "checkpoints" / "last.pt")
+    assert f"continue from {last} with the same command plus --resume" in msg and msg.endswith(" --resume"), (
+        msg
+    )
+    msg = _exit(lambda: tasks.train(c, out=str(run), resume=True)).message
+    assert f"rerun the same command to continue from {last}" in msg, msg
+    # the tasks that continue by rerunning say so
+    monkeypatch.setattr(tasks, "render_dataset", lambda cfg: (_ for _ in ()).throw(KeyboardInterrupt()))
+    msg = _exit(lambda: tasks.render(c, out=str(tmp_path / "render"), **TINY_FLAGS)).message
+    assert msg == "error: interrupted; rerun the same command to continue where it stopped", msg
+    RESULTS["train-interrupt-message"] = True
 
 
 # --- kills: SIGKILL mid-render leaves no half-written instance; the resume finishes -------------------------

@@ -155,3 +155,35 @@ def test_evaluate_main_loads_a_run(setup, tmp_path):
     assert (run / "eval" / "none" / SAMPLES_FILE).is_file()
     with pytest.raises(FileNotFoundError, match="does not exist"):
         evaluate_main(run / "missing.pt", setup["data"], recipe="none")
+
+
+def test_a_checkpoint_evaluates_by_the_run_config_it_stores(setup, tmp_path):
+    """The trainer stores the run config in every checkpoint: the evaluator reads that one, so a run whose
+    config.yaml was damaged, rewritten for another model, or deleted still evaluates its checkpoints."""
+    from hoi.config import ConfigError, config_to_dict, save_config
+    from train.eval.checkpoint import run_config
+    from train.fit.checkpoints import CHECKPOINT_FORMAT, save_checkpoint
+    from train.fit.run import TrainRunConfig
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    cfg = TrainRunConfig(model=setup["model_cfg"], latent=setup["latent"], body="anny")
+    cfg = replace(cfg, data=replace(cfg.data, crop=replace(cfg.data.crop, size=64)))
+    ckpt = run / "checkpoints" / "best.pt"
+    stored = json.dumps(config_to_dict(cfg), default=str)  # as train.fit.checkpoints.checkpoint_state does
+    save_checkpoint(
+        ckpt,
+        {"format_version": CHECKPOINT_FORMAT, "model": setup["model"].state_dict(), "run_config": stored},
+    )
+    (run / "config.yaml").write_text("model: {backbone: [unclosed\n")
+    summary = evaluate_main(ckpt, f"suite:{setup['data']}", recipe="none", limit=1)
+    assert summary["samples"] == 1 and (run / "eval" / "none" / SAMPLES_FILE).is_file()
+    save_config(replace(cfg, model=replace(cfg.model, head_hidden=64)), run / "config.yaml")  # would not fit
+    assert run_config(ckpt) == cfg
+    (run / "config.yaml").unlink()
+    assert run_config(ckpt) == cfg
+    # a stored config that is damaged is an error naming the checkpoint and the key
+    with pytest.raises(ConfigError, match=r"best\.pt: run_config: model\.nope"):
+        run_config(ckpt, {"run_config": json.dumps({"model": {"nope": 1}})})
+    with pytest.raises(ValueError, match="run_config is not JSON"):
+        run_config(ckpt, {"run_config": "{oops"})

@@ -25,7 +25,7 @@ from collections.abc import Sequence
 
 from hoi.cli import add_flags, config_flags, exit_status, option_flags, parse_flags
 from train.fit.pca import PcaConfig, format_table, run_pca
-from train.fit.run import TrainTask, train_main
+from train.fit.run import TrainTask, after_interrupt, train_main
 
 __all__ = ["PCA_FLAGS", "TRAIN_FLAGS", "main", "run_train"]
 
@@ -58,8 +58,14 @@ def _command_line(argv: Sequence[str] | None) -> list[str]:
 
 
 def run_train(task: TrainTask, argv: Sequence[str]) -> None:
-    """Train (or resume) the run ``task`` describes, recording ``argv`` as its command line."""
-    train_main(task.config, task.data, task.out, task.resume, task.overrides, argv=argv)
+    """Train (or resume) the run ``task`` describes, recording ``argv`` as its command line. Interrupted,
+    the error says which command continues the run (:func:`train.fit.run.after_interrupt`)."""
+    try:
+        train_main(task.config, task.data, task.out, task.resume, task.overrides, argv=argv)
+    except KeyboardInterrupt as err:
+        # The generic "rerun the same command" is refused once a checkpoint exists; the traceback is kept.
+        err.args = (after_interrupt(task, argv),)
+        raise
 
 
 def main(argv: Sequence[str] | None = None) -> int:

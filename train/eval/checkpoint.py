@@ -1,43 +1,82 @@
-"""A trained model for evaluation: the run settings and the network from a training checkpoint."""
+"""A trained model for evaluation: the run settings and the network from a training checkpoint.
+
+The run settings are those the checkpoint stores (the trainer stores the run config in every one), so a
+checkpoint evaluates as it was trained whatever became of the run's ``config.yaml`` (rewritten by a later
+resume, edited, damaged or deleted). Only a checkpoint without a stored config (one written by hand) takes
+the ``config.yaml`` next to it or one or two folders above it.
+"""
 
 from __future__ import annotations
 
+import json
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
+from hoi.config import config_from_dict
 from hoi.instance import default_gender
 from train.fit.checkpoints import load_checkpoint
-from train.fit.run import load_run_config
+from train.fit.run import TrainRunConfig, load_run_config
 from train.model.stackflow import StackFlow
 
 __all__ = ["load_model", "model_only", "run_config"]
 
 
-def run_config(checkpoint: Path):
-    """The run's ``config.yaml``, next to the checkpoint or one or two folders above it."""
-
+def _check_exists(checkpoint: Path) -> None:
     if not checkpoint.is_file():
         raise FileNotFoundError(f"--checkpoint {checkpoint} does not exist")
+
+
+def _stored_run_config(checkpoint: Path, stored: Any) -> TrainRunConfig:
+    """The run config a checkpoint stores (JSON text, as the trainer writes it)."""
+    try:
+        data = json.loads(stored) if isinstance(stored, str) else stored
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{checkpoint}: run_config is not JSON ({err}); the checkpoint is damaged") from err
+    if not isinstance(data, dict):
+        raise ValueError(f"{checkpoint}: run_config is a {type(data).__name__}, not a mapping of settings")
+    return config_from_dict(TrainRunConfig, data, source=f"{checkpoint}: run_config")
+
+
+def run_config(checkpoint: Path, state: Mapping[str, Any] | None = None) -> TrainRunConfig:
+    """The run config of a checkpoint (``state``: the loaded checkpoint, if at hand): the one it stores,
+    else the run's ``config.yaml`` next to it or one or two folders above it."""
+
+    checkpoint = Path(checkpoint)
+    _check_exists(checkpoint)
+    if state is None:
+        state = load_checkpoint(checkpoint)
+    if state.get("run_config") is not None:
+        return _stored_run_config(checkpoint, state["run_config"])
     candidates = [checkpoint.parent / "config.yaml", checkpoint.parent.parent / "config.yaml",
                   checkpoint.parent.parent.parent / "config.yaml"]  # fmt: skip
     config = next((p for p in candidates if p.is_file()), None)
     if config is None:
-        raise FileNotFoundError(f"{checkpoint}: no run config.yaml found in {[str(p) for p in candidates]}")
+        raise FileNotFoundError(
+            f"{checkpoint}: it stores no run config, and no run config.yaml found in {[str(p) for p in candidates]}"
+        )
     return load_run_config(config)
 
 
 def load_model(checkpoint: str | Path, device: str = "cpu"):
-    """(StackFlow, run config) from a trainer checkpoint: the run's ``config.yaml`` is looked up next to the
-    checkpoint or one or two folders above it."""
+    """(StackFlow, run config) from a trainer checkpoint, built by the run config it stores
+    (:func:`run_config`)."""
 
     checkpoint = Path(checkpoint)
-    cfg = run_config(checkpoint)
-    model = StackFlow.from_config(
-        cfg.model, cfg.losses, cfg.latent, cfg.body, cfg.body_model_dir, body_gender=default_gender(cfg.body)
-    )
+    _check_exists(checkpoint)
     state = load_checkpoint(checkpoint, map_location=device)
     if "model" not in state:
         raise ValueError(f"{checkpoint}: field 'model' (the state dict) is missing")
-    model.load_state_dict(state["model"])
+    cfg = run_config(checkpoint, state)
+    model = StackFlow.from_config(
+        cfg.model, cfg.losses, cfg.latent, cfg.body, cfg.body_model_dir, body_gender=default_gender(cfg.body)
+    )
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as err:  # torch lists every mismatch over several lines: one line here
+        raise ValueError(
+            f"{checkpoint}: the model its run config builds does not fit it ({' '.join(str(err).split())})"
+        ) from err
     return model.to(device).eval(), cfg
 
 

@@ -95,7 +95,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # torch raises several types for truncated or foreign files
-        raise ValueError(f"checkpoint {path} is not a readable torch file ({err})") from err
+        # torch's messages may run over several lines (the weights_only explanation): one line here
+        raise ValueError(
+            f"checkpoint {path} is not a readable torch file ({' '.join(str(err).split())})"
+        ) from err
     if not isinstance(state, dict) or "format_version" not in state:
         raise ValueError(f"checkpoint {path} is not a trainer checkpoint (no format_version)")
     if state["format_version"] != CHECKPOINT_FORMAT:
@@ -184,8 +187,14 @@ def write_checkpoint(
         save_checkpoint(path, state)
 
 
+# What a resume reads from a checkpoint (an evaluation needs only "model").
+_RESUME_KEYS = ("model", "optimizer", "scaler", "epoch", "batch_in_epoch", "global_step", "base_lr", "best",
+                "rng")  # fmt: skip
+
+
 def resume(run_dir: RunDir, objects: TrainingObjects, procs: Processes, *, lr: float, seed: int) -> Position:
-    """Load the run's last.pt into ``objects`` and this rank's RNGs; the position to continue from.
+    """Load the run's last.pt into ``objects`` and this rank's RNGs; the position to continue from. It
+    writes nothing, so a checkpoint that does not fit is refused before the run folder is touched.
 
     ``lr`` is the config's (a differing one warns: the checkpoint's is kept); best.json wins over the
     checkpoint's best value, since a validation after the last checkpoint may have improved it. Warnings
@@ -193,11 +202,20 @@ def resume(run_dir: RunDir, objects: TrainingObjects, procs: Processes, *, lr: f
     """
     path, best_record = run_dir.last_checkpoint, run_dir.best_record
     state = load_checkpoint(path)  # on the CPU: RNG states must stay CPU tensors; the rest is copied
+    missing = [key for key in _RESUME_KEYS if key not in state]
+    if missing:
+        raise ValueError(f"checkpoint {path}: {missing[0]!r} is missing, so the run cannot continue from it")
     try:
         objects.model.load_state_dict(state["model"])
-    except RuntimeError as err:
-        raise ValueError(f"checkpoint {path}: the model does not fit it ({err})") from err
-    objects.optimizer.load_state_dict(state["optimizer"])  # restores lr and weight decay, not the config's
+    except RuntimeError as err:  # torch's message lists every mismatch over several lines: one line here
+        raise ValueError(
+            f"checkpoint {path}: the model does not fit it ({' '.join(str(err).split())}); resume with "
+            "the model settings it was trained with, or start a new run with another --out"
+        ) from err
+    try:  # restores lr and weight decay, not the config's
+        objects.optimizer.load_state_dict(state["optimizer"])
+    except (ValueError, KeyError) as err:
+        raise ValueError(f"checkpoint {path}: the optimiser state does not fit the model ({err})") from err
     if state["scaler"] and objects.scaler.is_enabled():
         objects.scaler.load_state_dict(state["scaler"])
     epoch, batch_in_epoch = int(state["epoch"]), int(state["batch_in_epoch"])

@@ -10,6 +10,7 @@ key. ``--data`` replaces the config's sources: each entry is ``kind:PATH`` or ``
 from __future__ import annotations
 
 import os
+import shlex
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -31,9 +32,11 @@ __all__ = [
     "DEFAULT_RUNS",
     "TrainRunConfig",
     "TrainTask",
+    "after_interrupt",
     "build_run",
     "load_run_config",
     "parse_data_specs",
+    "run_folder",
     "train_main",
 ]
 
@@ -126,6 +129,36 @@ class TrainTask:
     overrides: tuple[str, ...] = ()
 
 
+def run_folder(config_path: str | Path | None, out: str | Path | None, cfg: TrainRunConfig) -> Path:
+    """The run folder: ``out``, else the config's ``out``, else ``out/train/<config name>``."""
+    if out is not None:
+        return Path(out)
+    if cfg.out is not None:
+        return cfg.out
+    return DEFAULT_RUNS / (Path(config_path).stem if config_path is not None else "default")
+
+
+def after_interrupt(task: TrainTask, argv: Sequence[str]) -> str:
+    """What to run after ``task`` (run as ``argv``) was interrupted: once a checkpoint is written, the same
+    command with ``--resume`` (the same command again is refused: the folder holds a run); before the first
+    checkpoint, the same command (the folder holds no run yet, and a fresh start reuses it)."""
+    command = shlex.join(argv)
+    try:
+        run = (
+            Path(task.out)
+            if task.out is not None
+            else run_folder(task.config, None, load_run_config(task.config, task.overrides, task.data))
+        )
+    except (ConfigError, OSError, ValueError):  # the config changed since the start: no folder to name
+        return f"rerun the same command, plus --resume if the run folder holds checkpoints/last.pt: {command}"
+    last = RunDir(run).last_checkpoint
+    if not last.is_file():
+        return f"no checkpoint was written yet; rerun the same command to start {run} again: {command}"
+    if task.resume:
+        return f"rerun the same command to continue from {last}: {command}"
+    return f"continue from {last} with the same command plus --resume: {command} --resume"
+
+
 def train_main(
     config_path: str | Path | None,
     data: Sequence[str] = (),
@@ -135,14 +168,19 @@ def train_main(
     *,
     argv: Sequence[str] | None = None,
 ) -> FitResult:
-    """Train (or ``resume``) one run; the run folder is ``out``, else the config's ``out``, else
-    ``out/train/<config name>``. Resuming without ``config_path`` reads ``RUN/config.yaml``."""
-    if config_path is None and resume and out is not None:
-        config_path = RunDir(out).config
+    """Train (or ``resume``) one run; the run folder is :func:`run_folder`'s. Resuming without
+    ``config_path`` reads ``RUN/config.yaml``; a resume is refused, before anything is built or written,
+    in a folder without ``checkpoints/last.pt``."""
+    if resume and out is not None:
+        # Before its config.yaml is read: a folder without a checkpoint says that there is nothing to
+        # resume, not that a file is missing. Every rank reads last.pt on a resume, so every rank checks.
+        RunDir(out).check(resume=True)
+        if config_path is None:
+            config_path = RunDir(out).config
     cfg = load_run_config(config_path, overrides, data)
-    run = Path(out) if out is not None else cfg.out
-    if run is None:
-        run = DEFAULT_RUNS / (Path(config_path).stem if config_path is not None else "default")
+    run = run_folder(config_path, out, cfg)
+    if resume and out is None:
+        RunDir(run).check(resume=True)  # before the model and the data are built
     cfg = replace(cfg, out=run)
 
     model, train_set, val_set, mix = build_run(cfg)

@@ -153,6 +153,33 @@ class RunDir:
     def __repr__(self) -> str:
         return f"RunDir({str(self.root)!r})"
 
+    def holds_run(self) -> bool:
+        """Whether the folder holds a run: a checkpoint (last.pt or best.pt). What a start that failed
+        before its first checkpoint wrote (config, command, log) is no run: nothing could continue it."""
+        return self.last_checkpoint.is_file() or self.best_checkpoint.is_file()
+
+    def check(self, *, resume: bool) -> None:
+        """Refuse a start the folder does not allow, writing nothing: a fresh start into a folder that
+        holds a run (so a typo cannot overwrite weeks of training), a resume without ``checkpoints/last.pt``."""
+        if resume:
+            if self.last_checkpoint.is_file():
+                return
+            if self.best_checkpoint.is_file():
+                raise FileNotFoundError(
+                    f"cannot resume: {self.last_checkpoint} does not exist (only {self.best_checkpoint.name}); "
+                    "restore last.pt to continue the run, or choose another --out"
+                )
+            raise FileNotFoundError(
+                f"cannot resume: {self.last_checkpoint} does not exist, so {self.root} holds no run "
+                "(nothing to resume); start it without --resume"
+            )
+        if self.holds_run():
+            found = self.last_checkpoint if self.last_checkpoint.is_file() else self.best_checkpoint
+            raise FileExistsError(
+                f"{self.root} already holds a run ({found} exists); "
+                "pass --resume to continue it, or choose another --out"
+            )
+
     def prepare(
         self,
         *,
@@ -163,22 +190,14 @@ class RunDir:
     ) -> None:
         """Create the folder and write config.yaml, command.txt, environment.json and mix.json.
 
-        A fresh start refuses a folder that already holds a run (so a typo cannot overwrite weeks of
-        training); a resume requires ``checkpoints/last.pt``. ``config`` is the full config as a plain
-        mapping (``hoi.config.config_to_dict``); on a resume it replaces config.yaml, since the config
-        in effect is the new one, and the command line is appended.
+        Refuses what :meth:`check` refuses. A fresh start into a folder without a checkpoint replaces the
+        files a failed start left there (its log, TensorBoard events, mix and best record). ``config`` is
+        the full config as a plain mapping (``hoi.config.config_to_dict``); on a resume it replaces
+        config.yaml, since the config in effect is the new one, and the command line is appended.
         """
-        if resume:
-            if not self.last_checkpoint.is_file():
-                raise FileNotFoundError(
-                    f"cannot resume: {self.last_checkpoint} does not exist (no run to continue in {self.root}); "
-                    "start without --resume, or point --out at the run folder"
-                )
-        elif self.last_checkpoint.is_file() or self.log.is_file():
-            raise FileExistsError(
-                f"{self.root} already holds a run ({self.log.name} or {self.last_checkpoint.name} exists); "
-                "pass --resume to continue it, or choose another --out"
-            )
+        self.check(resume=resume)
+        if not resume:
+            self._clear_failed_start()
         self.root.mkdir(parents=True, exist_ok=True)
         self.checkpoints.mkdir(exist_ok=True)
         if config is not None:
@@ -189,6 +208,15 @@ class RunDir:
         atomic_write_json(self.environment, environment())
         if mix is not None:
             atomic_write_json(self.mix, json.loads(json.dumps(mix, default=str)))
+
+    def _clear_failed_start(self) -> None:
+        """Remove the run files a start that failed before its first checkpoint wrote, so that the new
+        start's log, events and records are its own (other files in the folder are not the run's: kept)."""
+        for path in (self.config, self.command, self.environment, self.mix, self.log, self.best_record):
+            path.unlink(missing_ok=True)
+        if self.tb.is_dir():
+            for events in self.tb.glob("events.out.tfevents.*"):
+                events.unlink()
 
     def truncate_log(self, step: int) -> None:
         """Drop log lines written after ``step`` (an interrupted run's steps that the resume will redo)."""

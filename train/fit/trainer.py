@@ -5,9 +5,10 @@ The trainer drives any ``nn.Module`` with ``training_losses(batch, *, epoch, gen
 ``validation_metrics(batch) -> dict[str, Tensor]`` (per-sample ``(B,)`` or scalar values, e.g. Chamfer
 without post-optimisation) is averaged over ``val_metric_samples`` validation samples.
 
-:meth:`Trainer.fit` reads as its stages: build (device, process group, optimiser, run folder) → resume →
-loop over epochs (set the lr → steps: forward, non-finite check, backward, clip, update → after-step hooks:
-log, mid-epoch checkpoint) → at each epoch's end: checkpoint → validate → best. Checkpoints are written
+:meth:`Trainer.fit` reads as its stages: build (device, process group, optimiser, the run folder's check) →
+resume → the run folder's files (only now: a refused resume leaves the folder untouched) → loop over epochs
+(set the lr → steps: forward, non-finite check, backward, clip, update → after-step hooks: log, mid-epoch
+checkpoint) → at each epoch's end: checkpoint → validate → best. Checkpoints are written
 before validation, so a failing validation leaves them. Its collaborators, one idea each:
 :mod:`train.fit.distributed` (processes, DDP, collectives), :mod:`train.fit.checkpoints` (what a
 checkpoint holds, RNG states, resume), :mod:`train.fit.logs` (log.jsonl, TensorBoard, progress bar) and
@@ -340,6 +341,18 @@ def _mixed_precision(
     return amp, amp_dtype, torch.amp.GradScaler("cuda", enabled=amp and amp_dtype == torch.float16)
 
 
+def _check_run_dir(run_dir: RunDir | None, procs: Processes, *, resume: bool) -> None:
+    """Rank 0 checks that the run folder allows this start (:meth:`RunDir.check`), writing nothing;
+    if it does not, every rank raises."""
+    error: BaseException | None = None
+    if procs.is_main and run_dir is not None:
+        try:
+            run_dir.check(resume=resume)
+        except OSError as err:
+            error = err
+    raise_with_rank0(error, procs, doing="start in the run folder")
+
+
 def _prepare_run_dir(
     run_dir: RunDir | None,
     procs: Processes,
@@ -452,7 +465,8 @@ class Trainer:
     # --- stage 1: build -----------------------------------------------------------------------------------
 
     def _build(self, resume: bool) -> None:
-        """Processes and device, mixed precision, the (DDP-wrapped) losses, AdamW, the RNGs, the run folder."""
+        """Processes and device, mixed precision, the (DDP-wrapped) losses, AdamW, the RNGs, and the check
+        that the run folder allows this start (it is written after a resume has loaded, in :meth:`fit`)."""
         cfg = self.config
         self.procs: Processes = start_processes(cfg.device)
         device = self.procs.device
@@ -477,9 +491,7 @@ class Trainer:
             config=cfg,
             procs=self.procs,
         )
-        _prepare_run_dir(
-            self.run_dir, self.procs, config=self.run_config, mix=self.mix, argv=self.argv, resume=resume
-        )
+        _check_run_dir(self.run_dir, self.procs, resume=resume)
         self._built = True
 
     def _open_writers(self) -> None:
@@ -514,6 +526,11 @@ class Trainer:
         try:
             if resume:
                 self._resume()
+            # Written only once the checkpoint has loaded: a refused resume leaves the folder as it was
+            # (config.yaml included, which the evaluator falls back to).
+            _prepare_run_dir(
+                self.run_dir, self.procs, config=self.run_config, mix=self.mix, argv=self.argv, resume=resume
+            )
             self._open_writers()
             if self.procs.is_main:
                 self._log_start(resume)
