@@ -113,6 +113,7 @@ class Range:
     hi: float | None = None
     open_lo: bool = False
     open_hi: bool = False
+    note: str = ""  # appended to the error: what the bound protects, or what value the data supports
 
     def describe(self) -> str:
         lo, hi = _num(self.lo), _num(self.hi)
@@ -135,7 +136,8 @@ class Range:
 
     def validate(self, value: Any, where: str) -> None:
         if not self.contains(value):
-            raise _fail(where, f"{value!r} is out of range; allowed {self.describe()}")
+            note = f"; {self.note}" if self.note else ""
+            raise _fail(where, f"{value!r} is out of range; allowed {self.describe()}{note}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -11,15 +11,17 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import torch
 
 from hoi.anchors import AnchorConfig, sample_body_anchors, sample_object_anchors
 from hoi.body.base import BodyModel
-from hoi.config import PositiveInt, config_to_dict
+from hoi.config import PositiveInt, Range, config_to_dict
 from hoi.datasets.suite import SuiteDataset
 from hoi.instance import HOIInstance, sample_seed
+from hoi.io.bounds import MAX_LATENT_K
 from hoi.latent import LatentSpace, OffsetPCA, fit_offset_pca
 from hoi.objects import ObjectTemplate
 
@@ -38,7 +40,15 @@ __all__ = [
 class LatentBuildConfig:
     """k latent dimensions (32 in [rel]), the anchor layout, and the per-object instance cap."""
 
-    k: PositiveInt = 32  # latent dimensions
+    # Capped before anything is allocated: the components are zero-padded up to k whatever the data holds.
+    k: Annotated[
+        int,
+        Range(
+            1,
+            MAX_LATENT_K,
+            note="the data supports at most its number of training instances per object minus one",
+        ),
+    ] = 32  # latent dimensions
     anchors: AnchorConfig = field(default_factory=AnchorConfig)
     max_instances: PositiveInt = 30_000
     batch: PositiveInt = 64
@@ -76,6 +86,11 @@ def build_latent_space(
     cfg: LatentBuildConfig = LatentBuildConfig(),
 ) -> tuple[LatentSpace, dict]:
     """One latent space per object category present in ``instances``; returns it and a fit report."""
+    if not 1 <= cfg.k <= MAX_LATENT_K:  # a config built in code skips load_config's range check
+        raise ValueError(
+            f"build.k: {cfg.k} is out of range; allowed [1, {MAX_LATENT_K}]; the data supports at most "
+            "its number of training instances per object minus one"
+        )
     by_object: dict[str, list[HOIInstance]] = {}
     for inst in instances:
         if inst.body_model != body.name:

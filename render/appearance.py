@@ -26,6 +26,7 @@ from scipy.ndimage import map_coordinates
 
 from hoi.body.skeleton import SMPL_JOINT_NAMES
 from hoi.config import Fraction, Interval
+from hoi.datasets.masks import decode_image
 from render.images import srgb_to_linear
 from render.scene import Light
 
@@ -501,7 +502,7 @@ class BackgroundFolder:
     def load(self, index: int) -> np.ndarray:
         """(h, w, 3) uint8 RGB of image ``index``."""
         path = self.paths[index]
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        bgr = decode_image(Path(path).read_bytes(), cv2.IMREAD_COLOR, source=path)
         if bgr is None:
             raise ValueError(
                 f"background image {path} cannot be decoded (corrupt or not an image); remove it"

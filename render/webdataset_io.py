@@ -56,6 +56,7 @@ from hoi.datasets.suite import (
     view_index,
 )
 from hoi.io.atomic import atomic_path, atomic_write_json, atomic_write_text, fsync_path
+from hoi.io.bounds import MAX_TAR_MEMBER_BYTES, FileLimitError
 from hoi.jobs.failures import InstanceFailures
 from render.instance_render import (
     InstanceRenderer,
@@ -71,6 +72,7 @@ __all__ = [
     "INDEX_FILE",
     "WDS_FORMAT",
     "ConvertTask",
+    "check_member_size",
     "convert",
     "convert_from_webdataset",
     "convert_to_webdataset",
@@ -110,16 +112,26 @@ def _wds_id(key: str, *, where: str) -> str:
 # --- members ------------------------------------------------------------------------------------------------
 
 
+def _in_dataset(root: Path, path: Path) -> Path:
+    """``path`` resolved and checked to lie inside the dataset ``root``: a symlink that leaves the dataset
+    is refused (ValueError naming both), so a conversion never copies what it points at."""
+    return inside(root, path, what="file", folder="the dataset")
+
+
 def instance_members(folder: Path, key: str) -> list[tuple[str, bytes]]:
     """``(member name, bytes)`` of one published instance folder, in shard order: ``instance.json``,
-    then each view's files in view order and the folder's file order (sorted names)."""
+    then each view's files in view order and the folder's file order (sorted names). Every file must lie
+    inside the dataset (``folder``'s parent), symlinks resolved."""
     _wds_id(key, where=str(folder))
+    _in_dataset(folder.parent, folder)
+    _in_dataset(folder.parent, folder / INSTANCE_FILE)
     _, record = read_instance_json(folder / INSTANCE_FILE, key=key)
     members = [(f"{key}.instance.json", (folder / INSTANCE_FILE).read_bytes())]
     views = {name: [] for name in record.get("views", [])}
     for p in sorted(folder.iterdir()):
         if p.name == INSTANCE_FILE:
             continue
+        _in_dataset(folder.parent, p)
         m = _VIEW_FILE.fullmatch(p.name)
         if not m or m.group(1) not in views or not p.is_file():
             raise ValueError(
@@ -163,8 +175,21 @@ def write_tar(path: Path, members: list[tuple[str, bytes]]) -> tuple[int, str]:
     return len(data), hashlib.sha256(data).hexdigest()
 
 
-def read_shard(path: str | Path) -> list[tuple[str, bytes]]:
-    """``(member name, bytes)`` of every regular member of a shard, in order; errors name the file."""
+def check_member_size(shard: str | Path, info: tarfile.TarInfo) -> None:
+    """Raise FileLimitError naming the shard and member when its header declares more than
+    ``MAX_TAR_MEMBER_BYTES``: checked before the member is read, which allocates its declared size."""
+    if info.size > MAX_TAR_MEMBER_BYTES:
+        raise FileLimitError(
+            f"{shard}: member {info.name!r} declares {info.size:,} bytes, over the limit of "
+            f"{MAX_TAR_MEMBER_BYTES:,} (MAX_TAR_MEMBER_BYTES); refusing to read it"
+        )
+
+
+def read_shard(path: str | Path, *, data: bool = True) -> list[tuple[str, bytes]]:
+    """``(member name, bytes)`` of every regular member of a shard, in order; errors name the file.
+
+    Each header is checked (a regular file, at most ``MAX_TAR_MEMBER_BYTES``) before its member is read;
+    ``data=False`` checks the headers only and returns the names with empty bytes."""
     path = Path(path)
     try:
         with tarfile.open(path, mode="r:") as tar:
@@ -172,7 +197,8 @@ def read_shard(path: str | Path) -> list[tuple[str, bytes]]:
             for info in tar:
                 if not info.isreg():
                     raise ValueError(f"{path}: member {info.name!r} is not a regular file")
-                out.append((info.name, tar.extractfile(info).read()))
+                check_member_size(path, info)
+                out.append((info.name, tar.extractfile(info).read() if data else b""))
             return out
     except (tarfile.TarError, EOFError) as err:
         raise ValueError(f"{path}: not a readable tar shard ({err}); re-render or re-convert it") from None
@@ -268,19 +294,33 @@ def read_index(root: str | Path) -> dict:
     return index
 
 
-def _copy_side_files(src: Path, out: Path) -> None:
-    for name in SIDE_FILES:
-        if (src / name).is_file():
-            with atomic_path(out / name) as tmp:
-                shutil.copyfile(src / name, tmp)
+def _side_files(src: Path) -> list[Path]:
+    """The dataset-level files of ``src`` that travel with it, each checked to lie inside ``src``."""
+    files = [src / name for name in SIDE_FILES if (src / name).is_file() or (src / name).is_symlink()]
     for name in SIDE_DIRS:
         if (src / name).is_dir():
-            for p in sorted((src / name).rglob("*")):
-                if p.is_file():
-                    target = out / p.relative_to(src)
-                    target.parent.mkdir(parents=True, exist_ok=True)
-                    with atomic_path(target) as tmp:
-                        shutil.copyfile(p, tmp)
+            files += [p for p in sorted((src / name).rglob("*")) if p.is_file() or p.is_symlink()]
+    for p in files:
+        _in_dataset(src, p)
+    return files
+
+
+def _copy_side_files(src: Path, out: Path) -> None:
+    for p in _side_files(src):
+        target = out / p.relative_to(src)
+        inside(out, target, what=f"copy of {p}")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(target) as tmp:
+            shutil.copyfile(p, tmp)
+
+
+def _check_folder_source(src: Path, ids: list[str]) -> None:
+    """Every file a conversion of the folder dataset ``src`` reads lies inside it; checked before anything
+    is written, so a refused dataset leaves no output behind."""
+    _side_files(src)
+    for k in ids:
+        for p in [src / k, *sorted((src / k).iterdir())] if (src / k).is_dir() else [src / k]:
+            _in_dataset(src, p)
 
 
 # --- convert -------------------------------------------------------------------------------------------------
@@ -296,8 +336,10 @@ def convert_to_webdataset(src: str | Path, out: str | Path, shard_size: int = 25
         raise ValueError(f"shard_size: must be >= 1, got {shard_size}")
     if out.resolve() == src.resolve() or out.resolve().is_relative_to(src.resolve()):
         raise ValueError(f"out: {out} is (inside) the source folder {src}; choose a folder outside it")
+    _in_dataset(src, src / MANIFEST)
     ds = SuiteDataset(src)
     ids = [_wds_id(k, where=str(src / MANIFEST)) for k in ds.instance_ids()]
+    _check_folder_source(src, ids)
     out.mkdir(parents=True, exist_ok=True)
     _copy_side_files(src, out)
     for j in range(0, (len(ids) + shard_size - 1) // shard_size):
@@ -319,7 +361,13 @@ def convert_from_webdataset(src: str | Path, out: str | Path) -> Path:
 
     Each instance is written into a temporary folder and renamed into place; ``manifest.jsonl`` last."""
     src, out = Path(src), Path(out)
+    _in_dataset(src, src / INDEX_FILE)
     index = read_index(src)
+    # Every file read lies inside the shard folder, checked before anything is written.
+    _side_files(src)
+    for shard in index["shards"]:
+        read_shard(_in_dataset(src, src / shard["name"]), data=False)
+    _in_dataset(src, src / MANIFEST)
     out.mkdir(parents=True, exist_ok=True)
     _copy_side_files(src, out)
     for shard in index["shards"]:

@@ -12,18 +12,23 @@ Tasks are called in-process (``tasks.render(c, ...)`` raises ``invoke.Exit``); a
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import pickle
 import shutil
 import signal
+import struct
 import subprocess
 import sys
+import tarfile
 import time
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from dataset_fixtures import write_ply
@@ -38,11 +43,16 @@ from hoi.config import ConfigError  # noqa: E402
 from hoi.datasets.behave import BehaveDataset  # noqa: E402
 from hoi.datasets.epropnp import read_epropnp  # noqa: E402
 from hoi.datasets.intercap import InterCapDataset  # noqa: E402
+from hoi.datasets.masks import read_image, read_mask  # noqa: E402
 from hoi.datasets.openpose import read_openpose  # noqa: E402
 from hoi.io import UnsafePickleError, safe_load_pickle  # noqa: E402
 from hoi.io.bounds import FileLimitError  # noqa: E402
 from hoi.latent import LatentSpace  # noqa: E402
 from hoi.objects import load_object_mesh  # noqa: E402
+from render.appearance import BackgroundFolder  # noqa: E402
+from render.webdataset_io import WDS_FORMAT, read_shard  # noqa: E402
+from train.data.shards import member_bytes, resolve_shards  # noqa: E402
+from train.data.shards import read_image as read_shard_image  # noqa: E402
 
 TINY = ["instances=1", "views=1", "resolution=[32,24]", "contact_sheet=false"]
 TASK = "task"  # expected outcome of a task call: invoke.Exit with code 2
@@ -427,6 +437,122 @@ def resume(names: str, *sets: str, corrupt: str | None = None, **flags) -> Case:
     return Case(make, RESUME)
 
 
+# Containment: keypoints and convert never write outside their output or read outside their input ---------
+
+
+def keypoints(pattern: str, names: str, *, out_link: bool = False) -> Case:
+    """``invoke keypoints`` on ``work/photos`` (one real photo, ``sub/a.jpg``) beside a photo it must not
+    match (``work/secret.jpg``); ``out_link``: ``--out`` holds ``sub`` as a symlink to ``work/victim``."""
+
+    def make(work: Path):
+        photos, out = work / "photos", work / "kp"
+        (photos / "sub").mkdir(parents=True)
+        cv2.imwrite(str(photos / "sub" / "a.jpg"), np.zeros((16, 16, 3), np.uint8))
+        cv2.imwrite(str(work / "secret.jpg"), np.zeros((16, 16, 3), np.uint8))
+        if out_link:
+            (work / "victim").mkdir()
+            out.mkdir()
+            (out / "sub").symlink_to(work / "victim")
+        named = names.format(work=work)
+        flags = {"images": str(photos), "out": str(out), "pattern": pattern.format(work=work)}
+        return _task(tasks.keypoints, **flags), named
+
+    return Case(make)
+
+
+def convert_link(where: str) -> Case:
+    """``invoke convert`` of a folder dataset holding a symlink to ``work/secret.txt`` (outside it) at
+    ``where`` (relative to the dataset; ``inst0`` links the whole instance folder): refused, nothing
+    copied and no output folder."""
+
+    def make(work: Path):
+        (work / "secret.txt").write_text("not part of the dataset")
+        ds = write_dataset(work / "ds", [_line("inst0")])
+        target = work / "secret.txt"
+        if where == "inst0":
+            (work / "elsewhere").mkdir()
+            shutil.move(ds / "inst0", work / "elsewhere" / "inst0")
+            target = work / "elsewhere" / "inst0"
+        (ds / where).parent.mkdir(parents=True, exist_ok=True)
+        (ds / where).unlink(missing_ok=True)
+        (ds / where).symlink_to(target)
+        return _task(tasks.convert, src=str(ds), out=str(work / "conv")), str(ds / where)
+
+    return Case(make)
+
+
+# Size bounds: k, tar members, brace patterns, image headers ----------------------------------------------
+
+
+def _png_declaring(width: int, height: int) -> bytes:
+    """A well-formed PNG of under 100 bytes whose IHDR declares width × height RGB (its data: 64 zeros)."""
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    idat = zlib.compress(b"\x00" * 64)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def _jpeg_declaring(width: int, height: int) -> bytes:
+    """A 16 × 16 JPEG whose frame header (SOF0) is patched to declare width × height."""
+    data = bytearray(cv2.imencode(".jpg", np.zeros((16, 16, 3), np.uint8))[1].tobytes())
+    i = data.index(b"\xff\xc0")
+    data[i + 5 : i + 9] = struct.pack(">HH", height, width)
+    return bytes(data)
+
+
+BIG_PNG = _png_declaring(20_000, 20_000)  # 400 M pixels: 1.1 GiB as 8-bit RGB
+
+
+def image(reader: Callable[[Path], object], content: bytes = BIG_PNG, name: str = "big.png") -> Case:
+    def make(work: Path):
+        path = work / name
+        path.write_bytes(content)
+        return (lambda: reader(path)), str(path)
+
+    return Case(make, FileLimitError)
+
+
+def _tar_declaring(path: Path, member: str, size: int, data: bytes | None = None) -> Path:
+    """A tar whose member ``member`` declares ``size`` bytes; only the header is written unless ``data``."""
+    with tarfile.open(path, "w", format=tarfile.PAX_FORMAT) as tar:
+        info = tarfile.TarInfo(member)
+        info.size = size
+        tar.addfile(info, None if data is None else io.BytesIO(data))
+    return path
+
+
+HUGE = 1 << 40  # a member header declaring 1 TiB
+
+
+def shard_member(read: str) -> Case:
+    """A shard whose ``inst0_k00.color.jpg`` header declares 1 TiB, read by ``read``: refused before reading."""
+
+    def make(work: Path):
+        shard = _tar_declaring(work / "shard-000000.tar", "inst0_k00.color.jpg", HUGE)
+        if read == "read_shard":
+            return (lambda: read_shard(shard)), str(shard)
+        if read == "member_bytes":
+            return (lambda: member_bytes(shard / "inst0_k00.color.jpg")), str(shard)
+        index = {"format": WDS_FORMAT, "format_version": 1, "shards": [{"name": shard.name, "keys": []}]}
+        (work / "index.json").write_text(json.dumps(index))
+        return _task(tasks.convert, src=str(work), out=str(work.parent / "conv")), str(shard)
+
+    return Case(make, FileLimitError if read != "convert" else TASK)
+
+
+def _shard_png(work: Path):
+    """The huge PNG as a shard member, read as training reads a view's colour image."""
+    shard = _tar_declaring(work / "shard-000000.tar", "inst0_k00.color.png", len(BIG_PNG), BIG_PNG)
+    member = shard / "inst0_k00.color.png"
+    return (lambda: read_shard_image(member, cv2.IMREAD_COLOR)), str(member)
+
+
+BRACE = "shard-{0..2000000}.tar"
+
+
 # --- the catalogue ------------------------------------------------------------------------------------------
 
 CASES: dict[str, Case] = {
@@ -699,6 +825,56 @@ CASES: dict[str, Case] = {
     "resume-ratio": resume("min_visible_ratio", min_visible_ratio="0.2"),
     "resume-layout": resume("layout", layout="official"),
     "resume-run-json-corrupt": resume("run.json", corrupt="run.json"),
+    # containment: `invoke keypoints` writes only inside --out and reads only inside --images
+    "keypoints-pattern-parent": keypoints("../*.jpg", "pattern"),
+    "keypoints-pattern-deep-parent": keypoints("sub/../../*.jpg", "pattern"),
+    "keypoints-pattern-absolute": keypoints("{work}/*.jpg", "pattern"),
+    "keypoints-out-symlink-escape": keypoints("sub/*.jpg", "keypoint file", out_link=True),
+    # containment: `invoke convert` follows no symlink out of the dataset (the target is never copied)
+    "convert-symlink-view-file": convert_link("inst0/k00_color.jpg"),
+    "convert-symlink-instance-json": convert_link("inst0/instance.json"),
+    "convert-symlink-instance-folder": convert_link("inst0"),
+    "convert-symlink-side-file": convert_link("split.json"),
+    "convert-symlink-template": convert_link("templates/box.ply"),
+    # size bounds: build.k, refused before any allocation
+    "latent-set-k-huge": latent_flags("build.k", set_=["build.k=100000"], out="{work}/l.safetensors"),
+    "latent-flag-k-huge": latent_flags("build.k", k="100000", out="{work}/l.safetensors"),
+    "pca-set-k-huge": Case(lambda w: (_task(tasks.pca, set_=["build.k=100000"]), "build.k")),
+    # size bounds: a tar member's declared size, checked from its header before it is read
+    "shard-member-huge-read-shard": shard_member("read_shard"),
+    "shard-member-huge-member-bytes": shard_member("member_bytes"),
+    "shard-member-huge-convert": shard_member("convert"),
+    # size bounds: a `wds:` brace pattern stops expanding at the limit
+    "wds-brace-pattern-huge": Case(
+        lambda w: (
+            lambda: resolve_shards(f"wds:{w / BRACE}", str(w / BRACE)),
+            f"{str(w / BRACE)!r} expands to more than 100,000",
+        ),
+        FileLimitError,
+    ),
+    # size bounds: pixels declared by an image header, checked before decoding
+    "image-png-huge-read-image": image(read_image),
+    "image-png-huge-read-mask": image(read_mask),
+    "image-jpeg-huge-read-image": image(read_image, _jpeg_declaring(20_000, 20_000), "big.jpg"),
+    "image-png-huge-background": Case(
+        lambda w: (
+            (w / "bg").mkdir(),
+            (w / "bg" / "big.png").write_bytes(BIG_PNG),
+            (lambda: BackgroundFolder(w / "bg").load(0), str(w / "bg" / "big.png")),
+        )[2],
+        FileLimitError,
+    ),
+    "image-png-huge-shard-member": Case(_shard_png, FileLimitError),
+    "keypoints-image-huge": Case(
+        lambda w: (
+            (w / "photos").mkdir(),
+            (w / "photos" / "big.png").write_bytes(BIG_PNG),
+            (
+                _task(tasks.keypoints, images=str(w / "photos"), out=str(w / "kp"), pattern="*.png"),
+                str(w / "photos" / "big.png"),
+            ),
+        )[2]
+    ),
 }
 
 RESULTS: dict[str, bool] = {}
@@ -745,6 +921,19 @@ def test_bad_input(name, tmp_path, request, monkeypatch):
     assert after == before, f"files changed: {sorted(set(after) ^ set(before)) or 'contents'}"
     assert not (tmp_path.parent / "pwned").exists() and not Path("/tmp/stackflow-victim").exists()
     RESULTS[name] = True
+
+
+def test_bounds_refuse_fast(tmp_path):
+    """The brace pattern is refused without expanding its 2,000,001 names, and the 20000 × 20000 PNG
+    without decoding it (1.1 GiB and seconds): each well under a second."""
+    for call in (
+        lambda: resolve_shards(f"wds:{tmp_path / BRACE}", str(tmp_path / BRACE)),
+        lambda: read_image((tmp_path / "big.png", (tmp_path / "big.png").write_bytes(BIG_PNG))[0]),
+    ):
+        t0 = time.perf_counter()
+        with pytest.raises(FileLimitError):
+            call()
+        assert time.perf_counter() - t0 < 1.0
 
 
 # --- real `invoke` subprocesses: exit status, one stderr line, --debug traceback ---------------------------

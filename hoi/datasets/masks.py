@@ -6,13 +6,27 @@ are PNG while the 1 fps ones are JPEG, so a mask is looked up as ``.png`` first,
 
 from __future__ import annotations
 
+import io
+import struct
 from pathlib import Path
 
 import cv2
 import numpy as np
 from PIL import Image
 
-__all__ = ["MASK_THRESHOLD", "find_mask", "image_size", "mask_bbox", "read_image", "read_mask"]
+from hoi.io.bounds import MAX_IMAGE_PIXELS, FileLimitError
+
+__all__ = [
+    "MASK_THRESHOLD",
+    "check_image_pixels",
+    "decode_image",
+    "find_mask",
+    "header_size",
+    "image_size",
+    "mask_bbox",
+    "read_image",
+    "read_mask",
+]
 
 MASK_THRESHOLD = 127
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -34,9 +48,68 @@ def find_mask(path: str | Path) -> Path | None:
     return None
 
 
+# JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic): they carry the frame size.
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0x01, 0xD8) or 0xD0 <= marker <= 0xD7:  # markers without a length
+            i += 2
+            continue
+        (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+        if marker in _JPEG_SOF and i + 9 <= len(data):
+            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+            return width, height
+        if marker == 0xDA:  # start of scan before any frame header
+            return None
+        i += 2 + length
+    return None
+
+
+def header_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` an image's header declares, from its first bytes without decoding, or None when
+    no header is recognised. PNG and JPEG are parsed here; other formats go through PIL's lazy open."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and len(data) >= 24:
+        return struct.unpack(">II", data[16:24])
+    if data[:2] == b"\xff\xd8":
+        return _jpeg_size(data)
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return int(im.size[0]), int(im.size[1])
+    except Image.DecompressionBombError:  # PIL's own limit (2 × 89 M pixels) lies above ours
+        return MAX_IMAGE_PIXELS + 1, 1
+    except (OSError, ValueError, SyntaxError):  # not an image PIL knows; the decoder reports it
+        return None
+
+
+def check_image_pixels(data: bytes, *, source: str | Path) -> None:
+    """Raise :class:`~hoi.io.bounds.FileLimitError` naming ``source`` when the header declares more than
+    ``MAX_IMAGE_PIXELS`` pixels: checked before decoding, which allocates width × height × channels."""
+    size = header_size(data)
+    if size is not None and size[0] * size[1] > MAX_IMAGE_PIXELS:
+        raise FileLimitError(
+            f"{source}: the image header declares {size[0]} x {size[1]} pixels, over the limit of "
+            f"{MAX_IMAGE_PIXELS:,} (MAX_IMAGE_PIXELS); refusing to decode it"
+        )
+
+
+def decode_image(data: bytes, flags: int, *, source: str | Path) -> np.ndarray | None:
+    """``cv2.imdecode`` of encoded bytes after :func:`check_image_pixels`; None when OpenCV cannot decode."""
+    check_image_pixels(data, source=source)
+    return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+
+
 def _decode(path: Path, flags: int) -> np.ndarray:
-    # np.fromfile + imdecode: cv2.imread silently returns None and mishandles some non-ASCII paths.
-    image = cv2.imdecode(np.fromfile(path, dtype=np.uint8), flags)
+    # Read the bytes and imdecode: cv2.imread silently returns None and mishandles some non-ASCII paths.
+    image = decode_image(path.read_bytes(), flags, source=path)
     if image is None:
         raise ValueError(f"{path}: cannot decode image")
     return image
@@ -72,7 +145,7 @@ def image_size(path: str | Path) -> tuple[int, int]:
     try:
         with Image.open(path) as im:
             return int(im.size[0]), int(im.size[1])
-    except OSError as err:
+    except (OSError, Image.DecompressionBombError) as err:
         raise ValueError(f"{path}: cannot read image header ({err})") from err
 
 

@@ -115,15 +115,18 @@ def validate_object_name(name, *, where: str) -> str:
     return name
 
 
-def inside(root: str | Path, path: str | Path, *, what: str = "path") -> Path:
+def inside(
+    root: str | Path, path: str | Path, *, what: str = "path", folder: str = "the output folder"
+) -> Path:
     """``path`` resolved (symlinks followed), checked to lie strictly inside ``root``; else ValueError.
 
-    Every path the writer deletes or replaces goes through this first.
+    Every path the writer deletes or replaces goes through this first, and so does every file a dataset
+    reader copies (``folder="the dataset"``): a symlink that leaves the dataset is not followed.
     """
     root_r = Path(root).resolve()
     p = Path(path).resolve()
     if p == root_r or not p.is_relative_to(root_r):
-        raise ValueError(f"{what} {path} resolves to {p}, which is not inside the output folder {root_r}")
+        raise ValueError(f"{what} {path} resolves to {p}, which is not inside {folder} {root_r}")
     return p
 
 

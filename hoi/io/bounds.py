@@ -6,6 +6,9 @@ parser's stack. :func:`check_tree` walks a loaded object as the tree a consumer 
 references counted each time they are reached) and stops at the first limit; :func:`read_json` reads a
 JSON file under the same limits. Every error is a :class:`FileLimitError` (a ValueError) naming the file.
 
+The ``MAX_*`` constants bound what a header declares before anything is allocated: an image's pixels, a
+tar member's bytes, the names a brace pattern expands to, and the latent dimensions ``build.k``.
+
 The defaults pass every real and documented dataset file (docs/datasets.md: the deepest is a StackFLOW
 annotation list, depth 3; the largest arrays are PCA components, 135,168 × 32 doubles) with a wide margin.
 """
@@ -21,6 +24,10 @@ import numpy as np
 
 __all__ = [
     "JSON_LIMITS",
+    "MAX_IMAGE_PIXELS",
+    "MAX_LATENT_K",
+    "MAX_SHARD_PATTERN_EXPANSION",
+    "MAX_TAR_MEMBER_BYTES",
     "PICKLE_LIMITS",
     "FileLimitError",
     "Limits",
@@ -48,6 +55,20 @@ class Limits:
 
 PICKLE_LIMITS = Limits()
 JSON_LIMITS = Limits(max_file_bytes=256 << 20)
+
+# Pixels (width × height) an image header may declare before it is decoded: 8192² = 67,108,864, the
+# largest render side (ImageSide) squared and over 20× a BEHAVE or InterCap frame (2048 × 1536). Decoded
+# as 8-bit RGB that is 192 MiB; PIL warns from 89 M pixels, so every accepted image opens silently.
+MAX_IMAGE_PIXELS = 8192 * 8192
+# Bytes of one WebDataset tar member, read from its header before the member is read: an 8192² view's
+# uncompressed float32 EXR with 3 channels is 768 MiB, the largest member a render can write.
+MAX_TAR_MEMBER_BYTES = 1 << 30
+# Names a ``wds:`` brace pattern may expand to; expansion stops at the first name past it. 100,000 shards
+# of the default 256 instances is 25.6 M instances; a larger selection names the shard folder instead.
+MAX_SHARD_PATTERN_EXPANSION = 100_000
+# Latent dimensions ``build.k``: the components array holds k × (body + object anchors) × 3 values per
+# object, zero-padded when the data has fewer than k + 1 instances. 1024 is 32× the paper's k.
+MAX_LATENT_K = 1024
 
 
 def _gib(n: float) -> str:

@@ -5,17 +5,18 @@ samples from the views' ``params.json`` members, and images by random access int
 from __future__ import annotations
 
 import glob
+import itertools
 import json
 import tarfile
 from pathlib import Path
 
-import cv2
-import numpy as np
 from braceexpand import braceexpand
 
+from hoi.datasets.masks import decode_image
 from hoi.datasets.suite import params_from_json
+from hoi.io.bounds import MAX_SHARD_PATTERN_EXPANSION, FileLimitError
 from hoi.templates import TemplateLibrary
-from render.webdataset_io import INDEX_FILE, member_to_file, read_index
+from render.webdataset_io import INDEX_FILE, check_member_size, member_to_file, read_index
 from train.data.sample import suite_split, view_sample
 
 
@@ -28,7 +29,15 @@ def resolve_shards(spec: str, pattern: str) -> tuple[Path, dict, list[Path]]:
         index = read_index(root)
         chosen = [root / s["name"] for s in index["shards"]]
     else:
-        found = sorted({Path(f) for pat in braceexpand(str(p)) for f in (glob.glob(pat) or [pat])})
+        # braceexpand is lazy: take one name past the limit, so shard-{0..2000000}.tar is refused at once.
+        names = list(itertools.islice(braceexpand(str(p)), MAX_SHARD_PATTERN_EXPANSION + 1))
+        if len(names) > MAX_SHARD_PATTERN_EXPANSION:
+            raise FileLimitError(
+                f"data source {spec!r}: the pattern {pattern!r} expands to more than "
+                f"{MAX_SHARD_PATTERN_EXPANSION:,} names (MAX_SHARD_PATTERN_EXPANSION); name the shard "
+                "folder instead, which reads the shard list from its index.json"
+            )
+        found = sorted({Path(f) for pat in names for f in (glob.glob(pat) or [pat])})
         missing = [f for f in found if not f.is_file()]
         if missing:
             raise FileNotFoundError(f"data source {spec!r}: shard {missing[0]} does not exist")
@@ -63,6 +72,8 @@ def _params_members(shard: Path) -> list[tuple[str, dict]]:
     try:
         with tarfile.open(shard, mode="r:") as tar:
             for info in tar:
+                # Every member is checked, not only those read here: the streamed loader reads them whole.
+                check_member_size(shard, info)
                 if info.isreg() and info.name.endswith(".params.json"):
                     try:
                         out.append((info.name, json.loads(tar.extractfile(info).read())))
@@ -134,8 +145,13 @@ def _members(shard: Path) -> dict[str, tuple[int, int]]:
     key = str(shard)
     if key not in _MEMBERS:
         try:
+            members = {}
             with tarfile.open(shard, mode="r:") as tar:
-                _MEMBERS[key] = {i.name: (i.offset_data, i.size) for i in tar if i.isreg()}
+                for i in tar:  # each header checked before the next: a huge size seeks past the end
+                    check_member_size(shard, i)
+                    if i.isreg():
+                        members[i.name] = (i.offset_data, i.size)
+            _MEMBERS[key] = members
         except (tarfile.TarError, EOFError, OSError) as err:
             raise ValueError(f"{shard}: not a readable tar shard ({err})") from None
     return _MEMBERS[key]
@@ -157,7 +173,11 @@ def member_bytes(path: Path) -> bytes | None:
 def read_image(path, flags: int):
     """``cv2.imread`` for a file or a shard member (``…/shard-000000.tar/<key>.color.jpg``)."""
 
-    data = member_bytes(Path(path))
+    path = Path(path)
+    data = member_bytes(path)
     if data is None:
-        return cv2.imread(str(path), flags)
-    return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+        try:
+            data = path.read_bytes()
+        except OSError:  # as cv2.imread: an unreadable file is None, which the caller reports
+            return None
+    return decode_image(data, flags, source=path)

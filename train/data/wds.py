@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 import torch
 
+from hoi.datasets.masks import decode_image
 from hoi.instance import sample_seed
 from train.data.dataset import DataConfig, TrainDataset, worker_init
 from train.data.sample import Sample
@@ -130,7 +131,7 @@ class WdsStreamDataset(TrainDataset, torch.utils.data.IterableDataset):
             return super()._read(sample)
         cur = self._current
         ext = sample.image_path.name.partition(".")[2]
-        bgr = cv2.imdecode(np.frombuffer(cur[ext], dtype=np.uint8), cv2.IMREAD_COLOR)
+        bgr = decode_image(cur[ext], cv2.IMREAD_COLOR, source=sample.image_path)
         if bgr is None or bgr.shape[:2] != (sample.height, sample.width):
             raise ValueError(
                 f"{sample.image_path}: unreadable or wrongly sized image (sample {sample.sample_id})"
@@ -138,7 +139,9 @@ class WdsStreamDataset(TrainDataset, torch.utils.data.IterableDataset):
         person = full = None
         if sample.hoi_box is None or self._backgrounds is not None:
             person, full = (
-                cv2.imdecode(np.frombuffer(cur[k], dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
+                decode_image(
+                    cur[k], cv2.IMREAD_GRAYSCALE, source=sample.image_path.parent / f"{cur['__key__']}.{k}"
+                )
                 for k in ("person_mask.png", "object_mask_full.png")
             )
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), person, full

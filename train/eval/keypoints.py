@@ -17,7 +17,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hoi.datasets.masks import decode_image
 from hoi.datasets.openpose import BODY25_NUM_JOINTS
+from hoi.datasets.suite import inside
 from hoi.io.atomic import atomic_write_json
 
 __all__ = [
@@ -144,18 +146,29 @@ class KeypointsTask:
 
 def detect_folder(images: str | Path, out: str | Path, *, pattern: str = "*.jpg") -> list[Path]:
     """``invoke keypoints``: every ``images/**/pattern`` → ``out/<relative folder>/<stem>_keypoints.json``
-    (OpenPose's naming); returns the files written, sorted. An unreadable image raises ValueError naming it."""
+    (OpenPose's naming); returns the files written, sorted. An unreadable image raises ValueError naming it.
+
+    The pattern must be relative and free of ``..``, so every match lies under ``images`` (a photo linked in
+    from elsewhere is read: only its keypoints are written); every keypoint file must resolve inside ``out``,
+    checked for all files before the first is written, so a symlinked folder in ``out`` writes nothing.
+    """
     images, out = Path(images), Path(out)
+    if Path(pattern).is_absolute() or ".." in Path(pattern).parts:
+        raise ValueError(f"pattern: {pattern!r} must be a glob relative to --images, without '..'")
     paths = sorted(p for p in images.rglob(pattern) if p.is_file())
     if not paths:
         raise ValueError(f"detect_folder: no {pattern} files under {images}")
+    jobs = []
+    for path in paths:
+        target = out / path.parent.relative_to(images) / f"{path.stem}_keypoints.json"
+        inside(out, target, what="keypoint file")
+        jobs.append((path, target))
     written = []
     with Body25Detector() as detect:
-        for path in paths:
-            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        for path, target in jobs:
+            image = decode_image(path.read_bytes(), cv2.IMREAD_COLOR, source=path)
             if image is None:
                 raise ValueError(f"{path}: not an image that OpenCV can read")
-            target = out / path.parent.relative_to(images) / f"{path.stem}_keypoints.json"
             target.parent.mkdir(parents=True, exist_ok=True)
             write_openpose_json(target, detect(image))
             written.append(target)
