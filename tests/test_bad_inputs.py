@@ -503,6 +503,8 @@ def train_task_resume(folder: str) -> Case:
         run = _failed_start(work / "run") if folder == "failed" else work / folder
         return _task(tasks.train, out=str(run), resume=True), str(run / "checkpoints" / "last.pt")
 
+    return Case(make)
+
 
 # Containment: keypoints and convert never write outside their output or read outside their input ---------
 
