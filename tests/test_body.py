@@ -855,3 +855,29 @@ def test_pelvis_frame_is_the_body_unrotated_about_the_pelvis(request, smpl_model
     ids = torch.tensor([5, 0, 77, 5])
     sub = body.pelvis_frame(pose, body.rest_state(shape), vertex_ids=ids)
     torch.testing.assert_close(sub.vertices, expected[:, ids], rtol=0, atol=1e-12)
+
+
+def test_anny_builds_its_cache_on_one_thread_and_restores_the_count(monkeypatch):
+    """anny's cache (its compact blendshapes) came out with other bytes when built beside other work on two
+    threads; the body builds it on one, whatever the caller's thread count, and gives that count back."""
+    import anny
+
+    seen = []
+
+    class Built(Exception):
+        pass
+
+    def fake_anny(**kwargs):
+        seen.append((torch.get_num_threads(), kwargs["phenotype_blendshapes"]))
+        raise Built
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        monkeypatch.setattr(anny, "Anny", fake_anny)
+        with pytest.raises(Built):
+            AnnyBody._load_anny()
+        assert seen == [(1, "compact")]
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

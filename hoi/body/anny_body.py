@@ -59,6 +59,7 @@ load it (about 1 s).
 
 from __future__ import annotations
 
+import contextlib
 from typing import Literal
 
 import torch
@@ -114,6 +115,20 @@ _TPOSE_SEGMENTS: dict[str, tuple[str, str, tuple[float, float, float]]] = {
 }
 
 RestPose = Literal["tpose", "native"]
+
+
+@contextlib.contextmanager
+def _one_torch_thread():
+    """One intra-op thread while anny builds (or reads) its cache. Its compact blendshapes come from
+    parallel float reductions whose rounding followed the threads' scheduling: a cache built beside other
+    work held other bytes than a quiet one, and every model trained on that body drifted from step to step
+    after a few hundred steps. On one thread the cache is the same on any load (and equals a quiet build)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 class AnnyBody(BodyModel):
@@ -208,17 +223,18 @@ class AnnyBody(BodyModel):
         import anny
 
         # Every argument spelled out: they form anny's cache key, so all users share one cache entry.
-        model = anny.Anny(
-            rig="anny",
-            topology="anny",
-            local_changes="none",
-            facial_actions="none",
-            phenotypes="default",
-            extrapolate_phenotypes=False,
-            pose_parameterization="local-ref",
-            skinning_method="lbs",
-            phenotype_blendshapes="compact",
-        )
+        with _one_torch_thread():
+            model = anny.Anny(
+                rig="anny",
+                topology="anny",
+                local_changes="none",
+                facial_actions="none",
+                phenotypes="default",
+                extrapolate_phenotypes=False,
+                pose_parameterization="local-ref",
+                skinning_method="lbs",
+                phenotype_blendshapes="compact",
+            )
         if tuple(model.phenotype_labels) != ANNY_PHENOTYPE_NAMES:
             raise RuntimeError(
                 f"anny exposes phenotypes {model.phenotype_labels}, this backend expects "
