@@ -13,7 +13,8 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("MPLBACKEND", "Agg")
 Path(os.environ["ANNY_CACHE_DIR"]).mkdir(parents=True, exist_ok=True)
 
-# The project's shared reference material: $STACKFLOW_SHARED, else shared/ in the checkout, else ../shared.
+# The reference demo (a real BEHAVE photo with its OpenPose JSON, EPro-PnP pickles, masks and a template PLY)
+# lives outside the repository: in $STACKFLOW_SHARED, else a shared/ folder in or beside the checkout.
 _SHARED_CANDIDATES = [Path(p) for p in [os.environ.get("STACKFLOW_SHARED")] if p] + [
     ROOT / "shared",
     ROOT.parent / "shared",
