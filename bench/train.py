@@ -86,20 +86,12 @@ def _step_cases(folder: str):
     import torch
     import torchvision
 
-    from train.fit.trainer import Trainer, _prepare_run_dir, build_optimizer
+    from train.fit.trainer import Trainer, build_optimizer
 
     cfg, model, train_set, batch = _model_and_batch(folder)
     trainer = Trainer(model, cfg.trainer, train_set, run_dir=Path(folder) / "run", run_config=cfg)
     trainer._build(resume=False)  # the stages up to the loop: device, optimiser, generators
-    _prepare_run_dir(
-        trainer.run_dir,
-        trainer.procs,
-        config=trainer.run_config,
-        mix=trainer.mix,
-        argv=trainer.argv,
-        resume=False,
-    )  # the run folder, as fit() writes it once the checks have passed
-    trainer._open_writers()  # log.jsonl: each step writes its line, as in training (log_every = 1)
+    trainer._start_writing(resume=False)  # run folder and log.jsonl: each step writes its line (log_every 1)
     trainer._train_loader()  # the epoch's sampler (batches per epoch, for the ETA); no worker starts
     trainer.model.train()
 

@@ -287,7 +287,7 @@ class Flags:
             out.append(Flag("config", f"YAML config file ({self.cls.__name__}); flags override it"))
             out.append(Flag("set_", SET_HELP, "list"))
         elif self.set_target is not None:
-            comment = field_comments(self.cls).get(self.set_target) or "key=value override"
+            comment = comments.get(self.set_target) or "key=value override"
             out.append(Flag("set_", f"{comment}; {_SET_SPLIT}", "list"))
         return tuple(out)
 

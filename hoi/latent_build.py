@@ -36,19 +36,17 @@ __all__ = [
 ]
 
 
+K_RANGE = Range(
+    1, MAX_LATENT_K, note="the data supports at most its number of training instances per object minus one"
+)
+
+
 @dataclass(frozen=True)
 class LatentBuildConfig:
     """k latent dimensions (32 in [rel]), the anchor layout, and the per-object instance cap."""
 
     # Capped before anything is allocated: the components are zero-padded up to k whatever the data holds.
-    k: Annotated[
-        int,
-        Range(
-            1,
-            MAX_LATENT_K,
-            note="the data supports at most its number of training instances per object minus one",
-        ),
-    ] = 32  # latent dimensions
+    k: Annotated[int, K_RANGE] = 32  # latent dimensions
     anchors: AnchorConfig = field(default_factory=AnchorConfig)
     max_instances: PositiveInt = 30_000
     batch: PositiveInt = 64
@@ -86,11 +84,7 @@ def build_latent_space(
     cfg: LatentBuildConfig = LatentBuildConfig(),
 ) -> tuple[LatentSpace, dict]:
     """One latent space per object category present in ``instances``; returns it and a fit report."""
-    if not 1 <= cfg.k <= MAX_LATENT_K:  # a config built in code skips load_config's range check
-        raise ValueError(
-            f"build.k: {cfg.k} is out of range; allowed [1, {MAX_LATENT_K}]; the data supports at most "
-            "its number of training instances per object minus one"
-        )
+    K_RANGE.validate(cfg.k, "build.k")  # a config built in code skips load_config's range check
     by_object: dict[str, list[HOIInstance]] = {}
     for inst in instances:
         if inst.body_model != body.name:

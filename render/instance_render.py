@@ -9,6 +9,7 @@ hidden temporary folder that is renamed into place when the instance is complete
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 import shutil
 from collections.abc import Callable
@@ -97,7 +98,7 @@ class InstanceRenderer:
             raise ValueError(f"views: {cfg.views}, but cameras.mode=rig has {n} cameras; set --views {n}")
         self.cfg = cfg
         self.body = body if body is not None else _body(cfg)
-        self.source = source if source is not None else build_render_source(cfg, self.body, build_source)
+        self.source = source if source is not None else build_render_source(cfg, self.body)
         self.templates = self.source.templates()  # hoi.templates.TemplateLibrary: one resolution rule
         self.backgrounds = BackgroundFolder(cfg.background_dir) if cfg.background_dir else None
         self.scene_log: list[Scene] | None = None
@@ -285,14 +286,6 @@ class InstanceRenderer:
         }
 
 
-def render_instance(cfg: RenderConfig, key: str, out_dir: str | Path | None = None) -> dict:
-    """Render one instance of ``cfg``'s source into ``out_dir`` (default ``cfg.out``); its manifest entry.
-
-    Builds an :class:`InstanceRenderer`; to render many, build one and call ``render`` repeatedly.
-    """
-    return InstanceRenderer(cfg).render(key, cfg.out if out_dir is None else out_dir)
-
-
 def view_seed(seed: int, key: str, view: int) -> int:
     """The seed of view ``view`` of instance ``key``: its cameras, background and path-tracer samples."""
     return sample_seed(seed, "view", key, view)
@@ -450,7 +443,8 @@ def source_object_names(source) -> list[str]:
     return []
 
 
-def build_render_source(cfg: RenderConfig, body, build_source):
+def build_render_source(cfg: RenderConfig, body):
+    """The instance source ``cfg`` names, on ``body``."""
     return build_source(
         cfg.source,
         body=body,
@@ -465,7 +459,7 @@ def build_render_source(cfg: RenderConfig, body, build_source):
 
 def probe_source(cfg: RenderConfig):
 
-    return build_render_source(cfg, _body(cfg), build_source)
+    return build_render_source(cfg, _body(cfg))
 
 
 def _body(cfg: RenderConfig):
@@ -476,15 +470,11 @@ def _body(cfg: RenderConfig):
     )
 
 
-def _renderer(cfg, factory: Callable | None):
-    return factory(cfg) if factory is not None else InstanceRenderer(cfg)
-
-
 class RenderActor(PoolActor):
-    """One :class:`render.instance_render.InstanceRenderer` (or ``factory(cfg)``) per actor process."""
+    """One :class:`InstanceRenderer` per actor process."""
 
-    def __init__(self, cfg, factory: Callable | None = None):
-        super().__init__(partial(_renderer, cfg, factory))
+    def __init__(self, cfg: RenderConfig):
+        super().__init__(partial(InstanceRenderer, cfg))
 
 
 def render_on_ray(
@@ -494,13 +484,37 @@ def render_on_ray(
     on_entry: Callable[[dict], None],
     *,
     progress: bool = True,
-    factory: Callable | None = None,
 ) -> dict[str, str]:
     """Render ``keys`` into ``out_dir`` on Ray actors; ``on_entry`` (the driver's recorder) gets each
     finished instance's manifest entry once. ``cfg.workers`` actors (1: one per cluster CPU). Returns
     ``{key: error}`` of the failed instances."""
     jobs = [(key, "render", (key, Path(out_dir))) for key in keys]
     return map_on_actors(
-        RenderActor, (cfg, factory), jobs, lambda _key, entry: on_entry(entry),
+        RenderActor, (cfg,), jobs, lambda _key, entry: on_entry(entry),
         address=cfg.ray_address, workers=cfg.workers if cfg.workers > 1 else None, progress=progress,
     )  # fmt: skip
+
+
+def render_keys(
+    cfg: RenderConfig,
+    worker: InstanceRenderer | None,
+    keys: list[str],
+    out_dir: Path,
+    on_entry: Callable[[dict], None],
+    *,
+    progress: bool = True,
+) -> dict[str, str]:
+    """Render ``keys`` into ``out_dir`` with ``worker`` in this process, else in a spawn pool of
+    ``cfg.workers`` processes or on Ray (``cfg.executor``); ``on_entry`` gets each manifest entry once.
+    Returns ``{key: error}`` of the instances that failed on Ray (a local failure raises)."""
+    if worker is not None:
+        for key in keys:
+            on_entry(worker.render(key, out_dir))
+    elif keys and cfg.executor == "ray":
+        return render_on_ray(cfg, keys, out_dir, on_entry, progress=progress)
+    elif keys:
+        ctx = mp.get_context("spawn")  # EGL contexts do not survive fork
+        with ctx.Pool(cfg.workers, initializer=init_worker, initargs=(cfg,)) as pool:
+            for entry in pool.imap_unordered(run_one, [(k, str(out_dir)) for k in keys]):
+                on_entry(entry)
+    return {}

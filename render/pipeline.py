@@ -25,13 +25,11 @@ This module drives the run; :class:`render.instance_render.InstanceRenderer` ren
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import time
 from pathlib import Path
 
 from tqdm import tqdm
 
-from hoi.config import save_config
 from hoi.datasets.suite import (
     INSTANCE_FILE,
     append_manifest,
@@ -39,7 +37,7 @@ from hoi.datasets.suite import (
     shard_manifest_name,
     validate_instance_id,
 )
-from hoi.io.atomic import atomic_write_json, atomic_write_text
+from hoi.io.atomic import atomic_write_text
 from hoi.jobs.failures import InstanceFailures
 from render.appearance import (
     BackgroundFolder,
@@ -47,20 +45,15 @@ from render.appearance import (
 from render.config import RenderConfig
 from render.instance_render import (
     InstanceRenderer,
-    init_worker,
     probe_source,
-    render_on_ray,
-    run_one,
-    source_object_names,
+    render_keys,
 )
 from render.instance_sources import iter_shard
 from render.run_folder import (
-    RUN_FILE,
     check_paths,
-    check_resume,
-    check_templates_unchanged,
     read_manifest,
     run_summary,
+    start_run,
 )
 from render.webdataset_io import render_webdataset
 
@@ -93,7 +86,7 @@ def render_dataset(cfg: RenderConfig, *, progress: bool = True) -> dict:
         bar.update(1)
         bar.set_postfix(img_s=f"{images / max(time.perf_counter() - t0, 1e-9):.2f}")
 
-    failed = _dispatch(cfg, worker, todo, out, record, progress=progress)
+    failed = render_keys(cfg, worker, todo, out, record, progress=progress)
     bar.close()
     # Canonical order, so any worker count or resume gives the same manifest bytes.
     entries = sorted(read_manifest(manifest), key=lambda e: e["instance_id"])
@@ -115,24 +108,10 @@ def _prepare_run(
     if worker is None and cfg.background_dir:
         BackgroundFolder(cfg.background_dir)  # checked here, not first in the worker processes
     keys = [validate_instance_id(k, where=f"source {cfg.source}") for k in source.keys()]
-    todo_all = list(iter_shard(keys, cfg.shard))
-    # Shards share the folder: each keeps its own config and manifest, and touches only its own keys.
-    suffix = "" if cfg.shard[1] == 1 else f".shard{cfg.shard[0]:03d}-of-{cfg.shard[1]:03d}"
+    todo_all = list(iter_shard(keys, cfg.shard))  # this shard touches only its own keys
     manifest = out / shard_manifest_name(cfg.shard)
     finished = read_manifest(manifest)
-    started = bool(finished) or any(out.glob("*/" + INSTANCE_FILE))
-    run_fp = check_resume(out, cfg, suffix, started)
-
-    templates = source.templates()
-    if cfg.source != "synthetic":  # resolve the dataset's meshes now: a missing one fails before any write
-        templates.subset(source_object_names(source))
-    if started:
-        check_templates_unchanged(out, templates)
-
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / f"config{suffix}.yaml")
-    atomic_write_json(out / RUN_FILE, {"fingerprint": run_fp})
-    templates.save(out)  # the meshes travel with the dataset (hoi.templates)
+    start_run(out, cfg, source, started=bool(finished) or any(out.glob("*/" + INSTANCE_FILE)), folder=out)
     done = {e["instance_id"] for e in finished if e.get("views", 1) > 0}
     finished = [e for e in finished if e["instance_id"] in done]
     if manifest.is_file():  # rewrite without a torn line (or an old zero-view entry) before appending
@@ -141,19 +120,3 @@ def _prepare_run(
     # A killed run's unfinished `.{key}.tmp` is cleared when that key is redone; other shards' temporary
     # folders are theirs, maybe in progress.
     return manifest, done, [k for k in todo_all if k not in done]
-
-
-def _dispatch(cfg: RenderConfig, worker, todo: list[str], out: Path, record, *, progress: bool) -> list:
-    """Render ``todo`` in this process, on Ray or in a spawn pool; returns Ray's failed keys (else ``[]``)."""
-    failed: list = []
-    if worker is not None:
-        for key in todo:
-            record(worker.render(key, out))
-    elif todo and cfg.executor == "ray":
-        failed = render_on_ray(cfg, todo, out, record, progress=progress)
-    elif todo:
-        ctx = mp.get_context("spawn")  # EGL contexts do not survive fork
-        with ctx.Pool(cfg.workers, initializer=init_worker, initargs=(cfg,)) as pool:
-            for entry in pool.imap_unordered(run_one, [(k, str(out)) for k in todo]):
-                record(entry)
-    return failed

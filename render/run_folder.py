@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import yaml
 
-from hoi.config import config_from_dict, config_to_dict
+from hoi.config import config_from_dict, config_to_dict, save_config
 from hoi.datasets.suite import (
     FORMAT_VERSION,
     MANIFEST,
@@ -18,11 +18,12 @@ from hoi.datasets.suite import (
     validate_instance_id,
 )
 from hoi.datasets.suite import read_manifest as suite_read_manifest
-from hoi.io.atomic import atomic_write_text
+from hoi.io.atomic import atomic_write_json, atomic_write_text
 from hoi.io.bounds import read_json
 from hoi.templates import TEMPLATES_FILE, TemplateLibrary
 from render.config import RenderConfig
 from render.images import contact_sheet, mask_overlay, write_image
+from render.instance_render import source_object_names
 
 RUN_FILE = "run.json"
 
@@ -120,6 +121,30 @@ def check_templates_unchanged(out: Path, templates) -> None:
                 f"{out / TEMPLATES_FILE}: template {name!r} differs from the one this run started with "
                 f"({old[name].path or old[name].kind} vs {rec.path or rec.kind}); render into a new --out"
             )
+
+
+def shard_suffix(shard: tuple[int, int]) -> str:
+    """``.shardIII-of-NNN`` of shard I of N (empty for one shard): shards share the folder, each with its
+    own config and manifest."""
+    i, n = shard
+    return "" if n == 1 else f".shard{i:03d}-of-{n:03d}"
+
+
+def start_run(out: Path, cfg: RenderConfig, source, *, started: bool, folder: Path) -> None:
+    """Check a run's settings against a started one, resolve the source's meshes (a missing one fails
+    before any write), then create ``folder`` and write the run's files: ``config[suffix].yaml``,
+    ``run.json`` and the templates (the meshes travel with the dataset, :mod:`hoi.templates`)."""
+    suffix = shard_suffix(cfg.shard)
+    run_fp = check_resume(out, cfg, suffix, started)
+    templates = source.templates()
+    if cfg.source != "synthetic":
+        templates.subset(source_object_names(source))
+    if started:
+        check_templates_unchanged(out, templates)
+    folder.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, out / f"config{suffix}.yaml")
+    atomic_write_json(out / RUN_FILE, {"fingerprint": run_fp})
+    templates.save(out)
 
 
 def check_paths(cfg: RenderConfig) -> Path:

@@ -28,7 +28,6 @@ import numpy as np
 
 __all__ = [
     "FLOOR_DROP",
-    "WORLD_UP",
     "Camera",
     "Light",
     "MeshLayer",
@@ -43,7 +42,7 @@ FLOOR_DROP = 1e-3  # metres
 Role = Literal["person", "object"]
 
 
-WORLD_UP = np.array([0.0, 1.0, 0.0])  # world y up (the SMPL canonical frame's)
+_WORLD_UP = np.array([0.0, 1.0, 0.0])  # world y up (the SMPL canonical frame's)
 
 
 @dataclass(frozen=True)
@@ -79,7 +78,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, *, roll_deg: float = 0.0) -> tu
     if not np.linalg.norm(fwd) > 0:
         raise ValueError("look_at: eye and target coincide")
     fwd /= np.linalg.norm(fwd)
-    right = np.cross(fwd, WORLD_UP)
+    right = np.cross(fwd, _WORLD_UP)
     if np.linalg.norm(right) < 1e-9:
         raise ValueError("look_at: the viewing direction is vertical; the roll is undefined")
     right /= np.linalg.norm(right)

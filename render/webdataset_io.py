@@ -30,7 +30,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import multiprocessing as mp
 import os
 import re
 import shutil
@@ -41,7 +40,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from hoi.config import PositiveInt, save_config
+from hoi.config import PositiveInt
 from hoi.datasets.suite import (
     INSTANCE_FILE,
     MANIFEST,
@@ -60,13 +59,14 @@ from hoi.io.bounds import MAX_TAR_MEMBER_BYTES, FileLimitError
 from hoi.jobs.failures import InstanceFailures
 from render.instance_render import (
     InstanceRenderer,
-    init_worker,
     probe_source,
-    render_on_ray,
-    run_one,
-    source_object_names,
+    render_keys,
 )
-from render.run_folder import RUN_FILE, check_paths, check_resume, check_templates_unchanged, run_summary
+from render.run_folder import (
+    check_paths,
+    run_summary,
+    start_run,
+)
 
 __all__ = [
     "INDEX_FILE",
@@ -305,8 +305,9 @@ def _side_files(src: Path) -> list[Path]:
     return files
 
 
-def _copy_side_files(src: Path, out: Path) -> None:
-    for p in _side_files(src):
+def _copy_side_files(src: Path, out: Path, files: list[Path]) -> None:
+    """Copy ``files`` (:func:`_side_files` of ``src``) to the same places under ``out``."""
+    for p in files:
         target = out / p.relative_to(src)
         inside(out, target, what=f"copy of {p}")
         target.parent.mkdir(parents=True, exist_ok=True)
@@ -314,13 +315,14 @@ def _copy_side_files(src: Path, out: Path) -> None:
             shutil.copyfile(p, tmp)
 
 
-def _check_folder_source(src: Path, ids: list[str]) -> None:
+def _check_folder_source(src: Path, ids: list[str]) -> list[Path]:
     """Every file a conversion of the folder dataset ``src`` reads lies inside it; checked before anything
-    is written, so a refused dataset leaves no output behind."""
-    _side_files(src)
+    is written, so a refused dataset leaves no output behind. Returns the side files."""
+    side = _side_files(src)
     for k in ids:
         for p in [src / k, *sorted((src / k).iterdir())] if (src / k).is_dir() else [src / k]:
             _in_dataset(src, p)
+    return side
 
 
 # --- convert -------------------------------------------------------------------------------------------------
@@ -339,9 +341,9 @@ def convert_to_webdataset(src: str | Path, out: str | Path, shard_size: int = 25
     _in_dataset(src, src / MANIFEST)
     ds = SuiteDataset(src)
     ids = [_wds_id(k, where=str(src / MANIFEST)) for k in ds.instance_ids()]
-    _check_folder_source(src, ids)
+    side = _check_folder_source(src, ids)
     out.mkdir(parents=True, exist_ok=True)
-    _copy_side_files(src, out)
+    _copy_side_files(src, out, side)
     for j in range(0, (len(ids) + shard_size - 1) // shard_size):
         keys = ids[j * shard_size : (j + 1) * shard_size]
         members = [m for k in keys for m in instance_members(src / k, k)]
@@ -364,12 +366,12 @@ def convert_from_webdataset(src: str | Path, out: str | Path) -> Path:
     _in_dataset(src, src / INDEX_FILE)
     index = read_index(src)
     # Every file read lies inside the shard folder, checked before anything is written.
-    _side_files(src)
+    side = _side_files(src)
     for shard in index["shards"]:
         read_shard(_in_dataset(src, src / shard["name"]), data=False)
     _in_dataset(src, src / MANIFEST)
     out.mkdir(parents=True, exist_ok=True)
-    _copy_side_files(src, out)
+    _copy_side_files(src, out, side)
     for shard in index["shards"]:
         tar = src / shard["name"]
         files: dict[str, list[tuple[str, bytes]]] = {}
@@ -443,19 +445,9 @@ def _prepare_wds_run(cfg, out: Path, worker):
     N, (si, sn) = cfg.shard_size, cfg.shard
     groups = {j: keys[j * N : (j + 1) * N] for j in range((len(keys) + N - 1) // N) if j % sn == si}
     staging = out / STAGING
-    suffix = "" if sn == 1 else f".shard{si:03d}-of-{sn:03d}"
     # A folder-layout run in --out counts too: its settings then refuse this layout, naming it.
     started = any(out.glob("shard-*.tar")) or staging.is_dir() or (out / MANIFEST).is_file()
-    run_fp = check_resume(out, cfg, suffix, started)
-    templates = source.templates()
-    if cfg.source != "synthetic":
-        templates.subset(source_object_names(source))
-    if started:
-        check_templates_unchanged(out, templates)
-    staging.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, out / f"config{suffix}.yaml")
-    atomic_write_json(out / RUN_FILE, {"fingerprint": run_fp})
-    templates.save(out)
+    start_run(out, cfg, source, started=started, folder=staging)
 
     finished = {j for j in groups if _finished(out, j) is not None}
     # Instances already staged by a killed run (published folder + a line in the staging manifest).
@@ -504,16 +496,7 @@ def render_webdataset(cfg, *, progress: bool = True) -> dict:
 
     for j in sorted({shard_of[k] for k in entries}):  # shards whose instances were all staged already
         pack_ready(j)
-    failed: dict[str, str] = {}
-    if worker is not None:
-        for k in todo:
-            record(worker.render(k, staging))
-    elif todo and local:
-        with mp.get_context("spawn").Pool(cfg.workers, initializer=init_worker, initargs=(cfg,)) as pool:
-            for entry in pool.imap_unordered(run_one, [(k, str(staging)) for k in todo]):
-                record(entry)
-    elif todo:
-        failed = render_on_ray(cfg, todo, staging, record, progress=progress)
+    failed = render_keys(cfg, worker, todo, staging, record, progress=progress)
     bar.close()
     index = write_index(out, out.name, N)
     mine = [s for s in index["shards"] if s["index"] in groups]

@@ -24,10 +24,9 @@ def _keys(overrides):
     from hoi.body import build_body_model
     from render.config import RenderConfig
     from render.instance_render import build_render_source
-    from render.instance_sources import build_source
 
     cfg = load_config(RenderConfig, None, overrides)
-    return build_render_source(cfg, build_body_model("anny"), build_source).keys()
+    return build_render_source(cfg, build_body_model("anny")).keys()
 
 
 def test_dataset_source_takes_every_instance_by_default(nine):

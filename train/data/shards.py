@@ -67,20 +67,18 @@ def resolve_shards(spec: str, pattern: str) -> tuple[Path, dict, list[Path]]:
 
 
 def _params_members(shard: Path) -> list[tuple[str, dict]]:
-    """``(member name, parsed JSON)`` of a shard's ``.params.json`` members (other data is skipped)."""
+    """``(member name, parsed JSON)`` of a shard's ``.params.json`` members, in tar order: read by offset from
+    the shard's one pass over its headers (:func:`_members`, which checks every member's size)."""
+    names = [name for name in _members(shard) if name.endswith(".params.json")]
     out = []
-    try:
-        with tarfile.open(shard, mode="r:") as tar:
-            for info in tar:
-                # Every member is checked, not only those read here: the streamed loader reads them whole.
-                check_member_size(shard, info)
-                if info.isreg() and info.name.endswith(".params.json"):
-                    try:
-                        out.append((info.name, json.loads(tar.extractfile(info).read())))
-                    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-                        raise ValueError(f"{shard}: member {info.name}: unreadable JSON ({err})") from None
-    except (tarfile.TarError, EOFError) as err:
-        raise ValueError(f"{shard}: not a readable tar shard ({err})") from None
+    with open(shard, "rb") as f:
+        for name in names:
+            offset, size = _members(shard)[name]
+            f.seek(offset)
+            try:
+                out.append((name, json.loads(f.read(size))))
+            except (UnicodeDecodeError, json.JSONDecodeError) as err:
+                raise ValueError(f"{shard}: member {name}: unreadable JSON ({err})") from None
     return out
 
 

@@ -31,16 +31,8 @@ from hoi.datasets.masks import decode_image
 from hoi.instance import sample_seed
 from train.data.dataset import DataConfig, TrainDataset, worker_init
 from train.data.sample import Sample
-from train.data.shards import (
-    read_image,
-    resolve_shards,
-    wds_samples,
-)
 
-__all__ = ["WdsStreamDataset", "build_wds_loader", "read_image", "resolve_shards", "wds_samples"]
-
-
-# --- shards ----------------------------------------------------------------------------------------------------
+__all__ = ["WdsStreamDataset", "build_wds_loader"]
 
 
 # --- streaming ----------------------------------------------------------------------------------------------------

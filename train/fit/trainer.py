@@ -494,6 +494,14 @@ class Trainer:
         _check_run_dir(self.run_dir, self.procs, resume=resume)
         self._built = True
 
+    def _start_writing(self, resume: bool) -> None:
+        """The run folder's files, then the log. Only once the checkpoint has loaded: a refused resume
+        leaves the folder as it was (config.yaml included, which the evaluator falls back to)."""
+        _prepare_run_dir(
+            self.run_dir, self.procs, config=self.run_config, mix=self.mix, argv=self.argv, resume=resume
+        )
+        self._open_writers()
+
     def _open_writers(self) -> None:
         if self.procs.is_main and self.run_dir is not None:
             self.run_log.open(self.run_dir, self.global_step, tensorboard=self.config.tensorboard)
@@ -526,12 +534,7 @@ class Trainer:
         try:
             if resume:
                 self._resume()
-            # Written only once the checkpoint has loaded: a refused resume leaves the folder as it was
-            # (config.yaml included, which the evaluator falls back to).
-            _prepare_run_dir(
-                self.run_dir, self.procs, config=self.run_config, mix=self.mix, argv=self.argv, resume=resume
-            )
-            self._open_writers()
+            self._start_writing(resume)
             if self.procs.is_main:
                 self._log_start(resume)
             stopped_by = self._loop()
