@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from bench.harness import print_table, run_suite, write_results
+from bench.harness import SUITES, print_table, run_suite, write_results
 from hoi.body import build_body_model
 from hoi.cli import as_kwargs, check_output_file, config_task, option_flags, task
 from hoi.instance import default_gender
@@ -78,7 +78,7 @@ def format_(c):
 class BenchTask:
     """``invoke bench``: one suite, at full or smoke-test sizes."""
 
-    suite: Literal["core", "render", "train", "body", "evaluate"] = "core"
+    suite: Literal[SUITES] = "core"
     quick: bool = False  # small sizes, to check that the benchmark runs (figures not comparable)
     out: Path = Path("bench/results")  # results folder
 

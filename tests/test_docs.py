@@ -115,15 +115,22 @@ def named_paths(text: str) -> set[str]:
 
 
 def _exists(name: str) -> bool:
-    """A path, or a module path whose leading part is a module or package (the rest an attribute)."""
+    """A path (a file name must exist as written), or a module path: a package, or a module followed by
+    attributes (``train/fit/trainer/Trainer/fit``)."""
     if (ROOT / name).exists():
         return True
+    if re.search(r"\.[a-z]+$", name):  # a file (``.py``, ``.yaml``, …) that is not there
+        return False
     parts = name.split("/")
-    return any(
-        (ROOT / Path(*parts[:i])).with_suffix(".py").is_file()
-        or (ROOT / Path(*parts[:i]) / "__init__.py").is_file()
-        for i in range(len(parts), 1, -1)
+    return any((ROOT / Path(*parts[:i])).with_suffix(".py").is_file() for i in range(len(parts) - 1, 1, -1))
+
+
+def test_the_name_checker_refuses_stale_modules_and_files():
+    assert (
+        _exists("train/fit/trainer.py") and _exists("train/fit") and _exists("train/fit/trainer/Trainer/fit")
     )
+    assert not _exists("train/fit/gone.py") and not _exists("train/eval/detect")
+    assert not _exists("hoi/jobs/nothere") and not _exists("train/data/wds_source.py")
 
 
 def test_every_file_and_module_the_docs_name_exists():

@@ -162,18 +162,32 @@ def test_a_checkpoint_evaluates_by_the_run_config_it_stores(setup, tmp_path):
     config.yaml was damaged, rewritten for another model, or deleted still evaluates its checkpoints."""
     from hoi.config import ConfigError, config_to_dict, save_config
     from train.eval.checkpoint import run_config
-    from train.fit.checkpoints import CHECKPOINT_FORMAT, save_checkpoint
+    from train.fit.checkpoints import (
+        Position,
+        RunRecord,
+        TrainingObjects,
+        checkpoint_state,
+        rng_state,
+        save_checkpoint,
+    )
     from train.fit.run import TrainRunConfig
+    from train.fit.trainer import TrainerConfig
 
     run = tmp_path / "run"
     (run / "checkpoints").mkdir(parents=True)
     cfg = TrainRunConfig(model=setup["model_cfg"], latent=setup["latent"], body="anny")
     cfg = replace(cfg, data=replace(cfg.data, crop=replace(cfg.data.crop, size=64)))
     ckpt = run / "checkpoints" / "best.pt"
-    stored = json.dumps(config_to_dict(cfg), default=str)  # as train.fit.checkpoints.checkpoint_state does
+    # written as the trainer writes every checkpoint (its configs, mix and RNG states beside the weights)
+    model = setup["model"]
+    objects = TrainingObjects(
+        model, torch.optim.AdamW(model.parameters()), torch.amp.GradScaler("cuda", enabled=False),
+        torch.Generator(),
+    )  # fmt: skip
+    record = RunRecord(config_to_dict(TrainerConfig()), config_to_dict(cfg), None, "val/total")
+    rngs = [rng_state(objects.loss_generator)]
     save_checkpoint(
-        ckpt,
-        {"format_version": CHECKPOINT_FORMAT, "model": setup["model"].state_dict(), "run_config": stored},
+        ckpt, checkpoint_state(Position(0, 0, 0, 1e-4, None), objects, record, rngs=rngs, world_size=1)
     )
     (run / "config.yaml").write_text("model: {backbone: [unclosed\n")
     summary = evaluate_main(ckpt, f"suite:{setup['data']}", recipe="none", limit=1)

@@ -43,9 +43,9 @@ def run_config(checkpoint: Path, state: Mapping[str, Any] | None = None) -> Trai
     else the run's ``config.yaml`` next to it or one or two folders above it."""
 
     checkpoint = Path(checkpoint)
-    _check_exists(checkpoint)
     if state is None:
-        state = load_checkpoint(checkpoint)
+        _check_exists(checkpoint)
+        state = load_checkpoint(checkpoint, mmap=True)  # the stored config only: the weights stay on disk
     if state.get("run_config") is not None:
         return _stored_run_config(checkpoint, state["run_config"])
     candidates = [checkpoint.parent / "config.yaml", checkpoint.parent.parent / "config.yaml",

@@ -87,13 +87,16 @@ def save_checkpoint(path: str | Path, state: Mapping[str, Any]) -> None:
         torch.save(dict(state), tmp)
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Load a trainer checkpoint with ``weights_only=True``; errors name the file."""
+def load_checkpoint(
+    path: str | Path, map_location: str | torch.device = "cpu", *, mmap: bool = False
+) -> dict[str, Any]:
+    """Load a trainer checkpoint with ``weights_only=True``; errors name the file. ``mmap``: tensors are
+    mapped from the file, not read, until used (for a caller that needs only the small fields)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
+        state = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as err:  # torch raises several types for truncated or foreign files
         # torch's messages may run over several lines (the weights_only explanation): one line here
         raise ValueError(

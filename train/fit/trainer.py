@@ -30,7 +30,6 @@ GPUs), each rank reads its slice of the epoch's order, and only rank 0 writes. `
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import warnings
 from collections.abc import Callable, Iterator, Mapping
@@ -43,7 +42,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 from tqdm.auto import tqdm
 
-from hoi.config import config_from_dict, config_to_dict
+from hoi.config import config_to_dict
 from hoi.instance import sample_seed
 from train.fit.batches import count_samples, to_device
 from train.fit.checkpoints import Position, RunRecord, TrainingObjects, resume, seed_process, write_checkpoint
@@ -75,7 +74,6 @@ __all__ = [
     "Trainer",
     "TrainerConfig",
     "build_optimizer",
-    "trainer_config_from_checkpoint",
 ]
 
 
@@ -139,12 +137,6 @@ class TrainerConfig:
         """The run's steps in all: ``max_epochs`` epochs, or ``max_steps`` if sooner."""
         total = self.max_epochs * batches_per_epoch
         return total if self.max_steps is None else min(total, self.max_steps)
-
-
-def trainer_config_from_checkpoint(state: Mapping[str, Any]) -> TrainerConfig:
-    """The :class:`TrainerConfig` a checkpoint was written with (its ``trainer_config`` JSON)."""
-    # Here, not in train.fit.checkpoints: that module cannot import TrainerConfig without an import cycle.
-    return config_from_dict(TrainerConfig, json.loads(state["trainer_config"]), source="checkpoint")
 
 
 @dataclass(frozen=True)
