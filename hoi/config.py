@@ -29,7 +29,7 @@ import re
 import textwrap
 import tokenize
 import types
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
@@ -57,6 +57,7 @@ __all__ = [
     "field_comments",
     "field_help",
     "flag_overrides",
+    "flat_dict",
     "load_config",
     "names_from",
     "read_yaml_file",
@@ -557,6 +558,17 @@ def config_to_dict(cfg: Any) -> Any:
     if isinstance(cfg, Path):
         return str(cfg)
     return cfg
+
+
+def flat_dict(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested mapping (:func:`config_to_dict`'s) as ``{"dotted.key": value}``, leaves only."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(flat_dict(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def save_config(cfg: Any, path: str | Path) -> None:

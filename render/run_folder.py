@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import yaml
 
-from hoi.config import config_from_dict, config_to_dict, save_config
+from hoi.config import config_from_dict, config_to_dict, flat_dict, save_config
 from hoi.datasets.suite import (
     FORMAT_VERSION,
     MANIFEST,
@@ -35,23 +35,13 @@ _NOT_FINGERPRINTED = (
 )
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def fingerprint(cfg: RenderConfig) -> dict:
     """The flat ``{key: value}`` of every setting that decides the bytes of a run folder's instances.
 
     The source root is recorded resolved, so the same folder reached by another path is the same run.
     """
 
-    flat = _flat(config_to_dict(cfg))
+    flat = flat_dict(config_to_dict(cfg))
     for key in _NOT_FINGERPRINTED:
         flat.pop(key, None)
     for key in ("root", "background_dir", "body_model_dir"):  # the same folder by another spelling

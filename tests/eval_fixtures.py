@@ -71,3 +71,34 @@ def perturbed_init(samples, model, *, object_shift=(0.05, 0.0, 0.0), object_rot_
         },
         "labels": labels,
     }
+
+
+def tiny_run_config(setup: dict, crop_size: int = 64):
+    """The run config a tiny run of ``setup``'s model would have (the crop at ``crop_size``)."""
+    from dataclasses import replace
+
+    from train.fit.run import TrainRunConfig
+
+    cfg = TrainRunConfig(model=setup["model_cfg"], latent=setup["latent"], body="anny")
+    return replace(cfg, data=replace(cfg.data, crop=replace(cfg.data.crop, size=crop_size)))
+
+
+def save_run_checkpoint(path: Path, model, run_cfg) -> Path:
+    """``path`` written as the trainer writes every checkpoint: the weights with an optimiser, the RNG
+    states, the trainer and run configs (stored as JSON) and a position."""
+    from hoi.config import config_to_dict
+    from train.fit.checkpoints import Position, RunRecord, TrainingObjects, checkpoint_state, rng_state
+    from train.fit.checkpoints import save_checkpoint
+    from train.fit.trainer import TrainerConfig
+
+    objects = TrainingObjects(
+        model, torch.optim.AdamW(model.parameters()), torch.amp.GradScaler("cuda", enabled=False),
+        torch.Generator(),
+    )  # fmt: skip
+    record = RunRecord(config_to_dict(TrainerConfig()), config_to_dict(run_cfg), None, "val/total")
+    rngs = [rng_state(objects.loss_generator)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(
+        path, checkpoint_state(Position(0, 0, 0, 1e-4, None), objects, record, rngs=rngs, world_size=1)
+    )
+    return path

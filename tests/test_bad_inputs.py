@@ -57,6 +57,7 @@ from render.appearance import BackgroundFolder  # noqa: E402
 from render.webdataset_io import WDS_FORMAT, read_shard  # noqa: E402
 from train.data.shards import member_bytes, resolve_shards  # noqa: E402
 from train.data.shards import read_image as read_shard_image  # noqa: E402
+from train.eval.observations import Observations, real_observations  # noqa: E402
 from train.fit.checkpoints import load_checkpoint, save_checkpoint  # noqa: E402
 from train.fit.run_dir import RunDir  # noqa: E402
 from train.fit.trainer import Trainer, TrainerConfig  # noqa: E402
@@ -73,8 +74,9 @@ class Case:
     """``make(work)`` builds the bad input under ``work`` and returns ``(call, names)``: the call that must
     fail, and the text (file or key) its message must contain. ``error``: TASK or an exception type."""
 
-    make: Callable[[Path], tuple[Callable[[], object], str]]
+    make: Callable[..., tuple[Callable[[], object], str]]
     error: object = TASK
+    needs: str | None = None  # a module fixture make() takes as its second argument (left untouched too)
 
 
 def _task(fn, **flags):
@@ -619,6 +621,132 @@ def _shard_png(work: Path):
     return (lambda: read_shard_image(member, cv2.IMREAD_COLOR)), str(member)
 
 
+# Evaluation, reconstruction and training surfaces: a tiny trained-looking run (a checkpoint as the trainer
+# writes it, its data and latent space), shared by the cases that need one ---------------------------------
+
+
+@pytest.fixture(scope="module")
+def evalrun(tmp_path_factory) -> dict:
+    from eval_fixtures import make_tiny_setup, save_run_checkpoint, tiny_run_config
+
+    from hoi.config import save_config
+
+    root = tmp_path_factory.mktemp("evalrun")
+    setup = make_tiny_setup(root)
+    cfg = tiny_run_config(setup)
+    ckpt = save_run_checkpoint(root / "run" / "checkpoints" / "last.pt", setup["model"], cfg)
+    save_config(cfg, root / "run" / "config.yaml")
+    image = sorted(setup["data"].glob("*/k00_color.*"))[0]
+    return {"root": root, "data": setup["data"], "latent": setup["latent"], "checkpoint": ckpt,
+            "image": image, "object": setup["model"].object_names[0], "cfg": cfg, "model": setup["model"]}  # fmt: skip
+
+
+def evaluate_case(names: str, task=None, *, data=None, **flags) -> Case:
+    """``invoke evaluate`` (or ``task``: ``tasks.ablate``) on the shared run, ``--out`` inside ``work``;
+    ``data``: a function of (work, run) giving ``--data`` (default the run's test set)."""
+
+    def make(work: Path, run: dict):
+        spec = data(work, run) if data is not None else f"suite:{run['data']}"
+        named = names.format(work=work, data=run["data"], ckpt=run["checkpoint"])
+        flags_ = {k: v.format(work=work, ckpt=run["checkpoint"]) if isinstance(v, str) else v
+                  for k, v in flags.items()}  # fmt: skip
+        kw = {"checkpoint": str(run["checkpoint"]), "data": spec, "out": str(work / "ev"), **flags_}
+        return _task(task or tasks.evaluate, **kw), named
+
+    return Case(make, needs="evalrun")
+
+
+def _some_keypoints(work: Path, run: dict) -> str:
+    """A copy of the test set in which the first view has its OpenPose file and the others have none."""
+    from train.eval.keypoints import write_openpose_json
+
+    data = work / "test"
+    shutil.copytree(run["data"], data)
+    first = sorted(data.glob("*/k00_color.*"))[0]
+    write_openpose_json(first.parent / "k00_keypoints.json", np.tile([[50.0, 40.0, 1.0]], (25, 1)))
+    return f"suite:{data}"
+
+
+def reconstruct_case(names: str, *, image=None, **flags) -> Case:
+    """``invoke reconstruct`` of the run's first test image (or ``image(work)``'s) with ``flags``."""
+
+    def make(work: Path, run: dict):
+        photo = image(work) if image is not None else run["image"]
+        kw = {"checkpoint": str(run["checkpoint"]), "image": str(photo), "object_": run["object"],
+              "out": str(work / "rec"), "recipe": "none", **flags}  # fmt: skip
+        kw = {k: v.format(work=work) if isinstance(v, str) else v for k, v in kw.items()}
+        return _task(tasks.reconstruct, **kw), names.format(work=work, image=photo)
+
+    return Case(make, needs="evalrun")
+
+
+def _photo(work: Path, width: int, height: int) -> Path:
+    path = work / f"photo_{width}x{height}.png"
+    cv2.imwrite(str(path), np.full((height, width, 3), 128, np.uint8))
+    return path
+
+
+def _mask_16bit(work: Path) -> Path:
+    path = work / "person.png"
+    mask = np.zeros((144, 192), np.uint16)
+    mask[40:100, 60:120] = 1  # a 0/1 label mask: OpenCV's 8-bit reading would make it empty
+    cv2.imwrite(str(path), mask)
+    return path
+
+
+def train_case(names: str, *sets: str, data=None) -> Case:
+    """``invoke train`` on the run's data and latent space with ``--set`` items, into ``work/train``."""
+
+    def make(work: Path, run: dict):
+        spec = data(run) if data is not None else [f"suite:{run['data']}"]
+        kw = {"data": spec, "out": str(work / "train"),
+              "set_": [f"latent={run['latent']}", "trainer.batch_size=2", *sets]}  # fmt: skip
+        return _task(tasks.train, **kw), names
+
+    return Case(make, needs="evalrun")
+
+
+def _resume_with(*sets: str):
+    """A run folder in ``work`` whose last.pt holds the run config (as the trainer writes it), then
+    ``invoke train --resume`` with ``sets`` that change the run's settings."""
+    from dataclasses import replace
+
+    from eval_fixtures import save_run_checkpoint
+
+    from hoi.config import save_config
+
+    def make(work: Path, run: dict):
+        folder = work / "train"
+        cfg = replace(
+            run["cfg"], out=folder, data=replace(run["cfg"].data, augmented=(f"suite:{run['data']}",))
+        )
+        save_run_checkpoint(folder / "checkpoints" / "last.pt", run["model"], cfg)
+        save_config(cfg, folder / "config.yaml")
+        return _task(
+            tasks.train, out=str(folder), resume=True, set_=list(sets)
+        ), "--resume: data.crop.size (64 → 128)"
+
+    return Case(make, needs="evalrun")
+
+
+def _mismatched_checkpoint(work: Path, run: dict):
+    """The run's weights under a stored run config whose head is twice as wide: the model it builds does
+    not fit them, and the message lists the keys briefly."""
+    state = torch.load(run["checkpoint"], weights_only=True)
+    stored = json.loads(state["run_config"])
+    stored["model"]["head_hidden"] *= 2
+    state["run_config"] = json.dumps(stored)
+    path = work / "wide.pt"
+    save_checkpoint(path, state)
+    return _task(tasks.evaluate, checkpoint=str(path), data=f"suite:{run['data']}", out=str(work / "ev")), (
+        f"{path}: the model does not fit its weights: "
+    )
+
+
+def _cuda_device() -> str:
+    return "cuda:99" if torch.cuda.is_available() else "cuda"
+
+
 BRACE = "shard-{0..2000000}.tar"
 
 
@@ -959,6 +1087,110 @@ CASES: dict[str, Case] = {
             ),
         )[2]
     ),
+    # silent half-runs: evaluate with real observations whose files are missing (all, or some)
+    "evaluate-real-observations-missing": evaluate_case(
+        "{data}/000000/k00_keypoints.json: no such file, and 4 of the 4 samples", observations="real"
+    ),
+    "evaluate-real-observations-some-missing": evaluate_case(
+        "k01_keypoints.json: no such file, and 3 of the 4 samples lack their keypoints file",
+        observations="real",
+        without=["correspondences"],
+        data=_some_keypoints,
+    ),
+    "evaluate-real-correspondences-missing": evaluate_case(
+        "k00_epropnp.pkl: no such file", observations="real", without=["keypoints"]
+    ),
+    "ablate-real-observations-missing": evaluate_case(
+        "k00_keypoints.json: no such file", tasks.ablate, observations="real", limit="1"
+    ),
+    # silent half-runs: reconstruct with impossible cameras, a tiny photo, a 16-bit mask
+    "reconstruct-focal-negative": reconstruct_case(
+        "--intrinsics -500,500,96,72", intrinsics="-500,500,96,72"
+    ),
+    "reconstruct-focal-zero": reconstruct_case("--intrinsics 0,0,96,72", intrinsics="0,0,96,72"),
+    "reconstruct-intrinsics-nan": reconstruct_case("--intrinsics", intrinsics=".nan,500,96,72"),
+    "reconstruct-image-1x1": reconstruct_case("{image}: 1 x 1 pixels", image=lambda w: _photo(w, 1, 1)),
+    "reconstruct-image-20x900": reconstruct_case("20 x 900 pixels", image=lambda w: _photo(w, 20, 900)),
+    "reconstruct-mask-16bit": Case(
+        lambda w, run: reconstruct_case("person.png: a 16-bit PNG", person_mask=str(_mask_16bit(w))).make(
+            w, run
+        ),
+        needs="evalrun",
+    ),
+    # silent half-runs: a latent space with k = 0 for an object; one source under two roles; no flow samples
+    "pca-one-instance-per-object": Case(
+        lambda w, run: (
+            _task(
+                tasks.pca, data=f"suite:{run['data']}", out=str(w / "l.safetensors"), set_=["test_fraction=0"]
+            ),
+            "one training instance each, so their latent space would have k = 0",
+        ),
+        needs="evalrun",
+    ),
+    "train-same-source-real-and-augmented": train_case(
+        "data: suite:", data=lambda run: [f"real=suite:{run['data']}", f"augmented=suite:{run['data']}"]
+    ),
+    "train-same-source-twice": train_case(
+        "is given twice as augmented", data=lambda run: [f"suite:{run['data']}", f"suite:{run['data']}/."]
+    ),
+    "train-num-samples-0": train_case(
+        "losses: num_samples is 0 but loss_joint_2d_sample", "losses.num_samples=0"
+    ),
+    "train-resume-crop-size": _resume_with("data.crop.size=128"),
+    # named errors: ranges at config read, malformed flags, the device, folders for files, kinds of data
+    "train-colour-scale-reversed": train_case("data.crop.colour_scale", "data.crop.colour_scale=[1.2,0.8]"),
+    "evaluate-limit-text": evaluate_case("--limit", limit="abc"),
+    "reconstruct-intrinsics-text": reconstruct_case("--intrinsics", intrinsics="abc"),
+    "evaluate-device-cuda-without-gpu": evaluate_case("--device cuda", device=_cuda_device()),
+    "evaluate-device-unknown": evaluate_case("--device 'gpu'", device="gpu"),
+    "reconstruct-device-cuda-without-gpu": reconstruct_case("--device cuda", device=_cuda_device()),
+    "evaluate-checkpoint-is-folder": Case(
+        lambda w, run: (
+            _task(
+                tasks.evaluate,
+                checkpoint=str(run["checkpoint"].parent),
+                data=f"suite:{run['data']}",
+                out=str(w / "ev"),
+            ),
+            f"--checkpoint {run['checkpoint'].parent} is a folder; give a file such as {run['checkpoint']}",
+        ),
+        needs="evalrun",
+    ),
+    "evaluate-data-is-file": evaluate_case(
+        "--data {ckpt} is a file", data=lambda w, run: f"suite:{run['checkpoint']}"
+    ),
+    "reconstruct-image-is-folder": reconstruct_case("--image {work} is a folder", image=lambda w: w),
+    "evaluate-data-wds": evaluate_case("evaluate reads suite:DIR", data=lambda w, run: f"wds:{run['data']}"),
+    "evaluate-data-behave": evaluate_case("not behave: sources", data=lambda w, run: f"behave:{run['data']}"),
+    "ablate-data-wds": evaluate_case("ablate reads suite:DIR", tasks.ablate, data=lambda w, run: f"wds:{w}"),
+    "pca-data-wds": Case(lambda w: (_task(tasks.pca, data=f"wds:{w}/x.tar"), "give suite:DIR")),
+    "checkpoint-model-mismatch": Case(_mismatched_checkpoint, needs="evalrun"),
+    # named errors: every override is checked before the first row or sample runs
+    "ablate-override-unknown-key": evaluate_case(
+        "--set nosuch: unknown key", tasks.ablate, set_=["nosuch=1"]
+    ),
+    "ablate-override-bad-value": evaluate_case(
+        "--set steps: -5 is out of range", tasks.ablate, set_=["steps=-5"]
+    ),
+    "evaluate-override-bad-value": evaluate_case("--set w_coor: -1.0 is out of range", set_=["w_coor=-1"]),
+    # named errors: non-finite observations are the bad input, not a non-finite loss later
+    "observations-K-nan": Case(
+        lambda w: (
+            (lambda: real_observations(np.array([[np.nan, 0, 1], [0, 500, 1], [0, 0, 1]]))),
+            "K: the focal lengths",
+        ),
+        ValueError,
+    ),
+    "observations-keypoints-inf": Case(
+        lambda w: (
+            (lambda: Observations(K=torch.eye(3)[None], keypoints=torch.full((1, 25, 3), float("inf")))),
+            "Observations.keypoints",
+        ),
+        ValueError,
+    ),
+    "epropnp-w2d-inf": epropnp(
+        pickle.dumps({"x3d": np.zeros((4, 3)), "x2d": np.zeros((4, 2)), "w2d": np.full((4, 2), np.inf)})
+    ),
 }
 
 RESULTS: dict[str, bool] = {}
@@ -989,8 +1221,10 @@ def test_bad_input(name, tmp_path, request, monkeypatch):
     if case.error == RESUME:
         shutil.copytree(request.getfixturevalue("rendered"), work / "run")
     RESULTS[name] = False
-    call, names = case.make(work)
-    before = _snapshot(tmp_path)
+    shared = request.getfixturevalue(case.needs) if case.needs else None
+    call, names = case.make(work) if shared is None else case.make(work, shared)
+    trees = [tmp_path] + ([shared["root"]] if shared is not None else [])
+    before = [_snapshot(t) for t in trees]
     expected = invoke.Exit if case.error in (TASK, RESUME) else case.error
     with pytest.raises(expected) as info:
         call()
@@ -1001,8 +1235,10 @@ def test_bad_input(name, tmp_path, request, monkeypatch):
         assert msg.startswith("error: ") and "internal error" not in msg, msg
     assert "\n" not in msg.strip(), f"not one line: {msg!r}"
     assert names in msg, f"{names!r} not named in: {msg}"
-    after = _snapshot(tmp_path)
-    assert after == before, f"files changed: {sorted(set(after) ^ set(before)) or 'contents'}"
+    for tree, was in zip(trees, before):
+        now = _snapshot(tree)
+        assert now == was, f"files changed in {tree}: {sorted(set(now) ^ set(was)) or 'contents'}"
+    assert len(msg) < 600, f"{len(msg)} characters: {msg}"
     assert not (tmp_path.parent / "pwned").exists() and not Path("/tmp/stackflow-victim").exists()
     RESULTS[name] = True
 

@@ -234,13 +234,15 @@ def test_evaluate_flags_reach_evaluate_main(monkeypatch, capsys):
     monkeypatch.setattr(tasks, "format_summary", lambda s: "table")
     tasks.evaluate(
         invoke.Context(), "run/checkpoints/last.pt", "suite:test", limit="3", batch_size="16", silhouette=True,
-        set_=["steps=5", "lr=0.1,w_offset=[1,2]"], executor="ray", address="auto",
+        set_=["steps=5", "lr=0.1,w_offset=[1,2]"], executor="ray", address="auto", without=["keypoints"],
     )  # fmt: skip
     assert seen == dict(
         checkpoint=Path("run/checkpoints/last.pt"), data="suite:test", recipe="paper", silhouette=True,
-        observations="simulated", limit=3, out=None, device="cpu", batch_size=16, executor="ray",
-        address="auto", overrides=("steps=5", "lr=0.1", "w_offset=[1,2]"),
+        observations="simulated", without=("keypoints",), limit=3, out=None, device="cpu", batch_size=16,
+        executor="ray", address="auto", overrides=("steps=5", "lr=0.1", "w_offset=[1,2]"),
     )  # fmt: skip
+    with pytest.raises(invoke.Exit, match="--without"):
+        tasks.evaluate(invoke.Context(), "run/checkpoints/last.pt", "suite:test", without=["masks"])
     assert "recipe paper + silhouette" in capsys.readouterr().out
 
 

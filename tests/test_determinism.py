@@ -12,6 +12,7 @@ with two workers under load, and compares every file, colour included; on the ol
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from dataclasses import replace
@@ -242,7 +243,8 @@ def test_mixed_training_on_single_threaded_workers_is_the_same_bytes_under_load(
 
     data, latent = render_tiny_training_set(tmp_path, views=3)
     config = Path(__file__).parent.parent / "configs" / "train" / "cpu_tiny.yaml"
-    sources = [f"real=suite:{data}", f"augmented=suite:{data}"]
+    shutil.copytree(data, tmp_path / "augmented")  # one folder under both roles is refused
+    sources = [f"real=suite:{data}", f"augmented=suite:{tmp_path / 'augmented'}"]
     overrides = [
         f"latent={latent}",
         "data.test_fraction=0.0",

@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from eval_fixtures import make_tiny_setup
+from eval_fixtures import make_tiny_setup, save_run_checkpoint, tiny_run_config
 from scipy.spatial.distance import cdist
 
 from hoi.metrics import sample_surface
@@ -130,6 +130,42 @@ def test_evaluate_recipe_resumes(setup, tmp_path):
         evaluate(setup["model"], setup["data"], replace(cfg, recipe="none"), out=tmp_path)
 
 
+def test_real_observations_are_the_files_beside_each_view_and_the_summary_names_the_terms(setup, tmp_path):
+    """Real observations read k<view>_keypoints.json beside each view (written here from the GT BODY_25
+    projection): the post-optimisation reads those values, and with --without correspondences the summary
+    lists the keypoint term and no 2D–3D term; simulated ones with --without keypoints the reverse."""
+    import shutil
+
+    from hoi.datasets.suite import SuiteDataset
+    from train.eval.keypoints import write_openpose_json
+
+    data = tmp_path / "data"
+    shutil.copytree(setup["data"], data)
+    ds = SuiteDataset(data)
+    written = {}
+    for key in ds.instance_ids():
+        for view in ds.views(key):
+            b25 = ds.view(key, view).body25_2d  # NaN where unknown: confidence 0 there
+            seen = np.isfinite(b25).all(axis=1, keepdims=True)
+            kp = np.where(seen, np.concatenate([b25, np.ones((25, 1))], axis=1), 0.0)
+            write_openpose_json(ds.view_path(key, view, "params").parent / f"k{view:02d}_keypoints.json", kp)
+            written[f"{key}/k{view:02d}"] = kp
+    pcfg = replace(postopt_config("paper"), stages=1, steps=2)
+    real = EvalConfig(recipe="paper", postopt=pcfg, observations="real", without=("correspondences",), **FAST)
+    samples = list(suite_samples(ds, setup["model"].body, setup["model"].object_names, real))
+    for s in samples:
+        np.testing.assert_allclose(s.observations.keypoints[0].numpy(), written[s.sample_id], atol=1e-3)
+        assert s.observations.x2d is None
+    summary = evaluate(setup["model"], data, real, out=tmp_path / "real")
+    assert summary["postopt_terms"] == ["offset", "keypoints", "theta_post", "gamma_post"]
+    assert (summary["observations"], summary["without"]) == ("real", ["correspondences"])
+    sim = replace(real, observations="simulated", without=("keypoints",))
+    summary = evaluate(setup["model"], data, sim, out=tmp_path / "sim")
+    assert summary["postopt_terms"] == ["offset", "coor", "theta_post", "gamma_post"]
+    with pytest.raises(ValueError, match="eval.without: unknown"):
+        EvalConfig(without=("masks",))
+
+
 def test_wrong_object_name_is_reported(setup):
     cfg = EvalConfig(recipe="none", **FAST)
     with pytest.raises(KeyError, match="is not in the model's"):
@@ -160,35 +196,13 @@ def test_evaluate_main_loads_a_run(setup, tmp_path):
 def test_a_checkpoint_evaluates_by_the_run_config_it_stores(setup, tmp_path):
     """The trainer stores the run config in every checkpoint: the evaluator reads that one, so a run whose
     config.yaml was damaged, rewritten for another model, or deleted still evaluates its checkpoints."""
-    from hoi.config import ConfigError, config_to_dict, save_config
+    from hoi.config import ConfigError, save_config
     from train.eval.checkpoint import run_config
-    from train.fit.checkpoints import (
-        Position,
-        RunRecord,
-        TrainingObjects,
-        checkpoint_state,
-        rng_state,
-        save_checkpoint,
-    )
-    from train.fit.run import TrainRunConfig
-    from train.fit.trainer import TrainerConfig
 
     run = tmp_path / "run"
-    (run / "checkpoints").mkdir(parents=True)
-    cfg = TrainRunConfig(model=setup["model_cfg"], latent=setup["latent"], body="anny")
-    cfg = replace(cfg, data=replace(cfg.data, crop=replace(cfg.data.crop, size=64)))
-    ckpt = run / "checkpoints" / "best.pt"
+    cfg = tiny_run_config(setup)
     # written as the trainer writes every checkpoint (its configs, mix and RNG states beside the weights)
-    model = setup["model"]
-    objects = TrainingObjects(
-        model, torch.optim.AdamW(model.parameters()), torch.amp.GradScaler("cuda", enabled=False),
-        torch.Generator(),
-    )  # fmt: skip
-    record = RunRecord(config_to_dict(TrainerConfig()), config_to_dict(cfg), None, "val/total")
-    rngs = [rng_state(objects.loss_generator)]
-    save_checkpoint(
-        ckpt, checkpoint_state(Position(0, 0, 0, 1e-4, None), objects, record, rngs=rngs, world_size=1)
-    )
+    ckpt = save_run_checkpoint(run / "checkpoints" / "best.pt", setup["model"], cfg)
     (run / "config.yaml").write_text("model: {backbone: [unclosed\n")
     summary = evaluate_main(ckpt, f"suite:{setup['data']}", recipe="none", limit=1)
     assert summary["samples"] == 1 and (run / "eval" / "none" / SAMPLES_FILE).is_file()

@@ -330,7 +330,7 @@ def test_backbone_weights_load_and_mismatch_error(tmp_path):
     assert torch.equal(net.backbone.conv1.weight, ref.conv1.weight)
     bad = tmp_path / "r34.pt"
     torch.save(torchvision.models.resnet34(weights=None).state_dict(), bad)
-    with pytest.raises(BackboneWeightsError, match=r"r34\.pt.*unexpected keys: layer1\.2\."):
+    with pytest.raises(BackboneWeightsError, match=r"r34\.pt.*; \d+ unexpected \(layer1\.2\."):
         StackFlowNet(
             dataclasses.replace(TINY, backbone_weights=bad), shape_dim=6, latent_dim=4, num_objects=2
         )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -273,7 +274,7 @@ def _fake_samples(views: int, instances: int = 2) -> list[Sample]:
     ]
 
 
-def test_alpha_keeps_the_papers_views(tiny, anny):
+def test_alpha_keeps_the_papers_views(tiny, anny, tmp_path):
     samples = _fake_samples(12)
     for n, views in {
         2: [5, 11],
@@ -286,7 +287,9 @@ def test_alpha_keeps_the_papers_views(tiny, anny):
         assert sorted({s.view for s in kept}) == views and len(kept) == 2 * n
     with pytest.raises(ValueError, match=r"alpha_views=5 .*choose one of \[1, 2, 3, 4, 6, 12\]"):
         select_alpha_views(samples, 5, where="x")
-    ds = TrainDataset(_cfg(tiny, augmented=(f"suite:{tiny}",), alpha_views=1), OBJECTS, body=anny)
+    aug = tmp_path / "augmented"
+    shutil.copytree(tiny, aug)  # one folder under both roles is refused
+    ds = TrainDataset(_cfg(tiny, augmented=(f"suite:{aug}",), alpha_views=1), OBJECTS, body=anny)
     assert {s.view for s in ds.aug} == {1} and len(ds.aug) == 3 and len(ds.real) == 6  # real views untouched
     assert ds.describe_mix()["alpha_views"] == 1
 

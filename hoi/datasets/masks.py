@@ -24,6 +24,7 @@ __all__ = [
     "header_size",
     "image_size",
     "mask_bbox",
+    "png_bit_depth",
     "read_image",
     "read_mask",
 ]
@@ -77,8 +78,9 @@ def _jpeg_size(data: bytes) -> tuple[int, int] | None:
 def header_size(data: bytes) -> tuple[int, int] | None:
     """``(width, height)`` an image's header declares, from its first bytes without decoding, or None when
     no header is recognised. PNG and JPEG are parsed here; other formats go through PIL's lazy open."""
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and len(data) >= 24:
-        return struct.unpack(">II", data[16:24])
+    ihdr = _png_header(data)
+    if ihdr is not None:
+        return struct.unpack(">II", ihdr[:8])
     if data[:2] == b"\xff\xd8":
         return _jpeg_size(data)
     try:
@@ -109,7 +111,11 @@ def decode_image(data: bytes, flags: int, *, source: str | Path) -> np.ndarray |
 
 def _decode(path: Path, flags: int) -> np.ndarray:
     # Read the bytes and imdecode: cv2.imread silently returns None and mishandles some non-ASCII paths.
-    image = decode_image(path.read_bytes(), flags, source=path)
+    return _decoded(path.read_bytes(), path, flags)
+
+
+def _decoded(data: bytes, path: Path, flags: int) -> np.ndarray:
+    image = decode_image(data, flags, source=path)
     if image is None:
         raise ValueError(f"{path}: cannot decode image")
     return image
@@ -125,7 +131,27 @@ def read_mask(path: str | Path) -> np.ndarray:
     if found is None:
         tried = ", ".join(str(p) for p in _candidates(Path(path)))
         raise FileNotFoundError(f"mask not found; tried {tried}")
-    return _decode(found, cv2.IMREAD_GRAYSCALE) > MASK_THRESHOLD
+    data = found.read_bytes()
+    depth = png_bit_depth(data)
+    if depth is not None and depth > 8:
+        # OpenCV would scale it to 8 bits: a 0/1 label mask would read as empty, without a word.
+        raise ValueError(
+            f"{found}: a {depth}-bit PNG; masks are 8-bit grey (foreground > {MASK_THRESHOLD}): save it as 8-bit"
+        )
+    return _decoded(data, found, cv2.IMREAD_GRAYSCALE) > MASK_THRESHOLD
+
+
+def png_bit_depth(data: bytes) -> int | None:
+    """Bits per sample a PNG's header declares (1, 2, 4, 8 or 16), or None for another format."""
+    ihdr = _png_header(data)
+    return ihdr[8] if ihdr is not None else None
+
+
+def _png_header(data: bytes) -> bytes | None:
+    """The 13 bytes of a PNG's IHDR chunk (width, height, bit depth, …), or None if ``data`` is no PNG."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and len(data) >= 29:
+        return data[16:29]
+    return None
 
 
 def read_image(path: str | Path) -> np.ndarray:

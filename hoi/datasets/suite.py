@@ -436,6 +436,10 @@ class SuiteDataset:
     def __init__(self, root: str | Path):
         self.root = Path(root)
         path = self.root / MANIFEST
+        if self.root.is_file():
+            raise NotADirectoryError(
+                f"{self.root}: a file, not a dataset folder (give the folder `invoke render` wrote)"
+            )
         if not path.is_file():
             shards = sorted(self.root.glob("manifest.shard*-of-*.jsonl"))
             hint = f"; run `invoke merge --out {self.root}` first" if shards else " (render a dataset first)"

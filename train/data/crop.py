@@ -22,11 +22,12 @@ Every random draw comes from the ``np.random.Generator`` passed in, in a fixed o
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import cv2
 import numpy as np
 
-from hoi.config import Fraction, ImageSide, NonNegativeFloat, PositiveFloat
+from hoi.config import Fraction, ImageSide, Interval, NonNegativeFloat, PositiveFloat
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -62,7 +63,7 @@ class CropConfig:
     scale_jitter: NonNegativeFloat = 0.3  # s = 1 + N(0,1)/3 · this
     rotation_jitter_deg: NonNegativeFloat = 30.0  # rot = N(0,1)/3 · this
     rotation_prob: Fraction = 0.5  # the release reuses aug_ratio here
-    colour_scale: tuple[NonNegativeFloat, NonNegativeFloat] = (0.8, 1.2)
+    colour_scale: Annotated[tuple[float, float], Interval(0.0)] = (0.8, 1.2)  # per-channel factor, U(lo, hi)
     background_prob: Fraction = 0.5  # used only when a background folder is given
     release_normalisation: bool = False  # True: (x − mean)/std on 0–255 values, as the release weights expect
 

@@ -106,6 +106,18 @@ class DataConfig:
     seed: Seed = 7
     num_workers: NonNegativeInt = 2
 
+    def __post_init__(self) -> None:
+        # One folder as two sources would be sampled twice as often, or under both roles, without a word.
+        seen: dict[tuple[str, Path], str] = {}
+        for role in ("real", "augmented"):
+            for spec in getattr(self, role):
+                kind, _, path = spec.partition(":")
+                key = (kind, Path(path).expanduser().resolve())
+                if key in seen:
+                    twice = f"twice as {role}" if seen[key] == role else f"as {seen[key]} and as {role}"
+                    raise ValueError(f"data: {spec} is given {twice}; give each source once")
+                seen[key] = role
+
 
 def sources_from_cli(specs) -> dict[str, tuple[str, ...]]:
     """``--data`` entries → ``{"real": (...), "augmented": (...)}`` for :class:`DataConfig`, in order.

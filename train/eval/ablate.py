@@ -26,10 +26,10 @@ from typing import Literal
 from hoi.config import PositiveInt
 from hoi.io.atomic import atomic_write_json, atomic_write_text
 from train.eval.checkpoint import load_model
-from train.eval.evaluate import EvalConfig, evaluate, postopt_config
+from train.eval.evaluate import EvalConfig, ObservationTerm, evaluate, postopt_config, suite_root
 from train.report.page import ReportTable, table_md, write_report
 
-__all__ = ["ROWS", "AblateTask", "ablate", "ablate_main", "ablation_table", "format_ablation"]
+__all__ = ["ROWS", "AblateTask", "ablate", "ablate_main", "ablation_table", "format_ablation", "row_configs"]
 
 # name → (label, recipe, silhouette, overrides of the recipe's YAML)
 ROWS: dict[str, tuple[str, str, bool, tuple[str, ...]]] = {
@@ -85,18 +85,25 @@ def _check_rows(rows) -> None:
         raise ValueError(f"ablate: unknown rows {unknown}; expected some of {list(ROWS)}")
 
 
+def row_configs(cfg: EvalConfig, overrides=(), rows=tuple(ROWS)) -> dict[str, EvalConfig]:
+    """Each row's :class:`train.eval.evaluate.EvalConfig`: ``cfg`` with the row's recipe and its overrides
+    after the caller's (a bad override is an error here, before any row runs)."""
+    _check_rows(rows)
+    out = {}
+    for name in rows:
+        _, recipe, silhouette, extra = ROWS[name]
+        pcfg = postopt_config(recipe, silhouette, [*overrides, *extra]) if recipe != "none" else None
+        out[name] = replace(cfg, recipe=recipe, silhouette=silhouette, postopt=pcfg, save_meshes=False)
+    return out
+
+
 def ablate(model, data, cfg, out: str | Path, *, overrides=(), rows=tuple(ROWS)) -> dict[str, dict]:
     """Run the ``rows`` (names of :data:`ROWS`) with the base :class:`train.eval.evaluate.EvalConfig` ``cfg``
     on ``data`` (a suite dataset); write the table files into ``out``; returns {row: summary}."""
 
-    _check_rows(rows)
     out = Path(out)
-    results: dict[str, dict] = {}
-    for name in rows:
-        _, recipe, silhouette, extra = ROWS[name]
-        pcfg = postopt_config(recipe, silhouette, [*overrides, *extra]) if recipe != "none" else None
-        row_cfg = replace(cfg, recipe=recipe, silhouette=silhouette, postopt=pcfg, save_meshes=False)
-        results[name] = evaluate(model, data, row_cfg, out=out / name)
+    row_cfgs = row_configs(cfg, overrides, rows)  # every row's settings are checked before the first runs
+    results = {name: evaluate(model, data, row_cfg, out=out / name) for name, row_cfg in row_cfgs.items()}
     table = ablation_table(results, cfg.visible_threshold)
     text = format_ablation(table)
     atomic_write_text(out / "ablation.md", text)
@@ -119,6 +126,7 @@ class AblateTask:
     limit: PositiveInt | None = None  # evaluate at most this many samples per row
     out: Path | None = None  # output folder (default RUN_DIR/eval/ablation)
     observations: Literal["simulated", "real"] = "simulated"
+    without: tuple[ObservationTerm, ...] = ()  # an observation to do without: keypoints | correspondences
     device: str = "cpu"  # cpu | cuda
     overrides: tuple[str, ...] = ()  # key=value override applied to every row's post-optimisation YAML
 
@@ -130,6 +138,7 @@ def ablate_main(
     out: str | Path | None = None,
     *,
     observations: str = "simulated",
+    without=(),
     overrides=(),
     rows=tuple(ROWS),
     device: str = "cpu",
@@ -137,16 +146,16 @@ def ablate_main(
     """``invoke ablate``: load the checkpoint and run :func:`ablate` on a suite dataset (``suite:PATH`` or
     PATH); ``out`` defaults to ``<run>/eval/ablation``. Prints the table."""
 
-    _check_rows(rows)
+    path = suite_root(data, "ablate")
+    row_configs(EvalConfig(), overrides, rows)  # the overrides, before the model is loaded
     model, run_cfg = load_model(checkpoint, device)
     crop = run_cfg.data.crop
     cfg = EvalConfig(
-        recipe="none", observations=observations, limit=limit, crop_size=crop.size, crop_padding=crop.padding,
-        release_normalisation=crop.release_normalisation, device=device,
+        recipe="none", observations=observations, without=tuple(without), limit=limit, crop_size=crop.size,
+        crop_padding=crop.padding, release_normalisation=crop.release_normalisation, device=device,
     )  # fmt: skip
     if out is None:
         out = Path(checkpoint).resolve().parent.parent / "eval" / "ablation"
-    path = Path(str(data).removeprefix("suite:"))
     results = ablate(model, path, cfg, out, overrides=overrides, rows=rows)
     print(format_ablation(ablation_table(results, cfg.visible_threshold)))
     return results

@@ -13,18 +13,37 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from hoi.config import config_from_dict
 from hoi.instance import default_gender
+from hoi.io.paths import input_file
 from train.fit.checkpoints import load_checkpoint
 from train.fit.run import TrainRunConfig, load_run_config
 from train.model.stackflow import StackFlow
+from train.model.weights import load_weights
 
-__all__ = ["load_model", "model_only", "run_config"]
+__all__ = ["check_device", "load_model", "model_only", "run_config"]
 
 
 def _check_exists(checkpoint: Path) -> None:
-    if not checkpoint.is_file():
-        raise FileNotFoundError(f"--checkpoint {checkpoint} does not exist")
+    example = "checkpoints/last.pt" if (checkpoint / "checkpoints").is_dir() else "last.pt"
+    input_file(checkpoint, "--checkpoint", example=example)
+
+
+def check_device(device: str) -> torch.device:
+    """``--device`` as a :class:`torch.device`: ``cpu``, or ``cuda`` / ``cuda:N`` where torch sees that GPU."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {device!r}: not a device this suite runs on; give cpu, cuda or cuda:N")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: torch sees no CUDA GPU on this machine; use --device cpu")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ValueError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA GPU(s)")
+    return dev
 
 
 def _stored_run_config(checkpoint: Path, stored: Any) -> TrainRunConfig:
@@ -63,6 +82,7 @@ def load_model(checkpoint: str | Path, device: str = "cpu"):
     (:func:`run_config`)."""
 
     checkpoint = Path(checkpoint)
+    check_device(device)
     _check_exists(checkpoint)
     state = load_checkpoint(checkpoint, map_location=device)
     if "model" not in state:
@@ -71,12 +91,7 @@ def load_model(checkpoint: str | Path, device: str = "cpu"):
     model = StackFlow.from_config(
         cfg.model, cfg.losses, cfg.latent, cfg.body, cfg.body_model_dir, body_gender=default_gender(cfg.body)
     )
-    try:
-        model.load_state_dict(state["model"])
-    except RuntimeError as err:  # torch lists every mismatch over several lines: one line here
-        raise ValueError(
-            f"{checkpoint}: the model its run config builds does not fit it ({' '.join(str(err).split())})"
-        ) from err
+    load_weights(model, state["model"], source=str(checkpoint))
     return model.to(device).eval(), cfg
 
 

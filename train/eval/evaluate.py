@@ -34,19 +34,21 @@ import torch
 from tqdm import tqdm
 
 from hoi.body.proxy import body_proxy
-from hoi.config import PositiveInt, config_to_dict, load_config
+from hoi.config import ConfigError, PositiveInt, config_to_dict, load_config
 from hoi.datasets.masks import read_image
 from hoi.datasets.suite import SuiteDataset
 from hoi.instance import pose_body
 from hoi.io.atomic import atomic_write_bytes, atomic_write_json
 from hoi.io.bounds import read_json
+from hoi.io.paths import input_folder
 from hoi.jobs.failures import InstanceFailures
 from hoi.jobs.ray_pool import PoolActor, map_on_actors
 from hoi.metrics import hoi_chamfer
 from train.data.crop import box_center_size, crop_affine, normalise, warp_image
-from train.eval.checkpoint import load_model, model_only, run_config
+from train.data.sample import KINDS
+from train.eval.checkpoint import check_device, load_model, model_only, run_config
 from train.eval.observations import Observations, SimulationConfig, real_observations, simulated_observations
-from train.eval.postopt import PostOptConfig, postoptimise
+from train.eval.postopt import TERMS, PostOptConfig, postoptimise
 from train.eval.report import write_eval_report
 from train.eval.results import (
     MESH_DIR,
@@ -64,17 +66,39 @@ __all__ = [
     "EvalConfig",
     "EvalSample",
     "EvaluateTask",
+    "check_observation_files",
     "evaluate",
     "evaluate_main",
     "evaluate_on_ray",
     "postopt_config",
     "sample_id",
+    "suite_root",
     "suite_sample_ids",
     "suite_samples",
 ]
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "eval"
 CONFIG_FILE = "eval_config.json"
+
+# The real observation files beside each view of a suite dataset, by the term they feed.
+ObservationTerm = Literal["keypoints", "correspondences"]
+OBSERVATION_FILES: dict[str, str] = {
+    "keypoints": "k{view:02d}_keypoints.json",  # OpenPose BODY_25
+    "correspondences": "k{view:02d}_epropnp.pkl",  # EPro-PnP {x3d, x2d, w2d}
+}
+
+
+def suite_root(data: str | Path, task: str) -> Path:
+    """The folder of a test set given as ``suite:DIR`` (or ``DIR``); another source kind is refused, naming
+    what ``task`` reads."""
+    text = str(data)
+    kind, sep, _ = text.partition(":")
+    if sep and kind in KINDS and kind != "suite":
+        raise ValueError(
+            f"--data {text}: {task} reads suite:DIR (a dataset written by `invoke render`), not {kind}: "
+            "sources; render or convert the test set to a suite folder first"
+        )
+    return input_folder(text.removeprefix("suite:"), "--data")
 
 
 @dataclass(frozen=True)
@@ -84,6 +108,7 @@ class EvalConfig:
     recipe: Literal["paper", "release", "none"] = "paper"
     silhouette: bool = False
     observations: Literal["simulated", "real"] = "simulated"
+    without: tuple[ObservationTerm, ...] = ()  # observations not used (simulated or real)
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     postopt: PostOptConfig | None = None
     batch_size: int = 8
@@ -102,6 +127,9 @@ class EvalConfig:
             raise ValueError(f"eval.recipe must be paper, release or none, got {self.recipe!r}")
         if self.observations not in ("simulated", "real"):
             raise ValueError(f"eval.observations must be simulated or real, got {self.observations!r}")
+        unknown = sorted(set(self.without) - set(OBSERVATION_FILES))
+        if unknown:
+            raise ValueError(f"eval.without: unknown {unknown}; choose from {list(OBSERVATION_FILES)}")
         if self.batch_size < 1 or (self.limit is not None and self.limit < 1):
             raise ValueError("eval.batch_size and eval.limit must be ≥ 1")
 
@@ -112,7 +140,12 @@ def postopt_config(recipe: str, silhouette: bool = False, overrides=()) -> PostO
     path = CONFIG_DIR / f"{recipe}.yaml"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no post-optimisation config for recipe {recipe!r}")
-    return load_config(PostOptConfig, path, [f"silhouette={str(silhouette).lower()}", *overrides])
+    try:
+        return load_config(PostOptConfig, path, [f"silhouette={str(silhouette).lower()}", *overrides])
+    except ConfigError as err:  # a key the overrides set (the file's keys name the file): say the flag
+        if str(err).startswith(f"{path}:") or not getattr(err, "key", ""):
+            raise
+        raise ConfigError(f"--set {err}") from err
 
 
 @dataclass(frozen=True, eq=False)
@@ -182,15 +215,19 @@ def _suite_sample(dataset, templates, key: str, view: int, body, object_names, c
     image = read_image(dataset.view_path(key, view, "color"))
     inputs = _crop_input(image, ann.hoi_box, ann.K, cfg)
     inputs["object_label"] = torch.tensor(list(object_names).index(inst.object_name))
+    use = {term: term not in cfg.without for term in OBSERVATION_FILES}
     if cfg.observations == "simulated":
-        obs = simulated_observations(dataset, key, view, cfg.simulation, tpl.vertices)
+        sim = replace(
+            cfg.simulation, keypoints=cfg.simulation.keypoints and use["keypoints"],
+            grid=cfg.simulation.grid and use["correspondences"],
+        )  # fmt: skip
+        obs = simulated_observations(dataset, key, view, sim, tpl.vertices)
     else:
-        folder = dataset.view_path(key, view, "params").parent
-        kp, pkl = folder / f"k{view:02d}_keypoints.json", folder / f"k{view:02d}_epropnp.pkl"
+        files = {t: _observation_file(dataset, key, view, t) if use[t] else None for t in OBSERVATION_FILES}
         obs = real_observations(
             ann.K,
-            keypoints=kp if kp.is_file() else None,
-            correspondences=pkl if pkl.is_file() else None,
+            keypoints=files["keypoints"],
+            correspondences=files["correspondences"],
             person_mask=dataset.view_path(key, view, "person_mask"),
             object_mask=dataset.view_path(key, view, "object_mask"),
             image_size=(ann.width, ann.height),
@@ -209,6 +246,28 @@ def _suite_sample(dataset, templates, key: str, view: int, body, object_names, c
         instance=inst,
         image_path=str(dataset.view_path(key, view, "color")),
     )
+
+
+def _observation_file(dataset, key: str, view: int, term: str) -> Path:
+    return dataset.view_path(key, view, "params").parent / OBSERVATION_FILES[term].format(view=view)
+
+
+def check_observation_files(dataset, ids: list[tuple[str, int]], cfg: EvalConfig) -> None:
+    """With real observations, every sample of ``ids`` must have its file of each term not in
+    ``cfg.without``: a term dropped for some samples only, or for all, would change what the table means
+    without a word. Raises FileNotFoundError naming the first missing file and the count."""
+    if cfg.observations != "real":
+        return
+    for term in OBSERVATION_FILES:
+        if term in cfg.without:
+            continue
+        missing = [p for key, view in ids if not (p := _observation_file(dataset, key, view, term)).is_file()]
+        if missing:
+            raise FileNotFoundError(
+                f"{missing[0]}: no such file, and {len(missing)} of the {len(ids)} samples lack their {term} "
+                f"file ({OBSERVATION_FILES[term].replace('{view:02d}', '<view>')} beside each view); add "
+                f"them, or evaluate without that term: --without {term}"
+            )
 
 
 def _collate(samples: list[EvalSample], device) -> tuple[dict, Observations]:
@@ -269,6 +328,8 @@ def _finish(rows: list[dict], cfg: EvalConfig, pcfg, out: Path | None) -> dict:
     summary = summarise(rows, cfg.visible_threshold)
     summary["recipe"] = cfg.recipe
     summary["silhouette"] = bool(pcfg.silhouette) if pcfg is not None else False
+    summary["observations"], summary["without"] = cfg.observations, list(cfg.without)
+    summary["postopt_terms"] = [t for t in TERMS if any(t in r.get("postopt_terms", ()) for r in rows)]
     if out is not None:
         atomic_write_json(out / SUMMARY_FILE, summary)
     return summary
@@ -285,12 +346,15 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
     pcfg = _resolved_postopt(cfg)
     rows_path = None
     done: dict[str, dict] = {}
+    if samples is None:  # the data is read and checked before the output folder is made
+        ds = data if isinstance(data, SuiteDataset) else SuiteDataset(data)
+        ids = suite_sample_ids(ds, cfg.limit)
+        check_observation_files(ds, ids, cfg)
     if out is not None:
         out = Path(out)
         rows_path, done = _open_out(out, cfg, pcfg)
     if samples is None:
-        ds = data if isinstance(data, SuiteDataset) else SuiteDataset(data)
-        samples = suite_samples(ds, model.body, model.object_names, cfg, skip=frozenset(done))
+        samples = suite_samples(ds, model.body, model.object_names, cfg, skip=frozenset(done), ids=ids)
     body_faces = model.body.faces.cpu().numpy()
     rows = list(done.values())
     pending: list[EvalSample] = []
@@ -362,8 +426,10 @@ def evaluate_on_ray(
 
     out, data = Path(out), str(data)
     pcfg = _resolved_postopt(cfg)
+    dataset = SuiteDataset(data)
+    order = suite_sample_ids(dataset, cfg.limit)
+    check_observation_files(dataset, order, cfg)
     rows_path, done = _open_out(out, cfg, pcfg)
-    order = suite_sample_ids(SuiteDataset(data), cfg.limit)
     todo = [kv for kv in order if sample_id(*kv) not in done]
     B = cfg.batch_size
     batches = {f"batch {j // B}": todo[j : j + B] for j in range(0, len(todo), B)}
@@ -433,12 +499,12 @@ def _run_batch(
     t_inf = (time.perf_counter() - t0) / B
     stages = {"init": pred}
     t_post = t_sil = 0.0
-    steps = 0
+    steps, terms = 0, ()
     if pcfg is not None:
         meshes = {s.object_name: (s.object_vertices, s.object_faces) for s in samples}
         res = postoptimise(model, batch, obs, pcfg, init=pred, object_meshes=meshes, body_proxy=proxy)
         stages["post"] = res.params
-        t_post, t_sil, steps = res.seconds / B, res.seconds_silhouette / B, res.steps
+        t_post, t_sil, steps, terms = res.seconds / B, res.seconds_silhouette / B, res.steps, res.terms
     rows = []
     for i, s in enumerate(samples):
         row = {
@@ -447,6 +513,7 @@ def _run_batch(
             "visible_ratio": s.visible_ratio,
             "seconds": {"inference": t_inf, "postopt": t_post, "silhouette": t_sil},
             "postopt_steps": steps,
+            "postopt_terms": list(terms),
             "batch_size": B,
         }
         for name, p in stages.items():
@@ -474,6 +541,9 @@ class EvaluateTask:
     silhouette: bool = False  # add the Mitsuba silhouette term in the late stage
     # simulated (from the rendered ground truth, seeded) | real (files beside the images)
     observations: Literal["simulated", "real"] = "simulated"
+    # an observation to do without: keypoints | correspondences (with real observations, the files of the
+    # others must be beside every view)
+    without: tuple[ObservationTerm, ...] = ()
     limit: PositiveInt | None = None  # evaluate at most this many samples
     out: Path | None = None  # output folder (default RUN_DIR/eval/<recipe>[_sil])
     device: str = "cpu"  # cpu | cuda
@@ -495,6 +565,7 @@ def evaluate_main(
     limit: int | None = None,
     out: str | Path | None = None,
     *,
+    without=(),
     overrides=(),
     device: str = "cpu",
     batch_size: int = 8,
@@ -509,7 +580,8 @@ def evaluate_main(
     the checkpoint, the data and OUT must then be paths every node reaches."""
     if executor not in ("local", "ray"):
         raise ValueError(f"--executor must be local or ray, got {executor!r}")
-    path = Path(str(data).removeprefix("suite:"))
+    check_device(device)
+    path = suite_root(data, "evaluate")
     checkpoint = Path(checkpoint).resolve()
     if executor == "ray":  # the actors load the model; the driver only needs the run's settings
         model, run_cfg = None, run_config(checkpoint)
@@ -518,8 +590,8 @@ def evaluate_main(
     crop = run_cfg.data.crop
     pcfg = postopt_config(recipe, silhouette, overrides) if recipe != "none" else None
     cfg = EvalConfig(
-        recipe=recipe, silhouette=silhouette, observations=observations, postopt=pcfg, limit=limit,
-        crop_size=crop.size, crop_padding=crop.padding, release_normalisation=crop.release_normalisation,
+        recipe=recipe, silhouette=silhouette, observations=observations, without=tuple(without), postopt=pcfg,
+        limit=limit, crop_size=crop.size, crop_padding=crop.padding, release_normalisation=crop.release_normalisation,
         device=device, batch_size=batch_size,
     )  # fmt: skip
     if out is None:

@@ -34,6 +34,7 @@ from hoi.datasets.epropnp import read_epropnp
 from hoi.datasets.masks import read_image, read_mask
 from hoi.datasets.openpose import read_openpose
 from hoi.instance import sample_seed
+from hoi.io.paths import input_file
 from render.exr import read_exr
 
 __all__ = [
@@ -74,6 +75,10 @@ class Observations:
                 or any(t is not None and t != s for t, s in zip(tail, v.shape[1:]))
             ):
                 raise ValueError(f"Observations.{name}: expected ({B}, {tail}), got {tuple(v.shape)}")
+        for name in ("K", "keypoints", "x2d", "x3d", "w2d"):
+            v = getattr(self, name)
+            if v is not None and not torch.isfinite(v).all():
+                raise ValueError(f"Observations.{name}: holds NaN or inf; every value must be finite")
         corr = [self.x2d is None, self.x3d is None, self.w2d is None]
         if any(corr) and not all(corr):
             raise ValueError("Observations: x2d, x3d and w2d come together (all or none)")
@@ -163,18 +168,18 @@ def real_observations(
     out: dict[str, Tensor] = {"K": _t(K)[None]}
     if out["K"].shape != (1, 3, 3):
         raise ValueError(f"K: expected (3, 3), got {np.shape(K)}")
+    if not (np.isfinite(K).all() and K[0][0] > 0 and K[1][1] > 0):
+        raise ValueError(
+            f"K: the focal lengths must be > 0 and every entry finite, got {np.asarray(K).tolist()}"
+        )
     if keypoints is not None:
-        path = Path(keypoints)
-        if not path.is_file():
-            raise FileNotFoundError(f"keypoints: {path} does not exist")
+        path = input_file(keypoints, "keypoints:")
         kp = read_openpose(path)
         if not allow_no_person and not (kp[:, 2] > 0).any():
             raise ValueError(f"{path}: field 'people' holds no person (no BODY_25 keypoint detected)")
         out["keypoints"] = _t(kp)[None]
     if correspondences is not None:
-        path = Path(correspondences)
-        if not path.is_file():
-            raise FileNotFoundError(f"correspondences: {path} does not exist")
+        path = input_file(correspondences, "correspondences:")
         e = read_epropnp(path)
         out.update(x2d=_t(e.x2d)[None], x3d=_t(e.x3d)[None], w2d=_t(e.w2d)[None])
     for name, p in (("person_mask", person_mask), ("object_mask", object_mask)):

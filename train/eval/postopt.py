@@ -42,7 +42,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Literal, get_args
+from typing import Annotated, Literal
 
 import cv2
 import numpy as np
@@ -54,6 +54,7 @@ from hoi.body.base import BodyOutput
 from hoi.body.body25 import body25, body25_vertex_ids, sparse_keypoint_weights
 from hoi.body.evaluate import evaluate_body
 from hoi.body.proxy import body_proxy
+from hoi.config import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, Range
 from hoi.datasets.masks import mask_bbox
 from hoi.object_pose import object_in_camera
 from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
@@ -63,6 +64,7 @@ from train.eval.observations import Observations
 from train.model.frozen_flow import FrozenFlow
 
 __all__ = [
+    "TERMS",
     "PostOptConfig",
     "PostOptResult",
     "coor_weights",
@@ -85,36 +87,40 @@ class PostOptConfig:
     """
 
     recipe: Recipe = "paper"
-    lr: float = 0.01  # [exp] Adam lr; [rel] 4e-2
-    stages: int = 2
-    steps: int = 300  # per stage; [rel] 150
-    decay: float = 1.0  # stage weight = w / (1 + decay · it): [exp] 1, [rel] 10
-    w_offset: float = 1.0  # λ_HO-offset (paper recipe only: the release has no explicit offset term)
+    lr: PositiveFloat = 0.01  # [exp] Adam lr; [rel] 4e-2
+    stages: PositiveInt = 2
+    steps: PositiveInt = 300  # per stage; [rel] 150
+    decay: NonNegativeFloat = 1.0  # stage weight = w / (1 + decay · it): [exp] 1, [rel] 10
+    w_offset: NonNegativeFloat = (
+        1.0  # λ_HO-offset (paper recipe only: the release has no explicit offset term)
+    )
     offset_form: Literal["factored", "dense_l1"] = "factored"  # dense_l1: [exp]'s materialised 3·m·n L1
-    w_keypoints: float = 0.1  # λ_J
-    w_coor: float = 1.0  # [exp] 1 (× λ_coor); [rel] 10 on raw w2d
-    w_theta_post: float = 0.1  # [paper] λ^θ_post ([exp] had 1)
-    w_gamma_post: float = 1.0  # [paper] λ^γ_post ([exp] had 0.1)
+    w_keypoints: NonNegativeFloat = 0.1  # λ_J
+    w_coor: NonNegativeFloat = 1.0  # [exp] 1 (× λ_coor); [rel] 10 on raw w2d
+    w_theta_post: NonNegativeFloat = 0.1  # [paper] λ^θ_post ([exp] had 1)
+    w_gamma_post: NonNegativeFloat = 1.0  # [paper] λ^γ_post ([exp] had 0.1)
     coor_weighting: CoorWeighting = "normalised"
     lambda_k1: float = 15.0  # λ_coor = exp((Σw − k1) / k2), docs/method.md §7.2
-    lambda_k2: float = 10.0
-    lambda_max: float = 10.0  # exp_clamped: λ_coor ≤ this
+    lambda_k2: PositiveFloat = 10.0
+    lambda_max: PositiveFloat = 10.0  # exp_clamped: λ_coor ≤ this
     fixed: tuple[str, ...] = ()  # variables kept at their initial value (ablations, tests)
-    early_stop_rtol: float = 1e-4
-    early_stop_patience: int = 20
+    early_stop_rtol: NonNegativeFloat = 1e-4
+    early_stop_patience: PositiveInt = 20
     silhouette: bool = False
-    w_silhouette: float = 10.0
-    silhouette_resolution: int = 128
-    silhouette_spp: int = 4  # primal samples per pixel
-    silhouette_spp_grad: int = 1  # the gradient pass's (edge sampling: cosine ≥ 0.999 vs 64 spp, tested)
+    w_silhouette: NonNegativeFloat = 10.0
+    silhouette_resolution: PositiveInt = 128
+    silhouette_spp: PositiveInt = 4  # primal samples per pixel
+    silhouette_spp_grad: PositiveInt = (
+        1  # the gradient pass's (edge sampling: cosine ≥ 0.999 vs 64 spp, tested)
+    )
     # emission_projective: our one-ray integrator, the same image and gradient as Mitsuba's own (tested)
     silhouette_integrator: IntegratorName = "emission_projective"
-    silhouette_steps: int = 30  # the last N steps of the last stage (all of it if shorter)
-    silhouette_padding: float = 1.1  # crop side = padding · max side of the masks' HOI box
+    silhouette_steps: NonNegativeInt = 30  # the last N steps of the last stage (all of it if shorter)
+    silhouette_padding: PositiveFloat = 1.1  # crop side = padding · max side of the masks' HOI box
     # The body the silhouette renders: decimated by this fraction of its faces (hoi.body.proxy; 0 = the
     # full mesh). At 128² the outlines agree to well under a pixel, and each step's acceleration-structure
     # build, linear in the triangles, is the bulk of the term's cost. 0.85: anny's 27,420 faces → 4,112.
-    silhouette_body_reduction: float = 0.85
+    silhouette_body_reduction: Annotated[float, Range(0.0, 1.0, open_hi=True)] = 0.85
     multi_object: bool = False
     # dtype of the flows' backward weight products (Wᵀ g of the 1024² residual layers); every forward value and
     # the loss stay float32. bfloat16 (float32 accumulation) is 3.5x faster per product on CPUs with native
@@ -130,43 +136,10 @@ class PostOptConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.recipe not in ("paper", "release"):
-            raise ValueError(f"postopt.recipe must be 'paper' or 'release', got {self.recipe!r}")
-        if self.offset_form not in ("factored", "dense_l1"):
-            raise ValueError(
-                f"postopt.offset_form must be 'factored' or 'dense_l1', got {self.offset_form!r}"
-            )
-        if self.coor_weighting not in ("normalised", "exp_clamped", "exp", "raw"):
-            raise ValueError(f"postopt.coor_weighting: unknown {self.coor_weighting!r}")
-        if self.flow_grad_dtype not in ("auto", "float32", "bfloat16"):
-            raise ValueError(
-                f"postopt.flow_grad_dtype must be auto, float32 or bfloat16, got {self.flow_grad_dtype!r}"
-            )
-        if self.silhouette_integrator not in get_args(IntegratorName):
-            raise ValueError(
-                f"postopt.silhouette_integrator must be one of {', '.join(get_args(IntegratorName))}, "
-                f"got {self.silhouette_integrator!r}"
-            )
-        for key in ("stages", "steps", "silhouette_resolution", "silhouette_spp", "silhouette_spp_grad",
-                    "early_stop_patience"):  # fmt: skip
-            if not isinstance(getattr(self, key), int) or getattr(self, key) < 1:
-                raise ValueError(f"postopt.{key} must be an int ≥ 1, got {getattr(self, key)!r}")
-        for key in ("lr", "lambda_k2", "lambda_max", "silhouette_padding"):
-            if not getattr(self, key) > 0:
-                raise ValueError(f"postopt.{key} must be > 0, got {getattr(self, key)}")
-        for key in ("decay", "w_offset", "w_keypoints", "w_coor", "w_theta_post", "w_gamma_post",
-                    "w_silhouette", "early_stop_rtol"):  # fmt: skip
-            if not getattr(self, key) >= 0:
-                raise ValueError(f"postopt.{key} must be ≥ 0, got {getattr(self, key)}")
+        # The ranges are the fields' types (checked as a config is read); the variable names need the list.
         bad = set(self.fixed) - set(VARIABLES)
         if bad:
             raise ValueError(f"postopt.fixed: unknown variables {sorted(bad)}; expected some of {VARIABLES}")
-        if not 0.0 <= self.silhouette_body_reduction < 1.0:
-            raise ValueError(
-                f"postopt.silhouette_body_reduction must be in [0, 1), got {self.silhouette_body_reduction}"
-            )
-        if not (isinstance(self.silhouette_steps, int) and self.silhouette_steps >= 0):
-            raise ValueError(f"postopt.silhouette_steps must be an int ≥ 0, got {self.silhouette_steps!r}")
 
 
 @dataclass
@@ -179,6 +152,7 @@ class PostOptResult:
     steps: int = 0
     seconds: float = 0.0
     seconds_silhouette: float = 0.0  # time the silhouette term added, forward + backward
+    terms: tuple[str, ...] = ()  # the terms that ran with a weight > 0, in TERMS order
 
 
 # --- the flows' gradient dtype ---------------------------------------------------------------------------
@@ -639,6 +613,10 @@ class _Silhouette:
         return torch.stack(losses), torch.stack(images)
 
 
+# Every term of the recipes (the keys of _weights and of _Problem.terms, and "silhouette").
+TERMS = ("offset", "keypoints", "coor", "theta_post", "gamma_post", "silhouette")
+
+
 def _weights(cfg: PostOptConfig, stage: int) -> dict[str, float]:
     f = 1.0 / (1.0 + cfg.decay * stage)
     return {
@@ -719,6 +697,7 @@ def _run(problem: _Problem, sil: _Silhouette | None, cfg: PostOptConfig) -> Post
     params = problem.parameters()
     opt = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999)) if params else None
     history: list[dict[str, float]] = []
+    ran: set[str] = set()
     total_steps = 0
     for stage in range(cfg.stages):
         w = _weights(cfg, stage)
@@ -733,6 +712,7 @@ def _run(problem: _Problem, sil: _Silhouette | None, cfg: PostOptConfig) -> Post
             if step >= sil_start:
                 terms["silhouette"], _ = sil(g, total_steps)
             total = sum(w[k] * v for k, v in terms.items()).mean()
+            ran.update(k for k in terms if w[k] > 0)
             if not torch.isfinite(total):
                 bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
                 raise FloatingPointError(
@@ -760,7 +740,8 @@ def _run(problem: _Problem, sil: _Silhouette | None, cfg: PostOptConfig) -> Post
         if k not in ("anchors", "kp_vertices", "silhouette_vertices") and v is not None
     }
     params_out["shape"] = problem.shape
-    return PostOptResult(params=params_out, history=history, steps=total_steps)
+    terms = tuple(t for t in TERMS if t in ran)
+    return PostOptResult(params=params_out, history=history, steps=total_steps, terms=terms)
 
 
 def _converged(recent: list[float], cfg: PostOptConfig) -> bool:

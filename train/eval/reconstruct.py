@@ -37,6 +37,7 @@ import torch
 
 from hoi.datasets.masks import find_mask, mask_bbox, read_image, read_mask
 from hoi.io.atomic import atomic_write_bytes, atomic_write_json
+from hoi.io.paths import input_file
 from hoi.objects import DEFAULT_OBJECTS, load_object_mesh, make_default_object
 from train.data.crop import crop_affine, demo_box, normalise, warp_image
 from train.eval.checkpoint import load_model
@@ -49,6 +50,7 @@ from train.report.page import encode_png, overlay_meshes, overlay_panel, write_r
 __all__ = [
     "BEHAVE_INTRINSICS",
     "ReconstructTask",
+    "camera_matrix",
     "default_intrinsics",
     "format_result",
     "reconstruct_main",
@@ -59,6 +61,8 @@ __all__ = [
 BEHAVE_INTRINSICS = (979.7844, 979.840, 1018.952, 779.486)
 BEHAVE_SIZE = (2048, 1536)
 CROP_PADDING = 1.2  # the demos' box side factor (docs/method.md §5.1)
+# Smaller photos hold too little of a person to crop, detect keypoints on, or fit.
+MIN_IMAGE_SIDE = 32
 HUMAN_RGB = (0.55, 0.7, 0.95)
 OBJECT_RGB = (0.95, 0.6, 0.3)
 
@@ -84,9 +88,7 @@ def resolve_template(model, object_name: str, template: str | Path | None = None
             f"--object {object_name!r}: not an object of this model's latent space; it has {names}"
         )
     if template is not None:
-        path = Path(template)
-        if not path.is_file():
-            raise FileNotFoundError(f"--template {path} does not exist")
+        path = input_file(template, "--template")
         tpl = load_object_mesh(path, name=object_name)
         source = str(path)
     elif object_name in DEFAULT_OBJECTS:
@@ -114,21 +116,39 @@ def resolve_template(model, object_name: str, template: str | Path | None = None
 def _read_inputs(image, person_mask, object_mask, keypoints, correspondences):
     """Decode the image and check every input file exists before the (slow) model load."""
 
-    image = Path(image)
-    if not image.is_file():
-        raise FileNotFoundError(f"--image {image} does not exist")
+    image = input_file(image, "--image")
     try:
         rgb = read_image(image)
     except ValueError as err:
         raise ValueError(f"--image {image}: not an image (cannot decode it as JPEG/PNG)") from err
-    if correspondences is not None and not Path(correspondences).is_file():
-        raise FileNotFoundError(f"--correspondences {correspondences} does not exist")
+    if min(rgb.shape[:2]) < MIN_IMAGE_SIDE:
+        raise ValueError(
+            f"--image {image}: {rgb.shape[1]} x {rgb.shape[0]} pixels; a photo needs at least "
+            f"{MIN_IMAGE_SIDE} on each side"
+        )
+    if correspondences is not None:
+        input_file(correspondences, "--correspondences")
     for flag, p in (("--person-mask", person_mask), ("--object-mask", object_mask)):
         if p is not None and find_mask(p) is None:
             raise FileNotFoundError(f"{flag} {p}: mask not found (tried .png, .jpg and the path as given)")
-    if keypoints not in (None, "detect") and not Path(keypoints).is_file():
-        raise FileNotFoundError(f"--keypoints {keypoints} does not exist (give a BODY_25 JSON or 'detect')")
+    if keypoints not in (None, "detect"):
+        input_file(keypoints, "--keypoints")
     return rgb
+
+
+def camera_matrix(
+    intrinsics: tuple[float, float, float, float] | None, width: int, height: int
+) -> np.ndarray:
+    """K (3, 3) pixels from ``--intrinsics`` (fx, fy, cx, cy), else :func:`default_intrinsics`."""
+    if intrinsics is None:
+        return default_intrinsics(width, height)
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    if not (np.isfinite([fx, fy, cx, cy]).all() and fx > 0 and fy > 0):
+        raise ValueError(
+            f"--intrinsics {fx:g},{fy:g},{cx:g},{cy:g}: the focal lengths fx, fy must be > 0 and every value "
+            "finite (pixels)"
+        )
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
 def _detect(rgb: np.ndarray, person_mask, image) -> np.ndarray:
@@ -242,10 +262,7 @@ def reconstruct_main(
         raise ValueError("--silhouette needs --person-mask and --object-mask and a recipe other than none")
     rgb = _read_inputs(image, person_mask, object_mask, keypoints, correspondences)
     height, width = rgb.shape[:2]
-    K = default_intrinsics(width, height)
-    if intrinsics is not None:
-        fx, fy, cx, cy = (float(v) for v in intrinsics)
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    K = camera_matrix(intrinsics, width, height)
     pcfg = postopt_config(recipe, silhouette, overrides) if recipe != "none" else None
     model, run_cfg = load_model(checkpoint, device)
     tpl = resolve_template(model, object_name, template)
@@ -259,12 +276,12 @@ def reconstruct_main(
     t0 = time.perf_counter()
     params = model.predict(batch)
     seconds = {"inference": time.perf_counter() - t0, "postopt": 0.0, "silhouette": 0.0}
-    steps = 0
+    steps, terms = 0, ()
     if pcfg is not None:
         res = postoptimise(
             model, batch, obs, pcfg, init=params, object_meshes={object_name: (tpl.vertices, tpl.faces)}
         )
-        params, steps = res.params, res.steps
+        params, steps, terms = res.params, res.steps, res.terms
         seconds.update(postopt=res.seconds, silhouette=res.seconds_silhouette)
     human = params["vertices"][0].double().cpu().numpy()
     R_obj = params["R_obj"][0].double().cpu().numpy()
@@ -286,6 +303,7 @@ def reconstruct_main(
         "shape": params["shape"][0].double().cpu().tolist(),
         "pose": params["pose"][0].double().cpu().tolist(),
         "postopt_steps": steps,
+        "postopt_terms": list(terms),
         "seconds": seconds,
     }
     meshes = {
@@ -339,4 +357,5 @@ def format_result(result: dict) -> str:
     """A short printed summary of ``result.json``."""
     t = ", ".join(f"{v:.3f}" for v in result["t_obj"])
     sec = ", ".join(f"{k} {v:.2f} s" for k, v in result["seconds"].items())
-    return f"{result['object']}: t_obj = ({t}) m; {result['postopt_steps']} post-opt steps; {sec}"
+    terms = ", ".join(result.get("postopt_terms") or []) or "none"
+    return f"{result['object']}: t_obj = ({t}) m; {result['postopt_steps']} post-opt steps (terms: {terms}); {sec}"

@@ -134,4 +134,16 @@ def format_summary(summary: dict) -> str:
             )
     sec = summary.get("seconds_per_image", {})
     lines.append("seconds per image: " + ", ".join(f"{k} {v:.3g}" for k, v in sec.items()))
+    if "postopt_terms" in summary:
+        lines.append(_terms_line(summary))
     return "\n".join(lines)
+
+
+def _terms_line(summary: dict) -> str:
+    """Which post-optimisation terms ran, from which observations, and which were left out."""
+    if summary.get("recipe") == "none":
+        return "post-optimisation: none (the network mode)"
+    ran = ", ".join(summary["postopt_terms"]) or "none"
+    without = summary.get("without") or []
+    left = f"; without {', '.join(without)}" if without else ""
+    return f"post-optimisation terms: {ran} ({summary.get('observations', '?')} observations{left})"

@@ -28,6 +28,7 @@ from hoi.io.atomic import atomic_path
 from hoi.io.bounds import read_json
 from train.fit.distributed import Processes, gather_from_ranks
 from train.fit.run_dir import RunDir
+from train.model.weights import load_error, load_weights
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -98,10 +99,7 @@ def load_checkpoint(
     try:
         state = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as err:  # torch raises several types for truncated or foreign files
-        # torch's messages may run over several lines (the weights_only explanation): one line here
-        raise ValueError(
-            f"checkpoint {path} is not a readable torch file ({' '.join(str(err).split())})"
-        ) from err
+        raise ValueError(f"checkpoint {path} is not a readable torch file ({load_error(err)})") from err
     if not isinstance(state, dict) or "format_version" not in state:
         raise ValueError(f"checkpoint {path} is not a trainer checkpoint (no format_version)")
     if state["format_version"] != CHECKPOINT_FORMAT:
@@ -208,13 +206,10 @@ def resume(run_dir: RunDir, objects: TrainingObjects, procs: Processes, *, lr: f
     missing = [key for key in _RESUME_KEYS if key not in state]
     if missing:
         raise ValueError(f"checkpoint {path}: {missing[0]!r} is missing, so the run cannot continue from it")
-    try:
-        objects.model.load_state_dict(state["model"])
-    except RuntimeError as err:  # torch's message lists every mismatch over several lines: one line here
-        raise ValueError(
-            f"checkpoint {path}: the model does not fit it ({' '.join(str(err).split())}); resume with "
-            "the model settings it was trained with, or start a new run with another --out"
-        ) from err
+    load_weights(
+        objects.model, state["model"], source=f"checkpoint {path}",
+        advice="resume with the model settings it was trained with, or start a new run with another --out",
+    )  # fmt: skip
     try:  # restores lr and weight decay, not the config's
         objects.optimizer.load_state_dict(state["optimizer"])
     except (ValueError, KeyError) as err:

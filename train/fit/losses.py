@@ -91,6 +91,12 @@ class LossConfig:
                 raise ValueError(f"{f.name} must be a finite number ≥ 0, got {v}")
         if self.num_samples < 0:
             raise ValueError(f"num_samples must be ≥ 0, got {self.num_samples}")
+        on = [k for k in _SAMPLE_TERMS if getattr(self, k) > 0]
+        if self.num_samples == 0 and on:
+            raise ValueError(
+                f"num_samples is 0 but {', '.join(on)} > 0: those terms need flow samples and would be "
+                f"dropped; set num_samples ≥ 1, or set {', '.join(on)} to 0 as well"
+            )
         if self.offset_chunk < 1:
             raise ValueError(f"offset_chunk must be ≥ 1, got {self.offset_chunk}")
 
@@ -100,6 +106,8 @@ class LossConfig:
 
 
 _TERM_PREFIXES = ("loss_", "object_")
+# The terms computed on the K = num_samples flow samples.
+_SAMPLE_TERMS = ("loss_joint_2d_sample", "loss_pose_6d_samples", "object_sample_reproj_loss")
 
 # --- elementary terms ---------------------------------------------------------------------------------
 

@@ -151,6 +151,18 @@ def heldout_errors(
 # --- the step ----------------------------------------------------------------------------------------------------
 
 
+def _check_k(fit: dict[str, dict], k: int, root: Path) -> None:
+    """Refuse a space in which an object has k = 0 (one training instance): its offsets would be one fixed
+    mean, and the model trained on it could not place that object by anything it sees."""
+    flat = sorted(name for name, row in fit.items() if row["k"] == 0)
+    if flat:
+        raise ValueError(
+            f"data: {root}: {flat} {'has' if len(flat) == 1 else 'have'} one training instance each, so "
+            f"{'its' if len(flat) == 1 else 'their'} latent space would have k = 0 (one fixed mean); render "
+            f"more instances of {'it' if len(flat) == 1 else 'them'} (k = {k} needs {k + 1})"
+        )
+
+
 def run_pca(cfg: PcaConfig) -> dict:
     """Fit on the training instances, save the latent space, measure the held-out error; returns the report
     (also written as JSON next to the latent file)."""
@@ -167,6 +179,7 @@ def run_pca(cfg: PcaConfig) -> dict:
     names = sorted({i.object_name for i in train})
     body = build_body_model(cfg.body, model_dir=cfg.body_model_dir, gender=default_gender(cfg.body))
     space, fit = build_latent_space(train, body, _templates(cfg, root, names), cfg.build)
+    _check_k(fit, cfg.build.k, root)
     space.save(out)
 
     objects = {}

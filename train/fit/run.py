@@ -9,6 +9,7 @@ key. ``--data`` replaces the config's sources: each entry is ``kind:PATH`` or ``
 
 from __future__ import annotations
 
+import json
 import os
 import shlex
 import warnings
@@ -18,9 +19,10 @@ from pathlib import Path
 
 import torch
 
-from hoi.config import ConfigError, load_config
+from hoi.config import ConfigError, config_to_dict, flat_dict, load_config
 from hoi.instance import default_gender
 from train.data.dataset import DataConfig, TrainDataset, sources_from_cli, worker_init
+from train.fit.checkpoints import load_checkpoint
 from train.fit.losses import LossConfig
 from train.fit.run_dir import RunDir
 from train.fit.trainer import FitResult, Trainer, TrainerConfig
@@ -30,10 +32,12 @@ from train.model.stackflow import StackFlow
 
 __all__ = [
     "DEFAULT_RUNS",
+    "RESUME_MAY_CHANGE",
     "TrainRunConfig",
     "TrainTask",
     "after_interrupt",
     "build_run",
+    "check_resume_settings",
     "load_run_config",
     "parse_data_specs",
     "run_folder",
@@ -159,6 +163,41 @@ def after_interrupt(task: TrainTask, argv: Sequence[str]) -> str:
     return f"continue from {last} with the same command plus --resume: {command} --resume"
 
 
+# What a resume may change: how much longer the run goes on, how it logs, validates and checkpoints, and
+# where and how fast it runs (a differing trainer.lr warns; the checkpoint's is kept). Every other setting is
+# the run's own, and a resume continues exactly only with the values its checkpoint records.
+RESUME_MAY_CHANGE = (
+    *("out", "data.num_workers", "trainer.lr", "trainer.max_epochs", "trainer.max_steps"),
+    *("trainer.log_every", "trainer.val_every", "trainer.val_batches", "trainer.val_metric_samples"),
+    *("trainer.checkpoint_every", "trainer.checkpoint_every_steps", "trainer.tensorboard"),
+    *("trainer.progress", "trainer.device", "trainer.find_unused_parameters"),
+)
+
+
+def check_resume_settings(cfg: TrainRunConfig, last: Path) -> None:
+    """Refuse a resume whose run config differs from the one ``last`` (the run's last.pt) stores in any
+    key but :data:`RESUME_MAY_CHANGE`, naming the keys, before anything is built or written."""
+    stored = load_checkpoint(last, mmap=True).get("run_config")  # the config only: the weights stay on disk
+    if stored is None:  # a checkpoint written without one (by hand): nothing to compare
+        return
+    try:
+        before = flat_dict(json.loads(stored) if isinstance(stored, str) else stored)
+    except (TypeError, ValueError, AttributeError) as err:
+        raise ValueError(f"checkpoint {last}: run_config is not a JSON object ({err})") from err
+    now = flat_dict(json.loads(json.dumps(config_to_dict(cfg), default=str)))
+    differ = sorted(
+        k for k in before.keys() | now.keys() if k not in RESUME_MAY_CHANGE and before.get(k) != now.get(k)
+    )
+    if differ:
+        shown = ", ".join(f"{k} ({before.get(k)!r} → {now.get(k)!r})" for k in differ[:4])
+        more = f" and {len(differ) - 4} more" if len(differ) > 4 else ""
+        raise ValueError(
+            f"--resume: {shown}{more} {'differs' if len(differ) == 1 else 'differ'} from the run's settings "
+            f"that {last} records; resume with "
+            "them (without --config and --set, the run's config.yaml), or start a new run in another --out"
+        )
+
+
 def train_main(
     config_path: str | Path | None,
     data: Sequence[str] = (),
@@ -182,6 +221,8 @@ def train_main(
     if resume and out is None:
         RunDir(run).check(resume=True)  # before the model and the data are built
     cfg = replace(cfg, out=run)
+    if resume:
+        check_resume_settings(cfg, RunDir(run).last_checkpoint)
 
     model, train_set, val_set, mix = build_run(cfg)
     trainer = Trainer(

@@ -26,6 +26,7 @@ import torchvision
 from torch import Tensor, nn
 
 from train.model.flows import ConditionalGlow
+from train.model.weights import load_error, mismatch
 
 __all__ = [
     "DEFAULT_INIT_CAM",
@@ -113,25 +114,17 @@ def load_backbone_weights(net: nn.Module, path: Path, name: str) -> None:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises several types for foreign or corrupt files
         raise BackboneWeightsError(
-            f"backbone_weights: {path} is not a readable torch state dict ({err})"
+            f"backbone_weights: {path} is not a readable torch state dict ({load_error(err)})"
         ) from err
     if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):
         raise BackboneWeightsError(
             f"backbone_weights: {path} must hold a flat dict of tensors (a state dict)"
         )
     state = {k: v for k, v in state.items() if not k.startswith("fc.")}
-    own = net.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    wrong = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
-    if missing or unexpected or wrong:
-        parts = []
-        for label, keys in (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong)):
-            if keys:
-                shown = ", ".join(keys[:8]) + (f", … ({len(keys)} in all)" if len(keys) > 8 else "")
-                parts.append(f"{label} keys: {shown}")
+    wrong = mismatch(net.state_dict(), state, shown=8)
+    if wrong:
         raise BackboneWeightsError(
-            f"backbone_weights: {path} does not fit torchvision {name} (fc.* ignored); " + "; ".join(parts)
+            f"backbone_weights: {path} does not fit torchvision {name} (fc.* ignored); {wrong}"
         )
     net.load_state_dict(state, strict=True)
 
