@@ -87,8 +87,14 @@ def save_run_checkpoint(path: Path, model, run_cfg) -> Path:
     """``path`` written as the trainer writes every checkpoint: the weights with an optimiser, the RNG
     states, the trainer and run configs (stored as JSON) and a position."""
     from hoi.config import config_to_dict
-    from train.fit.checkpoints import Position, RunRecord, TrainingObjects, checkpoint_state, rng_state
-    from train.fit.checkpoints import save_checkpoint
+    from train.fit.checkpoints import (
+        Position,
+        RunRecord,
+        TrainingObjects,
+        checkpoint_state,
+        rng_state,
+        save_checkpoint,
+    )
     from train.fit.trainer import TrainerConfig
 
     objects = TrainingObjects(
