@@ -36,7 +36,8 @@ needs_reference_demo = pytest.mark.skipif(
 
 
 def render_tiny_training_set(folder: Path, views: int = 2) -> tuple[Path, Path]:
-    """A tiny rendered set (2 instances × ``views``, 96 × 72, seed 3) and its latent space: (data, latent)."""
+    """A tiny rendered set (2 backpack instances × ``views``, 96 × 72, seed 3) and its latent space (k = 1:
+    pca refuses an object with one instance): (data, latent)."""
     from hoi.config import load_config
     from render.config import RenderConfig
     from render.pipeline import render_dataset
@@ -50,6 +51,7 @@ def render_tiny_training_set(folder: Path, views: int = 2) -> tuple[Path, Path]:
         "resolution=[96,72]",
         "contact_sheet=false",
         "seed=3",
+        "synthetic.objects=[backpack]",
     ]
     render_dataset(load_config(RenderConfig, None, sets), progress=False)
     run_pca(PcaConfig(data=f"suite:{data}", out=latent, test_fraction=0.0))

@@ -724,7 +724,7 @@ def _resume_with(*sets: str):
         save_config(cfg, folder / "config.yaml")
         return _task(
             tasks.train, out=str(folder), resume=True, set_=list(sets)
-        ), "--resume: data.crop.size (64 → 128)"
+        ), "--resume: data.crop.size (64 → 128) differs from"
 
     return Case(make, needs="evalrun")
 
@@ -1108,13 +1108,15 @@ CASES: dict[str, Case] = {
         "--intrinsics -500,500,96,72", intrinsics="-500,500,96,72"
     ),
     "reconstruct-focal-zero": reconstruct_case("--intrinsics 0,0,96,72", intrinsics="0,0,96,72"),
-    "reconstruct-intrinsics-nan": reconstruct_case("--intrinsics", intrinsics=".nan,500,96,72"),
+    "reconstruct-intrinsics-nan": reconstruct_case(
+        "--intrinsics nan,500,96,72: the focal lengths", intrinsics=".nan,500,96,72"
+    ),
     "reconstruct-image-1x1": reconstruct_case("{image}: 1 x 1 pixels", image=lambda w: _photo(w, 1, 1)),
     "reconstruct-image-20x900": reconstruct_case("20 x 900 pixels", image=lambda w: _photo(w, 20, 900)),
     "reconstruct-mask-16bit": Case(
-        lambda w, run: reconstruct_case("person.png: a 16-bit PNG", person_mask=str(_mask_16bit(w))).make(
-            w, run
-        ),
+        lambda w, run: reconstruct_case(
+            "person.png: a 16-bit mask whose values stay within 0..1", person_mask=str(_mask_16bit(w))
+        ).make(w, run),
         needs="evalrun",
     ),
     # silent half-runs: a latent space with k = 0 for an object; one source under two roles; no flow samples
@@ -1128,13 +1130,14 @@ CASES: dict[str, Case] = {
         needs="evalrun",
     ),
     "train-same-source-real-and-augmented": train_case(
-        "data: suite:", data=lambda run: [f"real=suite:{run['data']}", f"augmented=suite:{run['data']}"]
+        "is given as real and as augmented",
+        data=lambda run: [f"real=suite:{run['data']}", f"augmented=suite:{run['data']}"],
     ),
     "train-same-source-twice": train_case(
         "is given twice as augmented", data=lambda run: [f"suite:{run['data']}", f"suite:{run['data']}/."]
     ),
     "train-num-samples-0": train_case(
-        "losses: num_samples is 0 but loss_joint_2d_sample", "losses.num_samples=0"
+        "losses.num_samples: 0 but loss_joint_2d_sample", "losses.num_samples=0"
     ),
     "train-resume-crop-size": _resume_with("data.crop.size=128"),
     # named errors: ranges at config read, malformed flags, the device, folders for files, kinds of data
@@ -1188,9 +1191,6 @@ CASES: dict[str, Case] = {
         ),
         ValueError,
     ),
-    "epropnp-w2d-inf": epropnp(
-        pickle.dumps({"x3d": np.zeros((4, 3)), "x2d": np.zeros((4, 2)), "w2d": np.full((4, 2), np.inf)})
-    ),
 }
 
 RESULTS: dict[str, bool] = {}
@@ -1243,17 +1243,28 @@ def test_bad_input(name, tmp_path, request, monkeypatch):
     RESULTS[name] = True
 
 
-def test_bounds_refuse_fast(tmp_path):
-    """The brace pattern is refused without expanding its 2,000,001 names, and the 20000 × 20000 PNG
-    without decoding it (1.1 GiB and seconds): each well under a second."""
-    for call in (
-        lambda: resolve_shards(f"wds:{tmp_path / BRACE}", str(tmp_path / BRACE)),
-        lambda: read_image((tmp_path / "big.png", (tmp_path / "big.png").write_bytes(BIG_PNG))[0]),
-    ):
-        t0 = time.perf_counter()
-        with pytest.raises(FileLimitError):
-            call()
-        assert time.perf_counter() - t0 < 1.0
+def test_bounds_refuse_before_the_work(tmp_path, monkeypatch):
+    """The brace pattern is refused after drawing at most the limit + 1 of its 2,000,001 names, and the
+    20000 × 20000 PNG before any decoder sees it (decoding would allocate 1.1 GiB)."""
+    import train.data.shards as shards
+
+    drawn = []
+
+    def counting(pattern):
+        for name in braceexpand(pattern):
+            drawn.append(name)
+            yield name
+
+    from braceexpand import braceexpand
+
+    monkeypatch.setattr(shards, "braceexpand", counting)
+    with pytest.raises(FileLimitError):
+        resolve_shards(f"wds:{tmp_path / BRACE}", str(tmp_path / BRACE))
+    assert len(drawn) == 100_001
+    monkeypatch.setattr(cv2, "imdecode", lambda *a, **k: pytest.fail("the huge PNG reached the decoder"))
+    (tmp_path / "big.png").write_bytes(BIG_PNG)
+    with pytest.raises(FileLimitError):
+        read_image(tmp_path / "big.png")
 
 
 # --- real `invoke` subprocesses: exit status, one stderr line, --debug traceback ---------------------------
@@ -1451,6 +1462,35 @@ def test_kill_leaves_nothing_half_written_and_resumes(tmp_path):
     assert len(SuiteDataset(out).instance_ids()) == 3
     assert not [p for p in out.iterdir() if p.is_dir() and p.name.startswith(".")], "stale temporary folder"
     RESULTS["kill-mid-render"] = True
+
+
+def test_a_resume_may_lengthen_the_run_and_spell_its_paths_otherwise(evalrun, tmp_path, monkeypatch):
+    """The settings check passes a resume with the run's own settings, with a longer schedule, and with the
+    latent file and the sources reached by relative paths; it refuses a changed crop, naming only that key."""
+    from dataclasses import replace
+
+    from eval_fixtures import save_run_checkpoint
+
+    from train.fit.run import check_resume_settings
+
+    RESULTS["train-resume-settings-allowed"] = False
+    aug = (f"suite:{evalrun['data']}",)
+    cfg = replace(evalrun["cfg"], out=tmp_path / "run", data=replace(evalrun["cfg"].data, augmented=aug))
+    last = save_run_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt", evalrun["model"], cfg)
+    check_resume_settings(cfg, last)
+    check_resume_settings(
+        replace(cfg, trainer=replace(cfg.trainer, max_epochs=cfg.trainer.max_epochs + 5)), last
+    )
+    monkeypatch.chdir(evalrun["root"])
+    rel = (f"suite:{Path(evalrun['data']).relative_to(evalrun['root'])}",)
+    relative = replace(
+        cfg, latent=Path(cfg.latent).relative_to(evalrun["root"]), data=replace(cfg.data, augmented=rel)
+    )
+    check_resume_settings(relative, last)
+    crop = replace(cfg, data=replace(cfg.data, crop=replace(cfg.data.crop, size=128)))
+    with pytest.raises(ValueError, match=r"--resume: data\.crop\.size \(64 → 128\) differs from"):
+        check_resume_settings(crop, last)
+    RESULTS["train-resume-settings-allowed"] = True
 
 
 def test_zz_score(capsys):

@@ -140,10 +140,80 @@ def test_split_is_reproducible_and_seeded(dataset, tmp_path):
 def test_bad_input_names_the_field(dataset, tmp_path):
     root, _ = dataset
     cfg = _cfg(root, tmp_path, 2)
-    with pytest.raises(ValueError, match="data: 'behave:"):
+    with pytest.raises(ValueError, match="data: 'wds:.*give suite:DIR .*, behave:ROOT or intercap:ROOT"):
+        run_pca(replace(cfg, data=f"wds:{root}"))
+    with pytest.raises(ValueError, match="body: behave: instances are SMPL-H fits, the body is 'anny'"):
         run_pca(replace(cfg, data=f"behave:{root}"))
     with pytest.raises(ValueError, match="out: .*safetensors"):
         run_pca(replace(cfg, out=tmp_path / "latent.npz"))
     with pytest.raises(FileNotFoundError, match="manifest"):
         run_pca(replace(cfg, data=f"suite:{tmp_path / 'absent'}"))
     assert not list(tmp_path.iterdir())  # nothing half-written
+
+
+# --- real sources: behave: read from the fits alone ---------------------------------------------------------
+
+
+def test_pca_on_a_behave_root_fits_its_training_frames_from_the_fits_alone(tmp_path):
+    """`invoke pca --data behave:ROOT` on a BEHAVE root with no image or mask: one instance per frame of the
+    split.json training sequences; the latent mean is the mean of those frames' dense offsets built from
+    another camera's annotations (the offsets are camera-independent), and with two frames (k = 1) both
+    decode back to themselves."""
+    import shutil
+
+    from body_fixtures import write_fake_smplh
+    from dataset_fixtures import BEHAVE_SEQUENCE, write_behave_fixture
+
+    from hoi.datasets.behave import BehaveDataset
+    from hoi.instance import instance_from_annotation
+
+    root = write_behave_fixture(tmp_path / "B")
+    (root / "split.json").write_text(json.dumps({"train": [BEHAVE_SEQUENCE], "test": []}))
+    for p in root.glob("sequences/*/*/k[0-3].*"):  # images, depth, masks: only the fits stay
+        p.unlink()
+    assert not list(root.glob("sequences/*/*/*.jpg")) and list(root.glob("sequences/*/*/person/fit02/*"))
+    models = write_fake_smplh(tmp_path / "models", 0).parent.parent
+    out = tmp_path / "latent" / "behave.safetensors"
+    cfg = PcaConfig(data=f"behave:{root}", out=out, body="smplh", body_model_dir=models,
+                    build=LatentBuildConfig(k=4, anchors=AnchorConfig(body_per_part=2, object_count=8)))  # fmt: skip
+    report = run_pca(cfg)
+    assert report["objects"]["chairwood"]["train"] == 2 and report["objects"]["chairwood"]["k"] == 1
+    assert "official split.json (train)" in report["split"]
+    space = LatentSpace.load(out)
+    body = build_body_model("smplh", model_dir=models, gender="male")
+    anns = list(BehaveDataset(root).annotations("train", camera=2))
+    insts = [
+        instance_from_annotation(a, body, a.frame, source="behave").in_frame(a.R_wc, a.t_wc) for a in anns
+    ]
+    h, o = anchors_of(body, insts, space.body_anchor_indices.numpy(), space.object_anchors[0].numpy())
+    x = materialise_offsets(stack_anchors(h, o).double(), space.m).reshape(2, -1)
+    mean = materialise_offsets(space.mean[:1].double(), space.m).reshape(-1)
+    assert torch.allclose(mean, x.mean(dim=0), atol=1e-9)
+    labels = torch.zeros(2, dtype=torch.long)
+    y_hat = space.decode(space.encode(h.double(), o.double(), labels), labels)
+    assert torch.allclose(materialise_offsets(y_hat, space.m).reshape(2, -1), x, atol=1e-6)
+    # the body the data needs, named before anything is read or written
+    shutil.rmtree(out.parent)
+    with pytest.raises(ValueError, match="body: behave: instances are SMPL-H fits"):
+        run_pca(replace(cfg, body="anny"))
+    assert not out.parent.exists()
+
+
+def test_pca_on_an_intercap_root_takes_the_split_file_and_names_it_when_missing(tmp_path):
+    """`invoke pca --data intercap:ROOT`: the sequences of StackFLOW's intercap_split.json (train: fitted,
+    test: the held-out error), neutral SMPL-X; without the split file it says where the file goes."""
+    from body_fixtures import write_fake_smplx
+    from dataset_fixtures import write_intercap_fixture
+
+    root = write_intercap_fixture(tmp_path / "I")
+    models = write_fake_smplx(tmp_path / "models", 0).parent.parent
+    cfg = PcaConfig(data=f"intercap:{root}", out=tmp_path / "l.safetensors", body="smplx", body_model_dir=models,
+                    build=LatentBuildConfig(k=4, anchors=AnchorConfig(body_per_part=2, object_count=8)))  # fmt: skip
+    with pytest.raises(FileNotFoundError, match="intercap_split.json"):
+        run_pca(cfg)
+    assert not (tmp_path / "l.safetensors").exists()
+    (root / "intercap_split.json").write_text(json.dumps({"train": ["01_01_0"], "test": []}))
+    report = run_pca(cfg)
+    (row,) = report["objects"].values()
+    assert row["train"] >= 2 and row["k"] == min(4, row["train"] - 1) and row["test"] == 0
+    assert "intercap_split.json (train)" in report["split"]

@@ -132,13 +132,23 @@ def read_mask(path: str | Path) -> np.ndarray:
         tried = ", ".join(str(p) for p in _candidates(Path(path)))
         raise FileNotFoundError(f"mask not found; tried {tried}")
     data = found.read_bytes()
-    depth = png_bit_depth(data)
-    if depth is not None and depth > 8:
-        # OpenCV would scale it to 8 bits: a 0/1 label mask would read as empty, without a word.
-        raise ValueError(
-            f"{found}: a {depth}-bit PNG; masks are 8-bit grey (foreground > {MASK_THRESHOLD}): save it as 8-bit"
-        )
+    if png_bit_depth(data) == 16:
+        return _mask_16bit(_decoded(data, found, cv2.IMREAD_UNCHANGED), found)
     return _decoded(data, found, cv2.IMREAD_GRAYSCALE) > MASK_THRESHOLD
+
+
+def _mask_16bit(values: np.ndarray, path: Path) -> np.ndarray:
+    """A 16-bit mask's foreground: above half its range, as 8-bit masks are. Values that never leave the 8-bit
+    range (a 0/1 label mask, 0/255 stored in 16 bits) would read as empty: refused, since OpenCV's 8-bit read
+    would drop them without a word."""
+    if values.ndim == 3:
+        values = cv2.cvtColor(values, cv2.COLOR_BGRA2GRAY if values.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if values.any() and values.max() <= 255:
+        raise ValueError(
+            f"{path}: a 16-bit mask whose values stay within 0..{int(values.max())} (a label mask?); save it as "
+            f"8-bit grey, foreground > {MASK_THRESHOLD}, or as 16-bit with foreground > 32767"
+        )
+    return values > 32767
 
 
 def png_bit_depth(data: bytes) -> int | None:

@@ -64,6 +64,7 @@ __all__ = [
     "DataConfig",
     "TrainDataset",
     "build_loader",
+    "check_sources",
     "farthest_point_keypoints",
     "object_keypoints",
     "select_alpha_views",
@@ -106,17 +107,20 @@ class DataConfig:
     seed: Seed = 7
     num_workers: NonNegativeInt = 2
 
-    def __post_init__(self) -> None:
-        # One folder as two sources would be sampled twice as often, or under both roles, without a word.
-        seen: dict[tuple[str, Path], str] = {}
-        for role in ("real", "augmented"):
-            for spec in getattr(self, role):
-                kind, _, path = spec.partition(":")
-                key = (kind, Path(path).expanduser().resolve())
-                if key in seen:
-                    twice = f"twice as {role}" if seen[key] == role else f"as {seen[key]} and as {role}"
-                    raise ValueError(f"data: {spec} is given {twice}; give each source once")
-                seen[key] = role
+
+def check_sources(cfg: DataConfig) -> None:
+    """Refuse one source given twice, or under both roles (the same kind and resolved folder): it would be
+    sampled twice as often, or as real and as augmented at once, without a word. Checked when a run starts
+    (a stored config of an older run still evaluates)."""
+    seen: dict[tuple[str, Path], str] = {}
+    for role in ("real", "augmented"):
+        for spec in getattr(cfg, role):
+            kind, _, path = spec.partition(":")
+            key = (kind, Path(path).expanduser().resolve())
+            if key in seen:
+                twice = f"twice as {role}" if seen[key] == role else f"as {seen[key]} and as {role}"
+                raise ValueError(f"data: {spec} is given {twice}; give each source once")
+            seen[key] = role
 
 
 def sources_from_cli(specs) -> dict[str, tuple[str, ...]]:

@@ -45,7 +45,7 @@ from hoi.datasets.behave import BehaveDataset
 from hoi.datasets.intercap import InterCapDataset, parse_intercap_sequence
 from hoi.datasets.masks import find_mask, read_mask
 from hoi.datasets.suite import OfficialAugDataset, SuiteDataset
-from hoi.instance import instance_from_annotation
+from hoi.instance import HOIInstance, instance_from_annotation
 from hoi.templates import TemplateLibrary
 from train.data.sample import KINDS, Role, Sample, Source, parse_source, suite_split, view_sample
 from train.data.shards import wds_samples
@@ -54,8 +54,10 @@ __all__ = [
     "BEHAVE_GENDERS",
     "BEHAVE_REFIT_CACHE",
     "KINDS",
+    "FrameInstances",
     "Sample",
     "Source",
+    "frame_instances",
     "load_source",
     "parse_source",
     "suite_split",
@@ -306,6 +308,64 @@ def _behave(spec, path, role, split, body, behave_gender, refit_cache):
     return samples, _mesh_templates(templates), notes
 
 
+# --- one instance per frame (the fits only): what the latent space is fitted on ------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameInstances:
+    """One instance per annotated frame of a real source's split: ``instances`` by ``<sequence>/<frame>``
+    (camera frame of the first camera that has the frame; the offsets the latent space encodes are
+    camera-independent), the dataset's object scans, and notes for the report."""
+
+    instances: dict[str, HOIInstance]
+    templates: TemplateLibrary
+    notes: list[str]
+
+
+def frame_instances(
+    spec: str,
+    split: Literal["train", "test"],
+    *,
+    body,
+    intercap_split: Path | None = None,
+    behave_gender: BehaveGender = "male_refit",
+    refit_cache: Path | None = None,
+) -> FrameInstances:
+    """The frames of a ``behave:`` or ``intercap:`` source's ``split`` as instances, built as the training
+    samples of those frames build theirs (the same split files, body models and female-BEHAVE betas), from
+    the fits alone: no image or mask is read, so a plain release download is enough."""
+    kind, path = parse_source(spec)
+    if kind == "behave":
+        _need_body(spec, body, "smplh")
+        ds = BehaveDataset(path)
+        anns = [a for k in range(4) for a in ds.annotations(split=split, camera=k, on_missing="skip")]
+        notes = [f"official split.json ({split}), male SMPL-H"]
+    elif kind == "intercap":
+        _need_body(spec, body, "smplx")
+        split_path, sequences = _intercap_sequences(spec, path, split, intercap_split)
+        ds = InterCapDataset(path)
+        anns = [a for cam in range(1, 7) for a in ds.annotations(sequences, camera=cam, on_missing="skip")]
+        notes = [f"split {split_path.name} ({split}), neutral SMPL-X"]
+    else:
+        raise ValueError(f"data source {spec!r}: frame instances are read from behave: or intercap: sources")
+    first = {}
+    for ann in anns:  # the first camera that has the frame
+        first.setdefault(f"{ann.sequence}/{ann.frame}", ann)
+    refit = {}
+    if kind == "behave" and behave_gender == "male_refit":
+        cache = Path(refit_cache) if refit_cache is not None else path / BEHAVE_REFIT_CACHE
+        refit, note = _female_refit(spec, list(first.values()), body, cache)
+        notes += [note] if note else []
+    instances, scans = {}, {}
+    for key, ann in first.items():
+        if key in refit:
+            ann = dataclasses.replace(ann, betas=refit[key])
+        inst = instance_from_annotation(ann, body, key.replace("/", "_"), source=ann.dataset)
+        instances[key] = inst.in_frame(ann.R_wc, ann.t_wc)
+        scans.setdefault(ann.object_name, ann.object_template)
+    return FrameInstances(instances, _mesh_templates(scans), notes)
+
+
 def _female_refit(spec, anns, body, cache: Path) -> tuple[dict[str, np.ndarray], str]:
     """``{"<sequence>/<frame>": male betas (10,)}`` for the female frames of ``anns`` (one entry per frame,
     whatever the camera), from the cache ``cache`` or :func:`hoi.body.refit.cached_refit`; and a note.
@@ -357,9 +417,8 @@ def _female_smplh(spec, body, count: int):
     return SMPLXBody("smplh", path, gender="female", dtype=torch.float64).to(body.device)
 
 
-def _intercap(spec, path, role, split, body, split_file):
-
-    _need_body(spec, body, "smplx")
+def _intercap_sequences(spec, path: Path, split: str, split_file) -> tuple[Path, list[str]]:
+    """(the split file, the sequences of ``split`` it lists): StackFLOW's ``intercap_split.json``."""
     split_path = Path(split_file) if split_file is not None else path / "intercap_split.json"
     if not split_path.is_file():
         raise FileNotFoundError(
@@ -370,6 +429,13 @@ def _intercap(spec, path, role, split, body, split_file):
         sequences = json.loads(split_path.read_text())[split]
     except (json.JSONDecodeError, KeyError, TypeError) as err:
         raise ValueError(f"{split_path}: expected {{'train': [...], 'test': [...]}} ({err})") from err
+    return split_path, sequences
+
+
+def _intercap(spec, path, role, split, body, split_file):
+
+    _need_body(spec, body, "smplx")
+    split_path, sequences = _intercap_sequences(spec, path, split, split_file)
     ds = InterCapDataset(path)
     samples, templates, skipped = [], {}, 0
     for cam in range(1, 7):

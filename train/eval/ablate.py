@@ -24,9 +24,18 @@ from pathlib import Path
 from typing import Literal
 
 from hoi.config import PositiveInt
+from hoi.datasets.suite import SuiteDataset
 from hoi.io.atomic import atomic_write_json, atomic_write_text
 from train.eval.checkpoint import load_model
-from train.eval.evaluate import EvalConfig, ObservationTerm, evaluate, postopt_config, suite_root
+from train.eval.evaluate import (
+    EvalConfig,
+    ObservationTerm,
+    check_observation_files,
+    evaluate,
+    postopt_config,
+    suite_root,
+    suite_sample_ids,
+)
 from train.report.page import ReportTable, table_md, write_report
 
 __all__ = ["ROWS", "AblateTask", "ablate", "ablate_main", "ablation_table", "format_ablation", "row_configs"]
@@ -103,6 +112,9 @@ def ablate(model, data, cfg, out: str | Path, *, overrides=(), rows=tuple(ROWS))
 
     out = Path(out)
     row_cfgs = row_configs(cfg, overrides, rows)  # every row's settings are checked before the first runs
+    if any(c.recipe != "none" for c in row_cfgs.values()):  # and the observations the optimised rows read
+        dataset = data if isinstance(data, SuiteDataset) else SuiteDataset(data)
+        check_observation_files(dataset, suite_sample_ids(dataset, cfg.limit), cfg)
     results = {name: evaluate(model, data, row_cfg, out=out / name) for name, row_cfg in row_cfgs.items()}
     table = ablation_table(results, cfg.visible_threshold)
     text = format_ablation(table)

@@ -31,14 +31,17 @@ def _check_exists(checkpoint: Path) -> None:
     input_file(checkpoint, "--checkpoint", example=example)
 
 
-def check_device(device: str) -> torch.device:
-    """``--device`` as a :class:`torch.device`: ``cpu``, or ``cuda`` / ``cuda:N`` where torch sees that GPU."""
+def check_device(device: str, *, here: bool = True) -> torch.device:
+    """``--device`` as a :class:`torch.device`: ``cpu``, or ``cuda`` / ``cuda:N`` where torch sees that GPU.
+    ``here=False``: the name only (the device is another node's, as with Ray actors)."""
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError):
         dev = None
     if dev is None or dev.type not in ("cpu", "cuda"):
         raise ValueError(f"--device {device!r}: not a device this suite runs on; give cpu, cuda or cuda:N")
+    if not here:
+        return dev
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"--device {device}: torch sees no CUDA GPU on this machine; use --device cpu")
     if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():

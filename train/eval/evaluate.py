@@ -195,7 +195,8 @@ def suite_samples(dataset, body, object_names, cfg: EvalConfig, *, skip=frozense
     ``ids``, ``(instance id, view)`` pairs; default :func:`suite_sample_ids` with ``cfg.limit``).
 
     Sample id ``<instance>/k<view>``. ``real`` observations read ``k<view>_keypoints.json`` (OpenPose) and
-    ``k<view>_epropnp.pkl`` next to the view when present, and the rendered masks as they are.
+    ``k<view>_epropnp.pkl`` next to the view (each unless ``cfg.without`` names it; :func:`evaluate` checks
+    first that they are there), and the rendered masks as they are.
     """
     templates = dataset.templates()
     for key, view in suite_sample_ids(dataset, cfg.limit) if ids is None else ids:
@@ -299,6 +300,11 @@ def _check_same_settings(out: Path, cfg: EvalConfig, pcfg: PostOptConfig | None)
     path = out / CONFIG_FILE
     if path.is_file() and (out / SAMPLES_FILE).is_file():
         before = read_json(path)
+        # A setting an older version did not record ran at its default then.
+        defaults = json.loads(json.dumps(config_to_dict(EvalConfig()), default=str))
+        for key in set(settings) - set(before):
+            if settings[key] == defaults.get(key):
+                before[key] = settings[key]
         if before != settings:
             keys = sorted(k for k in set(before) | set(settings) if before.get(k) != settings.get(k))
             raise ValueError(
@@ -349,7 +355,8 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
     if samples is None:  # the data is read and checked before the output folder is made
         ds = data if isinstance(data, SuiteDataset) else SuiteDataset(data)
         ids = suite_sample_ids(ds, cfg.limit)
-        check_observation_files(ds, ids, cfg)
+        if cfg.recipe != "none":  # the network mode reads no observation
+            check_observation_files(ds, ids, cfg)
     if out is not None:
         out = Path(out)
         rows_path, done = _open_out(out, cfg, pcfg)
@@ -428,7 +435,8 @@ def evaluate_on_ray(
     pcfg = _resolved_postopt(cfg)
     dataset = SuiteDataset(data)
     order = suite_sample_ids(dataset, cfg.limit)
-    check_observation_files(dataset, order, cfg)
+    if cfg.recipe != "none":
+        check_observation_files(dataset, order, cfg)
     rows_path, done = _open_out(out, cfg, pcfg)
     todo = [kv for kv in order if sample_id(*kv) not in done]
     B = cfg.batch_size
@@ -580,15 +588,15 @@ def evaluate_main(
     the checkpoint, the data and OUT must then be paths every node reaches."""
     if executor not in ("local", "ray"):
         raise ValueError(f"--executor must be local or ray, got {executor!r}")
-    check_device(device)
+    check_device(device, here=executor == "local")  # on Ray, the actors' nodes have the devices
     path = suite_root(data, "evaluate")
     checkpoint = Path(checkpoint).resolve()
+    pcfg = postopt_config(recipe, silhouette, overrides) if recipe != "none" else None
     if executor == "ray":  # the actors load the model; the driver only needs the run's settings
         model, run_cfg = None, run_config(checkpoint)
     else:
         model, run_cfg = load_model(checkpoint, device)
     crop = run_cfg.data.crop
-    pcfg = postopt_config(recipe, silhouette, overrides) if recipe != "none" else None
     cfg = EvalConfig(
         recipe=recipe, silhouette=silhouette, observations=observations, without=tuple(without), postopt=pcfg,
         limit=limit, crop_size=crop.size, crop_padding=crop.padding, release_normalisation=crop.release_normalisation,

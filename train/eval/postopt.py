@@ -54,7 +54,7 @@ from hoi.body.base import BodyOutput
 from hoi.body.body25 import body25, body25_vertex_ids, sparse_keypoint_weights
 from hoi.body.evaluate import evaluate_body
 from hoi.body.proxy import body_proxy
-from hoi.config import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, Range
+from hoi.config import NonNegativeFloat, NonNegativeInt, PositiveFloat, PositiveInt, Range, check_config
 from hoi.datasets.masks import mask_bbox
 from hoi.object_pose import object_in_camera
 from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
@@ -656,6 +656,7 @@ def postoptimise(
     Returns:
         :class:`PostOptResult`; ``params`` has the keys of ``predict`` (detached).
     """
+    check_config(cfg, source="postopt")  # a config built in code gets the checks a YAML file gets
     if len(obs) != batch["object_label"].shape[0]:
         raise ValueError(f"observations hold {len(obs)} samples, the batch {batch['object_label'].shape[0]}")
     t_start = time.perf_counter()

@@ -91,14 +91,18 @@ class LossConfig:
                 raise ValueError(f"{f.name} must be a finite number ≥ 0, got {v}")
         if self.num_samples < 0:
             raise ValueError(f"num_samples must be ≥ 0, got {self.num_samples}")
+        if self.offset_chunk < 1:
+            raise ValueError(f"offset_chunk must be ≥ 1, got {self.offset_chunk}")
+
+    def check_samples(self) -> None:
+        """Refuse ``num_samples: 0`` while a term on the flow samples has a weight: that term would be dropped
+        without a word. Checked when a run starts (a stored config of an older run still evaluates)."""
         on = [k for k in _SAMPLE_TERMS if getattr(self, k) > 0]
         if self.num_samples == 0 and on:
             raise ValueError(
-                f"num_samples is 0 but {', '.join(on)} > 0: those terms need flow samples and would be "
+                f"losses.num_samples: 0 but {', '.join(on)} > 0: those terms need flow samples and would be "
                 f"dropped; set num_samples ≥ 1, or set {', '.join(on)} to 0 as well"
             )
-        if self.offset_chunk < 1:
-            raise ValueError(f"offset_chunk must be ≥ 1, got {self.offset_chunk}")
 
     def weights(self) -> dict[str, float]:
         """Term name → weight, for every term (the names :func:`stackflow_terms` returns)."""

@@ -17,14 +17,22 @@ reconstruction error (the official ``extract_pca.py`` step and the error it prin
   - ``heldout_explained``: ``1 − sq_l2 / (the same error when decoding to the mean)``.
 
 The report is written next to the latent file (``latent.safetensors`` → ``latent.report.json``) and
-:func:`format_table` prints it. Only ``suite:DIR`` sources are read for now.
+:func:`format_table` prints it.
+
+``behave:ROOT`` and ``intercap:ROOT`` are read from their fits alone (:func:`train.data.sources.frame_instances`:
+one instance per frame, the official split files, the training sources' body models and female-BEHAVE betas),
+so they need neither images nor masks. The official step fits on its annotation lists, which hold every camera
+view of a frame (the offsets are camera-independent, so views are duplicates), shuffles them with Python's
+``random`` at seed 7 and keeps at most 30,000; here each frame counts once and ``build.max_instances`` (30,000)
+caps the frames, drawn by ``build.anchors.seed``. Frames whose offsets are not finite are dropped, where the
+official step puts another instance in their place.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import torch
 
@@ -39,6 +47,7 @@ from hoi.objects import load_object_mesh
 from hoi.offsets import materialise_offsets, offset_loss, stack_anchors
 from hoi.templates import TemplateLibrary
 from train.data.sample import suite_split
+from train.data.sources import frame_instances
 
 __all__ = [
     "PcaConfig",
@@ -49,18 +58,26 @@ __all__ = [
     "split_ids",
 ]
 
-KINDS = ("suite",)
+KINDS = ("suite", "behave", "intercap")
+DEFAULT_REAL_OUT = Path("out/pca")  # behave: / intercap: latent files: <kind>.safetensors here
 
 
 @dataclass(frozen=True)
 class PcaConfig:
     """``invoke pca``: the data source, the split, the body model and the build settings."""
 
-    # The source as kind:PATH: suite:DIR, a dataset written by `invoke render`.
+    # The source as kind:PATH: suite:DIR (a dataset written by `invoke render`), behave:ROOT or intercap:ROOT
+    # (the release downloads; the official splits: BEHAVE's split.json, StackFLOW's intercap_split.json).
     data: str = "suite:out/render"
-    out: Path | None = None  # latent file (.safetensors); default DIR/latent.safetensors
-    body: str = "anny"  # anny | smplh | smplx: the body model the instances were made with
+    # latent file (.safetensors); default DIR/latent.safetensors for suite:, out/pca/<kind>.safetensors else
+    out: Path | None = None
+    # anny | smplh | smplx: the body model the instances were made with (behave: smplh, intercap: smplx)
+    body: str = "anny"
     body_model_dir: Path | None = None  # folder with the SMPL-H / SMPL-X .npz model files
+    # behave: the female subjects' betas, refit to the male SMPL-H as training does (male_refit) or as fitted
+    behave_gender: Literal["male_refit", "fit_betas"] = "male_refit"
+    behave_refit_cache: Path | None = None  # behave: the refit cache (default ROOT/smplh_betas_male.npz)
+    intercap_split: Path | None = None  # intercap: StackFLOW's split file (default ROOT/intercap_split.json)
     templates: Path | None = None  # folder of <name>.ply overriding the dataset's recorded templates
     test_fraction: Annotated[float, Check(lambda f: 0 <= f < 1, "in [0, 1)")] = 0.1  # held out w/o split.json
     seed: Seed = 7  # split seed: use the train config's data.seed so both see the same split
@@ -72,13 +89,14 @@ class PcaConfig:
 # --- reading and splitting --------------------------------------------------------------------------------
 
 
-def _parse(spec: str) -> Path:
+def _parse(spec: str) -> tuple[str, Path]:
     kind, sep, path = spec.partition(":")
     if not sep or kind not in KINDS or not path:
         raise ValueError(
-            f"data: {spec!r} is not supported; give suite:DIR (a dataset written by `invoke render`)"
+            f"data: {spec!r} is not supported; give suite:DIR (a dataset written by `invoke render`), "
+            "behave:ROOT or intercap:ROOT"
         )
-    return Path(path).expanduser()
+    return kind, Path(path).expanduser()
 
 
 def read_instances(root: Path) -> dict[str, HOIInstance]:
@@ -100,19 +118,49 @@ def split_ids(root: Path, ids: list[str], *, seed: int, test_fraction: float) ->
     return sorted(train), sorted(test), note
 
 
-def _templates(cfg: PcaConfig, root: Path, names: list[str]) -> dict:
+def _split_instances(cfg: PcaConfig, kind: str, root: Path, body):
+    """(instances by id, train ids, held-out ids, how they were split, the source's templates)."""
+    if kind == "suite":
+        insts = read_instances(root)
+        if not insts:
+            raise ValueError(f"data: {root} has no finished instances; render some first")
+        train_ids, test_ids, how = split_ids(
+            root, sorted(insts), seed=cfg.seed, test_fraction=cfg.test_fraction
+        )
+        if not train_ids:
+            raise ValueError(
+                f"data: {root}: no training instances after the split ({how}); lower test_fraction"
+            )
+        return insts, train_ids, test_ids, how, TemplateLibrary.load(root)
+    kw = dict(body=body, intercap_split=cfg.intercap_split, behave_gender=cfg.behave_gender,
+              refit_cache=cfg.behave_refit_cache)  # fmt: skip
+    train, test = (frame_instances(cfg.data, split, **kw) for split in ("train", "test"))
+    if not train.instances:
+        raise ValueError(f"data: {cfg.data}: the training split has no frame with both fits")
+    clash = set(train.instances) & set(test.instances)
+    if clash:
+        raise ValueError(f"data: {cfg.data}: {len(clash)} frame(s) are in both the train and the test split")
+    insts = {**train.instances, **test.instances}
+    how = (
+        "; ".join(train.notes)
+        + f"; one instance per frame ({len(train.instances)} train, {len(test.instances)} test)"
+    )
+    return insts, sorted(train.instances), sorted(test.instances), how, train.templates
+
+
+def _templates(cfg: PcaConfig, recorded, names: list[str]) -> dict:
     if cfg.templates is not None:
         if not Path(cfg.templates).is_dir():
             raise ValueError(
                 f"templates: {cfg.templates} is not a folder; give a folder of <object>.ply files"
             )
         return {n: load_object_mesh(Path(cfg.templates) / f"{n}.ply", name=n) for n in names}
+    return recorded.subset(names)
 
-    return TemplateLibrary.load(root).subset(names)
 
-
-def _latent_path(cfg: PcaConfig, root: Path) -> Path:
-    out = Path(cfg.out) if cfg.out is not None else root / "latent.safetensors"
+def _latent_path(cfg: PcaConfig, kind: str, root: Path) -> Path:
+    default = root / "latent.safetensors" if kind == "suite" else DEFAULT_REAL_OUT / f"{kind}.safetensors"
+    out = Path(cfg.out) if cfg.out is not None else default
     if out.is_dir() or out.suffix != ".safetensors":
         raise ValueError(f"out: {out} must be a .safetensors file name")
     return out
@@ -167,19 +215,22 @@ def run_pca(cfg: PcaConfig) -> dict:
     """Fit on the training instances, save the latent space, measure the held-out error; returns the report
     (also written as JSON next to the latent file)."""
 
-    root = _parse(cfg.data)
-    out = _latent_path(cfg, root)
-    insts = read_instances(root)
-    if not insts:
-        raise ValueError(f"data: {root} has no finished instances; render some first")
-    train_ids, test_ids, how = split_ids(root, sorted(insts), seed=cfg.seed, test_fraction=cfg.test_fraction)
-    if not train_ids:
-        raise ValueError(f"data: {root}: no training instances after the split ({how}); lower test_fraction")
+    kind, root = _parse(cfg.data)
+    out = _latent_path(cfg, kind, root)
+    need = {"behave": "smplh", "intercap": "smplx"}.get(kind)
+    if need is not None and cfg.body != need:
+        raise ValueError(
+            f"body: {kind}: instances are {need.upper().replace('SMPL', 'SMPL-')} fits, the body is {cfg.body!r}; "
+            f"give --body {need} --body-model-dir DIR (the folder with the {need.upper()}_*.npz files)"
+        )
+    body = build_body_model(cfg.body, model_dir=cfg.body_model_dir, gender=default_gender(cfg.body))
+    insts, train_ids, test_ids, how, recorded = _split_instances(cfg, kind, root, body)
     train = [insts[k] for k in train_ids]
     names = sorted({i.object_name for i in train})
-    body = build_body_model(cfg.body, model_dir=cfg.body_model_dir, gender=default_gender(cfg.body))
-    space, fit = build_latent_space(train, body, _templates(cfg, root, names), cfg.build)
+    templates = _templates(cfg, recorded, names)
+    space, fit = build_latent_space(train, body, templates, cfg.build)
     _check_k(fit, cfg.build.k, root)
+    out.parent.mkdir(parents=True, exist_ok=True)
     space.save(out)
 
     objects = {}

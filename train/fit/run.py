@@ -21,7 +21,7 @@ import torch
 
 from hoi.config import ConfigError, config_to_dict, flat_dict, load_config
 from hoi.instance import default_gender
-from train.data.dataset import DataConfig, TrainDataset, sources_from_cli, worker_init
+from train.data.dataset import DataConfig, TrainDataset, check_sources, sources_from_cli, worker_init
 from train.fit.checkpoints import load_checkpoint
 from train.fit.losses import LossConfig
 from train.fit.run_dir import RunDir
@@ -164,14 +164,40 @@ def after_interrupt(task: TrainTask, argv: Sequence[str]) -> str:
 
 
 # What a resume may change: how much longer the run goes on, how it logs, validates and checkpoints, and
-# where and how fast it runs (a differing trainer.lr warns; the checkpoint's is kept). Every other setting is
+# where and how fast it runs (a differing trainer.lr warns, and the checkpoint's lr and AdamW kernel are kept). Every other setting is
 # the run's own, and a resume continues exactly only with the values its checkpoint records.
 RESUME_MAY_CHANGE = (
     *("out", "data.num_workers", "trainer.lr", "trainer.max_epochs", "trainer.max_steps"),
     *("trainer.log_every", "trainer.val_every", "trainer.val_batches", "trainer.val_metric_samples"),
     *("trainer.checkpoint_every", "trainer.checkpoint_every_steps", "trainer.tensorboard"),
-    *("trainer.progress", "trainer.device", "trainer.find_unused_parameters"),
+    *("trainer.progress", "trainer.device", "trainer.find_unused_parameters", "trainer.fused_adamw"),
 )
+
+
+# Keys holding a path, or kind:PATH sources: compared resolved (the same file by another spelling is the same).
+_PATH_KEYS = (
+    "latent",
+    "body_model_dir",
+    "data.background_dir",
+    "data.intercap_split",
+    "data.behave_refit_cache",
+)
+
+
+def _spelled_alike(flat: dict) -> dict:
+    def resolved(path: str) -> str:
+        return str(Path(path).expanduser().resolve())
+
+    out = dict(flat)
+    for key in _PATH_KEYS:
+        if isinstance(out.get(key), str):
+            out[key] = resolved(out[key])
+    for key in ("data.real", "data.augmented"):
+        if isinstance(out.get(key), list):
+            out[key] = [
+                f"{k}:{resolved(p)}" if sep else s for s in out[key] for k, sep, p in [s.partition(":")]
+            ]
+    return out
 
 
 def check_resume_settings(cfg: TrainRunConfig, last: Path) -> None:
@@ -185,8 +211,10 @@ def check_resume_settings(cfg: TrainRunConfig, last: Path) -> None:
     except (TypeError, ValueError, AttributeError) as err:
         raise ValueError(f"checkpoint {last}: run_config is not a JSON object ({err})") from err
     now = flat_dict(json.loads(json.dumps(config_to_dict(cfg), default=str)))
+    before, now = _spelled_alike(before), _spelled_alike(now)
+    # Keys on both sides only: a key this version added is not in an older checkpoint's config.
     differ = sorted(
-        k for k in before.keys() | now.keys() if k not in RESUME_MAY_CHANGE and before.get(k) != now.get(k)
+        k for k in before.keys() & now.keys() if k not in RESUME_MAY_CHANGE and before[k] != now[k]
     )
     if differ:
         shown = ", ".join(f"{k} ({before.get(k)!r} → {now.get(k)!r})" for k in differ[:4])
@@ -217,6 +245,8 @@ def train_main(
         if config_path is None:
             config_path = RunDir(out).config
     cfg = load_run_config(config_path, overrides, data)
+    check_sources(cfg.data)  # settings that would drop part of the method without a word
+    cfg.losses.check_samples()
     run = run_folder(config_path, out, cfg)
     if resume and out is None:
         RunDir(run).check(resume=True)  # before the model and the data are built
