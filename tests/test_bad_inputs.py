@@ -1164,7 +1164,9 @@ CASES: dict[str, Case] = {
     ),
     "reconstruct-image-is-folder": reconstruct_case("--image {work} is a folder", image=lambda w: w),
     "evaluate-data-wds": evaluate_case("evaluate reads suite:DIR", data=lambda w, run: f"wds:{run['data']}"),
-    "evaluate-data-behave": evaluate_case("not behave: sources", data=lambda w, run: f"behave:{run['data']}"),
+    "evaluate-data-intercap": evaluate_case(
+        "not intercap: sources", data=lambda w, run: f"intercap:{run['data']}"
+    ),
     "ablate-data-wds": evaluate_case("ablate reads suite:DIR", tasks.ablate, data=lambda w, run: f"wds:{w}"),
     "pca-data-wds": Case(lambda w: (_task(tasks.pca, data=f"wds:{w}/x.tar"), "give suite:DIR")),
     "checkpoint-model-mismatch": Case(_mismatched_checkpoint, needs="evalrun"),

@@ -238,7 +238,7 @@ def test_evaluate_flags_reach_evaluate_main(monkeypatch, capsys):
     )  # fmt: skip
     assert seen == dict(
         checkpoint=Path("run/checkpoints/last.pt"), data="suite:test", recipe="paper", silhouette=True,
-        observations="simulated", without=("keypoints",), limit=3, out=None, device="cpu", batch_size=16,
+        observations="auto", without=("keypoints",), limit=3, out=None, device="cpu", batch_size=16,
         executor="ray", address="auto", overrides=("steps=5", "lr=0.1", "w_offset=[1,2]"),
     )  # fmt: skip
     with pytest.raises(invoke.Exit, match="--without"):

@@ -215,3 +215,88 @@ def test_a_checkpoint_evaluates_by_the_run_config_it_stores(setup, tmp_path):
         run_config(ckpt, {"run_config": json.dumps({"model": {"nope": 1}})})
     with pytest.raises(ValueError, match="run_config is not JSON"):
         run_config(ckpt, {"run_config": "{oops"})
+
+
+# --- BEHAVE's test split -------------------------------------------------------------------------------------
+
+
+def test_behave_test_split_reads_the_fits_the_derived_files_and_lists_what_is_missing(tmp_path):
+    """On a BEHAVE root with StackFLOW's derived files for one frame: every Kinect of that frame is a sample
+    (GT from the fit meshes in the camera frame, equal to the template under the fit's pose; the visible
+    ratio from the masks); the frame without derived files is listed with the reason, not dropped; the
+    evaluation runs end to end and its summary counts it."""
+    import cv2
+    from body_fixtures import write_fake_smplh
+    from dataset_fixtures import BEHAVE_FRAMES, write_behave_fixture
+
+    from hoi.anchors import AnchorConfig
+    from hoi.body import build_body_model
+    from hoi.datasets.behave import BehaveDataset
+    from hoi.instance import HOIInstance
+    from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
+    from train.data.sources import frame_instances
+    from train.eval.behave_test import behave_test_set
+    from train.fit.losses import LossConfig
+    from train.model.network import ModelConfig
+    from train.model.stackflow import StackFlow
+
+    root = write_behave_fixture(tmp_path / "B", variants={"stackflow"})
+    models = write_fake_smplh(tmp_path / "models", 0).parent.parent
+    body = build_body_model("smplh", model_dir=models, gender="male")
+    frames = frame_instances(f"behave:{root}", "test", body=body)
+    # the two frames, and each with its object moved by 3 cm: k = 2 (the flows need two latent dimensions)
+    insts = list(frames.instances.values())
+    insts += [
+        HOIInstance(**{**i.__dict__, "t_rel": i.t_rel + 0.03, "instance_id": i.instance_id + "b"})
+        for i in insts
+    ]
+    build = LatentBuildConfig(k=2, anchors=AnchorConfig(body_per_part=2, object_count=8))
+    space, _ = build_latent_space(insts, body, frames.templates.subset(["chairwood"]), build)
+    latent = save_latent(space, tmp_path / "latent.safetensors")
+    torch.manual_seed(0)
+    tiny = ModelConfig(backbone="resnet18", head_hidden=32, flow_hidden=16, flow_layers=2, flow_blocks=1)
+    model = StackFlow.from_config(tiny, LossConfig(), latent, "smplh", models, body_gender="male").eval()
+
+    cfg = EvalConfig(recipe="paper", observations="real", postopt=replace(postopt_config("paper"), stages=1, steps=2),
+                     crop_size=64, chamfer_samples=1500, batch_size=2)  # fmt: skip
+    test = behave_test_set(root, cfg)
+    first = BEHAVE_FRAMES[0]
+    assert len(test.entries) == 4 and {e.ann.frame for e in test.entries.values()} == {first}
+    assert len(test.missing) == 4 and all("no keypoints file" in why for why in test.missing.values())
+    ds = BehaveDataset(root)
+    for sid in test.sample_ids():
+        s = test.sample(sid, model.object_names, cfg)
+        ann = test.entries[sid].ann
+        R, t = ann.object_in_camera()
+        tpl = frames.templates.get(ann.object_name).vertices
+        np.testing.assert_allclose(s.gt_object, tpl @ R.T + t, atol=1e-5)
+        if ann.camera == 1:  # the release's full-resolution un-occluded mask
+            vis = cv2.imread(
+                str(ds.object_mask_path(ann.sequence, ann.frame, 1)) + ".jpg", cv2.IMREAD_GRAYSCALE
+            )
+            full = cv2.imread(
+                str(ds.object_full_mask_path(ann.sequence, ann.frame, 1)) + ".jpg", cv2.IMREAD_GRAYSCALE
+            )
+            assert s.visible_ratio == pytest.approx((vis > 127).sum() / (full > 127).sum())
+            assert s.visible_ratio < 0.95
+    summary = evaluate(model, test, cfg, out=tmp_path / "ev")
+    assert summary["samples"] == 4 and summary["missing"]["count"] == 4
+    assert summary["postopt_terms"][:3] == ["offset", "keypoints", "coor"]
+    assert set(json.loads((tmp_path / "ev" / SUMMARY_FILE).read_text())["missing"]["samples"]) == set(
+        test.missing
+    )
+    # without the keypoint term, the frame that has only its masks is still missing its EPro-PnP file
+    again = behave_test_set(root, replace(cfg, without=("keypoints",)))
+    assert len(again.entries) == 4 and all("no correspondences file" in w for w in again.missing.values())
+    # `invoke evaluate --data behave:ROOT` of a checkpoint: real observations by default; the network mode
+    # needs no derived file, so the frame with masks only (its k1: the release's un-occluded mask) is evaluated
+    from train.fit.run import TrainRunConfig
+
+    run_cfg = TrainRunConfig(model=tiny, latent=latent, body="smplh", body_model_dir=models)
+    run_cfg = replace(run_cfg, data=replace(run_cfg.data, crop=replace(run_cfg.data.crop, size=64)))
+    ckpt = save_run_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt", model, run_cfg)
+    summary = evaluate_main(ckpt, f"behave:{root}", recipe="none", out=tmp_path / "none")
+    assert summary["observations"] == "real" and summary["samples"] == 5 and summary["missing"]["count"] == 3
+    assert (tmp_path / "none" / "report.html").is_file()
+    with pytest.raises(ValueError, match="no rendered ground truth to simulate from"):
+        evaluate_main(ckpt, f"behave:{root}", recipe="none", observations="simulated", out=tmp_path / "sim")

@@ -24,7 +24,7 @@ from __future__ import annotations
 import io
 import json
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 from typing import Literal
@@ -44,10 +44,10 @@ from hoi.io.paths import input_folder
 from hoi.jobs.failures import InstanceFailures
 from hoi.jobs.ray_pool import PoolActor, map_on_actors
 from hoi.metrics import hoi_chamfer
-from train.data.crop import box_center_size, crop_affine, normalise, warp_image
 from train.data.sample import KINDS
+from train.eval.behave_test import BehaveTestSet, behave_test_set
 from train.eval.checkpoint import check_device, load_model, model_only, run_config
-from train.eval.observations import Observations, SimulationConfig, real_observations, simulated_observations
+from train.eval.observations import Observations, real_observations, simulated_observations
 from train.eval.postopt import TERMS, PostOptConfig, postoptimise
 from train.eval.report import write_eval_report
 from train.eval.results import (
@@ -60,6 +60,7 @@ from train.eval.results import (
     summarise,
     truncate_torn_tail,
 )
+from train.eval.samples import OBSERVATION_FILES, EvalConfig, EvalSample, ObservationTerm, crop_input
 
 __all__ = [
     "EvalActor",
@@ -67,6 +68,7 @@ __all__ = [
     "EvalSample",
     "EvaluateTask",
     "check_observation_files",
+    "eval_set_spec",
     "evaluate",
     "evaluate_main",
     "evaluate_on_ray",
@@ -80,58 +82,27 @@ __all__ = [
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "eval"
 CONFIG_FILE = "eval_config.json"
 
-# The real observation files beside each view of a suite dataset, by the term they feed.
-ObservationTerm = Literal["keypoints", "correspondences"]
-OBSERVATION_FILES: dict[str, str] = {
-    "keypoints": "k{view:02d}_keypoints.json",  # OpenPose BODY_25
-    "correspondences": "k{view:02d}_epropnp.pkl",  # EPro-PnP {x3d, x2d, w2d}
-}
-
 
 def suite_root(data: str | Path, task: str) -> Path:
     """The folder of a test set given as ``suite:DIR`` (or ``DIR``); another source kind is refused, naming
     what ``task`` reads."""
+    return eval_set_spec(data, task, ("suite",))[1]
+
+
+def eval_set_spec(data: str | Path, task: str, kinds=("suite", "behave")) -> tuple[str, Path]:
+    """(kind, folder) of a test set ``kind:DIR`` (a bare ``DIR`` is a suite dataset); a kind ``task`` does
+    not read is refused, naming those it reads."""
     text = str(data)
-    kind, sep, _ = text.partition(":")
-    if sep and kind in KINDS and kind != "suite":
+    kind, sep, rest = text.partition(":")
+    if not (sep and kind in KINDS):
+        kind, rest = "suite", text
+    if kind not in kinds:
+        reads = " or ".join(f"{k}:DIR" for k in kinds)
         raise ValueError(
-            f"--data {text}: {task} reads suite:DIR (a dataset written by `invoke render`), not {kind}: "
+            f"--data {text}: {task} reads {reads} (suite: a dataset written by `invoke render`), not {kind}: "
             "sources; render or convert the test set to a suite folder first"
         )
-    return input_folder(text.removeprefix("suite:"), "--data")
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """Evaluation settings. ``postopt`` None = ``configs/eval/<recipe>.yaml`` (with ``silhouette`` applied)."""
-
-    recipe: Literal["paper", "release", "none"] = "paper"
-    silhouette: bool = False
-    observations: Literal["simulated", "real"] = "simulated"
-    without: tuple[ObservationTerm, ...] = ()  # observations not used (simulated or real)
-    simulation: SimulationConfig = field(default_factory=SimulationConfig)
-    postopt: PostOptConfig | None = None
-    batch_size: int = 8
-    limit: int | None = None
-    crop_size: int = 256  # the network's input side (the training crop.size)
-    crop_padding: float = 1.2
-    release_normalisation: bool = False
-    chamfer_samples: int = 10_000
-    chamfer_seed: int = 7
-    visible_threshold: float = 0.3
-    device: str = "cpu"
-    save_meshes: bool = True  # OUT/meshes/<sample>.npz for the report's overlays (~0.16 MB each with anny)
-
-    def __post_init__(self) -> None:
-        if self.recipe not in ("paper", "release", "none"):
-            raise ValueError(f"eval.recipe must be paper, release or none, got {self.recipe!r}")
-        if self.observations not in ("simulated", "real"):
-            raise ValueError(f"eval.observations must be simulated or real, got {self.observations!r}")
-        unknown = sorted(set(self.without) - set(OBSERVATION_FILES))
-        if unknown:
-            raise ValueError(f"eval.without: unknown {unknown}; choose from {list(OBSERVATION_FILES)}")
-        if self.batch_size < 1 or (self.limit is not None and self.limit < 1):
-            raise ValueError("eval.batch_size and eval.limit must be ≥ 1")
+    return kind, input_folder(rest, "--data")
 
 
 def postopt_config(recipe: str, silhouette: bool = False, overrides=()) -> PostOptConfig:
@@ -146,38 +117,6 @@ def postopt_config(recipe: str, silhouette: bool = False, overrides=()) -> PostO
         if str(err).startswith(f"{path}:") or not getattr(err, "key", ""):
             raise
         raise ConfigError(f"--set {err}") from err
-
-
-@dataclass(frozen=True, eq=False)
-class EvalSample:
-    """One image to evaluate: network input (unbatched tensors), observations, GT meshes (camera frame)."""
-
-    sample_id: str
-    object_name: str
-    inputs: dict
-    observations: Observations
-    gt_human: np.ndarray  # (Vh, 3)
-    gt_object: np.ndarray  # (Vo, 3)
-    object_vertices: np.ndarray  # (Vo, 3) centred template
-    object_faces: np.ndarray  # (Fo, 3)
-    visible_ratio: float
-    instance: object = None  # the GT HOIInstance, camera frame (None for real images)
-    image_path: str | None = None  # the full input image (the report draws overlays on it)
-
-
-def _crop_input(image: np.ndarray, box, K: np.ndarray, cfg: EvalConfig) -> dict:
-
-    center, size = box_center_size(box, cfg.crop_padding)
-    A = crop_affine(center, size, 0.0, cfg.crop_size)
-    x = normalise(warp_image(image, A, cfg.crop_size), release=cfg.release_normalisation)
-    f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32))  # noqa: E731
-    return {
-        "image": torch.from_numpy(x),
-        "box_size": f32(size),
-        "box_center": f32(center),
-        "focal": f32([K[0, 0], K[1, 1]]),
-        "principal": f32([K[0, 2], K[1, 2]]),
-    }
 
 
 def suite_sample_ids(dataset, limit: int | None = None) -> list[tuple[str, int]]:
@@ -214,7 +153,7 @@ def _suite_sample(dataset, templates, key: str, view: int, body, object_names, c
         )
     tpl = templates.get(inst.object_name)
     image = read_image(dataset.view_path(key, view, "color"))
-    inputs = _crop_input(image, ann.hoi_box, ann.K, cfg)
+    inputs = crop_input(image, ann.hoi_box, ann.K, cfg)
     inputs["object_label"] = torch.tensor(list(object_names).index(inst.object_name))
     use = {term: term not in cfg.without for term in OBSERVATION_FILES}
     if cfg.observations == "simulated":
@@ -280,8 +219,8 @@ def _chamfer(rec_h, rec_o, s: EvalSample, body_faces, cfg: EvalConfig) -> dict:
     out = {}
     for align in ("hoi", "none"):
         r = hoi_chamfer(
-            rec_h, rec_o, s.gt_human, s.gt_object, body_faces, s.object_faces,
-            alignment=align, samples=cfg.chamfer_samples, seed=cfg.chamfer_seed,
+            rec_h, rec_o, s.gt_human, s.gt_object, body_faces, s.object_faces, gt_human_faces=s.gt_human_faces,
+            gt_object_faces=s.gt_object_faces, alignment=align, samples=cfg.chamfer_samples, seed=cfg.chamfer_seed,
         )  # fmt: skip
         out[align] = {"human": r.human_cm, "object": r.object_cm}
     return out
@@ -330,8 +269,10 @@ def _open_out(out: Path, cfg: EvalConfig, pcfg) -> tuple[Path, dict[str, dict]]:
     return rows_path, read_rows(rows_path)
 
 
-def _finish(rows: list[dict], cfg: EvalConfig, pcfg, out: Path | None) -> dict:
+def _finish(rows: list[dict], cfg: EvalConfig, pcfg, out: Path | None, missing: dict | None = None) -> dict:
     summary = summarise(rows, cfg.visible_threshold)
+    if missing is not None:  # samples of a real test set that lack a file: counted and listed
+        summary["missing"] = {"count": len(missing), "samples": missing}
     summary["recipe"] = cfg.recipe
     summary["silhouette"] = bool(pcfg.silhouette) if pcfg is not None else False
     summary["observations"], summary["without"] = cfg.observations, list(cfg.without)
@@ -352,7 +293,8 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
     pcfg = _resolved_postopt(cfg)
     rows_path = None
     done: dict[str, dict] = {}
-    if samples is None:  # the data is read and checked before the output folder is made
+    behave = isinstance(data, BehaveTestSet)
+    if samples is None and not behave:  # the data is read and checked before the output folder is made
         ds = data if isinstance(data, SuiteDataset) else SuiteDataset(data)
         ids = suite_sample_ids(ds, cfg.limit)
         if cfg.recipe != "none":  # the network mode reads no observation
@@ -360,7 +302,9 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
     if out is not None:
         out = Path(out)
         rows_path, done = _open_out(out, cfg, pcfg)
-    if samples is None:
+    if samples is None and behave:
+        samples = data.samples(model.object_names, cfg, skip=frozenset(done))
+    elif samples is None:
         samples = suite_samples(ds, model.body, model.object_names, cfg, skip=frozenset(done), ids=ids)
     body_faces = model.body.faces.cpu().numpy()
     rows = list(done.values())
@@ -384,7 +328,7 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
             flush()
     if pending:
         flush()
-    return _finish(rows, cfg, pcfg, out)
+    return _finish(rows, cfg, pcfg, out, missing=data.missing if behave else None)
 
 
 # --- on Ray: batches of samples as jobs on actors that hold the model (hoi/jobs/ray_pool.py) ------------
@@ -543,12 +487,14 @@ class EvaluateTask:
     (:func:`evaluate_main` takes the same names)."""
 
     checkpoint: Path  # a training checkpoint (RUN_DIR/checkpoints/best.pt or last.pt)
-    data: str  # the test set: suite:DIR (a dataset written by `invoke render`)
+    # the test set: suite:DIR (a dataset written by `invoke render`) or behave:ROOT (its split.json test split)
+    data: str
     # post-optimisation: paper (docs/method.md §7.2) | release (docs/method.md §7.1) | none (network mode only)
     recipe: Literal["paper", "release", "none"] = "paper"
     silhouette: bool = False  # add the Mitsuba silhouette term in the late stage
-    # simulated (from the rendered ground truth, seeded) | real (files beside the images)
-    observations: Literal["simulated", "real"] = "simulated"
+    # simulated (from the rendered ground truth, seeded) | real (files beside the images; StackFLOW's OpenPose
+    # and EPro-PnP files for behave:) | auto (simulated for suite:, real for behave:)
+    observations: Literal["auto", "simulated", "real"] = "auto"
     # an observation to do without: keypoints | correspondences (with real observations, the files of the
     # others must be beside every view)
     without: tuple[ObservationTerm, ...] = ()
@@ -569,7 +515,7 @@ def evaluate_main(
     data: str | Path,
     recipe: str = "paper",
     silhouette: bool = False,
-    observations: str = "simulated",
+    observations: str = "auto",
     limit: int | None = None,
     out: str | Path | None = None,
     *,
@@ -589,7 +535,18 @@ def evaluate_main(
     if executor not in ("local", "ray"):
         raise ValueError(f"--executor must be local or ray, got {executor!r}")
     check_device(device, here=executor == "local")  # on Ray, the actors' nodes have the devices
-    path = suite_root(data, "evaluate")
+    kind, path = eval_set_spec(data, "evaluate")
+    if kind == "behave" and executor == "ray":
+        raise ValueError(
+            "--executor ray: behave: test sets are evaluated locally for now; leave out --executor"
+        )
+    if observations == "auto":  # a suite set simulates them from its rendered ground truth; BEHAVE has files
+        observations = "real" if kind == "behave" else "simulated"
+    if kind == "behave" and observations != "real":
+        raise ValueError(
+            "--observations simulated: a behave: test set has no rendered ground truth to simulate from; "
+            "its observations are StackFLOW's OpenPose and EPro-PnP files (--observations real)"
+        )
     checkpoint = Path(checkpoint).resolve()
     pcfg = postopt_config(recipe, silhouette, overrides) if recipe != "none" else None
     if executor == "ray":  # the actors load the model; the driver only needs the run's settings
@@ -609,7 +566,8 @@ def evaluate_main(
         summary = evaluate_on_ray(build, path.resolve(), cfg, out=Path(out).resolve(), address=address,
                                   progress=progress)  # fmt: skip
     else:
-        summary = evaluate(model, path, cfg, out=out)
+        test = behave_test_set(path, cfg) if kind == "behave" else path
+        summary = evaluate(model, test, cfg, out=out)
 
     write_eval_report(out, run_dir=checkpoint.parent.parent)
     return summary

@@ -136,6 +136,12 @@ def format_summary(summary: dict) -> str:
     lines.append("seconds per image: " + ", ".join(f"{k} {v:.3g}" for k, v in sec.items()))
     if "postopt_terms" in summary:
         lines.append(_terms_line(summary))
+    missing = summary.get("missing") or {}
+    if missing.get("count"):
+        first = next(iter(missing["samples"].items()))
+        lines.append(
+            f"not evaluated: {missing['count']} samples lack a file (listed in summary.json), e.g. {first[0]}: {first[1]}"
+        )
     return "\n".join(lines)
 
 
