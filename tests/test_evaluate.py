@@ -220,22 +220,18 @@ def test_a_checkpoint_evaluates_by_the_run_config_it_stores(setup, tmp_path):
 # --- BEHAVE's test split -------------------------------------------------------------------------------------
 
 
-def test_behave_test_split_reads_the_fits_the_derived_files_and_lists_what_is_missing(tmp_path):
-    """On a BEHAVE root with StackFLOW's derived files for one frame: every Kinect of that frame is a sample
-    (GT from the fit meshes in the camera frame, equal to the template under the fit's pose; the visible
-    ratio from the masks); the frame without derived files is listed with the reason, not dropped; the
-    evaluation runs end to end and its summary counts it."""
-    import cv2
+def _behave_setup(tmp_path) -> dict:
+    """A BEHAVE root with StackFLOW's derived files for its first frame, its person fit meshes rewritten as the
+    fake male SMPL-H posed by the fits (world frame), a latent space on its frames and a tiny SMPL-H model."""
     from body_fixtures import write_fake_smplh
-    from dataset_fixtures import BEHAVE_FRAMES, write_behave_fixture
+    from dataset_fixtures import write_behave_fixture, write_ply
 
     from hoi.anchors import AnchorConfig
     from hoi.body import build_body_model
     from hoi.datasets.behave import BehaveDataset
-    from hoi.instance import HOIInstance
+    from hoi.instance import HOIInstance, instance_from_annotation, pose_body
     from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
     from train.data.sources import frame_instances
-    from train.eval.behave_test import behave_test_set
     from train.fit.losses import LossConfig
     from train.model.network import ModelConfig
     from train.model.stackflow import StackFlow
@@ -243,6 +239,11 @@ def test_behave_test_split_reads_the_fits_the_derived_files_and_lists_what_is_mi
     root = write_behave_fixture(tmp_path / "B", variants={"stackflow"})
     models = write_fake_smplh(tmp_path / "models", 0).parent.parent
     body = build_body_model("smplh", model_dir=models, gender="male")
+    ds = BehaveDataset(root)
+    for ann in ds.annotations("test", camera=0):
+        world = instance_from_annotation(ann, body, ann.frame, source="behave")
+        faces = body.faces.cpu().numpy()
+        write_ply(ds.person_fit_mesh_path(ann.sequence, ann.frame), pose_body(body, world).vertices, faces)
     frames = frame_instances(f"behave:{root}", "test", body=body)
     # the two frames, and each with its object moved by 3 cm: k = 2 (the flows need two latent dimensions)
     insts = list(frames.instances.values())
@@ -256,7 +257,24 @@ def test_behave_test_split_reads_the_fits_the_derived_files_and_lists_what_is_mi
     torch.manual_seed(0)
     tiny = ModelConfig(backbone="resnet18", head_hidden=32, flow_hidden=16, flow_layers=2, flow_blocks=1)
     model = StackFlow.from_config(tiny, LossConfig(), latent, "smplh", models, body_gender="male").eval()
+    return dict(root=root, models=models, body=body, frames=frames, latent=latent, tiny=tiny, model=model)
 
+
+def test_behave_test_split_reads_the_fits_the_derived_files_and_lists_what_is_missing(tmp_path):
+    """On a BEHAVE root with StackFLOW's derived files for one frame: every Kinect of that frame is a sample
+    (GT from the fit meshes in the camera frame, equal to the template under the fit's pose; the visible
+    ratio from the masks); the frame without derived files is listed with the reason, not dropped; the
+    evaluation runs end to end and its summary counts it."""
+    import cv2
+    from dataset_fixtures import BEHAVE_FRAMES
+
+    from hoi.datasets.behave import BehaveDataset
+    from train.eval.behave_test import behave_test_set
+
+    b = _behave_setup(tmp_path)
+    root, models, frames, latent, tiny, model = (
+        b[k] for k in ("root", "models", "frames", "latent", "tiny", "model")
+    )
     cfg = EvalConfig(recipe="paper", observations="real", postopt=replace(postopt_config("paper"), stages=1, steps=2),
                      crop_size=64, chamfer_samples=1500, batch_size=2)  # fmt: skip
     test = behave_test_set(root, cfg)
@@ -300,3 +318,76 @@ def test_behave_test_split_reads_the_fits_the_derived_files_and_lists_what_is_mi
     assert (tmp_path / "none" / "report.html").is_file()
     with pytest.raises(ValueError, match="no rendered ground truth to simulate from"):
         evaluate_main(ckpt, f"behave:{root}", recipe="none", observations="simulated", out=tmp_path / "sim")
+
+
+def _input_key(inputs: dict, i: int | None = None) -> tuple:
+    """A sample's network input as a key: its crop centre and image sum (the fixture's frames share boxes)."""
+    pick = (lambda v: v[i]) if i is not None else (lambda v: v)
+    return (*pick(inputs["box_center"]).tolist(), round(float(pick(inputs["image"]).sum()), 2))
+
+
+class _Predict(torch.nn.Module):
+    """Predicts given meshes, looked up by :func:`_input_key`: {key: (vertices (V, 3), R_obj, t_obj)}."""
+
+    def __init__(self, model, by_input):
+        super().__init__()
+        self.body, self.object_names, self.by_input = model.body, model.object_names, by_input
+
+    def predict(self, batch):
+        rows = [self.by_input[_input_key(batch, i)] for i in range(len(batch["box_center"]))]
+        f = lambda a: torch.tensor(np.stack(a), dtype=torch.float32)  # noqa: E731
+        return {
+            "vertices": f([r[0] for r in rows]),
+            "R_obj": f([r[1] for r in rows]),
+            "t_obj": f([r[2] for r in rows]),
+        }
+
+
+def test_behave_ground_truth_scores_at_the_sampling_floor_and_a_shift_as_brute_force_gives(tmp_path):
+    """The BEHAVE ground truth posed independently (the male SMPL-H from the fits in the camera frame, the
+    template under the object fit) scored against the evaluator's GT (the fit meshes, world → camera): the
+    sampling floor only; the object moved by 5 cm scores what the dense brute-force Chamfer gives."""
+    from hoi.instance import instance_from_annotation, pose_body
+    from train.eval.behave_test import behave_test_set
+
+    b = _behave_setup(tmp_path)
+    cfg = EvalConfig(recipe="none", observations="real", crop_size=64, chamfer_samples=10_000, batch_size=2)
+    test = behave_test_set(b["root"], cfg)
+    samples = list(test.samples(b["model"].object_names, cfg))
+    by_input, shifted = {}, {}
+    for s in samples:
+        ann = test.entries[s.sample_id].ann
+        cam = instance_from_annotation(ann, b["body"], ann.frame, source="behave").in_frame(
+            ann.R_wc, ann.t_wc
+        )
+        R, t = ann.object_in_camera()
+        by_input[_input_key(s.inputs)] = (pose_body(b["body"], cam).vertices, R, t)
+        np.testing.assert_allclose(by_input[_input_key(s.inputs)][0], s.gt_human, atol=1e-5)
+        np.testing.assert_allclose(s.object_vertices @ R.T + t, s.gt_object, atol=1e-5)
+        shifted[s.sample_id] = (pose_body(b["body"], cam).vertices, R, t + np.array([0.05, 0.0, 0.0]))
+    assert len(samples) == 5 == len(by_input)  # the network mode needs no derived file: frame 2's k1 too
+    summary = evaluate(_Predict(b["model"], by_input), None, cfg, samples=samples, out=tmp_path / "gt")
+    rows = [json.loads(x) for x in (tmp_path / "gt" / SAMPLES_FILE).read_text().splitlines()]
+    assert summary["samples"] == 5
+    from train.eval.evaluate import _chamfer
+
+    faces = b["body"].faces.numpy()
+    # identical meshes up to float32: the sampling floor of each (to 0.1 mm), no more
+    for r, s in zip(rows, samples, strict=True):
+        floor = _chamfer(s.gt_human, s.gt_object, s, faces, cfg)
+        for align in ("hoi", "none"):
+            for part in ("human", "object"):
+                assert r["init"][align][part] == pytest.approx(floor[align][part], abs=0.01), (r, floor)
+
+    s = samples[0]
+    verts, R, t = shifted[s.sample_id]
+    moved = s.object_vertices @ R.T + t
+    got = _chamfer(verts, moved, s, b["body"].faces.numpy(), replace(cfg, chamfer_samples=800))["none"][
+        "object"
+    ]
+    a = sample_surface(moved, s.object_faces, 800, 7 + 2)
+    gt_faces = s.gt_object_faces if s.gt_object_faces is not None else s.object_faces
+    g = sample_surface(s.gt_object, gt_faces, 800, 7 + 3)
+    d = cdist(a, g)
+    assert got == pytest.approx(100 * (d.min(axis=1).mean() + d.min(axis=0).mean()), rel=1e-9)
+    assert 4.0 < got < 11.0  # a 5 cm shift: between one and two shifts' worth of directional means
