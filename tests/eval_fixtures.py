@@ -108,3 +108,43 @@ def save_run_checkpoint(path: Path, model, run_cfg) -> Path:
         path, checkpoint_state(Position(0, 0, 0, 1e-4, None), objects, record, rngs=rngs, world_size=1)
     )
     return path
+
+
+def behave_setup(tmp_path: Path) -> dict:
+    """A BEHAVE root with StackFLOW's derived files for its first frame, its person fit meshes rewritten as the
+    fake male SMPL-H posed by the fits (world frame), a latent space on its frames and a tiny SMPL-H model."""
+    from body_fixtures import write_fake_smplh
+    from dataset_fixtures import write_behave_fixture, write_ply
+
+    from hoi.anchors import AnchorConfig
+    from hoi.body import build_body_model
+    from hoi.datasets.behave import BehaveDataset
+    from hoi.instance import HOIInstance, instance_from_annotation, pose_body
+    from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
+    from train.data.sources import frame_instances
+    from train.fit.losses import LossConfig
+    from train.model.network import ModelConfig
+    from train.model.stackflow import StackFlow
+
+    root = write_behave_fixture(tmp_path / "B", variants={"stackflow"})
+    models = write_fake_smplh(tmp_path / "models", 0).parent.parent
+    body = build_body_model("smplh", model_dir=models, gender="male")
+    ds = BehaveDataset(root)
+    for ann in ds.annotations("test", camera=0):
+        world = instance_from_annotation(ann, body, ann.frame, source="behave")
+        faces = body.faces.cpu().numpy()
+        write_ply(ds.person_fit_mesh_path(ann.sequence, ann.frame), pose_body(body, world).vertices, faces)
+    frames = frame_instances(f"behave:{root}", "test", body=body)
+    # the two frames, and each with its object moved by 3 cm: k = 2 (the flows need two latent dimensions)
+    insts = list(frames.instances.values())
+    insts += [
+        HOIInstance(**{**i.__dict__, "t_rel": i.t_rel + 0.03, "instance_id": i.instance_id + "b"})
+        for i in insts
+    ]
+    build = LatentBuildConfig(k=2, anchors=AnchorConfig(body_per_part=2, object_count=8))
+    space, _ = build_latent_space(insts, body, frames.templates.subset(["chairwood"]), build)
+    latent = save_latent(space, tmp_path / "latent.safetensors")
+    torch.manual_seed(0)
+    tiny = ModelConfig(backbone="resnet18", head_hidden=32, flow_hidden=16, flow_layers=2, flow_blocks=1)
+    model = StackFlow.from_config(tiny, LossConfig(), latent, "smplh", models, body_gender="male").eval()
+    return dict(root=root, models=models, body=body, frames=frames, latent=latent, tiny=tiny, model=model)

@@ -1167,6 +1167,14 @@ CASES: dict[str, Case] = {
     "evaluate-data-intercap": evaluate_case(
         "not intercap: sources", data=lambda w, run: f"intercap:{run['data']}"
     ),
+    "evaluate-behave-root-is-a-suite-set": evaluate_case(
+        "has no 'sequences' folder", data=lambda w, run: f"behave:{run['data']}"
+    ),
+    "evaluate-behave-simulated": evaluate_case(
+        "no rendered ground truth to simulate from",
+        data=lambda w, run: f"behave:{w}",
+        observations="simulated",
+    ),
     "ablate-data-wds": evaluate_case("ablate reads suite:DIR", tasks.ablate, data=lambda w, run: f"wds:{w}"),
     "pca-data-wds": Case(lambda w: (_task(tasks.pca, data=f"wds:{w}/x.tar"), "give suite:DIR")),
     "checkpoint-model-mismatch": Case(_mismatched_checkpoint, needs="evalrun"),

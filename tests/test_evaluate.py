@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from eval_fixtures import make_tiny_setup, save_run_checkpoint, tiny_run_config
+from eval_fixtures import behave_setup, make_tiny_setup, save_run_checkpoint, tiny_run_config
 from scipy.spatial.distance import cdist
 
 from hoi.metrics import sample_surface
@@ -220,46 +220,6 @@ def test_a_checkpoint_evaluates_by_the_run_config_it_stores(setup, tmp_path):
 # --- BEHAVE's test split -------------------------------------------------------------------------------------
 
 
-def _behave_setup(tmp_path) -> dict:
-    """A BEHAVE root with StackFLOW's derived files for its first frame, its person fit meshes rewritten as the
-    fake male SMPL-H posed by the fits (world frame), a latent space on its frames and a tiny SMPL-H model."""
-    from body_fixtures import write_fake_smplh
-    from dataset_fixtures import write_behave_fixture, write_ply
-
-    from hoi.anchors import AnchorConfig
-    from hoi.body import build_body_model
-    from hoi.datasets.behave import BehaveDataset
-    from hoi.instance import HOIInstance, instance_from_annotation, pose_body
-    from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
-    from train.data.sources import frame_instances
-    from train.fit.losses import LossConfig
-    from train.model.network import ModelConfig
-    from train.model.stackflow import StackFlow
-
-    root = write_behave_fixture(tmp_path / "B", variants={"stackflow"})
-    models = write_fake_smplh(tmp_path / "models", 0).parent.parent
-    body = build_body_model("smplh", model_dir=models, gender="male")
-    ds = BehaveDataset(root)
-    for ann in ds.annotations("test", camera=0):
-        world = instance_from_annotation(ann, body, ann.frame, source="behave")
-        faces = body.faces.cpu().numpy()
-        write_ply(ds.person_fit_mesh_path(ann.sequence, ann.frame), pose_body(body, world).vertices, faces)
-    frames = frame_instances(f"behave:{root}", "test", body=body)
-    # the two frames, and each with its object moved by 3 cm: k = 2 (the flows need two latent dimensions)
-    insts = list(frames.instances.values())
-    insts += [
-        HOIInstance(**{**i.__dict__, "t_rel": i.t_rel + 0.03, "instance_id": i.instance_id + "b"})
-        for i in insts
-    ]
-    build = LatentBuildConfig(k=2, anchors=AnchorConfig(body_per_part=2, object_count=8))
-    space, _ = build_latent_space(insts, body, frames.templates.subset(["chairwood"]), build)
-    latent = save_latent(space, tmp_path / "latent.safetensors")
-    torch.manual_seed(0)
-    tiny = ModelConfig(backbone="resnet18", head_hidden=32, flow_hidden=16, flow_layers=2, flow_blocks=1)
-    model = StackFlow.from_config(tiny, LossConfig(), latent, "smplh", models, body_gender="male").eval()
-    return dict(root=root, models=models, body=body, frames=frames, latent=latent, tiny=tiny, model=model)
-
-
 def test_behave_test_split_reads_the_fits_the_derived_files_and_lists_what_is_missing(tmp_path):
     """On a BEHAVE root with StackFLOW's derived files for one frame: every Kinect of that frame is a sample
     (GT from the fit meshes in the camera frame, equal to the template under the fit's pose; the visible
@@ -271,7 +231,7 @@ def test_behave_test_split_reads_the_fits_the_derived_files_and_lists_what_is_mi
     from hoi.datasets.behave import BehaveDataset
     from train.eval.behave_test import behave_test_set
 
-    b = _behave_setup(tmp_path)
+    b = behave_setup(tmp_path)
     root, models, frames, latent, tiny, model = (
         b[k] for k in ("root", "models", "frames", "latent", "tiny", "model")
     )
@@ -283,7 +243,7 @@ def test_behave_test_split_reads_the_fits_the_derived_files_and_lists_what_is_mi
     assert len(test.missing) == 4 and all("no keypoints file" in why for why in test.missing.values())
     ds = BehaveDataset(root)
     for sid in test.sample_ids():
-        s = test.sample(sid, model.object_names, cfg)
+        s = test.sample(sid, None, model.object_names, cfg)
         ann = test.entries[sid].ann
         R, t = ann.object_in_camera()
         tpl = frames.templates.get(ann.object_name).vertices
@@ -350,7 +310,7 @@ def test_behave_ground_truth_scores_at_the_sampling_floor_and_a_shift_as_brute_f
     from hoi.instance import instance_from_annotation, pose_body
     from train.eval.behave_test import behave_test_set
 
-    b = _behave_setup(tmp_path)
+    b = behave_setup(tmp_path)
     cfg = EvalConfig(recipe="none", observations="real", crop_size=64, chamfer_samples=10_000, batch_size=2)
     test = behave_test_set(b["root"], cfg)
     samples = list(test.samples(b["model"].object_names, cfg))

@@ -65,13 +65,17 @@ class BehaveTestSet:
         ids = list(self.entries)
         return ids if limit is None else ids[:limit]
 
+    def check(self, ids: list[str], cfg: EvalConfig) -> None:
+        """Nothing to refuse: a sample that lacks a file is in :attr:`missing`, not in the ids."""
+
     def samples(self, object_names, cfg: EvalConfig, *, skip=frozenset(), ids=None) -> Iterator[EvalSample]:
         """:class:`train.eval.evaluate.EvalSample` of ``ids`` (default :meth:`sample_ids` with ``cfg.limit``)."""
         for sid in self.sample_ids(cfg.limit) if ids is None else ids:
             if sid not in skip:
-                yield self.sample(sid, object_names, cfg)
+                yield self.sample(sid, None, object_names, cfg)
 
-    def sample(self, sid: str, object_names, cfg: EvalConfig) -> EvalSample:
+    def sample(self, sid: str, body, object_names, cfg: EvalConfig) -> EvalSample:
+        """One sample; ``body`` is unused (the ground truth is the fit meshes): the interface test sets share."""
         e = self.entries[sid]
         ann = e.ann
         if ann.object_name not in object_names:

@@ -67,11 +67,13 @@ __all__ = [
     "EvalConfig",
     "EvalSample",
     "EvaluateTask",
+    "SuiteTestSet",
     "check_observation_files",
     "eval_set_spec",
     "evaluate",
     "evaluate_main",
     "evaluate_on_ray",
+    "open_test_set",
     "postopt_config",
     "sample_id",
     "suite_root",
@@ -210,6 +212,43 @@ def check_observation_files(dataset, ids: list[tuple[str, int]], cfg: EvalConfig
             )
 
 
+class SuiteTestSet:
+    """A suite dataset as a test set: sample ids ``<instance>/k<view>`` in dataset order, each built on demand
+    (the interface :class:`train.eval.behave_test.BehaveTestSet` shares)."""
+
+    missing = None  # every view of a suite dataset is evaluable
+
+    def __init__(self, dataset: SuiteDataset | str | Path):
+        self.dataset = dataset if isinstance(dataset, SuiteDataset) else SuiteDataset(dataset)
+        self.templates = self.dataset.templates()
+
+    def sample_ids(self, limit: int | None = None) -> list[str]:
+        return [sample_id(key, view) for key, view in suite_sample_ids(self.dataset, limit)]
+
+    def check(self, ids: list[str], cfg: EvalConfig) -> None:
+        check_observation_files(self.dataset, [_key_view(sid) for sid in ids], cfg)
+
+    def sample(self, sid: str, body, object_names, cfg: EvalConfig) -> EvalSample:
+        key, view = _key_view(sid)
+        return _suite_sample(self.dataset, self.templates, key, view, body, object_names, cfg)
+
+
+def _key_view(sid: str) -> tuple[str, int]:
+    key, view = sid.rsplit("/k", 1)
+    return key, int(view)
+
+
+def open_test_set(data, cfg: EvalConfig):
+    """The test set ``data`` names: a test set as it is, a :class:`SuiteDataset`, ``behave:ROOT``, or a suite
+    folder (``suite:DIR`` or ``DIR``)."""
+    if isinstance(data, (SuiteTestSet, BehaveTestSet)):
+        return data
+    if isinstance(data, SuiteDataset):
+        return SuiteTestSet(data)
+    kind, path = eval_set_spec(data, "evaluate")
+    return behave_test_set(path, cfg) if kind == "behave" else SuiteTestSet(path)
+
+
 def _collate(samples: list[EvalSample], device) -> tuple[dict, Observations]:
     batch = {k: torch.stack([s.inputs[k] for s in samples]).to(device) for k in samples[0].inputs}
     return batch, Observations.stack([s.observations for s in samples]).to(device)
@@ -293,19 +332,17 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
     pcfg = _resolved_postopt(cfg)
     rows_path = None
     done: dict[str, dict] = {}
-    behave = isinstance(data, BehaveTestSet)
-    if samples is None and not behave:  # the data is read and checked before the output folder is made
-        ds = data if isinstance(data, SuiteDataset) else SuiteDataset(data)
-        ids = suite_sample_ids(ds, cfg.limit)
+    test = None
+    if samples is None:  # the data is read and checked before the output folder is made
+        test = open_test_set(data, cfg)
+        ids = test.sample_ids(cfg.limit)
         if cfg.recipe != "none":  # the network mode reads no observation
-            check_observation_files(ds, ids, cfg)
+            test.check(ids, cfg)
     if out is not None:
         out = Path(out)
         rows_path, done = _open_out(out, cfg, pcfg)
-    if samples is None and behave:
-        samples = data.samples(model.object_names, cfg, skip=frozenset(done))
-    elif samples is None:
-        samples = suite_samples(ds, model.body, model.object_names, cfg, skip=frozenset(done), ids=ids)
+    if samples is None:
+        samples = (test.sample(sid, model.body, model.object_names, cfg) for sid in ids if sid not in done)
     body_faces = model.body.faces.cpu().numpy()
     rows = list(done.values())
     pending: list[EvalSample] = []
@@ -328,7 +365,7 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
             flush()
     if pending:
         flush()
-    return _finish(rows, cfg, pcfg, out, missing=data.missing if behave else None)
+    return _finish(rows, cfg, pcfg, out, missing=test.missing if test is not None else None)
 
 
 # --- on Ray: batches of samples as jobs on actors that hold the model (hoi/jobs/ray_pool.py) ------------
@@ -342,16 +379,15 @@ class _EvalWorker:
         self.cfg, self.pcfg = cfg, pcfg
         self.device = torch.device(cfg.device)
         self.model = build_model().to(self.device).eval()
-        self.dataset = SuiteDataset(data)
-        self.templates = self.dataset.templates()
+        self.test = open_test_set(data, cfg)
         self.body_faces = self.model.body.faces.cpu().numpy()
         self.mesh_dir = Path(mesh_dir) if mesh_dir else None
         self.proxy = _silhouette_proxy(self.model, pcfg)
 
-    def run(self, ids: list[tuple[str, int]]) -> list[dict]:
-        """The rows of one batch (``(instance id, view)`` pairs), as the local loop computes them."""
-        m, ds = self.model, self.dataset
-        samples = [_suite_sample(ds, self.templates, k, v, m.body, m.object_names, self.cfg) for k, v in ids]
+    def run(self, ids: list[str]) -> list[dict]:
+        """The rows of one batch (sample ids), as the local loop computes them."""
+        m = self.model
+        samples = [self.test.sample(sid, m.body, m.object_names, self.cfg) for sid in ids]
         return _run_batch(
             m, samples, self.pcfg, self.body_faces, self.cfg, self.device, self.mesh_dir, self.proxy
         )
@@ -377,12 +413,12 @@ def evaluate_on_ray(
 
     out, data = Path(out), str(data)
     pcfg = _resolved_postopt(cfg)
-    dataset = SuiteDataset(data)
-    order = suite_sample_ids(dataset, cfg.limit)
+    test = open_test_set(data, cfg)
+    order = test.sample_ids(cfg.limit)
     if cfg.recipe != "none":
-        check_observation_files(dataset, order, cfg)
+        test.check(order, cfg)
     rows_path, done = _open_out(out, cfg, pcfg)
-    todo = [kv for kv in order if sample_id(*kv) not in done]
+    todo = [sid for sid in order if sid not in done]
     B = cfg.batch_size
     batches = {f"batch {j // B}": todo[j : j + B] for j in range(0, len(todo), B)}
     jobs = [(name, "run", (ids,)) for name, ids in batches.items()]
@@ -402,10 +438,10 @@ def evaluate_on_ray(
         EvalActor, (worker,), jobs, record, address=address, workers=workers, gpus=gpus, progress=progress
     )
     bar.close()
-    rank = {sample_id(*kv): i for i, kv in enumerate(order)}  # dataset order: the summary's sums too
+    rank = {sid: i for i, sid in enumerate(order)}  # dataset order: the summary's sums too
     ordered = sorted(rows.values(), key=lambda r: rank.get(r["sample_id"], len(rank)))
-    summary = _finish(ordered, cfg, pcfg, out)
-    failed = {sample_id(*kv): err for name, err in failed_jobs.items() for kv in batches[name]}
+    summary = _finish(ordered, cfg, pcfg, out, missing=test.missing)
+    failed = {sid: err for name, err in failed_jobs.items() for sid in batches[name]}
     if failed:
         summary["failed"] = failed
         atomic_write_json(out / SUMMARY_FILE, summary)
@@ -536,10 +572,6 @@ def evaluate_main(
         raise ValueError(f"--executor must be local or ray, got {executor!r}")
     check_device(device, here=executor == "local")  # on Ray, the actors' nodes have the devices
     kind, path = eval_set_spec(data, "evaluate")
-    if kind == "behave" and executor == "ray":
-        raise ValueError(
-            "--executor ray: behave: test sets are evaluated locally for now; leave out --executor"
-        )
     if observations == "auto":  # a suite set simulates them from its rendered ground truth; BEHAVE has files
         observations = "real" if kind == "behave" else "simulated"
     if kind == "behave" and observations != "real":
@@ -563,11 +595,12 @@ def evaluate_main(
         out = checkpoint.parent.parent / "eval" / (recipe + ("_sil" if silhouette else ""))
     if model is None:
         build = partial(model_only, str(checkpoint), device)
-        summary = evaluate_on_ray(build, path.resolve(), cfg, out=Path(out).resolve(), address=address,
-                                  progress=progress)  # fmt: skip
+        spec = f"{kind}:{path.resolve()}"  # every node reaches the same path
+        summary = evaluate_on_ray(
+            build, spec, cfg, out=Path(out).resolve(), address=address, progress=progress
+        )
     else:
-        test = behave_test_set(path, cfg) if kind == "behave" else path
-        summary = evaluate(model, test, cfg, out=out)
+        summary = evaluate(model, f"{kind}:{path}", cfg, out=out)
 
     write_eval_report(out, run_dir=checkpoint.parent.parent)
     return summary
