@@ -80,7 +80,7 @@ def test_quickstart_own_renders(tmp_path):
 
 
 def test_quickstart_behave(tmp_path):
-    root = write_behave_fixture(tmp_path / "behave")
+    root = write_behave_fixture(tmp_path / "behave", variants={"stackflow"})  # OpenPose, EPro-PnP, mask_full
     # The fixture's one sequence serves as the training split too, so that the training render has frames.
     (root / "split.json").write_text(json.dumps({"train": [BEHAVE_SEQUENCE], "test": [BEHAVE_SEQUENCE]}))
     models = tmp_path / "models"
@@ -88,6 +88,8 @@ def test_quickstart_behave(tmp_path):
     env = _environment(BEHAVE_ROOT=root, SMPLH_DIR=models, OUT=tmp_path / "out")
     run_block(quickstarts(README.read_text())["behave"], env)
     _summary(tmp_path / "out" / "behave_run" / "eval" / "paper")
+    official = _summary(tmp_path / "out" / "behave_run" / "eval" / "official")
+    assert official["samples"] == 2 and official["missing"]["count"] == 4  # the frame without derived files
 
 
 def test_quickstart_intercap(tmp_path):
