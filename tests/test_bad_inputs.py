@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from dataset_fixtures import write_ply
+from dataset_fixtures import write_behave_fixture, write_ply
 from torch import nn
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -1169,6 +1169,10 @@ CASES: dict[str, Case] = {
     ),
     "evaluate-behave-root-is-a-suite-set": evaluate_case(
         "has no 'sequences' folder", data=lambda w, run: f"behave:{run['data']}"
+    ),
+    "evaluate-behave-no-derived-files": evaluate_case(
+        "none of the 8 test samples has every file it needs (first: 3_3_chairwood_sit_003_0: no un-occluded",
+        data=lambda w, run: f"behave:{write_behave_fixture(w / 'B')}",
     ),
     "evaluate-behave-simulated": evaluate_case(
         "no rendered ground truth to simulate from",

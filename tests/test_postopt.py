@@ -230,8 +230,8 @@ def test_real_demo_inputs_through_the_paper_recipe(setup):
     every term stays finite and the data terms drop (the object label is a stand-in: the tiny latent space
     knows only the rendered boxes; x3d carries the keyboard's own template coordinates)."""
     from hoi.datasets.masks import mask_bbox, read_image
-    from train.eval.evaluate import _crop_input
     from train.eval.observations import real_observations
+    from train.eval.samples import crop_input
 
     demo = REFERENCE_DEMO / "multi_objects" / "3_4_keyboard_typing_026_3"
     K = np.array([[979.7844, 0, 1018.952], [0, 979.840, 779.486], [0, 0, 1]])
@@ -244,7 +244,7 @@ def test_real_demo_inputs_through_the_paper_recipe(setup):
         image=f"{demo}.color.jpg",
     )
     union = (obs.person_mask[0] > 0.5) | (obs.object_mask[0] > 0.5)
-    inputs = _crop_input(
+    inputs = crop_input(
         read_image(f"{demo}.color.jpg"), mask_bbox(union.numpy()), K, EvalConfig(crop_size=64)
     )
     batch = {k: v[None] for k, v in inputs.items()} | {"object_label": torch.tensor([0])}

@@ -118,6 +118,12 @@ def behave_test_set(root: str | Path, cfg: EvalConfig) -> BehaveTestSet:
             entries[ann.img_id] = entry
     if not entries and not missing:
         raise ValueError(f"behave root {ds.root}: the test split has no frame with both fits")
+    if not entries:  # an evaluation of nothing: say why, before any output is written
+        sid, why = next(iter(missing.items()))
+        raise FileNotFoundError(
+            f"behave root {ds.root}: none of the {len(missing)} test samples has every file it needs (first: "
+            f"{sid}: {why}); see the layout in docs/evaluation.md"
+        )
     return BehaveTestSet(ds.root, entries, missing, templates)
 
 
