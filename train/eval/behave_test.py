@@ -1,7 +1,7 @@
 """BEHAVE's official test split as evaluation samples (docs/method.md §8, docs/datasets.md §1 and §3).
 
-Every (frame, Kinect) of the ``split.json`` test sequences with both fits, at 1 fps, in file order; the sample
-id is StackFLOW's image id (``3_3_chairwood_sit_003_1``). For each:
+Every (frame, Kinect) of the ``split.json`` test sequences with both fits, at 1 fps, by sequence, frame and
+Kinect; the sample id is StackFLOW's image id (``3_3_chairwood_sit_003_1``). For each:
 
 * the **ground truth** is the dataset's own fitted meshes, ``person/fit02/person_fit.ply`` (the gendered
   SMPL-H) and ``<object>/fit01/<object>_fit.ply``, brought into the camera frame, ``x_cam = R_wc x + t_wc``;
@@ -54,7 +54,8 @@ class _Entry:
 
 @dataclass(frozen=True)
 class BehaveTestSet:
-    """The evaluable samples (id → what to read) and the ones that are not (id → why), in split order."""
+    """The evaluable samples (id → what to read) and the ones that are not (id → why), by sequence, frame and
+    Kinect."""
 
     root: Path
     entries: dict[str, _Entry]
@@ -122,7 +123,7 @@ def behave_test_set(root: str | Path, cfg: EvalConfig) -> BehaveTestSet:
         sid, why = next(iter(missing.items()))
         raise FileNotFoundError(
             f"behave root {ds.root}: none of the {len(missing)} test samples has every file it needs (first: "
-            f"{sid}: {why}); see the layout in docs/evaluation.md"
+            f"{sid}: {why}); the README's BEHAVE section lists the layout"
         )
     return BehaveTestSet(ds.root, entries, missing, templates)
 
