@@ -599,7 +599,9 @@ def intercap_res2_transl() -> np.ndarray:
 def write_intercap_fixture(root: Path, *, variants: set[str] | frozenset[str] = frozenset()) -> Path:
     """Write an InterCap root at ``root`` (docs/datasets.md §5.3; sequence 01_01_0, 2 frames, 6 cameras).
 
-    ``variants`` ⊆ :data:`INTERCAP_VARIANTS` (container variants of ``res_2``/``res.pkl``, StackFLOW files).
+    ``variants`` ⊆ :data:`INTERCAP_VARIANTS` (container variants of ``res_2``/``res.pkl``, StackFLOW files:
+    ``stackflow`` writes camera 1's person and amodal masks, coordinate maps and EPro-PnP pickles of both
+    frames, and the OpenPose file of the first).
     """
     variants = _check_variants(variants, INTERCAP_VARIANTS)
     root = _mkdir(Path(root))
@@ -666,6 +668,13 @@ def write_intercap_fixture(root: Path, *, variants: set[str] | frozenset[str] = 
             _pickle(coor_dir / "obj_coor" / f"{frame}.pkl", coor)
             record = _epropnp_record((920.0, 720.0), 360.0, rng, pose_opt=True)
             _pickle(Path(root, "epro_pnp", *seq_parts, *cam_dir, "obj_coor", f"{frame}.pkl"), record)
+            if frame == INTERCAP_FRAMES[0]:  # OpenPose for the first frame only: the second lacks its file
+                keypoints = [v for j in range(25) for v in (800.0 + 10 * j, 250.0 + 28 * j, 0.3 + 0.02 * j)]
+                person = {"person_id": [-1], "pose_keypoints_2d": keypoints, "face_keypoints_2d": []}
+                _json(
+                    Path(root, "openpose", *seq_parts, *cam_dir, "color", f"{frame}_keypoints.json"),
+                    {"version": 1.3, "people": [person]},
+                )
     return root
 
 

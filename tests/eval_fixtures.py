@@ -7,6 +7,7 @@ towards that arbitrary mode) off unless a test is about them.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -114,11 +115,59 @@ def behave_setup(tmp_path: Path) -> dict:
     """A BEHAVE root with StackFLOW's derived files for its first frame, its person fit meshes rewritten as the
     fake male SMPL-H posed by the fits (world frame), a latent space on its frames and a tiny SMPL-H model."""
     from body_fixtures import write_fake_smplh
-    from dataset_fixtures import write_behave_fixture, write_ply
+    from dataset_fixtures import write_behave_fixture
 
-    from hoi.anchors import AnchorConfig
     from hoi.body import build_body_model
     from hoi.datasets.behave import BehaveDataset
+
+    root = write_behave_fixture(tmp_path / "B", variants={"stackflow"})
+    models = write_fake_smplh(tmp_path / "models", 0).parent.parent
+    body = build_body_model("smplh", model_dir=models, gender="male")
+    ds = BehaveDataset(root)
+    meshes = [
+        (ann, ds.person_fit_mesh_path(ann.sequence, ann.frame)) for ann in ds.annotations("test", camera=0)
+    ]
+    return _real_setup(tmp_path, f"behave:{root}", root, models, body, meshes, "chairwood", gender="male")
+
+
+def intercap_setup(tmp_path: Path) -> dict:
+    """An InterCap root with StackFLOW's derived files for camera 1 (OpenPose for the first frame only), its
+    test split file, its person meshes (``_second.ply``) rewritten as the fake neutral SMPL-X posed by the fits
+    (world frame), person masks that cover the object's top 100 rows (of its 240 at full resolution), camera 1's second
+    frame brighter than its first (a network input tells them apart), a latent
+    space on its frames and a tiny SMPL-X model."""
+    import cv2
+    from body_fixtures import write_fake_smplx
+    from dataset_fixtures import INTERCAP_FRAMES, INTERCAP_SEQUENCE, INTERCAP_SIZE, write_intercap_fixture
+
+    from hoi.body import build_body_model
+    from hoi.datasets.intercap import InterCapDataset
+
+    root = write_intercap_fixture(tmp_path / "I", variants={"stackflow"})
+    (root / "intercap_split.json").write_text(json.dumps({"train": [], "test": [INTERCAP_SEQUENCE]}))
+    models = write_fake_smplx(tmp_path / "models", 0).parent.parent
+    body = build_body_model("smplx", model_dir=models)
+    ds = InterCapDataset(root)
+    person = np.zeros(INTERCAP_SIZE[::-1], np.uint8)
+    person[200:700, 760:1160] = 255  # the amodal object is rows 600..839, columns 800..1039
+    for i, frame in enumerate(INTERCAP_FRAMES):
+        assert cv2.imwrite(str(ds.person_mask_path(INTERCAP_SEQUENCE, 1, frame)), person)
+        image = ds.image_path(INTERCAP_SEQUENCE, 1, frame)  # the fixture's frames look alike: tell them apart
+        assert cv2.imwrite(
+            str(image), np.clip(cv2.imread(str(image)).astype(int) + 30 * i, 0, 255).astype(np.uint8)
+        )
+    meshes = [(ann, ds.mesh_paths(ann.sequence, ann.frame)[0]) for ann in ds.annotations([INTERCAP_SEQUENCE])]
+    return _real_setup(
+        tmp_path, f"intercap:{root}", root, models, body, meshes, "suitcase1", gender="neutral"
+    )
+
+
+def _real_setup(tmp_path, spec, root, models, body, meshes, object_name, *, gender) -> dict:
+    """The person fit meshes ``meshes`` ((annotation, path) pairs) rewritten as ``body`` posed by the fits, a latent
+    space (k = 2) on the test frames and each with its object moved by 3 cm, and a tiny model."""
+    from dataset_fixtures import write_ply
+
+    from hoi.anchors import AnchorConfig
     from hoi.instance import HOIInstance, instance_from_annotation, pose_body
     from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
     from train.data.sources import frame_instances
@@ -126,25 +175,21 @@ def behave_setup(tmp_path: Path) -> dict:
     from train.model.network import ModelConfig
     from train.model.stackflow import StackFlow
 
-    root = write_behave_fixture(tmp_path / "B", variants={"stackflow"})
-    models = write_fake_smplh(tmp_path / "models", 0).parent.parent
-    body = build_body_model("smplh", model_dir=models, gender="male")
-    ds = BehaveDataset(root)
-    for ann in ds.annotations("test", camera=0):
-        world = instance_from_annotation(ann, body, ann.frame, source="behave")
-        faces = body.faces.cpu().numpy()
-        write_ply(ds.person_fit_mesh_path(ann.sequence, ann.frame), pose_body(body, world).vertices, faces)
-    frames = frame_instances(f"behave:{root}", "test", body=body)
-    # the two frames, and each with its object moved by 3 cm: k = 2 (the flows need two latent dimensions)
+    faces = body.faces.cpu().numpy()
+    for ann, path in meshes:
+        world = instance_from_annotation(ann, body, ann.frame, source=ann.dataset)
+        write_ply(path, pose_body(body, world).vertices, faces)
+    frames = frame_instances(spec, "test", body=body)
+    # the frames, and each with its object moved by 3 cm: k = 2 (the flows need two latent dimensions)
     insts = list(frames.instances.values())
     insts += [
         HOIInstance(**{**i.__dict__, "t_rel": i.t_rel + 0.03, "instance_id": i.instance_id + "b"})
         for i in insts
     ]
     build = LatentBuildConfig(k=2, anchors=AnchorConfig(body_per_part=2, object_count=8))
-    space, _ = build_latent_space(insts, body, frames.templates.subset(["chairwood"]), build)
+    space, _ = build_latent_space(insts, body, frames.templates.subset([object_name]), build)
     latent = save_latent(space, tmp_path / "latent.safetensors")
     torch.manual_seed(0)
     tiny = ModelConfig(backbone="resnet18", head_hidden=32, flow_hidden=16, flow_layers=2, flow_blocks=1)
-    model = StackFlow.from_config(tiny, LossConfig(), latent, "smplh", models, body_gender="male").eval()
+    model = StackFlow.from_config(tiny, LossConfig(), latent, body.name, models, body_gender=gender).eval()
     return dict(root=root, models=models, body=body, frames=frames, latent=latent, tiny=tiny, model=model)

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from dataset_fixtures import write_behave_fixture, write_ply
+from dataset_fixtures import write_behave_fixture, write_intercap_fixture, write_ply
 from torch import nn
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -667,6 +667,14 @@ def _some_keypoints(work: Path, run: dict) -> str:
     return f"suite:{data}"
 
 
+def _intercap(work: Path, split: dict | None = None) -> Path:
+    """An InterCap root in the release's layout (no StackFLOW file), with ``split`` as its intercap_split.json."""
+    root = write_intercap_fixture(work / "I")
+    if split is not None:
+        (root / "intercap_split.json").write_text(json.dumps(split))
+    return root
+
+
 def reconstruct_case(names: str, *, image=None, **flags) -> Case:
     """``invoke reconstruct`` of the run's first test image (or ``image(work)``'s) with ``flags``."""
 
@@ -1164,8 +1172,24 @@ CASES: dict[str, Case] = {
     ),
     "reconstruct-image-is-folder": reconstruct_case("--image {work} is a folder", image=lambda w: w),
     "evaluate-data-wds": evaluate_case("evaluate reads suite:DIR", data=lambda w, run: f"wds:{run['data']}"),
-    "evaluate-data-intercap": evaluate_case(
-        "not intercap: sources", data=lambda w, run: f"intercap:{run['data']}"
+    "evaluate-intercap-root-is-a-suite-set": evaluate_case(
+        "has no 'RGBD_Images' folder", data=lambda w, run: f"intercap:{run['data']}"
+    ),
+    "evaluate-intercap-no-split-file": evaluate_case(
+        "no InterCap split file {work}/I/intercap_split.json", data=lambda w, run: f"intercap:{_intercap(w)}"
+    ),
+    "evaluate-intercap-split-not-a-list": evaluate_case(
+        "intercap_split.json: field 'test' must be a list",
+        data=lambda w, run: f"intercap:{_intercap(w, split={'train': [], 'test': 3})}",
+    ),
+    "evaluate-intercap-no-derived-files": evaluate_case(
+        "none of the 12 test samples has every file it needs (first: 01_01_0_1_00000: no person mask",
+        data=lambda w, run: f"intercap:{_intercap(w, split={'train': [], 'test': ['01_01_0']})}",
+    ),
+    "evaluate-split-file-for-behave": evaluate_case(
+        "--split-file: behave: test sets have their own split",
+        data=lambda w, run: f"behave:{w}",
+        split_file="{work}/split.json",
     ),
     "evaluate-behave-root-is-a-suite-set": evaluate_case(
         "has no 'sequences' folder", data=lambda w, run: f"behave:{run['data']}"

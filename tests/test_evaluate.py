@@ -9,7 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from eval_fixtures import behave_setup, make_tiny_setup, save_run_checkpoint, tiny_run_config
+from eval_fixtures import behave_setup, intercap_setup, make_tiny_setup, save_run_checkpoint, tiny_run_config
 from scipy.spatial.distance import cdist
 
 from hoi.metrics import sample_surface
@@ -280,6 +280,60 @@ def test_behave_test_split_reads_the_fits_the_derived_files_and_lists_what_is_mi
         evaluate_main(ckpt, f"behave:{root}", recipe="none", observations="simulated", out=tmp_path / "sim")
 
 
+def test_intercap_test_split_reads_the_split_file_the_second_meshes_and_derives_the_visible_mask(tmp_path):
+    """On an InterCap root whose derived files are camera 1's (OpenPose for the first frame only): the test
+    sequences of intercap_split.json, every camera; GT = the ``_second`` meshes in the camera frame (the
+    template under the fit's pose); the visible object = the amodal mask less the person, and its ratio the
+    pixels counted by hand (the person covers the top 100 of the object's 240 rows); what lacks a file is
+    listed with the reason; the evaluation runs end to end; the split file is found or named."""
+    import cv2
+    from dataset_fixtures import INTERCAP_FRAMES
+
+    from train.eval.intercap_test import intercap_test_set
+
+    b = intercap_setup(tmp_path)
+    root, model = b["root"], b["model"]
+    cfg = EvalConfig(recipe="paper", observations="real", postopt=replace(postopt_config("paper"), stages=1, steps=2),
+                     crop_size=64, chamfer_samples=1500, batch_size=2)  # fmt: skip
+    test = intercap_test_set(root, cfg)
+    assert list(test.entries) == [f"01_01_0_1_{INTERCAP_FRAMES[0]}"]
+    assert len(test.missing) == 11  # frame 2 of camera 1: no OpenPose; cameras 2-6: no masks either
+    assert "no keypoints file" in test.missing[f"01_01_0_1_{INTERCAP_FRAMES[1]}"]
+    assert all(
+        "no person mask, no un-occluded object mask" in w for k, w in test.missing.items() if k[8] != "1"
+    )
+    (sid,) = test.sample_ids()
+    s, e = test.sample(sid, None, model.object_names, cfg), test.entries[sid]
+    R, t = e.ann.object_in_camera()
+    np.testing.assert_allclose(
+        s.gt_object, b["frames"].templates.get("suitcase1").vertices @ R.T + t, atol=1e-5
+    )
+    full = cv2.imread(str(e.full), cv2.IMREAD_GRAYSCALE) > 127  # 960 × 540
+    person = cv2.imread(str(e.person), cv2.IMREAD_GRAYSCALE) > 127  # 1920 × 1080
+    amodal = np.repeat(np.repeat(full, 2, axis=0), 2, axis=1)
+    assert s.visible_ratio == pytest.approx(1 - (amodal & person).sum() / amodal.sum())
+    assert s.visible_ratio == pytest.approx(1 - 100 / 240, abs=0.01)
+    np.testing.assert_array_equal(s.observations.object_mask[0].numpy() > 0.5, amodal & ~person)
+    assert float(s.observations.keypoints[0, :, 2].sum()) > 0
+    summary = evaluate(model, test, cfg, out=tmp_path / "ev")
+    assert summary["samples"] == 1 and summary["missing"]["count"] == 11
+    assert summary["postopt_terms"][:3] == ["offset", "keypoints", "coor"]
+    # `invoke evaluate --data intercap:ROOT`: real observations; another split file by --split-file
+    from train.fit.run import TrainRunConfig
+
+    run_cfg = TrainRunConfig(model=b["tiny"], latent=b["latent"], body="smplx", body_model_dir=b["models"])
+    run_cfg = replace(run_cfg, data=replace(run_cfg.data, crop=replace(run_cfg.data.crop, size=64)))
+    ckpt = save_run_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt", model, run_cfg)
+    (root / "intercap_split.json").rename(tmp_path / "split.json")
+    with pytest.raises(FileNotFoundError, match=r"intercap_split.json.*--split-file"):
+        evaluate_main(ckpt, f"intercap:{root}", recipe="none", out=tmp_path / "none")
+    assert not (tmp_path / "none").exists()
+    summary = evaluate_main(ckpt, f"intercap:{root}", recipe="none", out=tmp_path / "none",
+                            split_file=tmp_path / "split.json")  # fmt: skip
+    assert summary["observations"] == "real" and summary["samples"] == 2 and summary["missing"]["count"] == 10
+    assert (tmp_path / "none" / "report.html").is_file()
+
+
 def _input_key(inputs: dict, i: int | None = None) -> tuple:
     """A sample's network input as a key: its crop centre and image sum (the fixture's frames share boxes)."""
     pick = (lambda v: v[i]) if i is not None else (lambda v: v)
@@ -303,32 +357,33 @@ class _Predict(torch.nn.Module):
         }
 
 
-def test_behave_ground_truth_scores_at_the_sampling_floor_and_a_shift_as_brute_force_gives(tmp_path):
-    """The BEHAVE ground truth posed independently (the male SMPL-H from the fits in the camera frame, the
-    template under the object fit) scored against the evaluator's GT (the fit meshes, world → camera): the
-    sampling floor only; the object moved by 5 cm scores what the dense brute-force Chamfer gives."""
+@pytest.mark.parametrize("kind", ["behave", "intercap"])
+def test_real_ground_truth_scores_at_the_sampling_floor_and_a_shift_as_brute_force_gives(tmp_path, kind):
+    """A real test split's ground truth posed independently (the body model from the fits in the camera frame,
+    the template under the object fit) scored against the evaluator's GT (the fit meshes, world → camera):
+    the sampling floor only; the object moved by 5 cm scores what the dense brute-force Chamfer gives.
+    BEHAVE: the male SMPL-H and the fit PLYs; InterCap: the neutral SMPL-X and the ``_second`` PLYs."""
     from hoi.instance import instance_from_annotation, pose_body
-    from train.eval.behave_test import behave_test_set
+    from train.eval.evaluate import REAL_TEST_SETS
 
-    b = behave_setup(tmp_path)
+    b = (behave_setup if kind == "behave" else intercap_setup)(tmp_path)
     cfg = EvalConfig(recipe="none", observations="real", crop_size=64, chamfer_samples=10_000, batch_size=2)
-    test = behave_test_set(b["root"], cfg)
+    test = REAL_TEST_SETS[kind](b["root"], cfg)
     samples = list(test.samples(b["model"].object_names, cfg))
     by_input, shifted = {}, {}
     for s in samples:
         ann = test.entries[s.sample_id].ann
-        cam = instance_from_annotation(ann, b["body"], ann.frame, source="behave").in_frame(
-            ann.R_wc, ann.t_wc
-        )
+        cam = instance_from_annotation(ann, b["body"], ann.frame, source=kind).in_frame(ann.R_wc, ann.t_wc)
         R, t = ann.object_in_camera()
         by_input[_input_key(s.inputs)] = (pose_body(b["body"], cam).vertices, R, t)
         np.testing.assert_allclose(by_input[_input_key(s.inputs)][0], s.gt_human, atol=1e-5)
         np.testing.assert_allclose(s.object_vertices @ R.T + t, s.gt_object, atol=1e-5)
         shifted[s.sample_id] = (pose_body(b["body"], cam).vertices, R, t + np.array([0.05, 0.0, 0.0]))
-    assert len(samples) == 5 == len(by_input)  # the network mode needs no derived file: frame 2's k1 too
+    # the network mode needs no observation file: BEHAVE's frame 2 k1 too; InterCap's masks are camera 1's
+    assert len(samples) == {"behave": 5, "intercap": 2}[kind] == len(by_input)
     summary = evaluate(_Predict(b["model"], by_input), None, cfg, samples=samples, out=tmp_path / "gt")
     rows = [json.loads(x) for x in (tmp_path / "gt" / SAMPLES_FILE).read_text().splitlines()]
-    assert summary["samples"] == 5
+    assert summary["samples"] == len(samples)
     from train.eval.evaluate import _chamfer
 
     faces = b["body"].faces.numpy()

@@ -106,3 +106,6 @@ def test_quickstart_intercap(tmp_path):
     env = _environment(INTERCAP_ROOT=root, SMPLX_DIR=models, OUT=tmp_path / "out")
     run_block(quickstarts(README.read_text())["intercap"], env)
     _summary(tmp_path / "out" / "intercap_run" / "eval" / "paper")
+    official = _summary(tmp_path / "out" / "intercap_run" / "eval" / "official")
+    # camera 1's first frame has every file; its second lacks OpenPose, cameras 2-6 have no masks
+    assert official["samples"] == 1 and official["missing"]["count"] == 11

@@ -253,25 +253,37 @@ def test_evaluate_on_ray_equals_local_names_a_failed_batch_and_resumes(cluster, 
     )
 
 
-def test_behave_test_split_on_ray_equals_local_and_lists_the_same_missing(cluster, tmp_path):
-    """`invoke evaluate --data behave:ROOT --executor ray`: the actors open the test split themselves; the
-    rows equal a local run's, and the summary lists the same samples as missing."""
+@pytest.mark.parametrize("kind", ["behave", "intercap"])
+def test_real_test_split_on_ray_equals_local_and_lists_the_same_missing(cluster, tmp_path, kind):
+    """`invoke evaluate --data behave:ROOT|intercap:ROOT --executor ray`: the actors open the test split
+    themselves (InterCap's from a split file outside the root, which they are told of); the rows equal a local
+    run's, and the summary lists the same samples as missing."""
     from dataclasses import replace
 
-    from eval_fixtures import behave_setup, save_run_checkpoint
+    import torch
+    from eval_fixtures import behave_setup, intercap_setup, save_run_checkpoint
 
     from train.eval.evaluate import evaluate_main
     from train.fit.run import TrainRunConfig
 
-    b = behave_setup(tmp_path)
-    cfg = TrainRunConfig(model=b["tiny"], latent=b["latent"], body="smplh", body_model_dir=b["models"])
+    b = (behave_setup if kind == "behave" else intercap_setup)(tmp_path)
+    body = {"behave": "smplh", "intercap": "smplx"}[kind]
+    cfg = TrainRunConfig(model=b["tiny"], latent=b["latent"], body=body, body_model_dir=b["models"])
     cfg = replace(cfg, data=replace(cfg.data, crop=replace(cfg.data.crop, size=64)))
     ckpt = save_run_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt", b["model"], cfg)
     kw = dict(recipe="paper", overrides=["stages=1", "steps=2"], batch_size=2, progress=False)
-    local = evaluate_main(ckpt, f"behave:{b['root']}", out=tmp_path / "local", **kw)
-    ray = evaluate_main(ckpt, f"behave:{b['root']}", out=tmp_path / "ray", executor="ray", **kw)
+    if kind == "intercap":
+        kw["split_file"] = (b["root"] / "intercap_split.json").rename(tmp_path / "split.json")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the actors run: a random network's mode moves by more than float noise
+    try:
+        local = evaluate_main(ckpt, f"{kind}:{b['root']}", out=tmp_path / "local", **kw)
+    finally:
+        torch.set_num_threads(threads)
+    ray = evaluate_main(ckpt, f"{kind}:{b['root']}", out=tmp_path / "ray", executor="ray", **kw)
     want, got = _rows(tmp_path / "local"), _rows(tmp_path / "ray")
-    assert local["samples"] == ray["samples"] == 4 and sorted(got) == sorted(want)
+    n, n_missing = {"behave": (4, 4), "intercap": (1, 11)}[kind]
+    assert local["samples"] == ray["samples"] == n and sorted(got) == sorted(want)
     for sid in want:
         _same_row(want[sid], got[sid])
-    assert ray["missing"] == local["missing"] and local["missing"]["count"] == 4
+    assert ray["missing"] == local["missing"] and local["missing"]["count"] == n_missing

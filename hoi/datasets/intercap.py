@@ -245,6 +245,14 @@ class InterCapDataset:
             f"{frame}_person.jpg",
         )
 
+    def full_mask_path(self, sequence: str, camera: int, frame: str) -> Path:
+        """StackFLOW's un-occluded object mask at half resolution (960 × 540),
+        ``object_coor_maps/…/Frames_Cam<c>/obj_full_mask/<frame>.jpg``."""
+        parts = self._seq_parts(sequence)
+        return Path(
+            self.root, "object_coor_maps", *parts, f"Frames_Cam{camera}", "obj_full_mask", f"{frame}.jpg"
+        )
+
     def openpose_path(self, sequence: str, camera: int, frame: str) -> Path:
         parts = self._seq_parts(sequence)
         return Path(self.root, "openpose", *parts, f"Frames_Cam{camera}", "color", f"{frame}_keypoints.json")

@@ -21,12 +21,15 @@ __all__ = [
     "check_image_pixels",
     "decode_image",
     "find_mask",
+    "full_resolution_mask",
     "header_size",
     "image_size",
     "mask_bbox",
     "png_bit_depth",
     "read_image",
     "read_mask",
+    "unoccluded_mask",
+    "visible_ratio",
 ]
 
 MASK_THRESHOLD = 127
@@ -198,3 +201,36 @@ def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     if rows.size == 0:
         raise ValueError("mask is empty: no foreground pixel, so no bounding box")
     return int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])
+
+
+def full_resolution_mask(
+    mask: np.ndarray, scale: float, shape: tuple[int, int], *, source: str | Path = "mask"
+) -> np.ndarray:
+    """A (h, w) bool mask stored at 1 / ``scale`` of the image's resolution (StackFLOW's half-resolution
+    amodal masks: scale 2) brought to the image's ``shape`` = (H, W) by nearest upsampling, so that each
+    stored pixel covers scale × scale image pixels. Sides that do not match ``shape`` to within one stored
+    pixel are refused, naming ``source``."""
+    mask = np.asarray(mask, dtype=bool)
+    if mask.shape == tuple(shape):
+        return mask
+    if any(abs(n * scale - m) > scale for n, m in zip(mask.shape, shape, strict=True)):
+        raise ValueError(
+            f"{source}: a {mask.shape[1]}x{mask.shape[0]} mask × {scale:g} does not match the image's "
+            f"{shape[1]}x{shape[0]}"
+        )
+    up = cv2.resize(mask.astype(np.uint8), (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+    return up.astype(bool)
+
+
+def unoccluded_mask(amodal: np.ndarray, person: np.ndarray) -> np.ndarray:
+    """The part of the un-occluded (amodal) object mask the person does not cover, both (H, W) bool at one
+    resolution: the visible object where a dataset ships no visible object mask (InterCap, BEHAVE-Ext)."""
+    return np.asarray(amodal, dtype=bool) & ~np.asarray(person, dtype=bool)
+
+
+def visible_ratio(visible: np.ndarray, amodal: np.ndarray) -> float:
+    """StackFLOW's visible ratio (docs/method.md §8): |visible object| / |un-occluded object|, both (H, W) bool
+    at one resolution; 0 for an empty amodal mask. With ``visible = unoccluded_mask(amodal, person)`` it is
+    1 − |amodal ∩ person| / |amodal|, the InterCap and BEHAVE-Ext definition."""
+    area = int(np.count_nonzero(amodal))
+    return float(np.count_nonzero(visible)) / area if area > 0 else 0.0

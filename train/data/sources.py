@@ -35,15 +35,14 @@ import json
 from pathlib import Path
 from typing import Literal
 
-import cv2
 import numpy as np
 import torch
 
 from hoi.body.refit import cached_refit
 from hoi.body.smplx_body import SMPLXBody, resolve_model_file
 from hoi.datasets.behave import BehaveDataset
-from hoi.datasets.intercap import InterCapDataset, parse_intercap_sequence
-from hoi.datasets.masks import find_mask, read_mask
+from hoi.datasets.intercap import InterCapDataset
+from hoi.datasets.masks import find_mask, full_resolution_mask, read_mask, unoccluded_mask, visible_ratio
 from hoi.datasets.suite import OfficialAugDataset, SuiteDataset
 from hoi.instance import HOIInstance, instance_from_annotation
 from hoi.templates import TemplateLibrary
@@ -58,6 +57,7 @@ __all__ = [
     "Sample",
     "Source",
     "frame_instances",
+    "intercap_split_sequences",
     "load_source",
     "parse_source",
     "suite_split",
@@ -201,28 +201,19 @@ def _mask(path: Path) -> np.ndarray:
 
 
 def _visible_ratio(visible: Path | None, full: Path, full_scale: float) -> float:
-    """|visible object mask| / |amodal mask| (both > 127), areas at full resolution; 1 without a visible mask."""
+    """|visible object mask| / |amodal mask| at the visible mask's (full) resolution; 1 without a visible mask."""
     if visible is None:
         return 1.0
-    vis, ful = _mask(visible), _mask(full)
-    area = float(ful.sum()) * full_scale**2
-    return float(vis.sum()) / area if area > 0 else 0.0
+    vis = _mask(visible)
+    return visible_ratio(vis, full_resolution_mask(_mask(full), full_scale, vis.shape, source=full))
 
 
 def _unoccluded_ratio(full: Path, person: Path, full_scale: float) -> float:
-    """1 − |amodal object ∩ person| / |amodal object| (masks > 127, at the person mask's full resolution):
-    StackFLOW's visible ratio where a dataset has no visible object mask (InterCap, BEHAVE-Ext; docs/method.md §8)."""
-
-    obj, per = _mask(full), _mask(person)
-    if obj.shape != per.shape:  # the amodal mask is stored at 1 / full_scale: nearest upsampling
-        if abs(obj.shape[1] * full_scale - per.shape[1]) > full_scale:
-            raise ValueError(
-                f"{full}: {obj.shape[::-1]} × {full_scale:g} does not match {person} {per.shape[::-1]}"
-            )
-        size = (per.shape[1], per.shape[0])
-        obj = cv2.resize(obj.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(bool)
-    area = int(obj.sum())
-    return 1.0 - float((obj & per).sum()) / area if area > 0 else 0.0
+    """1 − |amodal object ∩ person| / |amodal object|, at the person mask's full resolution: StackFLOW's visible
+    ratio where a dataset has no visible object mask (InterCap, BEHAVE-Ext; docs/method.md §8)."""
+    per = _mask(person)
+    obj = full_resolution_mask(_mask(full), full_scale, per.shape, source=full)
+    return visible_ratio(unoccluded_mask(obj, per), obj)
 
 
 def _camera_sample(spec, role, ann, body, sample_id, person, full, scale, visible, templates, *,
@@ -342,7 +333,7 @@ def frame_instances(
         notes = [f"official split.json ({split}), male SMPL-H"]
     elif kind == "intercap":
         _need_body(spec, body, "smplx")
-        split_path, sequences = _intercap_sequences(spec, path, split, intercap_split)
+        split_path, sequences = intercap_split_sequences(spec, path, split, intercap_split)
         ds = InterCapDataset(path)
         anns = [a for cam in range(1, 7) for a in ds.annotations(sequences, camera=cam, on_missing="skip")]
         notes = [f"split {split_path.name} ({split}), neutral SMPL-X"]
@@ -417,33 +408,36 @@ def _female_smplh(spec, body, count: int):
     return SMPLXBody("smplh", path, gender="female", dtype=torch.float64).to(body.device)
 
 
-def _intercap_sequences(spec, path: Path, split: str, split_file) -> tuple[Path, list[str]]:
-    """(the split file, the sequences of ``split`` it lists): StackFLOW's ``intercap_split.json``."""
+def intercap_split_sequences(
+    spec, path: Path, split: str, split_file=None, *, setting: str = "data.intercap_split"
+) -> tuple[Path, list[str]]:
+    """(the split file, the sequences of ``split`` it lists): StackFLOW's ``intercap_split.json``, by default
+    at the root; ``setting`` is the option that names another file (said when there is none)."""
     split_path = Path(split_file) if split_file is not None else path / "intercap_split.json"
     if not split_path.is_file():
         raise FileNotFoundError(
             f"data source {spec!r}: no InterCap split file {split_path}; the official split cannot be "
-            "re-derived (docs/datasets.md §2.6): put StackFLOW's intercap_split.json there or set data.intercap_split"
+            f"re-derived (docs/datasets.md §2.6): put StackFLOW's intercap_split.json there or set {setting}"
         )
     try:
         sequences = json.loads(split_path.read_text())[split]
     except (json.JSONDecodeError, KeyError, TypeError) as err:
         raise ValueError(f"{split_path}: expected {{'train': [...], 'test': [...]}} ({err})") from err
+    if not isinstance(sequences, list) or not all(isinstance(q, str) for q in sequences):
+        raise ValueError(f"{split_path}: field {split!r} must be a list of sequence ids such as '01_01_0'")
     return split_path, sequences
 
 
 def _intercap(spec, path, role, split, body, split_file):
 
     _need_body(spec, body, "smplx")
-    split_path, sequences = _intercap_sequences(spec, path, split, split_file)
+    split_path, sequences = intercap_split_sequences(spec, path, split, split_file)
     ds = InterCapDataset(path)
     samples, templates, skipped = [], {}, 0
     for cam in range(1, 7):
         for ann in ds.annotations(sequences, camera=cam, on_missing="skip"):
             person = ds.person_mask_path(ann.sequence, cam, ann.frame)
-            sub, obj, seg = parse_intercap_sequence(ann.sequence)
-            parts = (f"{sub:02d}", f"{obj:02d}", f"Seg_{seg}", f"Frames_Cam{cam}", "obj_full_mask")
-            full = Path(path, "object_coor_maps", *parts, f"{ann.frame}.jpg")
+            full = ds.full_mask_path(ann.sequence, cam, ann.frame)
             if not person.is_file() or not full.is_file() or ann.image_path is None:
                 skipped += 1
                 continue

@@ -45,10 +45,12 @@ from hoi.jobs.failures import InstanceFailures
 from hoi.jobs.ray_pool import PoolActor, map_on_actors
 from hoi.metrics import hoi_chamfer
 from train.data.sample import KINDS
-from train.eval.behave_test import BehaveTestSet, behave_test_set
+from train.eval.behave_test import behave_test_set
 from train.eval.checkpoint import check_device, load_model, model_only, run_config
+from train.eval.intercap_test import intercap_test_set
 from train.eval.observations import Observations, real_observations, simulated_observations
 from train.eval.postopt import TERMS, PostOptConfig, postoptimise
+from train.eval.real_test import RealTestSet
 from train.eval.report import write_eval_report
 from train.eval.results import (
     MESH_DIR,
@@ -83,6 +85,8 @@ __all__ = [
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "eval"
 CONFIG_FILE = "eval_config.json"
+# The real datasets' official test splits, by data kind (the README's quick starts list their layouts).
+REAL_TEST_SETS = {"behave": behave_test_set, "intercap": intercap_test_set}
 
 
 def suite_root(data: str | Path, task: str) -> Path:
@@ -91,7 +95,7 @@ def suite_root(data: str | Path, task: str) -> Path:
     return eval_set_spec(data, task, ("suite",))[1]
 
 
-def eval_set_spec(data: str | Path, task: str, kinds=("suite", "behave")) -> tuple[str, Path]:
+def eval_set_spec(data: str | Path, task: str, kinds=("suite", *REAL_TEST_SETS)) -> tuple[str, Path]:
     """(kind, folder) of a test set ``kind:DIR`` (a bare ``DIR`` is a suite dataset); a kind ``task`` does
     not read is refused, naming those it reads."""
     text = str(data)
@@ -214,7 +218,7 @@ def check_observation_files(dataset, ids: list[tuple[str, int]], cfg: EvalConfig
 
 class SuiteTestSet:
     """A suite dataset as a test set: sample ids ``<instance>/k<view>`` in dataset order, each built on demand
-    (the interface :class:`train.eval.behave_test.BehaveTestSet` shares)."""
+    (the interface :class:`train.eval.real_test.RealTestSet` shares)."""
 
     missing = None  # every view of a suite dataset is evaluable
 
@@ -239,14 +243,15 @@ def _key_view(sid: str) -> tuple[str, int]:
 
 
 def open_test_set(data, cfg: EvalConfig):
-    """The test set ``data`` names: a test set as it is, a :class:`SuiteDataset`, ``behave:ROOT``, or a suite
+    """The test set ``data`` names: a test set as it is, a :class:`SuiteDataset`, ``behave:ROOT``,
+    ``intercap:ROOT``, or a suite
     folder (``suite:DIR`` or ``DIR``)."""
-    if isinstance(data, (SuiteTestSet, BehaveTestSet)):
+    if isinstance(data, (SuiteTestSet, RealTestSet)):
         return data
     if isinstance(data, SuiteDataset):
         return SuiteTestSet(data)
     kind, path = eval_set_spec(data, "evaluate")
-    return behave_test_set(path, cfg) if kind == "behave" else SuiteTestSet(path)
+    return REAL_TEST_SETS[kind](path, cfg) if kind in REAL_TEST_SETS else SuiteTestSet(path)
 
 
 def _collate(samples: list[EvalSample], device) -> tuple[dict, Observations]:
@@ -523,13 +528,14 @@ class EvaluateTask:
     (:func:`evaluate_main` takes the same names)."""
 
     checkpoint: Path  # a training checkpoint (RUN_DIR/checkpoints/best.pt or last.pt)
-    # the test set: suite:DIR (a dataset written by `invoke render`) or behave:ROOT (its split.json test split)
+    # the test set: suite:DIR (a dataset written by `invoke render`), behave:ROOT (its split.json test split) or
+    # intercap:ROOT (the test sequences of StackFLOW's intercap_split.json)
     data: str
     # post-optimisation: paper (docs/method.md §7.2) | release (docs/method.md §7.1) | none (network mode only)
     recipe: Literal["paper", "release", "none"] = "paper"
     silhouette: bool = False  # add the Mitsuba silhouette term in the late stage
     # simulated (from the rendered ground truth, seeded) | real (files beside the images; StackFLOW's OpenPose
-    # and EPro-PnP files for behave:) | auto (simulated for suite:, real for behave:)
+    # and EPro-PnP files for behave: and intercap:) | auto (simulated for suite:, real for behave: and intercap:)
     observations: Literal["auto", "simulated", "real"] = "auto"
     # an observation to do without: keypoints | correspondences (with real observations, the files of the
     # others must be beside every view)
@@ -544,6 +550,8 @@ class EvaluateTask:
     address: str | None = None
     # key=value override of the recipe's post-optimisation YAML (configs/eval/)
     overrides: tuple[str, ...] = ()
+    # intercap: the split file (default ROOT/intercap_split.json, StackFLOW's)
+    split_file: Path | None = None
 
 
 def evaluate_main(
@@ -561,6 +569,7 @@ def evaluate_main(
     batch_size: int = 8,
     executor: str = "local",
     address: str | None = None,
+    split_file: str | Path | None = None,
     progress: bool = True,
 ) -> dict:
     """``invoke evaluate``: load the checkpoint, evaluate on a suite dataset (``suite:PATH`` or PATH), write
@@ -572,11 +581,16 @@ def evaluate_main(
         raise ValueError(f"--executor must be local or ray, got {executor!r}")
     check_device(device, here=executor == "local")  # on Ray, the actors' nodes have the devices
     kind, path = eval_set_spec(data, "evaluate")
-    if observations == "auto":  # a suite set simulates them from its rendered ground truth; BEHAVE has files
-        observations = "real" if kind == "behave" else "simulated"
-    if kind == "behave" and observations != "real":
+    if split_file is not None and kind != "intercap":
         raise ValueError(
-            "--observations simulated: a behave: test set has no rendered ground truth to simulate from; "
+            f"--split-file: {kind}: test sets have their own split; it names InterCap's split file"
+        )
+    # a suite set simulates the observations from its rendered ground truth; real sets have files
+    if observations == "auto":
+        observations = "real" if kind in REAL_TEST_SETS else "simulated"
+    if kind in REAL_TEST_SETS and observations != "real":
+        raise ValueError(
+            f"--observations simulated: a {kind}: test set has no rendered ground truth to simulate from; "
             "its observations are StackFLOW's OpenPose and EPro-PnP files (--observations real)"
         )
     checkpoint = Path(checkpoint).resolve()
@@ -589,7 +603,7 @@ def evaluate_main(
     cfg = EvalConfig(
         recipe=recipe, silhouette=silhouette, observations=observations, without=tuple(without), postopt=pcfg,
         limit=limit, crop_size=crop.size, crop_padding=crop.padding, release_normalisation=crop.release_normalisation,
-        device=device, batch_size=batch_size,
+        device=device, batch_size=batch_size, split_file=None if split_file is None else str(Path(split_file).resolve()),
     )  # fmt: skip
     if out is None:
         out = checkpoint.parent.parent / "eval" / (recipe + ("_sil" if silhouette else ""))

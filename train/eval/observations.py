@@ -139,8 +139,8 @@ def real_observations(
     *,
     keypoints: str | Path | None = None,
     correspondences: str | Path | None = None,
-    person_mask: str | Path | None = None,
-    object_mask: str | Path | None = None,
+    person_mask: str | Path | np.ndarray | None = None,
+    object_mask: str | Path | np.ndarray | None = None,
     image: str | Path | None = None,
     image_size: tuple[int, int] | None = None,
     allow_no_person: bool = False,
@@ -153,7 +153,8 @@ def real_observations(
             (it usually means the wrong file) unless ``allow_no_person`` (then zeros: no keypoint term).
         correspondences: an EPro-PnP pickle ``{x3d, x2d, w2d}``, read through the allowlist unpickler
             (anything but plain arrays and dicts is refused, naming the file).
-        person_mask, object_mask: 8-bit masks (> 127 = foreground); the object mask is the visible one.
+        person_mask, object_mask: 8-bit mask files (> 127 = foreground), or (H, W) bool arrays (a mask derived
+            from others); the object mask is the visible one.
         image: the colour image; it must decode, and it fixes the size the masks must have.
         image_size: (width, height) when no image is given.
     Raises:
@@ -185,10 +186,12 @@ def real_observations(
     for name, p in (("person_mask", person_mask), ("object_mask", object_mask)):
         if p is None:
             continue
-        m = read_mask(p)  # FileNotFoundError naming the paths tried
+        derived = isinstance(p, np.ndarray)
+        m = np.asarray(p, dtype=bool) if derived else read_mask(p)  # FileNotFoundError naming the paths tried
         if image_size is not None and (m.shape[1], m.shape[0]) != tuple(image_size):
+            where = f"the derived {name}" if derived else f"{p}: {name}"
             raise ValueError(
-                f"{p}: {name} is {m.shape[1]}x{m.shape[0]}, the image is {image_size[0]}x{image_size[1]}"
+                f"{where} is {m.shape[1]}x{m.shape[0]}, the image is {image_size[0]}x{image_size[1]}"
             )
         out[name] = torch.from_numpy(m.astype(np.float32))[None]
     return Observations(**out)

@@ -43,6 +43,7 @@ class EvalConfig:
     visible_threshold: float = 0.3
     device: str = "cpu"
     save_meshes: bool = True  # OUT/meshes/<sample>.npz for the report's overlays (~0.16 MB each with anny)
+    split_file: str | None = None  # a real test set's split file where the dataset has no default (InterCap)
 
     def __post_init__(self) -> None:
         if self.recipe not in ("paper", "release", "none"):

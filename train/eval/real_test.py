@@ -1,0 +1,170 @@
+"""A real dataset's official test split as evaluation samples: what BEHAVE's and InterCap's test sets share
+(docs/method.md §8).
+
+Each (frame, camera) of the split is an :class:`RealEntry`, the files it reads:
+
+* the **ground truth** is the dataset's fitted meshes (world frame), brought into the camera frame,
+  ``x_cam = R_wc x + t_wc``;
+* the **network input** is the crop of the union of the person mask and the un-occluded object mask (the GT
+  box, as the official protocol assumes it known), from the colour image;
+* the **observations** are StackFLOW's OpenPose JSON and EPro-PnP pickle, with the person mask and the visible
+  object mask: the dataset's own, or, where it ships none (InterCap), the un-occluded mask less the person;
+* the **visible ratio** is ``|visible object| / |un-occluded object|`` at full resolution, which for the
+  derived visible mask is InterCap's ``1 − |amodal ∩ person| / |amodal|``.
+
+A (frame, camera) without one of the files it needs is not evaluated and not silently dropped:
+:func:`real_test_set` lists it with the reason (``missing``), and the summary counts and lists it. The
+observation files are needed only for the terms that read them (none for ``recipe none``, none of those
+``without`` names).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from hoi.datasets.behave import HOIAnnotation
+from hoi.datasets.masks import full_resolution_mask, read_image, read_mask, unoccluded_mask, visible_ratio
+from hoi.templates import TemplateLibrary
+from train.data.crop import hoi_box
+from train.eval.observations import real_observations
+from train.eval.samples import OBSERVATION_FILES, EvalConfig, EvalSample, crop_input
+
+__all__ = ["RealEntry", "RealTestSet", "needed_files", "real_test_set"]
+
+
+@dataclass(frozen=True)
+class RealEntry:
+    """What one (frame, camera) of a real test split reads."""
+
+    ann: HOIAnnotation
+    person: Path  # person mask, full resolution
+    full: Path  # un-occluded (amodal) object mask
+    full_scale: float | None  # 1: stored at full resolution, 2: at half; None: read from the two masks
+    visible: Path | None  # the dataset's visible object mask; None: the un-occluded mask less the person
+    keypoints: Path | None  # OpenPose JSON (None: the term is not used)
+    correspondences: Path | None  # EPro-PnP pickle (None: the term is not used)
+    person_mesh: Path  # the fitted body mesh, world frame
+    object_mesh: Path  # the fitted object mesh, world frame
+
+
+@dataclass(frozen=True)
+class RealTestSet:
+    """The evaluable samples (id → what to read) and the ones that are not (id → why), in split order;
+    ``kind`` is the data kind (``behave``, ``intercap``)."""
+
+    kind: str
+    root: Path
+    entries: dict[str, RealEntry]
+    missing: dict[str, str]
+    templates: TemplateLibrary
+
+    def sample_ids(self, limit: int | None = None) -> list[str]:
+        ids = list(self.entries)
+        return ids if limit is None else ids[:limit]
+
+    def check(self, ids: list[str], cfg: EvalConfig) -> None:
+        """Nothing to refuse: a sample that lacks a file is in :attr:`missing`, not in the ids."""
+
+    def samples(self, object_names, cfg: EvalConfig, *, skip=frozenset(), ids=None) -> Iterator[EvalSample]:
+        """:class:`train.eval.samples.EvalSample` of ``ids`` (default :meth:`sample_ids` with ``cfg.limit``)."""
+        for sid in self.sample_ids(cfg.limit) if ids is None else ids:
+            if sid not in skip:
+                yield self.sample(sid, None, object_names, cfg)
+
+    def sample(self, sid: str, body, object_names, cfg: EvalConfig) -> EvalSample:
+        """One sample; ``body`` is unused (the ground truth is the fit meshes): the interface test sets share."""
+        e = self.entries[sid]
+        ann = e.ann
+        if ann.object_name not in object_names:
+            raise KeyError(
+                f"{self.root}: {sid}: object {ann.object_name!r} is not in the model's {list(object_names)}"
+            )
+        person, full = read_mask(e.person), read_mask(e.full)
+        scale = e.full_scale if e.full_scale is not None else person.shape[1] / full.shape[1]
+        amodal = full_resolution_mask(full, scale, person.shape, source=e.full)
+        visible = unoccluded_mask(amodal, person) if e.visible is None else read_mask(e.visible)
+        box = hoi_box(person, full, object_scale=scale)
+        inputs = crop_input(read_image(ann.image_path), box, ann.K, cfg)
+        inputs["object_label"] = torch.tensor(list(object_names).index(ann.object_name))
+        obs = real_observations(
+            ann.K, keypoints=e.keypoints, correspondences=e.correspondences, person_mask=e.person,
+            object_mask=visible if e.visible is None else e.visible, image_size=ann.image_size,
+            allow_no_person=True,
+        )  # fmt: skip
+        tpl = self.templates.get(ann.object_name)
+        gt_h, gt_hf = _camera_mesh(e.person_mesh, ann)
+        gt_o, gt_of = _camera_mesh(e.object_mesh, ann)
+        return EvalSample(
+            sample_id=sid, object_name=ann.object_name, inputs=inputs, observations=obs, gt_human=gt_h,
+            gt_object=gt_o, object_vertices=tpl.vertices, object_faces=tpl.faces,
+            visible_ratio=visible_ratio(visible, amodal), image_path=str(ann.image_path), gt_human_faces=gt_hf,
+            gt_object_faces=gt_of,
+        )  # fmt: skip
+
+
+Entry = Callable[[HOIAnnotation], tuple[RealEntry | None, str]]
+
+
+def real_test_set(kind: str, root: Path, annotations: Iterable[HOIAnnotation], entry: Entry) -> RealTestSet:
+    """The test set of ``annotations`` (in the order given), each made a :class:`RealEntry` by ``entry`` or
+    listed as missing with its reason. A split with no sample, or none with every file it needs, is an error
+    that names the first and why (before any output is written)."""
+    entries: dict[str, RealEntry] = {}
+    missing: dict[str, str] = {}
+    templates = TemplateLibrary(procedural_fallback=False)
+    for ann in annotations:
+        templates.add_mesh(ann.object_name, ann.object_template)
+        found, why = entry(ann)
+        if found is None:
+            missing[ann.img_id] = why
+        else:
+            entries[ann.img_id] = found
+    if not entries and not missing:
+        raise ValueError(f"{kind} root {root}: the test split has no frame with both fits")
+    if not entries:  # an evaluation of nothing: say why
+        sid, why = next(iter(missing.items()))
+        raise FileNotFoundError(
+            f"{kind} root {root}: none of the {len(missing)} test samples has every file it needs (first: "
+            f"{sid}: {why}); the README's {_README_SECTION.get(kind, kind)} section lists the layout"
+        )
+    return RealTestSet(kind, root, entries, missing, templates)
+
+
+_README_SECTION = {"behave": "BEHAVE", "intercap": "InterCap"}
+
+
+def needed_files(
+    ann: HOIAnnotation, cfg: EvalConfig, masks: dict[str, Path | None], meshes: dict[str, Path],
+    observations: dict[str, Path],
+) -> tuple[dict[str, Path | None], str]:  # fmt: skip
+    """(the observation file of each term, or None where the term is unused; the reason the sample cannot be
+    evaluated, empty when it can). ``masks``: found mask files (None: not found) by name; ``meshes``: the fit
+    meshes by name; ``observations``: the file each term would read."""
+    used = [] if cfg.recipe == "none" else [t for t in OBSERVATION_FILES if t not in cfg.without]
+    needed = {
+        "colour image": ann.image_path if ann.image_path is not None and ann.image_path.is_file() else None,
+        **masks,
+        **{name: (p if p is not None and p.is_file() else None) for name, p in meshes.items()},
+        **{f"{t} file": (p if p.is_file() else None) for t, p in observations.items() if t in used},
+    }
+    absent = [name for name, p in needed.items() if p is None]
+    use = {t: (observations[t] if t in used else None) for t in OBSERVATION_FILES}
+    return use, ("no " + ", no ".join(absent) if absent else "")
+
+
+def _camera_mesh(path: Path, ann: HOIAnnotation) -> tuple[np.ndarray, np.ndarray]:
+    """A fitted mesh (world frame) in the camera frame: vertices (V, 3) metres, faces (F, 3)."""
+    try:
+        mesh = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as err:  # trimesh raises several types for broken files
+        raise ValueError(f"{path}: cannot read mesh ({type(err).__name__}: {err})") from err
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != 3 or not np.isfinite(v).all() or len(mesh.faces) == 0:
+        raise ValueError(f"{path}: not a mesh of finite (V, 3) vertices with faces")
+    return v @ np.asarray(ann.R_wc).T + np.asarray(ann.t_wc), np.asarray(mesh.faces, dtype=np.int64)
