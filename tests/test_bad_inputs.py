@@ -1186,6 +1186,9 @@ CASES: dict[str, Case] = {
         "none of the 12 test samples has every file it needs (first: 01_01_0_1_00000: no person mask",
         data=lambda w, run: f"intercap:{_intercap(w, split={'train': [], 'test': ['01_01_0']})}",
     ),
+    "evaluate-keypoints-detect-on-suite": evaluate_case(
+        "--keypoints detect: for behave: and intercap: test sets", keypoints="detect"
+    ),
     "evaluate-split-file-for-behave": evaluate_case(
         "--split-file: behave: test sets have their own split",
         data=lambda w, run: f"behave:{w}",

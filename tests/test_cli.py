@@ -235,13 +235,13 @@ def test_evaluate_flags_reach_evaluate_main(monkeypatch, capsys):
     tasks.evaluate(
         invoke.Context(), "run/checkpoints/last.pt", "suite:test", limit="3", batch_size="16", silhouette=True,
         set_=["steps=5", "lr=0.1,w_offset=[1,2]"], executor="ray", address="auto", without=["keypoints"],
-        split_file="splits/intercap.json",
+        split_file="splits/intercap.json", keypoints="detect",
     )  # fmt: skip
     assert seen == dict(
         checkpoint=Path("run/checkpoints/last.pt"), data="suite:test", recipe="paper", silhouette=True,
         observations="auto", without=("keypoints",), limit=3, out=None, device="cpu", batch_size=16,
         executor="ray", address="auto", overrides=("steps=5", "lr=0.1", "w_offset=[1,2]"),
-        split_file=Path("splits/intercap.json"),
+        split_file=Path("splits/intercap.json"), keypoints="detect",
     )  # fmt: skip
     with pytest.raises(invoke.Exit, match="--without"):
         tasks.evaluate(invoke.Context(), "run/checkpoints/last.pt", "suite:test", without=["masks"])

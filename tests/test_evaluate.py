@@ -3,6 +3,7 @@ JSONL and its resume, the summary tables, the recipes end to end, loading a run'
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from dataclasses import replace
 
@@ -332,6 +333,55 @@ def test_intercap_test_split_reads_the_split_file_the_second_meshes_and_derives_
                             split_file=tmp_path / "split.json")  # fmt: skip
     assert summary["observations"] == "real" and summary["samples"] == 2 and summary["missing"]["count"] == 10
     assert (tmp_path / "none" / "report.html").is_file()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("mediapipe") is None, reason="mediapipe is not installed")
+def test_detected_keypoints_replace_the_openpose_files_and_match_openpose_on_a_real_photo(setup, tmp_path):
+    """`--keypoints detect` on a real test set: the offline detector runs on each image inside the GT box, so a
+    sample needs no OpenPose file (BEHAVE's second frame, evaluated without its absent EPro-PnP files, joins);
+    on a real BEHAVE photo put in place of one Kinect's image, the detected BODY_25 is within 15 px (median) of
+    the OpenPose output shipped with it. Refused for a suite: set."""
+    import shutil
+
+    from conftest import REFERENCE_DEMO
+    from dataset_fixtures import BEHAVE_FRAMES
+
+    from hoi.datasets.behave import BehaveDataset
+    from hoi.datasets.openpose import read_openpose
+    from train.eval.behave_test import behave_test_set
+
+    b = behave_setup(tmp_path)
+    root, model = b["root"], b["model"]
+    cfg = EvalConfig(recipe="paper", observations="real", keypoints="detect", without=("correspondences",),
+                     postopt=replace(postopt_config("paper"), stages=1, steps=2), crop_size=64,
+                     chamfer_samples=1500, batch_size=2)  # fmt: skip
+    test = behave_test_set(root, cfg)
+    assert len(test.entries) == 5 and len(test.missing) == 3  # no file is needed for keypoints now
+    assert all(e.keypoints is None for e in test.entries.values())
+    photo = REFERENCE_DEMO / "multi_objects" / "3_4_keyboard_typing_026_3.color.jpg"
+    if photo.is_file():
+        ds = BehaveDataset(root)
+        seq = next(iter(test.entries.values())).ann.sequence
+        frame_dir = ds.root / "sequences" / seq / BEHAVE_FRAMES[0]
+        shutil.copy(photo, frame_dir / "k1.color.jpg")
+        shutil.copy(
+            photo.with_name("3_4_keyboard_typing_026_3.person_mask.jpg"), frame_dir / "k1.person_mask.jpg"
+        )
+        sid = next(
+            k for k, e in test.entries.items() if e.ann.camera == 1 and e.ann.frame == BEHAVE_FRAMES[0]
+        )
+        kp = test.sample(sid, None, model.object_names, cfg).observations.keypoints[0].numpy()
+        reference = read_openpose(photo.with_name("3_4_keyboard_typing_026_3.color_keypoints.json"))
+        both = (kp[:, 2] > 0) & (reference[:, 2] > 0)
+        assert both.sum() >= 20  # all but the small toes, which the detector does not give
+        assert np.median(np.linalg.norm(kp[both, :2] - reference[both, :2], axis=1)) <= 15.0
+    summary = evaluate(model, test, cfg, out=tmp_path / "ev")
+    assert summary["samples"] == 5 and summary["keypoints"] == "detect"
+    from train.eval.results import format_summary
+
+    assert "(real observations, detected keypoints; without correspondences)" in format_summary(summary)
+    with pytest.raises(ValueError, match="keypoints detect: for behave: and intercap:"):
+        evaluate(setup["model"], setup["data"], replace(cfg, observations="real"), out=tmp_path / "s")
 
 
 def _input_key(inputs: dict, i: int | None = None) -> tuple:

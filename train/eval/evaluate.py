@@ -230,6 +230,8 @@ class SuiteTestSet:
         return [sample_id(key, view) for key, view in suite_sample_ids(self.dataset, limit)]
 
     def check(self, ids: list[str], cfg: EvalConfig) -> None:
+        if cfg.keypoints == "detect":
+            raise ValueError("eval.keypoints detect: for behave: and intercap: test sets, not suite: ones")
         check_observation_files(self.dataset, [_key_view(sid) for sid in ids], cfg)
 
     def sample(self, sid: str, body, object_names, cfg: EvalConfig) -> EvalSample:
@@ -320,6 +322,7 @@ def _finish(rows: list[dict], cfg: EvalConfig, pcfg, out: Path | None, missing: 
     summary["recipe"] = cfg.recipe
     summary["silhouette"] = bool(pcfg.silhouette) if pcfg is not None else False
     summary["observations"], summary["without"] = cfg.observations, list(cfg.without)
+    summary["keypoints"] = cfg.keypoints
     summary["postopt_terms"] = [t for t in TERMS if any(t in r.get("postopt_terms", ()) for r in rows)]
     if out is not None:
         atomic_write_json(out / SUMMARY_FILE, summary)
@@ -540,6 +543,9 @@ class EvaluateTask:
     # an observation to do without: keypoints | correspondences (with real observations, the files of the
     # others must be beside every view)
     without: tuple[ObservationTerm, ...] = ()
+    # real keypoints: files (OpenPose JSON) | detect (the offline detector of `invoke keypoints`, on each image
+    # inside the GT box; behave: and intercap: test sets)
+    keypoints: Literal["files", "detect"] = "files"
     limit: PositiveInt | None = None  # evaluate at most this many samples
     out: Path | None = None  # output folder (default RUN_DIR/eval/<recipe>[_sil])
     device: str = "cpu"  # cpu | cuda
@@ -570,6 +576,7 @@ def evaluate_main(
     executor: str = "local",
     address: str | None = None,
     split_file: str | Path | None = None,
+    keypoints: str = "files",
     progress: bool = True,
 ) -> dict:
     """``invoke evaluate``: load the checkpoint, evaluate on a suite dataset (``suite:PATH`` or PATH), write
@@ -584,6 +591,11 @@ def evaluate_main(
     if split_file is not None and kind != "intercap":
         raise ValueError(
             f"--split-file: {kind}: test sets have their own split; it names InterCap's split file"
+        )
+    if keypoints == "detect" and kind not in REAL_TEST_SETS:
+        raise ValueError(
+            f"--keypoints detect: for behave: and intercap: test sets; for a {kind}: set, run `invoke keypoints` "
+            "into its k<view>_keypoints.json files and evaluate with --observations real"
         )
     # a suite set simulates the observations from its rendered ground truth; real sets have files
     if observations == "auto":
@@ -603,7 +615,8 @@ def evaluate_main(
     cfg = EvalConfig(
         recipe=recipe, silhouette=silhouette, observations=observations, without=tuple(without), postopt=pcfg,
         limit=limit, crop_size=crop.size, crop_padding=crop.padding, release_normalisation=crop.release_normalisation,
-        device=device, batch_size=batch_size, split_file=None if split_file is None else str(Path(split_file).resolve()),
+        device=device, batch_size=batch_size, keypoints=keypoints,
+        split_file=None if split_file is None else str(Path(split_file).resolve()),
     )  # fmt: skip
     if out is None:
         out = checkpoint.parent.parent / "eval" / (recipe + ("_sil" if silhouette else ""))

@@ -137,7 +137,7 @@ def _t(a) -> Tensor:
 def real_observations(
     K: np.ndarray,
     *,
-    keypoints: str | Path | None = None,
+    keypoints: str | Path | np.ndarray | None = None,
     correspondences: str | Path | None = None,
     person_mask: str | Path | np.ndarray | None = None,
     object_mask: str | Path | np.ndarray | None = None,
@@ -149,8 +149,9 @@ def real_observations(
 
     Args:
         K: (3, 3) full-resolution intrinsics.
-        keypoints: OpenPose 1.3 JSON (``people[0].pose_keypoints_2d``). A file with no people is an error
-            (it usually means the wrong file) unless ``allow_no_person`` (then zeros: no keypoint term).
+        keypoints: OpenPose 1.3 JSON (``people[0].pose_keypoints_2d``), or BODY_25 (25, 3) ``(x, y,
+            confidence)`` pixels as a detector gives them. A file with no people is an error (it usually means
+            the wrong file) unless ``allow_no_person`` (then zeros: no keypoint term).
         correspondences: an EPro-PnP pickle ``{x3d, x2d, w2d}``, read through the allowlist unpickler
             (anything but plain arrays and dicts is refused, naming the file).
         person_mask, object_mask: 8-bit mask files (> 127 = foreground), or (H, W) bool arrays (a mask derived
@@ -173,7 +174,12 @@ def real_observations(
         raise ValueError(
             f"K: the focal lengths must be > 0 and every entry finite, got {np.asarray(K).tolist()}"
         )
-    if keypoints is not None:
+    if isinstance(keypoints, np.ndarray):
+        kp = np.asarray(keypoints, dtype=np.float64)
+        if kp.shape != (25, 3) or not np.isfinite(kp).all():
+            raise ValueError(f"keypoints: expected finite BODY_25 (25, 3), got {kp.shape}")
+        out["keypoints"] = _t(kp)[None]
+    elif keypoints is not None:
         path = input_file(keypoints, "keypoints:")
         kp = read_openpose(path)
         if not allow_no_person and not (kp[:, 2] > 0).any():

@@ -21,7 +21,7 @@ observation files are needed only for the terms that read them (none for ``recip
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +32,9 @@ from hoi.datasets.behave import HOIAnnotation
 from hoi.datasets.masks import full_resolution_mask, read_image, read_mask, unoccluded_mask, visible_ratio
 from hoi.templates import TemplateLibrary
 from train.data.crop import hoi_box
+from train.eval.keypoints import Body25Detector
 from train.eval.observations import real_observations
-from train.eval.samples import OBSERVATION_FILES, EvalConfig, EvalSample, crop_input
+from train.eval.samples import OBSERVATION_FILES, EvalConfig, EvalSample, crop_input, file_terms, used_terms
 
 __all__ = ["RealEntry", "RealTestSet", "needed_files", "real_test_set"]
 
@@ -63,6 +64,8 @@ class RealTestSet:
     entries: dict[str, RealEntry]
     missing: dict[str, str]
     templates: TemplateLibrary
+    # the keypoint detector of ``keypoints: detect``, started on first use (its start costs more than an image)
+    _detector: dict = field(default_factory=dict, repr=False, compare=False)
 
     def sample_ids(self, limit: int | None = None) -> list[str]:
         ids = list(self.entries)
@@ -90,10 +93,14 @@ class RealTestSet:
         amodal = full_resolution_mask(full, scale, person.shape, source=e.full)
         visible = unoccluded_mask(amodal, person) if e.visible is None else read_mask(e.visible)
         box = hoi_box(person, full, object_scale=scale)
-        inputs = crop_input(read_image(ann.image_path), box, ann.K, cfg)
+        image = read_image(ann.image_path)
+        inputs = crop_input(image, box, ann.K, cfg)
         inputs["object_label"] = torch.tensor(list(object_names).index(ann.object_name))
+        keypoints = e.keypoints
+        if cfg.keypoints == "detect" and "keypoints" in used_terms(cfg):  # inside the GT box, as OpenPose ran
+            keypoints = self.detector(image[:, :, ::-1], box=box)
         obs = real_observations(
-            ann.K, keypoints=e.keypoints, correspondences=e.correspondences, person_mask=e.person,
+            ann.K, keypoints=keypoints, correspondences=e.correspondences, person_mask=e.person,
             object_mask=visible if e.visible is None else e.visible, image_size=ann.image_size,
             allow_no_person=True,
         )  # fmt: skip
@@ -106,6 +113,12 @@ class RealTestSet:
             visible_ratio=visible_ratio(visible, amodal), image_path=str(ann.image_path), gt_human_faces=gt_hf,
             gt_object_faces=gt_of,
         )  # fmt: skip
+
+    def detector(self, image_bgr: np.ndarray, *, box) -> np.ndarray:
+        """BODY_25 (25, 3) of the offline detector (:class:`train.eval.keypoints.Body25Detector`) in ``box``."""
+        if "pose" not in self._detector:
+            self._detector["pose"] = Body25Detector()
+        return self._detector["pose"](np.ascontiguousarray(image_bgr), box=box)
 
 
 Entry = Callable[[HOIAnnotation], tuple[RealEntry | None, str]]
@@ -146,7 +159,7 @@ def needed_files(
     """(the observation file of each term, or None where the term is unused; the reason the sample cannot be
     evaluated, empty when it can). ``masks``: found mask files (None: not found) by name; ``meshes``: the fit
     meshes by name; ``observations``: the file each term would read."""
-    used = [] if cfg.recipe == "none" else [t for t in OBSERVATION_FILES if t not in cfg.without]
+    used = file_terms(cfg)
     needed = {
         "colour image": ann.image_path if ann.image_path is not None and ann.image_path.is_file() else None,
         **masks,

@@ -152,4 +152,5 @@ def _terms_line(summary: dict) -> str:
     ran = ", ".join(summary["postopt_terms"]) or "none"
     without = summary.get("without") or []
     left = f"; without {', '.join(without)}" if without else ""
-    return f"post-optimisation terms: {ran} ({summary.get('observations', '?')} observations{left})"
+    detected = ", detected keypoints" if summary.get("keypoints") == "detect" else ""
+    return f"post-optimisation terms: {ran} ({summary.get('observations', '?')} observations{detected}{left})"

@@ -13,7 +13,15 @@ from train.data.crop import box_center_size, crop_affine, normalise, warp_image
 from train.eval.observations import Observations, SimulationConfig
 from train.eval.postopt import PostOptConfig
 
-__all__ = ["OBSERVATION_FILES", "EvalConfig", "EvalSample", "ObservationTerm", "crop_input"]
+__all__ = [
+    "OBSERVATION_FILES",
+    "EvalConfig",
+    "EvalSample",
+    "ObservationTerm",
+    "crop_input",
+    "file_terms",
+    "used_terms",
+]
 
 # The real observation files beside each view of a suite dataset, by the term they feed.
 ObservationTerm = Literal["keypoints", "correspondences"]
@@ -31,6 +39,7 @@ class EvalConfig:
     silhouette: bool = False
     observations: Literal["simulated", "real"] = "simulated"
     without: tuple[ObservationTerm, ...] = ()  # observations not used (simulated or real)
+    keypoints: Literal["files", "detect"] = "files"  # real keypoints: OpenPose files, or the offline detector
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     postopt: PostOptConfig | None = None
     batch_size: int = 8
@@ -50,6 +59,8 @@ class EvalConfig:
             raise ValueError(f"eval.recipe must be paper, release or none, got {self.recipe!r}")
         if self.observations not in ("simulated", "real"):
             raise ValueError(f"eval.observations must be simulated or real, got {self.observations!r}")
+        if self.keypoints not in ("files", "detect"):
+            raise ValueError(f"eval.keypoints must be files or detect, got {self.keypoints!r}")
         unknown = sorted(set(self.without) - set(OBSERVATION_FILES))
         if unknown:
             raise ValueError(f"eval.without: unknown {unknown}; choose from {list(OBSERVATION_FILES)}")
@@ -74,6 +85,16 @@ class EvalSample:
     image_path: str | None = None  # the full input image (the report draws overlays on it)
     gt_human_faces: np.ndarray | None = None  # the GT meshes' own faces where they differ (None: the model's)
     gt_object_faces: np.ndarray | None = None
+
+
+def used_terms(cfg: EvalConfig) -> list[str]:
+    """The observation terms the evaluation fits (none in the network mode, none ``cfg.without`` names)."""
+    return [] if cfg.recipe == "none" else [t for t in OBSERVATION_FILES if t not in cfg.without]
+
+
+def file_terms(cfg: EvalConfig) -> list[str]:
+    """The used terms whose observations are read from files (keypoints not, when they are detected)."""
+    return [t for t in used_terms(cfg) if not (t == "keypoints" and cfg.keypoints == "detect")]
 
 
 def crop_input(image: np.ndarray, box, K: np.ndarray, cfg: EvalConfig) -> dict:
