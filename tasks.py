@@ -21,6 +21,7 @@ from hoi.instance import default_gender
 from hoi.latent_build import LatentTaskConfig, latent_from_dataset, save_latent
 from render.config import RenderConfig
 from render.pipeline import render_dataset
+from render.prepare import PrepareTask, format_prepare, prepare
 from render.run_folder import MergeTask, merge_manifests
 from render.webdataset_io import ConvertTask
 from render.webdataset_io import convert as convert_dataset
@@ -112,6 +113,12 @@ def render(c, cfg: RenderConfig):
     take --set, e.g. --set cameras.fill=[0.5,0.7] --set appearance.bald_prob=0.
     """
     _print_summary("render", render_dataset(cfg))
+
+
+@config_task(option_flags(PrepareTask), name="prepare")
+def prepare_task(c, opts: PrepareTask):
+    """Render the amodal object masks and coordinate maps StackFLOW derives for real BEHAVE / InterCap frames."""
+    print(format_prepare(prepare(opts)))
 
 
 @config_task(option_flags(MergeTask))

@@ -329,6 +329,62 @@ def case_rounds(folder: str, quick, threads: int = 1) -> dict:
     return res
 
 
+def case_prepare_per_frame(folder: str, views: int, repeats: int = 3) -> dict:
+    """Seconds per (frame, camera) of ``invoke prepare`` (:func:`render.prepare.render_view` and its two files)
+    at BEHAVE's half resolution, 1024 × 768, against one bare pyrender segmentation pass of the same object
+    (the unit of work), interleaved view by view, wall time (the GL rasteriser runs its own threads), best of
+    ``repeats``. The object: a 1,280-face sphere-like template, 2.5 m away, turned a little per view."""
+    from types import SimpleNamespace
+
+    import pyrender
+    import trimesh
+
+    from render.prepare import PreparedView, render_view, write_view
+    from render.raster import RasterRenderer
+
+    tpl = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    tpl.vertices[:, 1] *= 1.6  # not a sphere: the coordinates change with the turn
+    K = np.array([[979.8, 0.0, 1018.9], [0.0, 979.8, 779.5], [0.0, 0.0, 1.0]])
+    anns = []
+    for i in range(views):
+        R = trimesh.transformations.rotation_matrix(0.2 * i, [0.3, 1.0, 0.1])[:3, :3]
+        t = np.array([0.1 * np.sin(i), 0.05, 2.5])
+        anns.append(SimpleNamespace(K=K, image_size=(2048, 1536), object_in_camera=lambda R=R, t=t: (R, t)))
+    ours, raw = [], []
+    with RasterRenderer(width=1024, height=768, shadows=False) as renderer:
+        gl = renderer._gl  # the same GL context (as bench.cases_raster's raw passes use it)
+        for rep in range(repeats):
+            for i, ann in enumerate(anns):
+                t0 = time.perf_counter()
+                mask, record = render_view(renderer, ann, tpl)
+                view = PreparedView(
+                    ann, Path(folder, f"{rep}_{i}.jpg"), Path(folder, f"{rep}_{i}.pkl"), None, None
+                )
+                write_view(view, mask, record)
+                ours.append((rep, time.perf_counter() - t0))
+                R, t = ann.object_in_camera()
+                scene = pyrender.Scene(bg_color=(0, 0, 0, 0))
+                node = scene.add(
+                    pyrender.Mesh.from_trimesh(trimesh.Trimesh(tpl.vertices @ R.T + t, tpl.faces))
+                )
+                cam = pyrender.IntrinsicsCamera(
+                    fx=K[0, 0] / 2, fy=K[1, 1] / 2, cx=K[0, 2] / 2, cy=K[1, 2] / 2
+                )
+                scene.add(cam, pose=np.diag([1.0, -1.0, -1.0, 1.0]))
+                t0 = time.perf_counter()
+                gl.render(scene, flags=pyrender.RenderFlags.SEG, seg_node_map={node: (0, 255, 0)})
+                raw.append((rep, time.perf_counter() - t0))
+    best = lambda rows: min(sum(s for r, s in rows if r == rep) for rep in range(repeats)) / views  # noqa: E731
+    ours_s, raw_s = best(ours), best(raw)
+    return {
+        "ours_s": ours_s,
+        "s_per_view": ours_s,
+        "raw_pass_s": raw_s,
+        "raw_passes": ours_s / raw_s,
+        "views": views,
+    }
+
+
 def run_evaluate(quick: bool = False, mode: str | None = None) -> dict:
     """All evaluate cases; returns {case: entry} in the core suite's shape. ``mode`` (quick, medium, full)
     overrides ``quick``."""
@@ -339,6 +395,7 @@ def run_evaluate(quick: bool = False, mode: str | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench-evaluate-") as tmp:
         prep = run_isolated("bench.evaluate:case_prepare", tmp, mode)
         r = run_isolated("bench.evaluate:case_rounds", tmp, mode)
+        views = run_isolated("bench.evaluate:case_prepare_per_frame", tmp, 8 if mode == "quick" else 48)
     load_after = machine_load()
     floor, b32, b32_f32, b1, dense, sil = (r[k] for k in ("floor", "b32", "b32_f32", "b1", "dense", "sil"))
     from train.eval.postopt import PostOptConfig, flow_grad_dtype
@@ -371,6 +428,10 @@ def run_evaluate(quick: bool = False, mode: str | None = None) -> dict:
             **sil, "ours_s": sil["s_per_image"], "sil_ratio": sil["s_per_image"] / ours,
             "sil_ratio_wall": sil["wall_s_per_image"] / ours_w,
             "silhouette_res": z["sil_res"], "silhouette_steps": z["sil_steps"],
+        },
+        "prepare_per_frame": {
+            **views, "note": "invoke prepare, one (frame, camera) at 1024 × 768 with its two files, against one "
+            "bare segmentation pass (raw_passes: goal ≤ 2); wall time, best of 3 interleaved",
         },
     }  # fmt: skip
 

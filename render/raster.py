@@ -52,7 +52,7 @@ import torch
 import trimesh
 
 from hoi.procrustes import apply_rigid, kabsch
-from render.scene import FLOOR_DROP, Camera, Light, MeshLayer, RenderOutput, Scene
+from render.scene import FLOOR_DROP, Camera, Light, MeshLayer, RenderOutput, Scene, check_camera, check_layer
 
 __all__ = ["RasterRenderer"]
 
@@ -370,7 +370,7 @@ class RasterRenderer:
         object_mask_full = seg_o[..., 1] > 127
 
         depth = np.where(person_mask | object_mask, depth, 0.0).astype(np.float32)
-        coords = self._object_coords(scene, depth, object_mask)
+        coords = self._object_coords(scene.camera, scene.object, depth, object_mask)
         return RenderOutput(
             color=color,
             person_mask=person_mask,
@@ -380,6 +380,43 @@ class RasterRenderer:
             object_coords=coords,
             extras={"object_depth_full": np.where(object_mask_full, depth_o, 0.0).astype(np.float32)},
         )
+
+    def render_amodal(self, camera: Camera, obj: MeshLayer) -> tuple[np.ndarray, np.ndarray]:
+        """The object alone, in one segmentation pass: its un-occluded mask (H, W) bool and the centred-template
+        coordinates (H, W, 3) float32 of the surface the camera sees (0 off the object), as StackFLOW's
+        preprocessing renders them for real frames. ``obj`` needs ``template_vertices``."""
+        if self._gl is None:
+            raise RuntimeError("RasterRenderer.render_amodal called after close()")
+        check_camera(camera)
+        check_layer(obj, "object")
+        if obj.template_vertices is None:
+            raise ValueError(
+                "render_amodal: the object layer needs template_vertices (they give the coordinates)"
+            )
+        if (camera.width, camera.height) != (self.width, self.height):
+            raise ValueError(
+                f"render_amodal: the camera is {camera.width}×{camera.height}, this renderer "
+                f"{self.width}×{self.height}"
+            )
+        gl_scene = pyrender.Scene(ambient_light=np.zeros(3), bg_color=(0, 0, 0, 0))
+        node = _add(gl_scene, mesh=self._cached("object", obj, lambda: _layer_mesh(obj)))
+        z = camera.to_camera(np.asarray(obj.vertices, dtype=np.float64))[:, 2]
+        z_front = z[z > 1e-6]
+        near = float(np.clip(0.5 * z_front.min(), 1e-3, 1.0)) if z_front.size else 0.05
+        far = float(max(1.5 * z.max(), near * 10.0) + 1.0)
+        K = np.asarray(camera.K, dtype=np.float64)
+        _add(
+            gl_scene,
+            camera=pyrender.IntrinsicsCamera(
+                fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5, znear=near, zfar=far
+            ),
+            matrix=_camera_pose(camera),
+        )
+        seg, depth = self._gl.render(
+            gl_scene, flags=pyrender.RenderFlags.SEG, seg_node_map={node: _OBJECT_SEG}
+        )
+        mask = seg[..., 1] > 127
+        return mask, self._object_coords(camera, obj, np.where(mask, depth, 0.0), mask)
 
     def _build(self, scene: Scene):
         """pyrender scene with person, object, floor and lights; near/far fitted to what the camera sees."""
@@ -439,17 +476,18 @@ class RasterRenderer:
         self._meshes[slot] = (key, value)
         return value
 
-    def _object_coords(self, scene: Scene, depth: np.ndarray, object_mask: np.ndarray) -> np.ndarray:
+    def _object_coords(
+        self, camera: Camera, layer: MeshLayer, depth: np.ndarray, object_mask: np.ndarray
+    ) -> np.ndarray:
         coords = np.zeros((self.height, self.width, 3), dtype=np.float32)
-        layer = scene.object
         if layer.template_vertices is None or not object_mask.any():
             return coords
         # world ← template; fitted once per object layer (the views of one instance share it)
         R, t = self._cached("object_pose", layer, lambda: _object_pose(layer))
         rows, cols = np.nonzero(object_mask)
         z = depth[rows, cols].astype(np.float64)
-        K = np.asarray(scene.camera.K, dtype=np.float64)
+        K = np.asarray(camera.K, dtype=np.float64)
         x_cam = np.stack([(cols - K[0, 2]) / K[0, 0] * z, (rows - K[1, 2]) / K[1, 1] * z, z], axis=1)
-        world = (x_cam - scene.camera.t_wc) @ scene.camera.R_wc  # R_wcᵀ (x − t), row-vector form
+        world = (x_cam - camera.t_wc) @ camera.R_wc  # R_wcᵀ (x − t), row-vector form
         coords[rows, cols] = (world - t) @ R  # Rᵀ (x − t)
         return coords

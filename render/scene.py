@@ -34,6 +34,8 @@ __all__ = [
     "RenderOutput",
     "Renderer",
     "Scene",
+    "check_camera",
+    "check_layer",
     "look_at",
 ]
 
@@ -138,9 +140,9 @@ class Scene:
 
     def validate(self) -> Scene:
         """Check everything a renderer relies on; raise ValueError naming the field. Returns ``self``."""
-        _check_camera(self.camera)
-        _check_layer(self.person, "person")
-        _check_layer(self.object, "object")
+        check_camera(self.camera)
+        check_layer(self.person, "person")
+        check_layer(self.object, "object")
         if self.object.template_vertices is None:
             raise ValueError("Scene.object.template_vertices: required (it feeds object_coords), got None")
         for i, light in enumerate(self.lights):
@@ -159,7 +161,8 @@ class Scene:
         return self
 
 
-def _check_camera(cam: Camera) -> None:
+def check_camera(cam: Camera) -> None:
+    """Raise ValueError naming the field of a camera a renderer cannot use."""
     if not isinstance(cam, Camera):
         raise ValueError(f"Scene.camera: expected a Camera, got {type(cam).__name__}")
     for name, shape in (("K", (3, 3)), ("R_wc", (3, 3)), ("t_wc", (3,))):
@@ -175,7 +178,8 @@ def _check_camera(cam: Camera) -> None:
         raise ValueError(f"Scene.camera.K: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
 
 
-def _check_layer(layer: MeshLayer, slot: str) -> None:
+def check_layer(layer: MeshLayer, slot: str) -> None:
+    """Raise ValueError naming the field of a mesh layer a renderer cannot use (``slot``: person or object)."""
     where = f"Scene.{slot}"
     if layer.role != slot:
         raise ValueError(f"{where}.role: expected {slot!r}, got {layer.role!r}")

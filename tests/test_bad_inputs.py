@@ -1186,6 +1186,21 @@ CASES: dict[str, Case] = {
         "none of the 12 test samples has every file it needs (first: 01_01_0_1_00000: no person mask",
         data=lambda w, run: f"intercap:{_intercap(w, split={'train': [], 'test': ['01_01_0']})}",
     ),
+    "prepare-data-suite": Case(
+        lambda w: (_task(tasks.prepare_task, data=f"suite:{w}"), "prepare reads behave:ROOT or intercap:ROOT")
+    ),
+    "prepare-shard-out-of-range": Case(
+        lambda w: (_task(tasks.prepare_task, data=f"behave:{w}", shard="2/2"), "--shard")
+    ),
+    "prepare-intercap-no-split-file": Case(
+        lambda w: (_task(tasks.prepare_task, data=f"intercap:{_intercap(w)}"), "intercap_split.json")
+    ),
+    "prepare-behave-empty-split": Case(
+        lambda w: (
+            _task(tasks.prepare_task, data=f"behave:{write_behave_fixture(w / 'B')}"),
+            "the train split has no frame to prepare",
+        )
+    ),
     "evaluate-keypoints-detect-on-suite": evaluate_case(
         "--keypoints detect: for behave: and intercap: test sets", keypoints="detect"
     ),

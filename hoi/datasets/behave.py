@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import re
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -782,14 +782,18 @@ class BehaveDataset:
         on_missing: Literal["raise", "skip"] = "raise",
         smplh_fit: str = "fit02",
         object_fit: str = "fit01",
+        sequences: Sequence[str] | None = None,
     ) -> Iterator[HOIAnnotation]:
         """Yield one :class:`HOIAnnotation` per frame that has both fits, for Kinect ``camera``.
 
-        ``split=None`` walks every sequence on disk; otherwise the names of ``split.json``, in file order.
+        ``split=None`` walks every sequence on disk; otherwise the names of ``split.json``, in file order;
+        ``sequences`` names the sequences itself (``split`` is then ignored).
         A listed sequence missing on disk raises FileNotFoundError (``on_missing="raise"``) or is skipped.
         Sequences whose ``kinects`` do not include ``camera`` are skipped; so are frames without a fit.
         """
-        if split is None:
+        if sequences is not None:
+            names = list(sequences)
+        elif split is None:
             names = self.sequences()
         elif split in ("train", "test"):
             names = self.split()[split]

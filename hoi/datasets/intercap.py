@@ -19,6 +19,7 @@ Sequence ids are ``<sub>_<obj>_<n>`` (``01_01_0``), frames are 5-digit (``00000`
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -41,6 +42,7 @@ __all__ = [
     "SMPLXFit",
     "intercap_calibration_set",
     "intercap_image_id",
+    "intercap_split_sequences",
     "parse_intercap_image_id",
     "parse_intercap_sequence",
     "read_intercap_camera",
@@ -252,6 +254,11 @@ class InterCapDataset:
         return Path(
             self.root, "object_coor_maps", *parts, f"Frames_Cam{camera}", "obj_full_mask", f"{frame}.jpg"
         )
+
+    def coor_map_path(self, sequence: str, camera: int, frame: str) -> Path:
+        """StackFLOW's half-resolution object-coordinate map ``object_coor_maps/…/obj_coor/<frame>.pkl``."""
+        parts = self._seq_parts(sequence)
+        return Path(self.root, "object_coor_maps", *parts, f"Frames_Cam{camera}", "obj_coor", f"{frame}.pkl")
 
     def openpose_path(self, sequence: str, camera: int, frame: str) -> Path:
         parts = self._seq_parts(sequence)
@@ -490,3 +497,23 @@ class InterCapDataset:
                     expression=fit["expression"],
                     source=str(res_dir),
                 )
+
+
+def intercap_split_sequences(
+    spec, path: Path, split: str, split_file=None, *, setting: str = "data.intercap_split"
+) -> tuple[Path, list[str]]:
+    """(the split file, the sequences of ``split`` it lists): StackFLOW's ``intercap_split.json``, by default
+    at the root; ``setting`` is the option that names another file (said when there is none)."""
+    split_path = Path(split_file) if split_file is not None else path / "intercap_split.json"
+    if not split_path.is_file():
+        raise FileNotFoundError(
+            f"data source {spec!r}: no InterCap split file {split_path}; the official split cannot be "
+            f"re-derived (docs/datasets.md §2.6): put StackFLOW's intercap_split.json there or set {setting}"
+        )
+    try:
+        sequences = json.loads(split_path.read_text())[split]
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"{split_path}: expected {{'train': [...], 'test': [...]}} ({err})") from err
+    if not isinstance(sequences, list) or not all(isinstance(q, str) for q in sequences):
+        raise ValueError(f"{split_path}: field {split!r} must be a list of sequence ids such as '01_01_0'")
+    return split_path, sequences

@@ -31,7 +31,6 @@ that names the source, its count before filtering and the setting to change.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Literal
 
@@ -41,7 +40,7 @@ import torch
 from hoi.body.refit import cached_refit
 from hoi.body.smplx_body import SMPLXBody, resolve_model_file
 from hoi.datasets.behave import BehaveDataset
-from hoi.datasets.intercap import InterCapDataset
+from hoi.datasets.intercap import InterCapDataset, intercap_split_sequences
 from hoi.datasets.masks import find_mask, full_resolution_mask, read_mask, unoccluded_mask, visible_ratio
 from hoi.datasets.suite import OfficialAugDataset, SuiteDataset
 from hoi.instance import HOIInstance, instance_from_annotation
@@ -57,7 +56,6 @@ __all__ = [
     "Sample",
     "Source",
     "frame_instances",
-    "intercap_split_sequences",
     "load_source",
     "parse_source",
     "suite_split",
@@ -406,26 +404,6 @@ def _female_smplh(spec, body, count: int):
             f"SMPLH_FEMALE.npz next to {model_file}, {switch}"
         ) from err
     return SMPLXBody("smplh", path, gender="female", dtype=torch.float64).to(body.device)
-
-
-def intercap_split_sequences(
-    spec, path: Path, split: str, split_file=None, *, setting: str = "data.intercap_split"
-) -> tuple[Path, list[str]]:
-    """(the split file, the sequences of ``split`` it lists): StackFLOW's ``intercap_split.json``, by default
-    at the root; ``setting`` is the option that names another file (said when there is none)."""
-    split_path = Path(split_file) if split_file is not None else path / "intercap_split.json"
-    if not split_path.is_file():
-        raise FileNotFoundError(
-            f"data source {spec!r}: no InterCap split file {split_path}; the official split cannot be "
-            f"re-derived (docs/datasets.md §2.6): put StackFLOW's intercap_split.json there or set {setting}"
-        )
-    try:
-        sequences = json.loads(split_path.read_text())[split]
-    except (json.JSONDecodeError, KeyError, TypeError) as err:
-        raise ValueError(f"{split_path}: expected {{'train': [...], 'test': [...]}} ({err})") from err
-    if not isinstance(sequences, list) or not all(isinstance(q, str) for q in sequences):
-        raise ValueError(f"{split_path}: field {split!r} must be a list of sequence ids such as '01_01_0'")
-    return split_path, sequences
 
 
 def _intercap(spec, path, role, split, body, split_file):

@@ -24,9 +24,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from hoi.datasets.behave import HOIAnnotation
-from hoi.datasets.intercap import InterCapDataset
+from hoi.datasets.intercap import InterCapDataset, intercap_split_sequences
 from hoi.datasets.masks import find_mask
-from train.data.sources import intercap_split_sequences
 from train.eval.real_test import RealEntry, RealTestSet, needed_files, real_test_set
 from train.eval.samples import EvalConfig
 
