@@ -38,13 +38,17 @@ from hoi.datasets.intercap import InterCapDataset, intercap_split_sequences
 from hoi.datasets.masks import find_mask, full_resolution_mask, read_mask, unoccluded_mask, visible_ratio
 from hoi.io.atomic import atomic_write_bytes, atomic_write_json
 from hoi.io.paths import input_folder
+from hoi.jobs.failures import InstanceFailures
+from hoi.jobs.ray_pool import PoolActor, map_on_actors
 from hoi.objects import load_object_mesh
 from render.raster import RasterRenderer
 from render.scene import Camera, MeshLayer
 
 __all__ = [
+    "PrepareActor",
     "PrepareTask",
     "PreparedView",
+    "ViewPreparer",
     "format_prepare",
     "half_resolution_camera",
     "prepare",
@@ -67,6 +71,10 @@ class PrepareTask:
     shard: Annotated[tuple[NonNegativeInt, PositiveInt], Check(lambda s: s[0] < s[1], "I < N")] = (0, 1)
     intercap_split: Path | None = None  # InterCap's split file (default ROOT/intercap_split.json)
     limit: PositiveInt | None = None  # prepare at most this many views of the shard (a quick look)
+    # local (this process) | ray (views on Ray actors; the root must be a path every node reaches)
+    executor: Literal["local", "ray"] = "local"
+    # with --executor ray: none starts a local cluster; auto joins this node's; or HOST:PORT
+    address: str | None = None
 
 
 @dataclass(frozen=True)
@@ -166,45 +174,96 @@ def _intercap_views(ds: InterCapDataset, split: str, split_file) -> tuple[list[P
     return views, missing
 
 
+class ViewPreparer:
+    """Renders and writes views: one rasteriser per image size and each template loaded once, for the life of
+    a process (the local loop's, or a Ray actor's)."""
+
+    def __init__(self) -> None:
+        self.renderers: dict[tuple[int, int], RasterRenderer] = {}
+        self.templates: dict[Path, object] = {}
+
+    def view(self, view: PreparedView) -> None:
+        """Render ``view`` and write its two files."""
+        ann = view.ann
+        if ann.object_template not in self.templates:
+            self.templates[ann.object_template] = load_object_mesh(ann.object_template)
+        cam = half_resolution_camera(ann)
+        if (cam.width, cam.height) not in self.renderers:
+            self.renderers[cam.width, cam.height] = RasterRenderer(
+                width=cam.width, height=cam.height, shadows=False
+            )
+        mask, record = render_view(
+            self.renderers[cam.width, cam.height], ann, self.templates[ann.object_template]
+        )
+        write_view(view, mask, record)
+
+    def close(self) -> None:
+        for renderer in self.renderers.values():
+            renderer.close()
+        self.renderers = {}
+
+
+class PrepareActor(PoolActor):
+    """One :class:`ViewPreparer` per Ray actor process (the name ``ps`` and ``ray status`` show)."""
+
+    def __init__(self):
+        super().__init__(ViewPreparer)
+
+
 def prepare(task: PrepareTask, *, progress: bool = True) -> dict:
-    """Render and write the views of ``task``'s shard that are not there yet; returns (and writes) the summary."""
+    """Render and write the views of ``task``'s shard that are not there yet, here or on Ray actors (each
+    writes its views' files into the root, which every node must reach); returns and writes the summary."""
     kind, sep, rest = task.data.partition(":")
     if not sep or kind not in KINDS:
         raise ValueError(f"--data {task.data}: prepare reads behave:ROOT or intercap:ROOT")
-    root = input_folder(rest, "--data")
+    root = input_folder(rest, "--data").resolve()
     views, missing = prepare_views(kind, root, task.split, task.intercap_split)
     if not views and not missing:
         raise ValueError(f"--data {task.data}: the {task.split} split has no frame to prepare")
     index, count = task.shard
     mine = views[index::count][: task.limit]
     todo = [v for v in mine if not (v.mask.is_file() and v.coor.is_file())]
-    start, templates, ratios = time.perf_counter(), {}, {}
-    renderers: dict[tuple[int, int], RasterRenderer] = {}
-    try:
-        for view in tqdm(todo, unit="view", disable=not progress, desc=f"prepare {kind} {task.split}"):
-            ann = view.ann
-            if ann.object_template not in templates:
-                templates[ann.object_template] = load_object_mesh(ann.object_template)
-            cam = half_resolution_camera(ann)
-            size = (cam.width, cam.height)
-            if size not in renderers:
-                renderers[size] = RasterRenderer(width=cam.width, height=cam.height, shadows=False)
-            mask, record = render_view(renderers[size], ann, templates[ann.object_template])
-            write_view(view, mask, record)
-    finally:
-        for r in renderers.values():
-            r.close()
-    for view in mine:
-        ratios[view.ann.img_id] = _visible_ratio(view)
+    start = time.perf_counter()
+    if task.executor == "ray":
+        failed = _prepare_on_ray(todo, task.address, progress)
+    else:
+        failed = _prepare_here(todo, f"prepare {kind} {task.split}", progress)
+    ratios = {v.ann.img_id: _visible_ratio(v) for v in mine if v.ann.img_id not in failed}
     shard = "" if count == 1 else f"_shard{index}of{count}"
     summary = {
         "data": f"{kind}:{root}", "split": task.split, "shard": [index, count], "views": len(mine),
-        "rendered": len(todo), "already_there": len(mine) - len(todo), "seconds": time.perf_counter() - start,
-        "missing": {"count": len(missing), "views": missing}, "visible_ratio": ratios,
+        "rendered": len(todo) - len(failed), "already_there": len(mine) - len(todo),
+        "seconds": time.perf_counter() - start, "missing": {"count": len(missing), "views": missing},
+        "visible_ratio": ratios,
     }  # fmt: skip
+    if failed:
+        summary["failed"] = failed
     (root / "object_coor_maps").mkdir(exist_ok=True)
     atomic_write_json(root / "object_coor_maps" / SUMMARY.format(split=task.split, shard=shard), summary)
+    if failed:
+        raise InstanceFailures(failed, summary, unit="view", done="prepared")
     return summary
+
+
+def _prepare_here(todo: list[PreparedView], label: str, progress: bool) -> dict[str, str]:
+    preparer = ViewPreparer()
+    try:
+        for view in tqdm(todo, unit="view", disable=not progress, desc=label):
+            preparer.view(view)
+    finally:
+        preparer.close()
+    return {}
+
+
+def _prepare_on_ray(todo: list[PreparedView], address: str | None, progress: bool) -> dict[str, str]:
+    """The views on Ray actors, one call each; the failed ones by image id with their errors."""
+    bar = tqdm(total=len(todo), unit="view", disable=not progress, desc="prepare on ray")
+    jobs = [(v.ann.img_id, "view", (v,)) for v in todo]
+    failed = map_on_actors(
+        PrepareActor, (), jobs, lambda key, _: bar.update(1), address=address, progress=progress
+    )
+    bar.close()
+    return failed
 
 
 def write_view(view: PreparedView, mask: np.ndarray, record: dict) -> None:

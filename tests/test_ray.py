@@ -287,3 +287,25 @@ def test_real_test_split_on_ray_equals_local_and_lists_the_same_missing(cluster,
     for sid in want:
         _same_row(want[sid], got[sid])
     assert ray["missing"] == local["missing"] and local["missing"]["count"] == n_missing
+
+
+def test_prepare_on_ray_writes_the_bytes_of_a_local_run(cluster, tmp_path):
+    """`invoke prepare --executor ray`: the actors render and write the views; the files equal a local run's
+    byte for byte, and the summaries list the same views and ratios."""
+    import shutil
+
+    from dataset_fixtures import write_behave_fixture
+
+    from render.prepare import PrepareTask, prepare
+
+    local = write_behave_fixture(tmp_path / "local")
+    shutil.copytree(local, tmp_path / "ray")
+    here = prepare(PrepareTask(data=f"behave:{local}", split="test"), progress=False)
+    there = prepare(
+        PrepareTask(data=f"behave:{tmp_path / 'ray'}", split="test", executor="ray"), progress=False
+    )
+    assert here["rendered"] == there["rendered"] == 8 and here["visible_ratio"] == there["visible_ratio"]
+    files = sorted(p.relative_to(local) for p in (local / "object_coor_maps").rglob("k*.*"))
+    assert len(files) == 16
+    for rel in files:
+        assert (local / rel).read_bytes() == (tmp_path / "ray" / rel).read_bytes(), rel
