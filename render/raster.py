@@ -203,6 +203,14 @@ def _camera_pose(camera: Camera) -> np.ndarray:
     return np.linalg.inv(extr) @ _OPENCV_TO_OPENGL
 
 
+def _clip_planes(z: np.ndarray) -> tuple[float, float]:
+    """(near, far) for the camera-frame depths ``z`` of what the camera sees. A near plane at half the closest
+    depth keeps 24-bit depth precise (error ∝ z² / near)."""
+    z_front = z[z > 1e-6]
+    near = float(np.clip(0.5 * z_front.min(), 1e-3, 1.0)) if z_front.size else 0.05
+    return near, float(max(1.5 * z.max(), near * 10.0) + 1.0)
+
+
 def _display_encode(linear) -> np.ndarray:
     """Linear RGB in [0, 1] → uint8 with pyrender's display curve (power 1/2.2)."""
     return np.rint(np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0) ** (1.0 / 2.2) * 255.0).astype(
@@ -401,9 +409,7 @@ class RasterRenderer:
         gl_scene = pyrender.Scene(ambient_light=np.zeros(3), bg_color=(0, 0, 0, 0))
         node = _add(gl_scene, mesh=self._cached("object", obj, lambda: _layer_mesh(obj)))
         z = camera.to_camera(np.asarray(obj.vertices, dtype=np.float64))[:, 2]
-        z_front = z[z > 1e-6]
-        near = float(np.clip(0.5 * z_front.min(), 1e-3, 1.0)) if z_front.size else 0.05
-        far = float(max(1.5 * z.max(), near * 10.0) + 1.0)
+        near, far = _clip_planes(z)
         K = np.asarray(camera.K, dtype=np.float64)
         _add(
             gl_scene,
@@ -444,10 +450,7 @@ class RasterRenderer:
             z = np.concatenate([z, scene.camera.to_camera(corners)[:, 2]])
         for gl_light, pose in self._gl_lights(scene, key):
             _add(gl_scene, light=gl_light, matrix=pose)
-        z_front = z[z > 1e-6]
-        # A near plane at half the closest depth keeps 24-bit depth precise (error ∝ z² / near).
-        near = float(np.clip(0.5 * z_front.min(), 1e-3, 1.0)) if z_front.size else 0.05
-        far = float(max(1.5 * z.max(), near * 10.0) + 1.0)
+        near, far = _clip_planes(z)
         return gl_scene, nodes[0], nodes[1], near, far
 
     def _gl_lights(self, scene: Scene, floor_key) -> list[tuple[pyrender.Light, np.ndarray]]:
