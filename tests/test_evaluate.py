@@ -333,6 +333,14 @@ def test_intercap_test_split_reads_the_split_file_the_second_meshes_and_derives_
                             split_file=tmp_path / "split.json")  # fmt: skip
     assert summary["observations"] == "real" and summary["samples"] == 2 and summary["missing"]["count"] == 10
     assert (tmp_path / "none" / "report.html").is_file()
+    # a killed run (one row and a torn line left) resumes: the finished row stays as it is
+    lines = (tmp_path / "none" / SAMPLES_FILE).read_text().splitlines()
+    (tmp_path / "none" / SAMPLES_FILE).write_text(lines[0] + "\n" + lines[1][:15])
+    again = evaluate_main(ckpt, f"intercap:{root}", recipe="none", out=tmp_path / "none",
+                          split_file=tmp_path / "split.json")  # fmt: skip
+    resumed = (tmp_path / "none" / SAMPLES_FILE).read_text().splitlines()
+    assert again["samples"] == 2 and resumed[0] == lines[0] and len(resumed) == 2
+    assert again["missing"] == summary["missing"]
 
 
 @pytest.mark.skipif(importlib.util.find_spec("mediapipe") is None, reason="mediapipe is not installed")
