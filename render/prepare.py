@@ -33,9 +33,9 @@ import numpy as np
 from tqdm import tqdm
 
 from hoi.config import Check, NonNegativeInt, PositiveInt
-from hoi.datasets.behave import BehaveDataset, HOIAnnotation
-from hoi.datasets.intercap import InterCapDataset, intercap_split_sequences
-from hoi.datasets.masks import find_mask, full_resolution_mask, read_mask, unoccluded_mask, visible_ratio
+from hoi.datasets.behave import BehaveDataset, HOIAnnotation, behave_image_id
+from hoi.datasets.intercap import InterCapDataset, intercap_image_id, intercap_split_sequences
+from hoi.datasets.masks import amodal_and_visible, find_mask, read_mask, visible_ratio
 from hoi.io.atomic import atomic_write_bytes, atomic_write_json
 from hoi.io.paths import input_folder
 from hoi.jobs.failures import InstanceFailures
@@ -116,8 +116,8 @@ def render_view(renderer: RasterRenderer, ann: HOIAnnotation, template) -> tuple
 def prepare_views(
     kind: str, root: Path, split: str, split_file=None
 ) -> tuple[list[PreparedView], dict[str, str]]:
-    """Every (frame, camera) of the split with both fits, in dataset order, and the frames without them
-    (image id or sequence → why)."""
+    """Every (frame, camera) of the split with both fits, in dataset order, and what is not prepared: image
+    ids without their fits, sequences (BEHAVE) or sequence_camera (InterCap) without images → why."""
     if kind == "behave":
         return _behave_views(BehaveDataset(root), split)
     if kind == "intercap":
@@ -140,7 +140,7 @@ def _behave_views(ds: BehaveDataset, split: str) -> tuple[list[PreparedView], di
             for k in kinects:
                 ann = fitted.get((frame, k))
                 if ann is None:
-                    missing[f"{sequence}/{frame}/k{k}"] = "no person or object fit"
+                    missing[behave_image_id(sequence, frame, k)] = "no person or object fit"
                     continue
                 views.append(PreparedView(
                     ann, ds.full_mask_half_path(sequence, frame, k), ds.coor_map_path(sequence, frame, k),
@@ -159,13 +159,13 @@ def _intercap_views(ds: InterCapDataset, split: str, split_file) -> tuple[list[P
     for sequence in names:
         for c in range(1, 7):
             if not ds.image_dir(sequence, c).is_dir():
-                missing[f"{sequence}/{c}"] = f"no images at {ds.image_dir(sequence, c)}"
+                missing[f"{sequence}_{c}"] = f"no images at {ds.image_dir(sequence, c)}"
                 continue
             fitted = {a.frame: a for a in ds.annotations([sequence], camera=c)}
             for frame in ds.frames(sequence, c):
                 ann = fitted.get(frame)
                 if ann is None:
-                    missing[f"{sequence}_{c}_{frame}"] = "no SMPL-X or object fit for this frame"
+                    missing[intercap_image_id(sequence, c, frame)] = "no SMPL-X or object fit for this frame"
                     continue
                 views.append(PreparedView(
                     ann, ds.full_mask_path(sequence, c, frame), ds.coor_map_path(sequence, c, frame), None,
@@ -228,13 +228,19 @@ def prepare(task: PrepareTask, *, progress: bool = True) -> dict:
         failed = _prepare_on_ray(todo, task.address, progress)
     else:
         failed = _prepare_here(todo, f"prepare {kind} {task.split}", progress)
-    ratios = {v.ann.img_id: _visible_ratio(v) for v in mine if v.ann.img_id not in failed}
+    ratios, ratio_errors = {}, {}
+    for v in mine:
+        if v.ann.img_id not in failed:
+            try:
+                ratios[v.ann.img_id] = _visible_ratio(v)
+            except (OSError, ValueError) as err:  # an unreadable or mis-sized mask: no ratio, and why
+                ratios[v.ann.img_id], ratio_errors[v.ann.img_id] = None, f"{type(err).__name__}: {err}"
     shard = "" if count == 1 else f"_shard{index}of{count}"
     summary = {
         "data": f"{kind}:{root}", "split": task.split, "shard": [index, count], "views": len(mine),
         "rendered": len(todo) - len(failed), "already_there": len(mine) - len(todo),
         "seconds": time.perf_counter() - start, "missing": {"count": len(missing), "views": missing},
-        "visible_ratio": ratios,
+        "visible_ratio": ratios, "visible_ratio_errors": ratio_errors,
     }  # fmt: skip
     if failed:
         summary["failed"] = failed
@@ -246,13 +252,17 @@ def prepare(task: PrepareTask, *, progress: bool = True) -> dict:
 
 
 def _prepare_here(todo: list[PreparedView], label: str, progress: bool) -> dict[str, str]:
-    preparer = ViewPreparer()
+    """The views in this process; a view that fails is reported by its image id and the others go on."""
+    preparer, failed = ViewPreparer(), {}
     try:
         for view in tqdm(todo, unit="view", disable=not progress, desc=label):
-            preparer.view(view)
+            try:
+                preparer.view(view)
+            except (OSError, ValueError, RuntimeError) as err:  # a broken template or file: that view only
+                failed[view.ann.img_id] = f"{type(err).__name__}: {err}"
     finally:
         preparer.close()
-    return {}
+    return failed
 
 
 def _prepare_on_ray(todo: list[PreparedView], address: str | None, progress: bool) -> dict[str, str]:
@@ -267,10 +277,13 @@ def _prepare_on_ray(todo: list[PreparedView], address: str | None, progress: boo
 
 
 def write_view(view: PreparedView, mask: np.ndarray, record: dict) -> None:
-    """The coordinate map, then the mask, each atomically: a view is done when both are there."""
+    """The coordinate map, then the mask, each atomically: a view is done when both are there. A mask that is
+    there without its map came with the dataset (this writes the map first), and is kept."""
     view.coor.parent.mkdir(parents=True, exist_ok=True)
     view.mask.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(view.coor, pickle.dumps(record, protocol=4))
+    if view.mask.is_file():
+        return
     ok, jpeg = cv2.imencode(".jpg", mask.astype(np.uint8) * 255, [cv2.IMWRITE_JPEG_QUALITY, 95])
     if not ok:
         raise RuntimeError(f"{view.mask}: OpenCV could not encode the mask")
@@ -279,15 +292,13 @@ def write_view(view: PreparedView, mask: np.ndarray, record: dict) -> None:
 
 def _visible_ratio(view: PreparedView) -> float | None:
     """docs/method.md §8's visible ratio of a prepared view, or None where the mask it needs is absent."""
-    full = read_mask(view.mask)
-    if view.visible is not None:
-        visible = read_mask(view.visible)
-        return visible_ratio(visible, full_resolution_mask(full, 2.0, visible.shape, source=view.mask))
-    if view.person is not None and view.person.is_file():
-        person = read_mask(view.person)
-        amodal = full_resolution_mask(full, 2.0, person.shape, source=view.mask)
-        return visible_ratio(unoccluded_mask(amodal, person), amodal)
-    return None
+    person = view.person if view.person is not None and view.person.is_file() else None
+    if view.visible is None and person is None:
+        return None
+    other = read_mask(view.visible if view.visible is not None else person)
+    masks = {"visible": other} if view.visible is not None else {"person": other}
+    amodal, visible = amodal_and_visible(read_mask(view.mask), 2.0, other.shape, source=view.mask, **masks)
+    return visible_ratio(visible, amodal)
 
 
 def format_prepare(summary: dict) -> str:

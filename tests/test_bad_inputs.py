@@ -1190,7 +1190,10 @@ CASES: dict[str, Case] = {
         lambda w: (_task(tasks.prepare_task, data=f"suite:{w}"), "prepare reads behave:ROOT or intercap:ROOT")
     ),
     "prepare-shard-out-of-range": Case(
-        lambda w: (_task(tasks.prepare_task, data=f"behave:{w}", shard="2/2"), "--shard")
+        lambda w: (
+            _task(tasks.prepare_task, data=f"behave:{w}", shard="2/2"),
+            "--shard: (2, 2) is not allowed; it needs I < N",
+        )
     ),
     "prepare-intercap-no-split-file": Case(
         lambda w: (_task(tasks.prepare_task, data=f"intercap:{_intercap(w)}"), "intercap_split.json")

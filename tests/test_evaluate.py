@@ -7,12 +7,15 @@ import importlib.util
 import json
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 import torch
+from conftest import needs_reference_demo
 from eval_fixtures import behave_setup, intercap_setup, make_tiny_setup, save_run_checkpoint, tiny_run_config
 from scipy.spatial.distance import cdist
 
+from hoi.datasets.masks import read_mask
 from hoi.metrics import sample_surface
 from train.eval.evaluate import EvalConfig, evaluate, evaluate_main, postopt_config, suite_samples
 from train.eval.observations import SimulationConfig
@@ -325,6 +328,10 @@ def test_intercap_test_split_reads_the_split_file_the_second_meshes_and_derives_
     run_cfg = TrainRunConfig(model=b["tiny"], latent=b["latent"], body="smplx", body_model_dir=b["models"])
     run_cfg = replace(run_cfg, data=replace(run_cfg.data, crop=replace(run_cfg.data.crop, size=64)))
     ckpt = save_run_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt", model, run_cfg)
+    # a test sequence of the split that is not on disk is listed, camera by camera, not dropped
+    (tmp_path / "more.json").write_text(json.dumps({"train": [], "test": ["01_01_0", "02_01_0"]}))
+    more = intercap_test_set(root, replace(cfg, split_file=str(tmp_path / "more.json")))
+    assert len(more.missing) == 17 and "no images at" in more.missing["02_01_0_4"]
     (root / "intercap_split.json").rename(tmp_path / "split.json")
     with pytest.raises(FileNotFoundError, match=r"intercap_split.json.*--split-file"):
         evaluate_main(ckpt, f"intercap:{root}", recipe="none", out=tmp_path / "none")
@@ -341,55 +348,79 @@ def test_intercap_test_split_reads_the_split_file_the_second_meshes_and_derives_
     resumed = (tmp_path / "none" / SAMPLES_FILE).read_text().splitlines()
     assert again["samples"] == 2 and resumed[0] == lines[0] and len(resumed) == 2
     assert again["missing"] == summary["missing"]
+    # another test set into the same folder would mix two evaluations: refused, naming what differs
+    import shutil
+
+    shutil.copytree(root, tmp_path / "other")
+    with pytest.raises(ValueError, match=r"other settings \(test_set differ"):
+        evaluate_main(ckpt, f"intercap:{tmp_path / 'other'}", recipe="none", out=tmp_path / "none",
+                      split_file=tmp_path / "split.json")  # fmt: skip
 
 
-@pytest.mark.skipif(importlib.util.find_spec("mediapipe") is None, reason="mediapipe is not installed")
-def test_detected_keypoints_replace_the_openpose_files_and_match_openpose_on_a_real_photo(setup, tmp_path):
+needs_mediapipe = pytest.mark.skipif(
+    importlib.util.find_spec("mediapipe") is None, reason="mediapipe is not installed"
+)
+
+
+def _detect_cfg() -> EvalConfig:
+    return EvalConfig(recipe="paper", observations="real", keypoints="detect", without=("correspondences",),
+                      postopt=replace(postopt_config("paper"), stages=1, steps=2), crop_size=64,
+                      chamfer_samples=1500, batch_size=2)  # fmt: skip
+
+
+@needs_mediapipe
+def test_detected_keypoints_replace_the_openpose_files(setup, tmp_path):
     """`--keypoints detect` on a real test set: the offline detector runs on each image inside the GT box, so a
     sample needs no OpenPose file (BEHAVE's second frame, evaluated without its absent EPro-PnP files, joins);
-    on a real BEHAVE photo put in place of one Kinect's image, the detected BODY_25 is within 15 px (median) of
-    the OpenPose output shipped with it. Refused for a suite: set."""
+    the keypoints are the detector's on the image in that box; the summary says so. Refused for a suite: set."""
+    from train.data.crop import hoi_box
+    from train.eval.behave_test import behave_test_set
+    from train.eval.keypoints import detect_body25
+    from train.eval.results import format_summary
+
+    b = behave_setup(tmp_path)
+    cfg = _detect_cfg()
+    test = behave_test_set(b["root"], cfg)
+    assert len(test.entries) == 5 and len(test.missing) == 3  # no file is needed for keypoints now
+    assert all(e.keypoints is None for e in test.entries.values())
+    sid, e = next(iter(test.entries.items()))
+    kp = test.sample(sid, None, b["model"].object_names, cfg).observations.keypoints[0].numpy()
+    box = hoi_box(read_mask(e.person), read_mask(e.full), object_scale=e.full_scale or 1.0)
+    np.testing.assert_allclose(kp, detect_body25(cv2.imread(str(e.ann.image_path)), box=box), atol=1e-4)
+    summary = evaluate(b["model"], test, cfg, out=tmp_path / "ev")
+    assert summary["samples"] == 5 and summary["keypoints"] == "detect"
+    assert "(real observations, detected keypoints; without correspondences)" in format_summary(summary)
+    with pytest.raises(ValueError, match="keypoints detect: for behave: and intercap:"):
+        evaluate(setup["model"], setup["data"], replace(cfg, observations="real"), out=tmp_path / "s")
+
+
+@needs_mediapipe
+@needs_reference_demo
+def test_detected_keypoints_match_openpose_on_a_real_photo(tmp_path):
+    """On a real BEHAVE photo put in place of one Kinect's image (with its person mask), the detected BODY_25
+    of a test-set sample is within 15 px (median) of the OpenPose output shipped with the photo."""
     import shutil
 
     from conftest import REFERENCE_DEMO
     from dataset_fixtures import BEHAVE_FRAMES
 
-    from hoi.datasets.behave import BehaveDataset
     from hoi.datasets.openpose import read_openpose
     from train.eval.behave_test import behave_test_set
 
     b = behave_setup(tmp_path)
-    root, model = b["root"], b["model"]
-    cfg = EvalConfig(recipe="paper", observations="real", keypoints="detect", without=("correspondences",),
-                     postopt=replace(postopt_config("paper"), stages=1, steps=2), crop_size=64,
-                     chamfer_samples=1500, batch_size=2)  # fmt: skip
-    test = behave_test_set(root, cfg)
-    assert len(test.entries) == 5 and len(test.missing) == 3  # no file is needed for keypoints now
-    assert all(e.keypoints is None for e in test.entries.values())
+    cfg = _detect_cfg()
+    test = behave_test_set(b["root"], cfg)
+    sid, e = next(
+        (k, e) for k, e in test.entries.items() if e.ann.camera == 1 and e.ann.frame == BEHAVE_FRAMES[0]
+    )
     photo = REFERENCE_DEMO / "multi_objects" / "3_4_keyboard_typing_026_3.color.jpg"
-    if photo.is_file():
-        ds = BehaveDataset(root)
-        seq = next(iter(test.entries.values())).ann.sequence
-        frame_dir = ds.root / "sequences" / seq / BEHAVE_FRAMES[0]
-        shutil.copy(photo, frame_dir / "k1.color.jpg")
-        shutil.copy(
-            photo.with_name("3_4_keyboard_typing_026_3.person_mask.jpg"), frame_dir / "k1.person_mask.jpg"
-        )
-        sid = next(
-            k for k, e in test.entries.items() if e.ann.camera == 1 and e.ann.frame == BEHAVE_FRAMES[0]
-        )
-        kp = test.sample(sid, None, model.object_names, cfg).observations.keypoints[0].numpy()
-        reference = read_openpose(photo.with_name("3_4_keyboard_typing_026_3.color_keypoints.json"))
-        both = (kp[:, 2] > 0) & (reference[:, 2] > 0)
-        assert both.sum() >= 20  # all but the small toes, which the detector does not give
-        assert np.median(np.linalg.norm(kp[both, :2] - reference[both, :2], axis=1)) <= 15.0
-    summary = evaluate(model, test, cfg, out=tmp_path / "ev")
-    assert summary["samples"] == 5 and summary["keypoints"] == "detect"
-    from train.eval.results import format_summary
-
-    assert "(real observations, detected keypoints; without correspondences)" in format_summary(summary)
-    with pytest.raises(ValueError, match="keypoints detect: for behave: and intercap:"):
-        evaluate(setup["model"], setup["data"], replace(cfg, observations="real"), out=tmp_path / "s")
+    shutil.copy(photo, e.ann.image_path)
+    shutil.copy(photo.with_name("3_4_keyboard_typing_026_3.person_mask.jpg"), e.person)
+    kp = test.sample(sid, None, b["model"].object_names, cfg).observations.keypoints[0].numpy()
+    reference = read_openpose(photo.with_name("3_4_keyboard_typing_026_3.color_keypoints.json"))
+    both = (kp[:, 2] > 0) & (reference[:, 2] > 0)
+    assert both.sum() >= 20  # all but the small toes, which the detector does not give
+    assert np.median(np.linalg.norm(kp[both, :2] - reference[both, :2], axis=1)) <= 15.0
 
 
 def _input_key(inputs: dict, i: int | None = None) -> tuple:

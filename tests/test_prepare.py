@@ -34,12 +34,29 @@ def _check_view(ann, mask_path, coor_path) -> int:
     p = coor.coor[rows, cols].astype(np.float64) @ R.T + t
     uv = p[:, :2] / p[:, 2:] * np.diag(cam.K)[:2] + cam.K[:2, 2]
     np.testing.assert_array_less(np.abs(uv - np.stack([cols + coor.l, rows + coor.u], axis=1)), 0.5)
-    # every pixel of the box but StackFLOW's excluded last row and column carries a coordinate where masked
+    # the box is StackFLOW's: from the first masked row and column to the last, which it leaves out
+    fg_rows, fg_cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    assert (coor.u, coor.l, coor.u + coor.h, coor.l + coor.w) == (
+        fg_rows[0],
+        fg_cols[0],
+        fg_rows[-1],
+        fg_cols[-1],
+    )
     box = mask[coor.u : coor.u + coor.h, coor.l : coor.l + coor.w]
     assert box.sum() == len(rows)
-    # the mask against rays through pixel centres (a random sample of the box, one pixel margin)
+    # the coordinates are those of the surface each pixel's ray meets first (cast on the posed mesh), to 2 mm
     tpl = load_object_mesh(ann.object_template)
     mesh = trimesh.Trimesh(np.asarray(tpl.vertices) @ R.T + t, tpl.faces, process=False)
+    pick = np.random.default_rng(1).choice(len(rows), min(300, len(rows)), replace=False)
+    i, j = rows[pick] + coor.u, cols[pick] + coor.l
+    d = np.stack(
+        [(j - cam.K[0, 2]) / cam.K[0, 0], (i - cam.K[1, 2]) / cam.K[1, 1], np.ones_like(j, float)], 1
+    )
+    hits, ray, _ = mesh.ray.intersects_location(np.zeros_like(d), d, multiple_hits=False)
+    assert len(set(ray)) > 0.98 * len(pick)  # rays that graze an edge may miss
+    surface = (hits - t) @ R  # Rᵀ (x − t): the template frame
+    np.testing.assert_allclose(surface, coor.coor[rows[pick][ray], cols[pick][ray]], atol=2e-3)
+    # the mask against rays through pixel centres (a random sample of the box, one pixel margin)
     rng = np.random.default_rng(0)
     i = rng.integers(max(coor.u - 1, 0), coor.u + coor.h + 2, 1500)
     j = rng.integers(max(coor.l - 1, 0), coor.l + coor.w + 2, 1500)
@@ -77,11 +94,24 @@ def test_behave_prepare_renders_masks_and_maps_that_reproject_and_make_a_plain_r
     written = json.loads((root / "object_coor_maps" / "prepare_test.json").read_text())
     assert written["missing"] == summary["missing"]
     # a run again renders nothing and leaves the files as they are
-    stamps = {v.coor: v.coor.stat().st_mtime_ns for v in views}
+    files = [f for v in views for f in (v.coor, v.mask)]
+    stamps = {f: f.stat().st_mtime_ns for f in files}
     again = prepare(PrepareTask(data=f"behave:{root}", split="test"), progress=False)
     assert again["rendered"] == 0 and again["already_there"] == 4
-    assert stamps == {v.coor: v.coor.stat().st_mtime_ns for v in views}
+    assert stamps == {f: f.stat().st_mtime_ns for f in files}
     assert "already there 4" in format_prepare(again)
+    # a view killed between its two files (the map written, not the mask) is rendered again, and only it
+    data = views[1].mask.read_bytes()
+    views[1].mask.unlink()
+    again = prepare(PrepareTask(data=f"behave:{root}", split="test"), progress=False)
+    assert again["rendered"] == 1 and views[1].mask.read_bytes() == data
+    assert all(f.stat().st_mtime_ns == stamps[f] for f in files if f not in (views[1].coor, views[1].mask))
+    # a mask that came without its map (shipped) is kept; only the map is written
+    shipped = views[2].mask.read_bytes()[:-2] + b"\xff\xd9"  # other bytes, still a JPEG
+    views[2].mask.write_bytes(shipped)
+    views[2].coor.unlink()
+    prepare(PrepareTask(data=f"behave:{root}", split="test"), progress=False)
+    assert views[2].mask.read_bytes() == shipped and views[2].coor.is_file()
     # the training source, which needs an amodal mask per view, now takes every fitted view
     after = load_source(f"behave:{root}", "real", split="test", body=body, min_visible_ratio=0.0)
     assert len(before.samples) < len(after.samples) == 4
@@ -142,3 +172,15 @@ def test_prepare_refuses_other_data_and_names_the_intercap_split_file(tmp_path):
     with pytest.raises(ValueError, match="the train split has no frame to prepare"):
         prepare(PrepareTask(data=f"behave:{write_behave_fixture(tmp_path / 'B')}"), progress=False)
     assert not (tmp_path / "B" / "object_coor_maps").exists()
+
+
+def test_a_view_that_fails_is_named_and_the_summary_is_written(tmp_path):
+    from hoi.jobs.failures import InstanceFailures
+
+    root = write_behave_fixture(tmp_path / "B")
+    for template in (root / "objects" / "chairwood").glob("*.ply"):
+        template.write_bytes(b"ply\nnot a mesh\n")
+    with pytest.raises(InstanceFailures, match=r"8 view\(s\) failed.*3_3_chairwood_sit_003_0: ValueError"):
+        prepare(PrepareTask(data=f"behave:{root}", split="test"), progress=False)
+    summary = json.loads((root / "object_coor_maps" / "prepare_test.json").read_text())
+    assert len(summary["failed"]) == 8 and summary["rendered"] == 0

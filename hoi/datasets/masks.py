@@ -18,6 +18,7 @@ from hoi.io.bounds import MAX_IMAGE_PIXELS, FileLimitError
 
 __all__ = [
     "MASK_THRESHOLD",
+    "amodal_and_visible",
     "check_image_pixels",
     "decode_image",
     "find_mask",
@@ -234,3 +235,19 @@ def visible_ratio(visible: np.ndarray, amodal: np.ndarray) -> float:
     1 − |amodal ∩ person| / |amodal|, the InterCap and BEHAVE-Ext definition."""
     area = int(np.count_nonzero(amodal))
     return float(np.count_nonzero(visible)) / area if area > 0 else 0.0
+
+
+def amodal_and_visible(
+    full: np.ndarray, scale: float, shape: tuple[int, int], *, visible: np.ndarray | None = None,
+    person: np.ndarray | None = None, source: str | Path = "mask",
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(amodal, visible) object masks (H, W) bool at the image's ``shape``: the amodal mask ``full`` stored at
+    1 / ``scale`` brought up (:func:`full_resolution_mask`), and the dataset's ``visible`` mask, or where it
+    ships none the amodal mask less ``person`` (InterCap, BEHAVE-Ext). ``visible_ratio(visible, amodal)`` is
+    then docs/method.md §8's ratio for either kind of dataset."""
+    amodal = full_resolution_mask(full, scale, shape, source=source)
+    if visible is not None:
+        return amodal, np.asarray(visible, dtype=bool)
+    if person is None:
+        raise ValueError(f"{source}: a visible object mask or a person mask is needed for the visible object")
+    return amodal, unoccluded_mask(amodal, person)

@@ -41,7 +41,7 @@ from hoi.body.refit import cached_refit
 from hoi.body.smplx_body import SMPLXBody, resolve_model_file
 from hoi.datasets.behave import BehaveDataset
 from hoi.datasets.intercap import InterCapDataset, intercap_split_sequences
-from hoi.datasets.masks import find_mask, full_resolution_mask, read_mask, unoccluded_mask, visible_ratio
+from hoi.datasets.masks import amodal_and_visible, find_mask, read_mask, visible_ratio
 from hoi.datasets.suite import OfficialAugDataset, SuiteDataset
 from hoi.instance import HOIInstance, instance_from_annotation
 from hoi.templates import TemplateLibrary
@@ -203,15 +203,16 @@ def _visible_ratio(visible: Path | None, full: Path, full_scale: float) -> float
     if visible is None:
         return 1.0
     vis = _mask(visible)
-    return visible_ratio(vis, full_resolution_mask(_mask(full), full_scale, vis.shape, source=full))
+    amodal, shown = amodal_and_visible(_mask(full), full_scale, vis.shape, visible=vis, source=full)
+    return visible_ratio(shown, amodal)
 
 
 def _unoccluded_ratio(full: Path, person: Path, full_scale: float) -> float:
     """1 − |amodal object ∩ person| / |amodal object|, at the person mask's full resolution: StackFLOW's visible
     ratio where a dataset has no visible object mask (InterCap, BEHAVE-Ext; docs/method.md §8)."""
     per = _mask(person)
-    obj = full_resolution_mask(_mask(full), full_scale, per.shape, source=full)
-    return visible_ratio(unoccluded_mask(obj, per), obj)
+    amodal, shown = amodal_and_visible(_mask(full), full_scale, per.shape, person=per, source=full)
+    return visible_ratio(shown, amodal)
 
 
 def _camera_sample(spec, role, ann, body, sample_id, person, full, scale, visible, templates, *,

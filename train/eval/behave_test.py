@@ -29,7 +29,9 @@ def behave_test_set(root: str | Path, cfg: EvalConfig) -> RealTestSet:
     ds = BehaveDataset(root)
     anns = [a for k in range(4) for a in ds.annotations(split="test", camera=k, on_missing="skip")]
     anns.sort(key=lambda a: (a.sequence, a.frame, a.camera))
-    return real_test_set("behave", ds.root, anns, lambda ann: _entry(ds, ann, cfg))
+    absent = {q: "listed in split.json (test) but not under sequences/" for q in ds.split()["test"]
+              if not ds.sequence_dir(q).is_dir()}  # fmt: skip
+    return real_test_set("behave", ds.root, anns, lambda ann: _entry(ds, ann, cfg), absent)
 
 
 def _entry(ds: BehaveDataset, ann: HOIAnnotation, cfg: EvalConfig) -> tuple[RealEntry | None, str]:

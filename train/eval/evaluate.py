@@ -225,6 +225,7 @@ class SuiteTestSet:
     def __init__(self, dataset: SuiteDataset | str | Path):
         self.dataset = dataset if isinstance(dataset, SuiteDataset) else SuiteDataset(dataset)
         self.templates = self.dataset.templates()
+        self.name = f"suite:{Path(self.dataset.root).resolve()}"  # what eval_config.json records
 
     def sample_ids(self, limit: int | None = None) -> list[str]:
         return [sample_id(key, view) for key, view in suite_sample_ids(self.dataset, limit)]
@@ -278,13 +279,21 @@ def _object_vertices(params: dict, i: int, s: EvalSample) -> np.ndarray:
     return s.object_vertices @ R.T + t
 
 
-def _check_same_settings(out: Path, cfg: EvalConfig, pcfg: PostOptConfig | None) -> None:
-    """``OUT/eval_config.json`` records the settings; resuming with others would mix two evaluations."""
+def _check_same_settings(
+    out: Path, cfg: EvalConfig, pcfg: PostOptConfig | None, test_set: str | None
+) -> None:
+    """``OUT/eval_config.json`` records the settings and the test set; resuming with others would mix two
+    evaluations."""
 
     settings = json.loads(json.dumps(config_to_dict(replace(cfg, postopt=pcfg, limit=None)), default=str))
+    if test_set is not None:
+        settings["test_set"] = test_set
     path = out / CONFIG_FILE
     if path.is_file() and (out / SAMPLES_FILE).is_file():
         before = read_json(path)
+        if "test_set" not in before or test_set is None:  # an older folder, or samples given: not recorded
+            before.pop("test_set", None)
+            settings.pop("test_set", None)
         # A setting an older version did not record ran at its default then.
         defaults = json.loads(json.dumps(config_to_dict(EvalConfig()), default=str))
         for key in set(settings) - set(before):
@@ -306,11 +315,12 @@ def _resolved_postopt(cfg: EvalConfig) -> PostOptConfig | None:
     return replace(pcfg, recipe=cfg.recipe, silhouette=cfg.silhouette or pcfg.silhouette)
 
 
-def _open_out(out: Path, cfg: EvalConfig, pcfg) -> tuple[Path, dict[str, dict]]:
-    """Check a resume's settings and cut a torn row; returns ``samples.jsonl``'s path and its rows."""
+def _open_out(out: Path, cfg: EvalConfig, pcfg, test=None) -> tuple[Path, dict[str, dict]]:
+    """Check a resume's settings (and test set) and cut a torn row; returns ``samples.jsonl``'s path and its
+    rows."""
     out.mkdir(parents=True, exist_ok=True)
     rows_path = out / SAMPLES_FILE
-    _check_same_settings(out, cfg, pcfg)
+    _check_same_settings(out, cfg, pcfg, None if test is None else test.name)
     truncate_torn_tail(rows_path)
     return rows_path, read_rows(rows_path)
 
@@ -348,7 +358,7 @@ def evaluate(model, data, cfg: EvalConfig, *, out: str | Path | None = None, sam
             test.check(ids, cfg)
     if out is not None:
         out = Path(out)
-        rows_path, done = _open_out(out, cfg, pcfg)
+        rows_path, done = _open_out(out, cfg, pcfg, test)
     if samples is None:
         samples = (test.sample(sid, model.body, model.object_names, cfg) for sid in ids if sid not in done)
     body_faces = model.body.faces.cpu().numpy()
@@ -425,7 +435,7 @@ def evaluate_on_ray(
     order = test.sample_ids(cfg.limit)
     if cfg.recipe != "none":
         test.check(order, cfg)
-    rows_path, done = _open_out(out, cfg, pcfg)
+    rows_path, done = _open_out(out, cfg, pcfg, test)
     todo = [sid for sid in order if sid not in done]
     B = cfg.batch_size
     batches = {f"batch {j // B}": todo[j : j + B] for j in range(0, len(todo), B)}
@@ -560,6 +570,29 @@ class EvaluateTask:
     split_file: Path | None = None
 
 
+def _observations_for(kind: str, observations: str, keypoints: str, split_file) -> str:
+    """The observations a test set of ``kind`` is evaluated with (``auto``: simulated for a suite set, from its
+    rendered ground truth; real for a real set, from its files); the flags only some kinds take are refused
+    for the others."""
+    if split_file is not None and kind != "intercap":
+        raise ValueError(
+            f"--split-file: {kind}: test sets have their own split; it names InterCap's split file"
+        )
+    if keypoints == "detect" and kind not in REAL_TEST_SETS:
+        raise ValueError(
+            f"--keypoints detect: for behave: and intercap: test sets; for a {kind}: set, run `invoke keypoints` "
+            "into its k<view>_keypoints.json files and evaluate with --observations real"
+        )
+    if observations == "auto":
+        return "real" if kind in REAL_TEST_SETS else "simulated"
+    if kind in REAL_TEST_SETS and observations != "real":
+        raise ValueError(
+            f"--observations simulated: a {kind}: test set has no rendered ground truth to simulate from; "
+            "its observations are StackFLOW's OpenPose and EPro-PnP files (--observations real)"
+        )
+    return observations
+
+
 def evaluate_main(
     checkpoint: str | Path,
     data: str | Path,
@@ -588,23 +621,7 @@ def evaluate_main(
         raise ValueError(f"--executor must be local or ray, got {executor!r}")
     check_device(device, here=executor == "local")  # on Ray, the actors' nodes have the devices
     kind, path = eval_set_spec(data, "evaluate")
-    if split_file is not None and kind != "intercap":
-        raise ValueError(
-            f"--split-file: {kind}: test sets have their own split; it names InterCap's split file"
-        )
-    if keypoints == "detect" and kind not in REAL_TEST_SETS:
-        raise ValueError(
-            f"--keypoints detect: for behave: and intercap: test sets; for a {kind}: set, run `invoke keypoints` "
-            "into its k<view>_keypoints.json files and evaluate with --observations real"
-        )
-    # a suite set simulates the observations from its rendered ground truth; real sets have files
-    if observations == "auto":
-        observations = "real" if kind in REAL_TEST_SETS else "simulated"
-    if kind in REAL_TEST_SETS and observations != "real":
-        raise ValueError(
-            f"--observations simulated: a {kind}: test set has no rendered ground truth to simulate from; "
-            "its observations are StackFLOW's OpenPose and EPro-PnP files (--observations real)"
-        )
+    observations = _observations_for(kind, observations, keypoints, split_file)
     checkpoint = Path(checkpoint).resolve()
     pcfg = postopt_config(recipe, silhouette, overrides) if recipe != "none" else None
     if executor == "ray":  # the actors load the model; the driver only needs the run's settings

@@ -46,7 +46,9 @@ def intercap_test_set(root: str | Path, cfg: EvalConfig) -> RealTestSet:
     _, sequences = intercap_split_sequences(spec, ds.root, "test", cfg.split_file, setting="--split-file")
     anns = [a for c in CAMERAS for a in ds.annotations(sequences, camera=c, on_missing="skip")]
     anns.sort(key=lambda a: (a.sequence, a.frame, a.camera))
-    return real_test_set("intercap", ds.root, anns, lambda ann: _entry(ds, ann, cfg))
+    absent = {f"{q}_{c}": f"no images at {ds.image_dir(q, c)}" for q in sequences for c in CAMERAS
+              if not ds.image_dir(q, c).is_dir()}  # fmt: skip
+    return real_test_set("intercap", ds.root, anns, lambda ann: _entry(ds, ann, cfg), absent)
 
 
 def _entry(ds: InterCapDataset, ann: HOIAnnotation, cfg: EvalConfig) -> tuple[RealEntry | None, str]:

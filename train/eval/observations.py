@@ -176,8 +176,10 @@ def real_observations(
         )
     if isinstance(keypoints, np.ndarray):
         kp = np.asarray(keypoints, dtype=np.float64)
-        if kp.shape != (25, 3) or not np.isfinite(kp).all():
-            raise ValueError(f"keypoints: expected finite BODY_25 (25, 3), got {kp.shape}")
+        if kp.shape != (25, 3):
+            raise ValueError(f"keypoints: expected BODY_25 (25, 3), got {kp.shape}")
+        if not np.isfinite(kp).all():
+            raise ValueError("keypoints: non-finite values in the detected BODY_25 (25, 3)")
         out["keypoints"] = _t(kp)[None]
     elif keypoints is not None:
         path = input_file(keypoints, "keypoints:")

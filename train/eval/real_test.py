@@ -29,7 +29,7 @@ import torch
 import trimesh
 
 from hoi.datasets.behave import HOIAnnotation
-from hoi.datasets.masks import full_resolution_mask, read_image, read_mask, unoccluded_mask, visible_ratio
+from hoi.datasets.masks import amodal_and_visible, read_image, read_mask, visible_ratio
 from hoi.templates import TemplateLibrary
 from train.data.crop import hoi_box
 from train.eval.keypoints import Body25Detector
@@ -67,6 +67,11 @@ class RealTestSet:
     # the keypoint detector of ``keypoints: detect``, started on first use (its start costs more than an image)
     _detector: dict = field(default_factory=dict, repr=False, compare=False)
 
+    @property
+    def name(self) -> str:
+        """``kind:ROOT``, what ``eval_config.json`` records (a resume into another test set is refused)."""
+        return f"{self.kind}:{Path(self.root).resolve()}"
+
     def sample_ids(self, limit: int | None = None) -> list[str]:
         ids = list(self.entries)
         return ids if limit is None else ids[:limit]
@@ -90,8 +95,10 @@ class RealTestSet:
             )
         person, full = read_mask(e.person), read_mask(e.full)
         scale = e.full_scale if e.full_scale is not None else person.shape[1] / full.shape[1]
-        amodal = full_resolution_mask(full, scale, person.shape, source=e.full)
-        visible = unoccluded_mask(amodal, person) if e.visible is None else read_mask(e.visible)
+        shipped = None if e.visible is None else read_mask(e.visible)
+        amodal, visible = amodal_and_visible(
+            full, scale, person.shape, visible=shipped, person=person, source=e.full
+        )
         box = hoi_box(person, full, object_scale=scale)
         image = read_image(ann.image_path)
         inputs = crop_input(image, box, ann.K, cfg)
@@ -124,12 +131,19 @@ class RealTestSet:
 Entry = Callable[[HOIAnnotation], tuple[RealEntry | None, str]]
 
 
-def real_test_set(kind: str, root: Path, annotations: Iterable[HOIAnnotation], entry: Entry) -> RealTestSet:
+def real_test_set(
+    kind: str,
+    root: Path,
+    annotations: Iterable[HOIAnnotation],
+    entry: Entry,
+    absent: dict[str, str] | None = None,
+) -> RealTestSet:
     """The test set of ``annotations`` (in the order given), each made a :class:`RealEntry` by ``entry`` or
-    listed as missing with its reason. A split with no sample, or none with every file it needs, is an error
-    that names the first and why (before any output is written)."""
+    listed as missing with its reason; ``absent``: what of the split is not on disk at all (listed first). A
+    split with no sample, or none with every file it needs, is an error that names the first and why (before
+    any output is written)."""
     entries: dict[str, RealEntry] = {}
-    missing: dict[str, str] = {}
+    missing: dict[str, str] = dict(absent or {})
     templates = TemplateLibrary(procedural_fallback=False)
     for ann in annotations:
         templates.add_mesh(ann.object_name, ann.object_template)
