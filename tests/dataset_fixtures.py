@@ -67,7 +67,7 @@ BEHAVE_FX, BEHAVE_FY, BEHAVE_CX, BEHAVE_CY = 979.7844, 979.840, 1018.952, 779.48
 
 
 def behave_intrinsics(k: int) -> tuple[float, float, float, float]:
-    """(fx, fy, cx, cy) written for Kinect k: the spec's values for k1, slightly different for the others,
+    """(fx, fy, cx, cy) written for Kinect k: BEHAVE's values for k1 (docs/datasets.md §1.7), slightly different for the others,
     so that reading the wrong Kinect's file shows."""
     d = 0.5 * (k - 1)
     return BEHAVE_FX + d, BEHAVE_FY + d, BEHAVE_CX - d, BEHAVE_CY + d
@@ -108,7 +108,7 @@ BEHAVE_OBJECT_FITS = {  # (angle, trans): centred template → world
 
 
 def behave_smplh_pose(frame: str) -> np.ndarray:
-    """(156,) float32: the spec's measured global orientation and first two joints, a frame-dependent
+    """(156,) float32: a measured BEHAVE global orientation and first two joints (docs/datasets.md §1.8), a frame-dependent
     hand value so that frames differ, zeros elsewhere."""
     pose = np.zeros(156, dtype=np.float32)
     pose[:9] = _POSE_HEAD

@@ -49,7 +49,7 @@ def _project_np(K, p):
 
 
 def test_camera_round_trip_returns_gt_pelvis():
-    """Spec §15.3: s = fx/(box·z), (tx, ty) = crop position of the GT pelvis → the formula gives the pelvis."""
+    """docs/method.md §15.3: s = fx/(box·z), (tx, ty) = crop position of the GT pelvis → the formula gives the pelvis."""
     t, center, size, focal, principal = _batch(64)
     fx, fy = focal[:, 0], focal[:, 1]
     u = fx * t[:, 0] / t[:, 2] + principal[:, 0]  # the pelvis's pixel, computed here independently

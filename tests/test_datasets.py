@@ -515,7 +515,7 @@ def test_behave_annotations(behave):
         np.testing.assert_allclose(
             centred_vertices(ann.object_template) @ R_c.T + t_c, (gt_world - t_k) @ R_k, atol=1e-6
         )
-        # Body: the spec's exact formula t' = R_kᵀ(t + J0 − t_k) − J0 and StackFLOW's t' = R_kᵀ(t − t_k).
+        # Body: the exact formula of docs/method.md §1 t' = R_kᵀ(t + J0 − t_k) − J0 and StackFLOW's t' = R_kᵀ(t − t_k).
         R_b, t_b = ann.body_in_camera(j0)
         np.testing.assert_allclose(R_b, R_k.T @ rod(behave_smplh_pose(frame)[:3]), atol=1e-6)
         np.testing.assert_allclose(t_b, R_k.T @ (BEHAVE_SMPLH_TRANS[frame] + j0 - t_k) - j0, atol=1e-6)

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CODE = ("hoi", "render", "train", "bench", "configs", "assets", "tasks.py")
+CODE = ("hoi", "render", "train", "bench", "configs", "assets", "tests", "tasks.py")
 LINK = re.compile(r"(?<!!)\[[^\]]*\]\(([^)\s]+)\)|!\[[^\]]*\]\(([^)\s]+)\)")
 CITED = re.compile(
     r"docs/(method|datasets)\.md`*\s*§(\d+(?:\.\d+)*)((?:(?:,\s*|\s+and\s+|\s*/\s*|–)§?\d+(?:\.\d+)*)*)"
@@ -93,7 +93,18 @@ def test_every_cited_section_exists():
 
 
 def test_the_code_cites_nothing_outside_the_repository():
-    pattern = re.compile("spec" + r" §|spec docs|stackflow\.md|\bissue \d|shared/spec|\.\./shared")
+    # built from pieces, so that this line does not match itself
+    word = "spec"
+    pieces = (
+        word + " §",
+        word + "'s",
+        word + " docs",
+        r"stackflow\.md",
+        r"\bissue \d",
+        "shared/" + word,
+        r"\.\./shared",
+    )
+    pattern = re.compile("|".join(pieces), re.IGNORECASE)
     hits = [
         f"{p.relative_to(ROOT)}:{i}: {line.strip()}"
         for p in _tracked(*[c if c.endswith(".py") else f"{c}/*" for c in CODE])

@@ -382,7 +382,7 @@ def test_box_local_camera_is_exact_for_small_boxes(body, world):
 
 
 def test_default_weights_are_the_release_table():
-    """Spec §6.2's weight column ([rel] ``Model.loss_weights``), typed in from the spec, not from the code."""
+    """docs/method.md §6.2's weight column ([rel] ``Model.loss_weights``), typed in from that table, not from the code."""
     spec = {
         "loss_beta": 0.005,
         "loss_global_orient": 0.01,

@@ -60,7 +60,7 @@ def test_reference_demo_reads_as_is(obj):
     conf = obs.keypoints[0, :, 2]
     assert (conf > 0.2).all() and (conf < 0.95).all()  # README: all 25 in 0.23–0.94
     assert obs.person_mask.shape == obs.object_mask.shape == (1, 1536, 2048)
-    # Spec §15.5: a 64 × 64 grid, row-major with y outer, x inner; known corner and step.
+    # docs/method.md §15.5: a 64 × 64 grid, row-major with y outer, x inner; known corner and step.
     x2d = obs.x2d[0].double().numpy()
     assert x2d.shape == (GRID_SIZE**2, 2)
     np.testing.assert_allclose(x2d[0], corner)

@@ -163,7 +163,7 @@ def test_early_stop_on_converged_loss(setup):
 
 @pytest.mark.parametrize("recipe", ["paper", "release"])
 def test_multi_object_shares_one_human(setup, recipe):
-    """Spec §11: element 0's betas, pose and t_hoi are every element's; R_rel, t_rel stay per element.
+    """docs/method.md §11: element 0's betas, pose and t_hoi are every element's; R_rel, t_rel stay per element.
     The second element starts with another shape, pose and pelvis, which must not leak into the human."""
     from hoi.rotations import axis_angle_to_matrix, matrix_to_rot6d
 

@@ -369,7 +369,7 @@ def _victims(tmp_path: Path) -> tuple[Path, Path, dict]:
 
 @pytest.mark.parametrize("form", [".", "..", "absolute", "../../dir", "official instance_id"])
 def test_crafted_ids_touch_nothing_outside_out(full_run, tmp_path, form):
-    """Issue 7 items 1-2: every id form leaves the folders beside (and the earlier render in) --out alone."""
+    """Containment (docs/hardening.md): every id form leaves the folders beside (and the earlier render in) --out alone."""
     ds = tmp_path / "ds"
     ds.mkdir()
     record = json.loads((full_run / "000000" / "instance.json").read_text())
