@@ -339,11 +339,12 @@ def case_prepare_per_frame(folder: str, views: int, repeats: int = 3) -> dict:
     import pyrender
     import trimesh
 
-    from render.prepare import PreparedView, render_view, write_view
+    from render.prepare import PreparedView, render_view, template_layer, write_view
     from render.raster import RasterRenderer
 
     tpl = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
     tpl.vertices[:, 1] *= 1.6  # not a sphere: the coordinates change with the turn
+    layer = template_layer(tpl)
     K = np.array([[979.8, 0.0, 1018.9], [0.0, 979.8, 779.5], [0.0, 0.0, 1.0]])
     anns = []
     for i in range(views):
@@ -356,7 +357,7 @@ def case_prepare_per_frame(folder: str, views: int, repeats: int = 3) -> dict:
         for rep in range(repeats):
             for i, ann in enumerate(anns):
                 t0 = time.perf_counter()
-                mask, record = render_view(renderer, ann, tpl)
+                mask, record = render_view(renderer, ann, layer)
                 view = PreparedView(
                     ann, Path(folder, f"{rep}_{i}.jpg"), Path(folder, f"{rep}_{i}.pkl"), None, None
                 )

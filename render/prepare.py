@@ -35,7 +35,7 @@ from tqdm import tqdm
 from hoi.config import Check, NonNegativeInt, PositiveInt
 from hoi.datasets.behave import BehaveDataset, HOIAnnotation, behave_image_id
 from hoi.datasets.intercap import InterCapDataset, intercap_image_id, intercap_split_sequences
-from hoi.datasets.masks import amodal_and_visible, find_mask, read_mask, visible_ratio
+from hoi.datasets.masks import amodal_and_visible, find_mask, mask_bbox, read_mask, visible_ratio
 from hoi.io.atomic import atomic_write_bytes, atomic_write_json
 from hoi.io.paths import input_folder
 from hoi.jobs.failures import InstanceFailures
@@ -54,6 +54,7 @@ __all__ = [
     "prepare",
     "prepare_views",
     "render_view",
+    "template_layer",
     "write_view",
 ]
 
@@ -89,27 +90,33 @@ class PreparedView:
 
 
 def half_resolution_camera(ann: HOIAnnotation) -> Camera:
-    """The camera of StackFLOW's half-resolution renders: the intrinsics halved, as its preprocessing halves
-    them, the image sides halved, the camera frame as the annotation's (the object is placed in it)."""
+    """The camera of StackFLOW's half-resolution renders, seen from the object: the intrinsics halved, as its
+    preprocessing halves them, the image sides halved, and as "world" the centred template's frame, so that
+    the world → camera transform is the object's pose in the camera."""
     K = np.asarray(ann.K, dtype=np.float64).copy()
     K[:2] /= 2.0
     width, height = (int(s) // 2 for s in ann.image_size)
-    return Camera(K, np.eye(3), np.zeros(3), width, height)
-
-
-def render_view(renderer: RasterRenderer, ann: HOIAnnotation, template) -> tuple[np.ndarray, dict]:
-    """(amodal mask (h, w) bool, coordinate-map record) of one view at half resolution. ``template``: the
-    centred :class:`hoi.objects.ObjectTemplate` the fit poses. The record's box is StackFLOW's: top row u, left
-    column l, and h, w the extent between the first and last rows and columns (so the last ones fall outside);
-    an empty dict when no pixel shows the object."""
     R, t = ann.object_in_camera()
-    tv = np.asarray(template.vertices, dtype=np.float64)
-    layer = MeshLayer("object", tv @ R.T + t, np.asarray(template.faces), template_vertices=tv)
+    return Camera(K, R, t, width, height)
+
+
+def template_layer(template) -> MeshLayer:
+    """The centred template (``vertices``, ``faces``) as the object layer of :func:`render_view`, in its own
+    frame: one layer serves every view of the object, so the renderer uploads its mesh once."""
+    vertices = np.asarray(template.vertices, dtype=np.float64)
+    return MeshLayer("object", vertices, np.asarray(template.faces), template_vertices=vertices)
+
+
+def render_view(renderer: RasterRenderer, ann: HOIAnnotation, layer: MeshLayer) -> tuple[np.ndarray, dict]:
+    """(amodal mask (h, w) bool, coordinate-map record) of one view at half resolution; ``layer``: the
+    :func:`template_layer` of the object the fit poses. The record's box is StackFLOW's: top row u, left column
+    l, and h, w the extent between the first and last rows and columns (so the last ones fall outside); an
+    empty dict when no pixel shows the object."""
     mask, coords = renderer.render_amodal(half_resolution_camera(ann), layer)
     if not mask.any():
         return mask, {}
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    u, l, h, w = int(rows[0]), int(cols[0]), int(rows[-1] - rows[0]), int(cols[-1] - cols[0])
+    l, u, x2, y2 = mask_bbox(mask)
+    h, w = y2 - u, x2 - l
     return mask, {"u": u, "l": l, "h": h, "w": w, "coor": np.ascontiguousarray(coords[u : u + h, l : l + w])}
 
 
@@ -180,20 +187,20 @@ class ViewPreparer:
 
     def __init__(self) -> None:
         self.renderers: dict[tuple[int, int], RasterRenderer] = {}
-        self.templates: dict[Path, object] = {}
+        self.layers: dict[Path, MeshLayer] = {}
 
     def view(self, view: PreparedView) -> None:
         """Render ``view`` and write its two files."""
         ann = view.ann
-        if ann.object_template not in self.templates:
-            self.templates[ann.object_template] = load_object_mesh(ann.object_template)
+        if ann.object_template not in self.layers:
+            self.layers[ann.object_template] = template_layer(load_object_mesh(ann.object_template))
         cam = half_resolution_camera(ann)
         if (cam.width, cam.height) not in self.renderers:
             self.renderers[cam.width, cam.height] = RasterRenderer(
                 width=cam.width, height=cam.height, shadows=False
             )
         mask, record = render_view(
-            self.renderers[cam.width, cam.height], ann, self.templates[ann.object_template]
+            self.renderers[cam.width, cam.height], ann, self.layers[ann.object_template]
         )
         write_view(view, mask, record)
 
@@ -292,12 +299,18 @@ def write_view(view: PreparedView, mask: np.ndarray, record: dict) -> None:
 
 def _visible_ratio(view: PreparedView) -> float | None:
     """docs/method.md §8's visible ratio of a prepared view, or None where the mask it needs is absent."""
-    person = view.person if view.person is not None and view.person.is_file() else None
-    if view.visible is None and person is None:
+    if view.visible is not None:
+        shown = read_mask(view.visible)
+        amodal, visible = amodal_and_visible(
+            read_mask(view.mask), 2.0, shown.shape, visible=shown, source=view.mask
+        )
+    elif view.person is not None and view.person.is_file():
+        person = read_mask(view.person)
+        amodal, visible = amodal_and_visible(
+            read_mask(view.mask), 2.0, person.shape, person=person, source=view.mask
+        )
+    else:
         return None
-    other = read_mask(view.visible if view.visible is not None else person)
-    masks = {"visible": other} if view.visible is not None else {"person": other}
-    amodal, visible = amodal_and_visible(read_mask(view.mask), 2.0, other.shape, source=view.mask, **masks)
     return visible_ratio(visible, amodal)
 
 

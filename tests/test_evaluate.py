@@ -385,7 +385,8 @@ def test_detected_keypoints_replace_the_openpose_files(setup, tmp_path):
     assert all(e.keypoints is None for e in test.entries.values())
     sid, e = next(iter(test.entries.items()))
     kp = test.sample(sid, None, b["model"].object_names, cfg).observations.keypoints[0].numpy()
-    box = hoi_box(read_mask(e.person), read_mask(e.full), object_scale=e.full_scale or 1.0)
+    person, full = read_mask(e.person), read_mask(e.full)
+    box = hoi_box(person, full, object_scale=person.shape[1] / full.shape[1])
     np.testing.assert_allclose(kp, detect_body25(cv2.imread(str(e.ann.image_path)), box=box), atol=1e-4)
     summary = evaluate(b["model"], test, cfg, out=tmp_path / "ev")
     assert summary["samples"] == 5 and summary["keypoints"] == "detect"

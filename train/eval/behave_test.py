@@ -36,9 +36,9 @@ def behave_test_set(root: str | Path, cfg: EvalConfig) -> RealTestSet:
 
 def _entry(ds: BehaveDataset, ann: HOIAnnotation, cfg: EvalConfig) -> tuple[RealEntry | None, str]:
     seq, frame, k = ann.sequence, ann.frame, ann.camera
-    full, scale = find_mask(ds.object_full_mask_path(seq, frame, k)), 1.0
+    full = find_mask(ds.object_full_mask_path(seq, frame, k))
     if full is None and ds.full_mask_half_path(seq, frame, k).is_file():
-        full, scale = ds.full_mask_half_path(seq, frame, k), 2.0
+        full = ds.full_mask_half_path(seq, frame, k)
     masks = {
         "person mask": find_mask(ds.person_mask_path(seq, frame, k)),
         "visible object mask": find_mask(ds.object_mask_path(seq, frame, k)),
@@ -53,6 +53,6 @@ def _entry(ds: BehaveDataset, ann: HOIAnnotation, cfg: EvalConfig) -> tuple[Real
     if why:
         return None, why
     return RealEntry(
-        ann, masks["person mask"], full, scale, masks["visible object mask"], use["keypoints"],
+        ann, masks["person mask"], full, masks["visible object mask"], use["keypoints"],
         use["correspondences"], *meshes.values(),
     ), ""  # fmt: skip

@@ -64,6 +64,6 @@ def _entry(ds: InterCapDataset, ann: HOIAnnotation, cfg: EvalConfig) -> tuple[Re
     if why:
         return None, why
     return RealEntry(
-        ann, masks["person mask"], masks["un-occluded object mask"], None, None, use["keypoints"],
+        ann, masks["person mask"], masks["un-occluded object mask"], None, use["keypoints"],
         use["correspondences"], body, obj,
     ), ""  # fmt: skip

@@ -45,8 +45,7 @@ class RealEntry:
 
     ann: HOIAnnotation
     person: Path  # person mask, full resolution
-    full: Path  # un-occluded (amodal) object mask
-    full_scale: float | None  # 1: stored at full resolution, 2: at half; None: read from the two masks
+    full: Path  # un-occluded (amodal) object mask, at full or (StackFLOW's) half resolution
     visible: Path | None  # the dataset's visible object mask; None: the un-occluded mask less the person
     keypoints: Path | None  # OpenPose JSON (None: the term is not used)
     correspondences: Path | None  # EPro-PnP pickle (None: the term is not used)
@@ -94,7 +93,7 @@ class RealTestSet:
                 f"{self.root}: {sid}: object {ann.object_name!r} is not in the model's {list(object_names)}"
             )
         person, full = read_mask(e.person), read_mask(e.full)
-        scale = e.full_scale if e.full_scale is not None else person.shape[1] / full.shape[1]
+        scale = person.shape[1] / full.shape[1]  # 1 for a full-resolution amodal mask, 2 for StackFLOW's
         shipped = None if e.visible is None else read_mask(e.visible)
         amodal, visible = amodal_and_visible(
             full, scale, person.shape, visible=shipped, person=person, source=e.full
