@@ -26,6 +26,8 @@ from render.run_folder import MergeTask, merge_manifests
 from render.webdataset_io import ConvertTask
 from render.webdataset_io import convert as convert_dataset
 from train.cli import PCA_FLAGS, TRAIN_FLAGS, run_train
+from train.coords.predict import CorrespondencesTask, correspondences_main
+from train.coords.run import CoordsTrainTask, train_coords_main
 from train.demo.config import DEMO_FLAGS, DemoTask, demo_config
 from train.demo.run import run_demo
 from train.eval.ablate import AblateTask, ablate_main
@@ -160,6 +162,20 @@ def pca(c, cfg: PcaConfig):
 def train(c, opts: TrainTask):
     """Train StackFLOW on a mix of real and augmented sources (resumable; torchrun for DDP)."""
     run_train(opts, sys.argv)
+
+
+@config_task(option_flags(CoordsTrainTask, set_target="overrides"), name="train-coords")
+def train_coords(c, opts: CoordsTrainTask):
+    """Train the object-coordinate network (EPro-PnP's 2D–3D correspondences) on the suite's renders (resumable)."""
+    train_coords_main(opts.config, opts.data, opts.out, opts.resume, opts.overrides, argv=sys.argv)
+
+
+@config_task(option_flags(CorrespondencesTask))
+def correspondences(c, opts: CorrespondencesTask):
+    """2D–3D correspondences of a trained coordinate network, as EPro-PnP pickles {x3d, x2d, w2d}."""
+    written = correspondences_main(opts)
+    where = opts.out or f"beside the views of {opts.data}"
+    print(f"wrote {len(written)} correspondence files ({where})")
 
 
 # --- evaluation ---------------------------------------------------------------------------------------------

@@ -20,6 +20,10 @@ the latent space fitted on it (:func:`train.fit.pca.run_pca`); every case then r
   included) on 512×384 renders, and ``ratio`` = that over what ``train_step`` consumes (its wall-clock
   ``images_per_s``; target ≥ 2).
 * ``fwd``: ``s_per_image`` of ``StackFlow.predict`` (the mode, no post-optimisation), eval mode, no grad.
+* ``coords_step``: the object-coordinate network's trainer iteration (``configs/coords/cpu.yaml``: losses,
+  backward, clipping, AdamW, counters, log line) on one batch of the same renders, against its raw backbone
+  (the same ResNet at the same batch and crop size, forward + backward + AdamW), with ``train_step``'s
+  protocol; ``overhead = ours_s / baseline_s − 1`` (target ≤ 0.30).
 """
 
 from __future__ import annotations
@@ -27,11 +31,14 @@ from __future__ import annotations
 import statistics
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from bench.harness import run_isolated
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "train" / "cpu_small.yaml"
+COORDS_CONFIG = CONFIG.parents[1] / "coords" / "cpu.yaml"
+OBJECTS = "synthetic.objects=[backpack,chair]"
 
 __all__ = ["run_train"]
 
@@ -49,7 +56,8 @@ def case_prepare(folder: str, quick: bool) -> dict:
     cfg = load_config(
         RenderConfig,
         None,
-        [f"out={folder}/set", *sizes, "resolution=[512,384]", "contact_sheet=false", "seed=11"],
+        # two objects, so each has several instances: pca refuses an object with one (its k would be 0)
+        [f"out={folder}/set", *sizes, "resolution=[512,384]", "contact_sheet=false", "seed=11", OBJECTS],
     )
     t0 = time.perf_counter()
     render_dataset(cfg, progress=False)
@@ -125,6 +133,71 @@ def _step_cases(folder: str):
     model_only()
     fns = {"ours": ours, "baseline": baseline, "model": model_only, "backbone_fb": backbone_fb}
     return fns, trainer, image, cfg
+
+
+def _coords_cases(folder: str):
+    """``case_coords_step``'s timed functions: the coordinate network's trainer iteration and its raw backbone
+    (forward + backward + the same AdamW) on one batch; with the trainer and the batch's images."""
+    import torch
+    import torchvision
+
+    from train.coords.run import build_coords_run, load_coords_config, source_objects
+    from train.fit.trainer import Trainer, build_optimizer
+
+    # batch 16, as train_step's (the quick set has 16 views); no validation pass is timed
+    sets = ["trainer.log_every=1", "trainer.batch_size=16", "trainer.val_every=0"]
+    cfg = load_coords_config(COORDS_CONFIG, sets, [f"suite:{folder}/set"])
+    cfg = replace(cfg, objects=source_objects(cfg.data.sources), data=replace(cfg.data, test_fraction=0.0))
+    model, train_set, _ = build_coords_run(cfg)
+    n = min(cfg.trainer.batch_size, len(train_set))
+    batch = {k: torch.stack([train_set[i][k] for i in range(n)]) for k in train_set[0]}
+    trainer = Trainer(model, cfg.trainer, train_set, run_dir=Path(folder) / "coords_run", run_config=cfg)
+    trainer._build(resume=False)
+    trainer._start_writing(resume=False)
+    trainer._train_loader()
+    trainer.model.train()
+    backbone = getattr(torchvision.models, cfg.model.backbone)(weights=None)
+    backbone.fc = torch.nn.Identity()
+    opt = build_optimizer(list(backbone.parameters()), cfg.trainer)
+    image = batch["image"]
+
+    def baseline() -> None:
+        backbone.zero_grad(set_to_none=True)
+        backbone(image).square().mean().backward()
+        opt.step()
+
+    def ours() -> None:
+        trainer._train_step(batch, None)
+
+    ours()  # warm-up
+    baseline()
+    return {"ours": ours, "baseline": baseline}, trainer, image, cfg
+
+
+def case_coords_step(folder: str, quick: bool) -> dict:
+    import torch
+
+    fns, trainer, image, cfg = _coords_cases(folder)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # train_step's protocol: one thread, CPU time, interleaved, best of N
+    try:
+        cpu = _interleaved(fns, 3 if quick else 5, time.process_time)
+    finally:
+        torch.set_num_threads(threads)
+    trainer._close_writers()
+    o, b = min(cpu["ours"]), min(cpu["baseline"])
+    return {
+        "ours_s": o,
+        "baseline_s": b,
+        "overhead": o / b - 1.0,
+        "protocol": "1 thread, time.process_time, interleaved, best of N",
+        "batch": int(image.shape[0]),
+        "resolution": int(image.shape[-1]),
+        "backbone": cfg.model.backbone,
+        "head_channels": cfg.model.head_channels,
+        "ours_runs": cpu["ours"],
+        "baseline_runs": cpu["baseline"],
+    }
 
 
 def case_train_step(folder: str, quick: bool) -> dict:
@@ -236,6 +309,7 @@ def run_train(quick: bool = False) -> dict:
         step = run_isolated("bench.train:case_train_step", tmp, quick)
         loader = run_isolated("bench.train:case_loader", tmp, quick)
         fwd = run_isolated("bench.train:case_fwd", tmp, quick)
+        coords = run_isolated("bench.train:case_coords_step", tmp, quick)
     consumed = step["images_per_s"]  # wall clock at the default thread count
     loader["consumed_images_per_s"] = consumed
     loader["ratio"] = loader["images_per_s"] / consumed
@@ -244,7 +318,8 @@ def run_train(quick: bool = False) -> dict:
         "resolution; overhead from one-thread CPU time (best of N, interleaved), overhead_wall from the "
         f"median wall clock at {step['threads']} threads; set prepared in {prep['prepare_s']:.0f} s"
     )
-    return {"train_step": step, "loader": loader, "fwd": fwd}
+    coords["note"] = "configs/coords/cpu.yaml; baseline = the raw backbone at the same batch and crop size"
+    return {"train_step": step, "loader": loader, "fwd": fwd, "coords_step": coords}
 
 
 if __name__ == "__main__":

@@ -1204,9 +1204,6 @@ CASES: dict[str, Case] = {
             "the train split has no frame to prepare",
         )
     ),
-    "evaluate-keypoints-detect-on-suite": evaluate_case(
-        "--keypoints detect: for behave: and intercap: test sets", keypoints="detect"
-    ),
     "evaluate-split-file-for-behave": evaluate_case(
         "--split-file: behave: test sets have their own split",
         data=lambda w, run: f"behave:{w}",

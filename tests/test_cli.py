@@ -90,7 +90,7 @@ def _squeeze(text: str) -> str:
 def test_every_task_but_the_plain_ones_has_derived_flags():
     assert set(DERIVED) == {
         "test", "bench", "render", "merge", "convert", "latent", "pca", "train",
-        "evaluate", "reconstruct", "ablate", "keypoints", "demo", "prepare",
+        "evaluate", "reconstruct", "ablate", "keypoints", "demo", "prepare", "train-coords", "correspondences",
     }  # fmt: skip
     for name in PLAIN:
         assert not hasattr(COLLECTION[name], "flags"), name

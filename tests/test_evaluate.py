@@ -369,10 +369,10 @@ def _detect_cfg() -> EvalConfig:
 
 
 @needs_mediapipe
-def test_detected_keypoints_replace_the_openpose_files(setup, tmp_path):
+def test_detected_keypoints_replace_the_openpose_files(tmp_path):
     """`--keypoints detect` on a real test set: the offline detector runs on each image inside the GT box, so a
     sample needs no OpenPose file (BEHAVE's second frame, evaluated without its absent EPro-PnP files, joins);
-    the keypoints are the detector's on the image in that box; the summary says so. Refused for a suite: set."""
+    the keypoints are the detector's on the image in that box; the summary says so."""
     from train.data.crop import hoi_box
     from train.eval.behave_test import behave_test_set
     from train.eval.keypoints import detect_body25
@@ -391,8 +391,56 @@ def test_detected_keypoints_replace_the_openpose_files(setup, tmp_path):
     summary = evaluate(b["model"], test, cfg, out=tmp_path / "ev")
     assert summary["samples"] == 5 and summary["keypoints"] == "detect"
     assert "(real observations, detected keypoints; without correspondences)" in format_summary(summary)
-    with pytest.raises(ValueError, match="keypoints detect: for behave: and intercap:"):
-        evaluate(setup["model"], setup["data"], replace(cfg, observations="real"), out=tmp_path / "s")
+    assert "keypoint_detector" not in summary  # no GT BODY_25 to measure it against
+
+
+@needs_mediapipe
+def test_detected_keypoints_on_a_suite_set_and_their_error_against_the_gt(setup, tmp_path):
+    """`--keypoints detect` on a rendered set: each view's keypoints are the detector's on its colour image
+    inside the GT HOI box, in place of the simulated ones, while the grid and masks are drawn as with simulated
+    keypoints; each row keeps them beside the GT BODY_25 and the summary reports the error, the figures of the
+    detections against the annotations. The people of the tiny renders (70-100 px tall) are all found, within
+    a sixth of their height (median). With real observations no k<view>_keypoints.json is needed."""
+    from train.eval.keypoints import DETECTED_JOINTS, detect_body25, keypoint_errors
+    from train.eval.results import format_summary
+
+    ds, body, names = setup["dataset"], setup["model"].body, setup["model"].object_names
+    cfg = replace(_detect_cfg(), observations="simulated", without=())
+    detected = {s.sample_id: s for s in suite_samples(ds, body, names, cfg)}
+    simulated = {s.sample_id: s for s in suite_samples(ds, body, names, replace(cfg, keypoints="files"))}
+    views = [(key, view) for key in ds.instance_ids() for view in ds.views(key)]
+    fresh, gt, ratio, height = [], [], [], []
+    for key, view in views:
+        ann, s = ds.view(key, view), detected[f"{key}/k{view:02d}"]
+        fresh.append(detect_body25(cv2.imread(str(ds.view_path(key, view, "color"))), box=ann.hoi_box))
+        gt.append(ann.body25_2d)
+        ratio.append(ann.visible_ratio)
+        height.append(ann.person_box[3] - ann.person_box[1] + 1)
+        np.testing.assert_allclose(s.observations.keypoints[0].numpy(), fresh[-1], atol=1e-4)
+        other = simulated[s.sample_id].observations
+        assert not torch.equal(s.observations.keypoints, other.keypoints)
+        for name in ("x2d", "x3d", "w2d", "person_mask", "object_mask"):
+            torch.testing.assert_close(getattr(s.observations, name), getattr(other, name), rtol=0, atol=0)
+    summary = evaluate(setup["model"], setup["data"], cfg, out=tmp_path / "sim")
+    report = summary["keypoint_detector"]
+    assert report["samples"] == 4 and report["miss_rate"] == 0.0
+    assert report["median_px"] < np.median(height) / 6
+    sides = [max(a.person_box[2] - a.person_box[0], a.person_box[3] - a.person_box[1]) + 1
+             for a in (ds.view(k, v) for k, v in views)]  # fmt: skip
+    want = keypoint_errors(np.stack(fresh), np.stack(gt), ratio, scale=sides, joints=DETECTED_JOINTS)
+    assert report["joints"] == want["joints"] == 4 * 23 and report["detected"] == want["detected"]
+    assert report["median_px"] == pytest.approx(want["median_px"], abs=1e-3)
+    assert report["by_visible_ratio"].keys() == want["by_visible_ratio"].keys()
+    assert json.loads((tmp_path / "sim" / SUMMARY_FILE).read_text())["keypoint_detector"] == report
+    rows = [json.loads(x) for x in (tmp_path / "sim" / SAMPLES_FILE).read_text().splitlines()]
+    assert all(r["keypoint_detector"]["missed"] == 0 for r in rows)
+    assert f"keypoint detector vs GT, {4 * 23} joints (median / p90, missed):" in format_summary(summary)
+    # Real observations: the correspondence files would be read, the keypoint files are not needed.
+    real = replace(cfg, observations="real", without=("correspondences",))
+    assert evaluate(setup["model"], setup["data"], real, out=tmp_path / "real")["keypoint_detector"] == report
+    # Without the keypoint term, nothing is detected and nothing reported.
+    off = evaluate(setup["model"], setup["data"], replace(cfg, without=("keypoints",)), out=tmp_path / "off")
+    assert "keypoint_detector" not in off and "keypoint detector" not in format_summary(off)
 
 
 @needs_mediapipe

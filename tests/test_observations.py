@@ -221,6 +221,23 @@ def test_simulation_is_deterministic_per_sample(dataset):
     torch.testing.assert_close(d.x3d, a.x3d)
 
 
+def test_detected_keypoints_leave_the_other_draws_as_they_were(dataset):
+    """A detector's keypoints in place of the simulated ones: the keypoint part is exactly them, and the grid
+    (noise, outliers, smooth field, weights) and both masks' flips are those of the simulated run."""
+    key = dataset.instance_ids()[0]
+    cfg = SimulationConfig(seed=4, outlier_fraction=0.2, coord_smooth_m=0.01, mask_flip=0.5)
+    simulated = simulated_observations(dataset, key, 1, cfg)
+    kp = np.column_stack([np.arange(50.0).reshape(25, 2), np.full(25, 0.7)])
+    kp[3] = 0.0  # a joint the detector missed
+    detected = simulated_observations(dataset, key, 1, cfg, keypoints=kp)
+    np.testing.assert_allclose(detected.keypoints[0].numpy(), kp)
+    assert not torch.equal(detected.keypoints, simulated.keypoints)
+    for name in ("x2d", "x3d", "w2d", "person_mask", "object_mask"):
+        torch.testing.assert_close(getattr(detected, name), getattr(simulated, name), rtol=0, atol=0)
+    off = simulated_observations(dataset, key, 1, replace(cfg, keypoints=False), keypoints=kp)
+    assert off.keypoints is None  # the part switched off wins over the detector's keypoints
+
+
 def test_observations_stack_and_check_shapes(dataset):
     keys = dataset.instance_ids()
     obs = [simulated_observations(dataset, k, 0, EXACT) for k in keys]

@@ -10,14 +10,29 @@ Formats: docs/method.md §9.3, docs/datasets.md §3.3–3.4.
 
 from __future__ import annotations
 
+import pickle  # writing only: every read goes through hoi.io.safe_pickle
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from hoi.io.atomic import atomic_write_bytes
 from hoi.io.safe_pickle import safe_load_pickle
 
-__all__ = ["EProPnP", "ObjectCoorMap", "read_epropnp", "read_object_coor_map"]
+__all__ = [
+    "GRID_PAD",
+    "GRID_SIZE",
+    "EProPnP",
+    "ObjectCoorMap",
+    "epropnp_grid",
+    "grid_square",
+    "read_epropnp",
+    "read_object_coor_map",
+    "write_epropnp",
+]
+
+GRID_SIZE = 64  # EPro-PnP's output map is 64 × 64 (docs/method.md §9.3)
+GRID_PAD = 1.5  # crop side = 1.5 · max side of the object box (EPro-PnP's pad ratio)
 
 
 @dataclass(frozen=True, eq=False)  # eq=False: array fields
@@ -34,6 +49,23 @@ class EProPnP:
     x2d: np.ndarray
     w2d: np.ndarray
     pose_opt: np.ndarray | None = None
+
+
+def grid_square(object_box, pad: float = GRID_PAD) -> tuple[float, float, float]:
+    """``(x0, y0, side)`` full-resolution pixels of EPro-PnP's square crop around an inclusive xyxy object box:
+    side ``pad · max(x2 − x1, y2 − y1)``, centred on the box, ``(x0, y0)`` its top-left corner."""
+    x1, y1, x2, y2 = (float(v) for v in object_box)
+    side = pad * max(x2 - x1, y2 - y1)
+    return (x1 + x2) / 2 - side / 2, (y1 + y2) / 2 - side / 2, side
+
+
+def epropnp_grid(object_box, size: int = GRID_SIZE, pad: float = GRID_PAD) -> np.ndarray:
+    """(size², 2) pixels of EPro-PnP's grid over an inclusive xyxy object box: cell (r, c) =
+    ``(x0 + c·s/size, y0 + r·s/size)`` of :func:`grid_square`'s crop, row-major with y outer
+    (docs/method.md §9.3)."""
+    x0, y0, s = grid_square(object_box, pad)
+    r, c = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
+    return np.stack([x0 + c * s / size, y0 + r * s / size], axis=-1).reshape(-1, 2)
 
 
 def _load_dict(path: Path) -> dict:
@@ -80,6 +112,25 @@ def read_epropnp(path: str | Path) -> EProPnP:
                 f"{path}: field 'pose_opt' has {pose_opt.size} numbers; expected 7 (t xyz, q wxyz)"
             )
     return EProPnP(x3d=x3d, x2d=x2d, w2d=w2d, pose_opt=pose_opt)
+
+
+def write_epropnp(path: str | Path, x3d: np.ndarray, x2d: np.ndarray, w2d: np.ndarray) -> None:
+    """Write ``{x3d (N, 3), x2d (N, 2), w2d (N, 2)}`` float32 in the official pickle layout, atomically.
+
+    Plain dicts of numpy arrays, which the restricted unpickler of :func:`read_epropnp` (and StackFLOW's own
+    loader) reads; the same checks as the reader run first, so a file it would refuse is never written.
+    """
+    path = Path(path)
+    arrays = {
+        k: np.ascontiguousarray(v, dtype=np.float32) for k, v in (("x3d", x3d), ("x2d", x2d), ("w2d", w2d))
+    }
+    for key, width in (("x3d", 3), ("x2d", 2), ("w2d", 2)):
+        a = arrays[key]
+        if a.ndim != 2 or a.shape[1] != width or len(a) != len(arrays["x3d"]) or not np.isfinite(a).all():
+            raise ValueError(f"write_epropnp({path}): {key} must be finite (N, {width}), got {a.shape}")
+    if (arrays["w2d"] < 0).any():
+        raise ValueError(f"write_epropnp({path}): w2d must be ≥ 0")
+    atomic_write_bytes(path, pickle.dumps(arrays, protocol=4))
 
 
 @dataclass(frozen=True, eq=False)

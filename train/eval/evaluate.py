@@ -5,14 +5,16 @@
 
 1. inference: the network mode and the closed-form object pose (:meth:`train.model.stackflow.StackFlow.predict`);
 2. post-optimisation (``cfg.recipe`` = ``paper`` | ``release``; ``none`` skips it) against the
-   observations (:mod:`train.eval.observations`: simulated for rendered sets, or real files);
+   observations (:mod:`train.eval.observations`: simulated for rendered sets, or real files; with
+   ``cfg.keypoints`` ``detect`` the keypoints are the offline detector's, :mod:`train.eval.keypoints`);
 3. metrics: Chamfer in cm for the body and the object, HOI-aligned and not (:func:`hoi.metrics.hoi_chamfer`),
    for the mode (``init``) and the optimised result (``post``).
 
 Each sample's row is appended to ``DIR/samples.jsonl`` and fsynced, so an interrupted run resumes where it
 stopped (rows already there are skipped). ``DIR/summary.json`` holds mean ± std over all samples and over
 those with visible ratio > ``visible_threshold``, per object, and the seconds per image of inference,
-post-optimisation and its silhouette renders. GT meshes of a suite dataset: the body model posed with the
+post-optimisation and its silhouette renders; with detected keypoints on a suite dataset, their error against
+its GT BODY_25 (``keypoint_detector``). GT meshes of a suite dataset: the body model posed with the
 GT camera-frame instance and the dataset's own template under the GT object pose.
 
 :func:`evaluate_on_ray` (``invoke evaluate --executor ray``) runs the same batches as jobs on Ray actors that
@@ -48,6 +50,7 @@ from train.data.sample import KINDS
 from train.eval.behave_test import behave_test_set
 from train.eval.checkpoint import check_device, load_model, model_only, run_config
 from train.eval.intercap_test import intercap_test_set
+from train.eval.keypoints import LazyBody25Detector, detector_record
 from train.eval.observations import Observations, real_observations, simulated_observations
 from train.eval.postopt import TERMS, PostOptConfig, postoptimise
 from train.eval.real_test import RealTestSet
@@ -62,7 +65,14 @@ from train.eval.results import (
     summarise,
     truncate_torn_tail,
 )
-from train.eval.samples import OBSERVATION_FILES, EvalConfig, EvalSample, ObservationTerm, crop_input
+from train.eval.samples import (
+    OBSERVATION_FILES,
+    EvalConfig,
+    EvalSample,
+    ObservationTerm,
+    crop_input,
+    used_terms,
+)
 
 __all__ = [
     "EvalActor",
@@ -141,15 +151,28 @@ def suite_samples(dataset, body, object_names, cfg: EvalConfig, *, skip=frozense
 
     Sample id ``<instance>/k<view>``. ``real`` observations read ``k<view>_keypoints.json`` (OpenPose) and
     ``k<view>_epropnp.pkl`` next to the view (each unless ``cfg.without`` names it; :func:`evaluate` checks
-    first that they are there), and the rendered masks as they are.
+    first that they are there), and the rendered masks as they are. With ``cfg.keypoints`` ``detect``, the
+    keypoints, simulated or real, are the offline detector's instead (:func:`_detected_keypoints`).
     """
     templates = dataset.templates()
+    detector = LazyBody25Detector()
     for key, view in suite_sample_ids(dataset, cfg.limit) if ids is None else ids:
         if sample_id(key, view) not in skip:
-            yield _suite_sample(dataset, templates, key, view, body, object_names, cfg)
+            yield _suite_sample(dataset, templates, key, view, body, object_names, cfg, detector)
 
 
-def _suite_sample(dataset, templates, key: str, view: int, body, object_names, cfg: EvalConfig) -> EvalSample:
+def _detected_keypoints(ann, image: np.ndarray, cfg: EvalConfig, detector) -> np.ndarray | None:
+    """BODY_25 (25, 3) pixels of ``detector`` on the RGB image (H, W, 3) inside the GT HOI box (known, as
+    the protocol assumes), where ``keypoints: detect`` and the keypoint term runs; else None."""
+    used = "keypoints" in used_terms(cfg) and (cfg.observations == "real" or cfg.simulation.keypoints)
+    if cfg.keypoints != "detect" or not used:
+        return None
+    return detector(image[:, :, ::-1], box=ann.hoi_box)
+
+
+def _suite_sample(
+    dataset, templates, key: str, view: int, body, object_names, cfg: EvalConfig, detector
+) -> EvalSample:
 
     ann = dataset.view(key, view)
     inst = ann.instance
@@ -162,22 +185,24 @@ def _suite_sample(dataset, templates, key: str, view: int, body, object_names, c
     inputs = crop_input(image, ann.hoi_box, ann.K, cfg)
     inputs["object_label"] = torch.tensor(list(object_names).index(inst.object_name))
     use = {term: term not in cfg.without for term in OBSERVATION_FILES}
+    detected = _detected_keypoints(ann, image, cfg, detector)
     if cfg.observations == "simulated":
         sim = replace(
             cfg.simulation, keypoints=cfg.simulation.keypoints and use["keypoints"],
             grid=cfg.simulation.grid and use["correspondences"],
         )  # fmt: skip
-        obs = simulated_observations(dataset, key, view, sim, tpl.vertices)
+        obs = simulated_observations(dataset, key, view, sim, tpl.vertices, keypoints=detected)
     else:
         files = {t: _observation_file(dataset, key, view, t) if use[t] else None for t in OBSERVATION_FILES}
         obs = real_observations(
             ann.K,
-            keypoints=files["keypoints"],
+            keypoints=files["keypoints"] if detected is None else detected,
             correspondences=files["correspondences"],
             person_mask=dataset.view_path(key, view, "person_mask"),
             object_mask=dataset.view_path(key, view, "object_mask"),
             image_size=(ann.width, ann.height),
         )
+    record = None if detected is None else detector_record(detected, ann.body25_2d, ann.person_box)
     R_obj, t_obj = inst.object_pose()
     return EvalSample(
         sample_id=sample_id(key, view),
@@ -191,6 +216,7 @@ def _suite_sample(dataset, templates, key: str, view: int, body, object_names, c
         visible_ratio=float(ann.visible_ratio),
         instance=inst,
         image_path=str(dataset.view_path(key, view, "color")),
+        keypoint_detector=record,
     )
 
 
@@ -200,12 +226,13 @@ def _observation_file(dataset, key: str, view: int, term: str) -> Path:
 
 def check_observation_files(dataset, ids: list[tuple[str, int]], cfg: EvalConfig) -> None:
     """With real observations, every sample of ``ids`` must have its file of each term not in
-    ``cfg.without``: a term dropped for some samples only, or for all, would change what the table means
-    without a word. Raises FileNotFoundError naming the first missing file and the count."""
+    ``cfg.without`` (detected keypoints need none): a term dropped for some samples only, or for all, would
+    change what the table means without a word. Raises FileNotFoundError naming the first missing file and
+    the count."""
     if cfg.observations != "real":
         return
-    for term in OBSERVATION_FILES:
-        if term in cfg.without:
+    for term in OBSERVATION_FILES:  # not file_terms(cfg): ablate checks with its network-mode row's config
+        if term in cfg.without or (term == "keypoints" and cfg.keypoints == "detect"):
             continue
         missing = [p for key, view in ids if not (p := _observation_file(dataset, key, view, term)).is_file()]
         if missing:
@@ -226,18 +253,17 @@ class SuiteTestSet:
         self.dataset = dataset if isinstance(dataset, SuiteDataset) else SuiteDataset(dataset)
         self.templates = self.dataset.templates()
         self.name = f"suite:{Path(self.dataset.root).resolve()}"  # what eval_config.json records
+        self.detector = LazyBody25Detector()  # keypoints: detect (BGR image, box → BODY_25 (25, 3) pixels)
 
     def sample_ids(self, limit: int | None = None) -> list[str]:
         return [sample_id(key, view) for key, view in suite_sample_ids(self.dataset, limit)]
 
     def check(self, ids: list[str], cfg: EvalConfig) -> None:
-        if cfg.keypoints == "detect":
-            raise ValueError("eval.keypoints detect: for behave: and intercap: test sets, not suite: ones")
         check_observation_files(self.dataset, [_key_view(sid) for sid in ids], cfg)
 
     def sample(self, sid: str, body, object_names, cfg: EvalConfig) -> EvalSample:
         key, view = _key_view(sid)
-        return _suite_sample(self.dataset, self.templates, key, view, body, object_names, cfg)
+        return _suite_sample(self.dataset, self.templates, key, view, body, object_names, cfg, self.detector)
 
 
 def _key_view(sid: str) -> tuple[str, int]:
@@ -522,6 +548,8 @@ def _run_batch(
             "postopt_terms": list(terms),
             "batch_size": B,
         }
+        if s.keypoint_detector is not None:
+            row["keypoint_detector"] = s.keypoint_detector
         for name, p in stages.items():
             rec_h = p["vertices"][i].double().cpu().numpy()
             rec_o = _object_vertices(p, i, s)
@@ -553,8 +581,8 @@ class EvaluateTask:
     # an observation to do without: keypoints | correspondences (with real observations, the files of the
     # others must be beside every view)
     without: tuple[ObservationTerm, ...] = ()
-    # real keypoints: files (OpenPose JSON) | detect (the offline detector of `invoke keypoints`, on each image
-    # inside the GT box; behave: and intercap: test sets)
+    # keypoints: files (OpenPose JSON, or simulated from a suite: set's GT) | detect (the offline detector of
+    # `invoke keypoints`, on each image inside the GT box; its error against a suite: set's GT is reported)
     keypoints: Literal["files", "detect"] = "files"
     limit: PositiveInt | None = None  # evaluate at most this many samples
     out: Path | None = None  # output folder (default RUN_DIR/eval/<recipe>[_sil])
@@ -570,18 +598,13 @@ class EvaluateTask:
     split_file: Path | None = None
 
 
-def _observations_for(kind: str, observations: str, keypoints: str, split_file) -> str:
+def _observations_for(kind: str, observations: str, split_file) -> str:
     """The observations a test set of ``kind`` is evaluated with (``auto``: simulated for a suite set, from its
     rendered ground truth; real for a real set, from its files); the flags only some kinds take are refused
     for the others."""
     if split_file is not None and kind != "intercap":
         raise ValueError(
             f"--split-file: {kind}: test sets have their own split; it names InterCap's split file"
-        )
-    if keypoints == "detect" and kind not in REAL_TEST_SETS:
-        raise ValueError(
-            f"--keypoints detect: for behave: and intercap: test sets; for a {kind}: set, run `invoke keypoints` "
-            "into its k<view>_keypoints.json files and evaluate with --observations real"
         )
     if observations == "auto":
         return "real" if kind in REAL_TEST_SETS else "simulated"
@@ -621,7 +644,7 @@ def evaluate_main(
         raise ValueError(f"--executor must be local or ray, got {executor!r}")
     check_device(device, here=executor == "local")  # on Ray, the actors' nodes have the devices
     kind, path = eval_set_spec(data, "evaluate")
-    observations = _observations_for(kind, observations, keypoints, split_file)
+    observations = _observations_for(kind, observations, split_file)
     checkpoint = Path(checkpoint).resolve()
     pcfg = postopt_config(recipe, silhouette, overrides) if recipe != "none" else None
     if executor == "ray":  # the actors load the model; the driver only needs the run's settings

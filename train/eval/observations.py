@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hoi.datasets.epropnp import read_epropnp
+from hoi.datasets.epropnp import GRID_SIZE, epropnp_grid, read_epropnp
 from hoi.datasets.masks import read_image, read_mask
 from hoi.datasets.openpose import read_openpose
 from hoi.instance import sample_seed
@@ -45,9 +45,6 @@ __all__ = [
     "real_observations",
     "simulated_observations",
 ]
-
-GRID_SIZE = 64  # EPro-PnP's output map is 64 × 64 (docs/method.md §9.3)
-GRID_PAD = 1.5  # crop side = 1.5 · max side of the object box (EPro-PnP's pad ratio)
 
 
 @dataclass(frozen=True, eq=False)
@@ -263,19 +260,6 @@ class SimulationConfig:
                 raise ValueError(f"observations.{key} must be (lo, hi) with 0 ≤ lo ≤ hi, got {(lo, hi)}")
 
 
-def epropnp_grid(object_box, size: int = GRID_SIZE, pad: float = GRID_PAD) -> np.ndarray:
-    """(size², 2) pixel centres of EPro-PnP's grid over an inclusive xyxy object box.
-
-    Side ``s = pad · max(x2 − x1, y2 − y1)``, origin ``(x0, y0)`` = box centre − s/2; cell (r, c) =
-    ``(x0 + c·s/size, y0 + r·s/size)``, row-major with y outer (docs/method.md §9.3).
-    """
-    x1, y1, x2, y2 = (float(v) for v in object_box)
-    s = pad * max(x2 - x1, y2 - y1)
-    x0, y0 = (x1 + x2) / 2 - s / 2, (y1 + y2) / 2 - s / 2
-    r, c = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
-    return np.stack([x0 + c * s / size, y0 + r * s / size], axis=-1).reshape(-1, 2)
-
-
 def simulate_keypoints(body25_2d: np.ndarray, cfg: SimulationConfig, rng: np.random.Generator) -> np.ndarray:
     """(25, 2) GT pixels (NaN = unknown) → (25, 3) noisy ``(x, y, confidence)``."""
     xy = np.asarray(body25_2d, dtype=np.float64) + rng.normal(0.0, cfg.keypoint_noise_px, (25, 2))
@@ -347,12 +331,14 @@ def simulate_mask(mask: np.ndarray, cfg: SimulationConfig, rng: np.random.Genera
 
 
 def simulated_observations(
-    dataset, key: str, view: int, cfg: SimulationConfig, template_vertices=None
+    dataset, key: str, view: int, cfg: SimulationConfig, template_vertices=None, *, keypoints=None
 ) -> Observations:
     """Simulated observations (B = 1) of one rendered view of a :class:`hoi.datasets.suite.SuiteDataset`.
 
     Parts switched off are None. The draws come from ``sample_seed(cfg.seed, "observations", key, view)``,
-    so a sample's observations do not depend on the order or the batch it is evaluated in.
+    so a sample's observations do not depend on the order or the batch it is evaluated in. ``keypoints``:
+    BODY_25 (25, 3) ``(x, y, confidence)`` pixels of a detector, the keypoint part instead of the simulated
+    one (when ``cfg.keypoints``); the grid and the masks are drawn as without it.
     """
 
     ann = dataset.view(key, view)
@@ -361,7 +347,8 @@ def simulated_observations(
     rk, rg, rm = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(3))
     out: dict[str, Tensor] = {"K": _t(ann.K)[None]}
     if cfg.keypoints:
-        out["keypoints"] = _t(simulate_keypoints(ann.body25_2d, cfg, rk))[None]
+        kp = simulate_keypoints(ann.body25_2d, cfg, rk) if keypoints is None else np.asarray(keypoints)
+        out["keypoints"] = _t(kp)[None]
     visible = read_mask(dataset.view_path(key, view, "object_mask"))
     if cfg.grid:
         if ann.object_box is None:

@@ -32,7 +32,7 @@ from hoi.datasets.behave import HOIAnnotation
 from hoi.datasets.masks import amodal_and_visible, read_image, read_mask, visible_ratio
 from hoi.templates import TemplateLibrary
 from train.data.crop import hoi_box
-from train.eval.keypoints import Body25Detector
+from train.eval.keypoints import LazyBody25Detector
 from train.eval.observations import real_observations
 from train.eval.samples import OBSERVATION_FILES, EvalConfig, EvalSample, crop_input, file_terms, used_terms
 
@@ -63,8 +63,8 @@ class RealTestSet:
     entries: dict[str, RealEntry]
     missing: dict[str, str]
     templates: TemplateLibrary
-    # the keypoint detector of ``keypoints: detect``, started on first use (its start costs more than an image)
-    _detector: dict = field(default_factory=dict, repr=False, compare=False)
+    # the keypoint detector of ``keypoints: detect`` (BGR image, box → BODY_25 (25, 3) pixels), started on first use
+    detector: LazyBody25Detector = field(default_factory=LazyBody25Detector, repr=False, compare=False)
 
     @property
     def name(self) -> str:
@@ -119,12 +119,6 @@ class RealTestSet:
             visible_ratio=visible_ratio(visible, amodal), image_path=str(ann.image_path), gt_human_faces=gt_hf,
             gt_object_faces=gt_of,
         )  # fmt: skip
-
-    def detector(self, image_bgr: np.ndarray, *, box) -> np.ndarray:
-        """BODY_25 (25, 3) of the offline detector (:class:`train.eval.keypoints.Body25Detector`) in ``box``."""
-        if "pose" not in self._detector:
-            self._detector["pose"] = Body25Detector()
-        return self._detector["pose"](np.ascontiguousarray(image_bgr), box=box)
 
 
 Entry = Callable[[HOIAnnotation], tuple[RealEntry | None, str]]

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from train.eval.keypoints import VISIBLE_BINS, detector_report
+
 __all__ = [
     "MESH_DIR",
     "SAMPLES_FILE",
@@ -100,19 +102,25 @@ def summarise(rows: list[dict], visible_threshold: float = 0.3) -> dict:
         by_object[r["object"]].append(r)
     visible = [r for r in rows if r["visible_ratio"] > visible_threshold]
     sec = {k: _stats([r["seconds"][k] for r in rows]) for k in ("inference", "postopt", "silhouette")}
-    return {
+    summary = {
         "samples": len(rows),
         "all": _table(rows),
         f"visible>{visible_threshold:g}": _table(visible),
         "per_object": {name: _table(rs) for name, rs in sorted(by_object.items())},
         "seconds_per_image": {k: v["mean"] for k, v in sec.items()},
     }
+    detected = [r for r in rows if "keypoint_detector" in r]  # keypoints: detect on a set with a GT
+    if detected:
+        summary["keypoint_detector"] = detector_report(
+            [r["keypoint_detector"] for r in detected], [r["visible_ratio"] for r in detected]
+        )
+    return summary
 
 
 def format_summary(summary: dict) -> str:
     """The summary as the official README lays it out: SMPL / object Chamfer (cm, mean ± std), HOI-aligned
     and without alignment, for all samples and for visible ratio > the threshold (0.3), at the network mode and after
-    post-optimisation; then seconds per image."""
+    post-optimisation; then seconds per image, the terms, and the detected keypoints' error where reported."""
 
     def cell(stats: dict) -> str:
         return f"{stats['mean']:6.2f} ± {stats['std']:5.2f}" if stats.get("n") else "      –       "
@@ -136,6 +144,8 @@ def format_summary(summary: dict) -> str:
     lines.append("seconds per image: " + ", ".join(f"{k} {v:.3g}" for k, v in sec.items()))
     if "postopt_terms" in summary:
         lines.append(_terms_line(summary))
+    if "keypoint_detector" in summary:
+        lines.append(_detector_line(summary["keypoint_detector"]))
     missing = summary.get("missing") or {}
     if missing.get("count"):
         first = next(iter(missing["samples"].items()))
@@ -143,6 +153,22 @@ def format_summary(summary: dict) -> str:
             f"not evaluated: {missing['count']} samples lack a file (listed in summary.json), e.g. {first[0]}: {first[1]}"
         )
     return "\n".join(lines)
+
+
+def _detector_line(report: dict) -> str:
+    """The detected keypoints' error against the GT BODY_25, overall and by the object's visible ratio."""
+
+    def px(stats: dict) -> str:
+        if not stats["joints"]:
+            return "no joint with a GT"
+        error = "–" if stats["median_px"] is None else f"{stats['median_px']:.1f} / {stats['p90_px']:.1f} px"
+        return f"{error}, {100 * stats['miss_rate']:.1f} %"
+
+    bins = report.get("by_visible_ratio", {})
+    by = "".join(
+        f"; visible {name}: {px(bins[name])}" for name in VISIBLE_BINS if bins.get(name, {}).get("joints")
+    )
+    return f"keypoint detector vs GT, {report['joints']} joints (median / p90, missed): {px(report)}{by}"
 
 
 def _terms_line(summary: dict) -> str:

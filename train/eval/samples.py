@@ -39,7 +39,8 @@ class EvalConfig:
     silhouette: bool = False
     observations: Literal["simulated", "real"] = "simulated"
     without: tuple[ObservationTerm, ...] = ()  # observations not used (simulated or real)
-    keypoints: Literal["files", "detect"] = "files"  # real keypoints: OpenPose files, or the offline detector
+    # keypoints: files (OpenPose; simulated ones for simulated observations), or the offline detector's
+    keypoints: Literal["files", "detect"] = "files"
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     postopt: PostOptConfig | None = None
     batch_size: int = 8
@@ -85,6 +86,8 @@ class EvalSample:
     image_path: str | None = None  # the full input image (the report draws overlays on it)
     gt_human_faces: np.ndarray | None = None  # the GT meshes' own faces where they differ (None: the model's)
     gt_object_faces: np.ndarray | None = None
+    # detected keypoints beside the GT (train.eval.keypoints.detector_record): a suite set with keypoints: detect
+    keypoint_detector: dict | None = None
 
 
 def used_terms(cfg: EvalConfig) -> list[str]:

@@ -274,9 +274,11 @@ def train_main(
     if _rank() == 0:
         shown = {k: v for k, v in result.last_validation.items() if k == "val/total" or "/metric/" in k}
         val = ", ".join(f"{k}={v:.4g}" for k, v in sorted(shown.items()))
+        loss = result.last_losses.get("total")  # none when a resume found the run already finished
         print(
-            f"stopped ({result.stopped_by}) after {result.epoch} epochs, {result.global_step} steps; "
-            f"loss {result.last_losses.get('total', float('nan')):.4g}" + (f"; {val}" if val else "")
+            f"stopped ({result.stopped_by}) after {result.epoch} epochs, {result.global_step} steps"
+            + (f"; loss {loss:.4g}" if loss is not None else "")
+            + (f"; {val}" if val else "")
         )
         print(f"run folder: {run}")
     return result
