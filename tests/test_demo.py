@@ -197,7 +197,7 @@ def test_recipes_keep_their_switches_over_the_demo_weights():
 
 
 @pytest.mark.e2e
-def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path):
+def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path, capsys):
     """`invoke demo --quick` end to end: every stage runs and every file is written (the comparisons are
     not meaningful at this size, so only their presence and form are checked). `invoke test --fast` skips it."""
     from train.demo.config import STAGES, load_demo_config
@@ -242,6 +242,14 @@ def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path):
     # A second run resumes: every stage is skipped and the results are the same.
     again = run_demo(load_demo_config(quick=True, overrides=[f"out={out}"]))
     assert again["comparisons"] == results["comparisons"]
+    # A stage marked done whose output was deleted runs again (here the report), and writes it again.
+    (out / "report.html").unlink()
+    marker = (out / "stages" / "report.json").stat().st_mtime_ns
+    capsys.readouterr()
+    rerun = run_demo(load_demo_config(quick=True, overrides=[f"out={out}"]))
+    assert "report: marked done, but" in capsys.readouterr().out
+    assert (out / "report.html").is_file() and (out / "stages" / "report.json").stat().st_mtime_ns != marker
+    assert rerun["comparisons"] == results["comparisons"]
 
 
 def test_paired_difference_is_the_mean_and_standard_error_of_per_view_differences():

@@ -139,6 +139,23 @@ def demo_paths(cfg: DemoConfig) -> dict[str, Path]:
     }
 
 
+def stage_outputs(cfg: DemoConfig, name: str) -> list[Path]:
+    """The files stage ``name`` leaves when it has finished: its marker is trusted only while they are all
+    there (a deleted output makes the stage run again, resuming from whatever is left of it)."""
+    p = demo_paths(cfg)
+    return {
+        "render_train": [p["captured_train"] / "manifest.jsonl"],
+        "render_test": [p["captured_test"] / "manifest.jsonl"],
+        "render_augmented": [p["augmented"] / "manifest.jsonl"],
+        "latent": [p["latent"], p["latent_record"]],
+        "train": [p["runs"] / model / "checkpoints" / "last.pt" for model in MODELS],
+        "evaluate": [
+            p["eval"] / m / r / "summary.json" for m, recipes in MODEL_RECIPES.items() for r in recipes
+        ],
+        "report": [p["report"], p["results"]],
+    }[name]
+
+
 def check_settings(cfg: DemoConfig, path: Path) -> None:
     """A folder started with other settings is not continued (its stages would mix two configs)."""
     want = json.loads(json.dumps(config_to_dict(cfg), default=str))

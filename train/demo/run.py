@@ -9,7 +9,8 @@ instances. The demo rebuilds that structure from synthetic instances only:
   per-instance seed and no camera draw in common);
 * **augmented** set: free-viewport raster renders (``--source dataset``) of the captured TRAIN folder only.
 
-Stages (:data:`STAGES`), each skipped when its marker ``OUT/stages/<name>.json`` exists, and each resumable
+Stages (:data:`STAGES`), each skipped when its marker ``OUT/stages/<name>.json`` exists and its outputs are
+there (:func:`train.demo.config.stage_outputs`; a stage whose output was deleted runs again), and each resumable
 inside (the renderer skips finished instances, the trainer resumes from ``last.pt``, the evaluator from
 ``samples.jsonl``), so a re-run after a kill continues where it stopped:
 
@@ -35,7 +36,15 @@ from collections.abc import Callable
 from hoi.cli import add_flags, exit_status, parse_flags
 from hoi.io.atomic import atomic_write_json
 from hoi.io.bounds import read_json
-from train.demo.config import DEMO_FLAGS, STAGES, DemoConfig, check_settings, demo_config, demo_paths
+from train.demo.config import (
+    DEMO_FLAGS,
+    STAGES,
+    DemoConfig,
+    check_settings,
+    demo_config,
+    demo_paths,
+    stage_outputs,
+)
 from train.demo.findings import paired_cell
 from train.demo.stages import (
     say,
@@ -93,6 +102,12 @@ def run_demo(cfg: DemoConfig, *, stages: tuple[str, ...] = STAGES) -> dict:
     markers: dict = {}  # each stage's marker record, as on disk
     for i, name in enumerate(STAGES):
         marker = p["stages"] / f"{name}.json"
+        missing = [f for f in stage_outputs(cfg, name) if not f.is_file()]
+        if marker.is_file() and missing and name in stages:
+            say(
+                f"stage {i + 1}/{len(STAGES)} {name}: marked done, but {missing[0]} is gone; running it again"
+            )
+            marker.unlink()
         if marker.is_file():
             rec = markers[name] = read_json(marker)
             records[name], timings[name] = rec["result"], rec["seconds"]
