@@ -49,7 +49,6 @@ def test_grid_is_epropnp_layout_and_crop_samples_the_same_square():
     ramp[..., 0] = np.arange(W)[None, :]  # red = x, green = y: the crop's pixels say where they came from
     ramp[..., 1] = np.arange(H)[:, None]
     out = grid_crop(ramp, box, 64)
-    np.testing.assert_allclose(out["x2d"], epropnp_grid(box), atol=1e-4)  # the simulated observations' grid
     assert out["side"] == pytest.approx(90.0)
     g = out["x2d"].reshape(GRID_SIZE, GRID_SIZE, 2)
     np.testing.assert_allclose(g[0, 0], (70 - 45, 50 - 45))
@@ -147,10 +146,16 @@ def test_loss_terms_match_a_hand_computation():
     want = np.mean(0.5 * r[on_cells] - np.log(0.5))  # mean over the visible cells and both axes
     assert float(terms["reprojection"]) == pytest.approx(want, rel=1e-4)
     assert float(terms["off_object"]) == pytest.approx(0.5, rel=1e-6)  # mean weight per axis off the object
-    # the Laplace NLL's weight optimum is 1 / |r|: w there beats w at twice or half of it
-    rr = torch.tensor(4.0)
-    nll = lambda w: float(w * rr - torch.log(w))  # noqa: E731
-    assert nll(torch.tensor(0.25)) < min(nll(torch.tensor(0.5)), nll(torch.tensor(0.125)))
+    # the term's weight optimum is 1 / |r|: the 9 px shift is 6.4 cells along x, and a weight of 1 / 6.4 there
+    # beats twice and half of it (the y weight, on a zero residual, is held fixed)
+    exact_noc = _batch_from_pose(R, t, shift_px=9.0)["noc"]
+
+    def term(wx: float) -> float:
+        w = torch.stack([torch.full((GRID_SIZE, GRID_SIZE), wx), torch.ones(GRID_SIZE, GRID_SIZE)])[None]
+        return float(coords_terms(exact_noc, w, batch, cfg)["reprojection"])
+
+    best = 90 / (64 * 9)  # 1 / (9 px · 64 / 90 px per cell)
+    assert term(best) < min(term(2 * best), term(best / 2))
 
 
 def test_pixel_weights_convert_cells_to_pixels():

@@ -26,6 +26,7 @@ __all__ = [
     "ObjectCoorMap",
     "epropnp_grid",
     "grid_square",
+    "read_at_cells",
     "read_epropnp",
     "read_object_coor_map",
     "write_epropnp",
@@ -66,6 +67,18 @@ def epropnp_grid(object_box, size: int = GRID_SIZE, pad: float = GRID_PAD) -> np
     x0, y0, s = grid_square(object_box, pad)
     r, c = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
     return np.stack([x0 + c * s / size, y0 + r * s / size], axis=-1).reshape(-1, 2)
+
+
+def read_at_cells(a: np.ndarray, x2d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The values of a map ``a`` (H, W, …) at the nearest pixel of each grid cell ``x2d`` (N, 2), 0 (False)
+    for cells outside the image, and which cells fall inside (N,). A rendered coordinate map is read at the
+    nearest pixel: a bilinear read would blend surface coordinates with the map's zeros at the silhouette."""
+    H, W = a.shape[:2]
+    col, row = np.rint(x2d[:, 0]).astype(np.int64), np.rint(x2d[:, 1]).astype(np.int64)
+    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    out = np.zeros((len(x2d), *a.shape[2:]), dtype=a.dtype)
+    out[inside] = a[row[inside], col[inside]]
+    return out, inside
 
 
 def _load_dict(path: Path) -> dict:

@@ -28,9 +28,9 @@ import torch
 from torch.utils.data import Dataset
 
 from hoi.config import Check, Fraction, NonNegativeInt, Range, Seed
-from hoi.datasets.epropnp import GRID_SIZE, epropnp_grid, grid_square
+from hoi.datasets.epropnp import GRID_SIZE, epropnp_grid, grid_square, read_at_cells
 from hoi.datasets.masks import read_image, read_mask
-from hoi.datasets.suite import SuiteDataset
+from hoi.datasets.suite import SuiteDataset, ViewAnnotation
 from hoi.instance import sample_seed
 from render.exr import read_exr
 from train.data.crop import crop_affine, normalise, warp_image
@@ -75,16 +75,6 @@ def jittered_box(box, rng: np.random.Generator | None, shift: float, scale: floa
     return cx - f * w / 2, cy - f * h / 2, cx + f * w / 2, cy + f * h / 2
 
 
-def _nearest(a: np.ndarray, x2d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The values of ``a`` (H, W, …) at the nearest pixel of each point (N, 2), and which points fall inside."""
-    H, W = a.shape[:2]
-    col, row = np.rint(x2d[:, 0]).astype(np.int64), np.rint(x2d[:, 1]).astype(np.int64)
-    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
-    out = np.zeros((len(x2d), *a.shape[2:]), dtype=a.dtype)
-    out[inside] = a[row[inside], col[inside]]
-    return out, inside
-
-
 def grid_crop(image: np.ndarray, box, input_size: int) -> dict[str, np.ndarray]:
     """EPro-PnP's square crop of ``image`` (H, W, 3) uint8 RGB around the xyxy ``box``: ``image`` (3, S, S)
     normalised, ``x2d`` (4096, 2) the grid's full-resolution pixels, ``side`` the crop side (px)."""
@@ -104,8 +94,8 @@ def grid_targets(
     """The targets at the grid cells ``x2d`` (4096, 2) pixels, read at the nearest pixel: ``noc`` (3, 64, 64)
     = ``coords`` (H, W, 3) template metres / ``extent`` (3,), 0 off the object, and ``on`` (64, 64) where
     ``visible`` (H, W) holds."""
-    on, _ = _nearest(visible.astype(bool), x2d)
-    xyz, _ = _nearest(coords, x2d)
+    on, _ = read_at_cells(visible.astype(bool), x2d)
+    xyz, _ = read_at_cells(coords, x2d)
     noc = np.where(on[:, None], xyz / extent, 0.0)
     return {
         "noc": noc.reshape(GRID_SIZE, GRID_SIZE, 3).transpose(2, 0, 1).astype(np.float32),
@@ -126,7 +116,8 @@ class CoordsDataset(Dataset):
         self.train = split == "train"
         self.epoch = 0
         self._sets: list[SuiteDataset] = []
-        self.items: list[tuple[int, str, int]] = []  # (source index, instance id, view)
+        # (source index, instance id, view, its annotation): read once here, not again every epoch
+        self.items: list[tuple[int, str, int, ViewAnnotation]] = []
         self.extents: dict[str, np.ndarray] = {}
         for spec in cfg.sources:
             self._add_source(spec)
@@ -161,7 +152,7 @@ class CoordsDataset(Dataset):
             for view in ds.views(key):
                 ann = ds.view(key, view)
                 if ann.object_box is not None and ann.visible_ratio >= self.cfg.min_visible_ratio:
-                    self.items.append((index, key, view))
+                    self.items.append((index, key, view, ann))
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -170,13 +161,12 @@ class CoordsDataset(Dataset):
         return len(self.items)
 
     def sample_id(self, i: int) -> str:
-        index, key, view = self.items[i]
+        index, key, view, _ = self.items[i]
         return f"{self.cfg.sources[index]}/{key}/k{view:02d}"
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        index, key, view = self.items[i]
+        index, key, view, ann = self.items[i]
         ds, cfg = self._sets[index], self.cfg
-        ann = ds.view(key, view)
         rng = (
             np.random.default_rng(sample_seed(cfg.seed, "coords", self.epoch, self.sample_id(i)))
             if self.train

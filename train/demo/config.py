@@ -139,6 +139,11 @@ def demo_paths(cfg: DemoConfig) -> dict[str, Path]:
     }
 
 
+def eval_folder(cfg: DemoConfig, model: str, recipe: str) -> Path:
+    """``OUT/eval/<model>/<recipe>``: one (model, recipe) evaluation."""
+    return demo_paths(cfg)["eval"] / model / recipe
+
+
 def stage_outputs(cfg: DemoConfig, name: str) -> list[Path]:
     """The files stage ``name`` leaves when it has finished: its marker is trusted only while they are all
     there (a deleted output makes the stage run again, resuming from whatever is left of it)."""
@@ -150,7 +155,7 @@ def stage_outputs(cfg: DemoConfig, name: str) -> list[Path]:
         "latent": [p["latent"], p["latent_record"]],
         "train": [p["runs"] / model / "checkpoints" / "last.pt" for model in MODELS],
         "evaluate": [
-            p["eval"] / m / r / "summary.json" for m, recipes in MODEL_RECIPES.items() for r in recipes
+            eval_folder(cfg, m, r) / "summary.json" for m, recipes in MODEL_RECIPES.items() for r in recipes
         ],
         "report": [p["report"], p["results"]],
     }[name]

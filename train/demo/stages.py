@@ -26,7 +26,7 @@ from hoi.jobs.processes import run_jobs
 from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
 from render.config import RenderConfig
 from render.pipeline import render_dataset
-from train.demo.config import MODEL_RECIPES, MODELS, RECIPES, DemoConfig, demo_paths
+from train.demo.config import MODEL_RECIPES, MODELS, RECIPES, DemoConfig, demo_paths, eval_folder
 from train.demo.findings import comparisons, finding_lines, paired_cell, setup_note, with_paired_differences
 from train.eval.checkpoint import load_model
 from train.eval.evaluate import EvalConfig, evaluate, postopt_config
@@ -274,7 +274,7 @@ def evaluate_one(cfg: DemoConfig, name: str, recipe_name: str) -> dict:
         batch_size=cfg.eval_batch, limit=cfg.eval_limit, crop_size=crop.size, crop_padding=crop.padding,
         release_normalisation=crop.release_normalisation, chamfer_samples=cfg.chamfer_samples,
     )  # fmt: skip
-    summary = evaluate(model, p["captured_test"], ecfg, out=p["eval"] / name / recipe_name)
+    summary = evaluate(model, p["captured_test"], ecfg, out=eval_folder(cfg, name, recipe_name))
     return {
         "samples": summary["samples"],
         "human_cm": _metric(summary, "human"),
@@ -345,7 +345,7 @@ def stage_report(cfg: DemoConfig, records: dict) -> dict:
     curves = {name: curves_from_jsonl(log) for name, log in logs.items() if log.is_file()} or None
     # The histograms, per-object table and overlays: our model with the paper recipe, as the evaluator's
     # own report shows them (best / median / worst by the HOI-aligned object error).
-    ours = p["eval"] / "augmented" / "paper"
+    ours = eval_folder(cfg, "augmented", "paper")
     rows = list(read_rows(ours / SAMPLES_FILE).values()) if (ours / SAMPLES_FILE).is_file() else []
     samples = report_samples(rows)
     picks = pick_best_median_worst(samples) if samples else []

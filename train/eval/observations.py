@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hoi.datasets.epropnp import GRID_SIZE, epropnp_grid, read_epropnp
+from hoi.datasets.epropnp import GRID_SIZE, epropnp_grid, read_at_cells, read_epropnp
 from hoi.datasets.masks import read_image, read_mask
 from hoi.datasets.openpose import read_openpose
 from hoi.instance import sample_seed
@@ -282,17 +282,12 @@ def simulate_grid(
     """EPro-PnP-like ``x2d (N, 2), x3d (N, 3), w2d (N, 2)`` from a rendered coordinate map.
 
     coords (H, W, 3) centred-template xyz of the visible surface; visible (H, W) bool object mask;
-    object_box the amodal xyxy box. Cells are read at the nearest pixel: a bilinear read would blend
-    surface coordinates with the map's zeros at the silhouette.
+    object_box the amodal xyxy box. Cells are read at the nearest pixel (:func:`hoi.datasets.epropnp.read_at_cells`).
     """
-    H, W = visible.shape
     x2d = epropnp_grid(object_box)
-    col, row = np.rint(x2d[:, 0]).astype(np.int64), np.rint(x2d[:, 1]).astype(np.int64)
-    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
-    on = np.zeros(len(x2d), dtype=bool)
-    on[inside] = visible[row[inside], col[inside]]
+    on, _ = read_at_cells(visible.astype(bool), x2d)
     x3d = np.zeros((len(x2d), 3))
-    x3d[on] = coords[row[on], col[on]] + rng.normal(0.0, cfg.coord_noise_m, (int(on.sum()), 3))
+    x3d[on] = read_at_cells(coords, x2d)[0][on] + rng.normal(0.0, cfg.coord_noise_m, (int(on.sum()), 3))
     outlier = on & (rng.random(len(x2d)) < cfg.outlier_fraction)
     lo, hi = template_vertices.min(axis=0), template_vertices.max(axis=0)
     x3d[outlier] = rng.uniform(lo, hi, (int(outlier.sum()), 3))
