@@ -32,6 +32,7 @@ from train.demo.config import DEMO_FLAGS, DemoTask, demo_config
 from train.demo.run import run_demo
 from train.eval.ablate import AblateTask, ablate_main
 from train.eval.evaluate import EvaluateTask, evaluate_main
+from train.eval.import_official import ImportOfficialTask, format_import, import_official
 from train.eval.keypoints import KeypointsTask, detect_folder
 from train.eval.reconstruct import ReconstructTask, format_result, reconstruct_main
 from train.eval.results import format_summary
@@ -209,6 +210,12 @@ def reconstruct(c, opts: ReconstructTask):
 def ablate(c, opts: AblateTask):
     """Post-optimisation ablation (paper Table 4 rows + silhouette + release): ablation.md/.json, report.html."""
     ablate_main(**as_kwargs(opts))
+
+
+@config_task(option_flags(ImportOfficialTask), name="import-official")
+def import_official_task(c, opts: ImportOfficialTask):
+    """The released StackFLOW checkpoint and PCA pickle as one suite checkpoint (evaluate, reconstruct, ablate)."""
+    print(format_import(import_official(opts)))
 
 
 @config_task(option_flags(KeypointsTask))

@@ -375,13 +375,13 @@ def _behave_objects(root: Path) -> None:
         )
 
 
-def _behave_info(seq_dir: Path, obj: str, *, kinects: bool) -> None:
+def _behave_info(seq_dir: Path, obj: str, *, kinects: bool, date: int = 3, gender: str = "male") -> None:
     info = {
-        "config": "../../calibs/Date03/config",
+        "config": f"../../calibs/Date{date:02d}/config",
         "intrinsic": "../../calibs/intrinsics",
-        "empty": "../../calibs/Date03/background",
+        "empty": f"../../calibs/Date{date:02d}/background",
         "cat": obj,
-        "gender": "male",
+        "gender": gender,
         "kinects": [0, 1, 2, 3],
         "beta": None,
     }
@@ -539,6 +539,140 @@ def write_behave_fixture(root: Path, *, variants: set[str] | frozenset[str] = fr
         _behave_30fps(root, mismatch="30fps_mismatch" in variants)
     if "stackflow" in variants:
         _behave_stackflow(root, BEHAVE_SEQUENCE, BEHAVE_FRAMES[0])
+    return root
+
+
+# ---------------------------------------------------------------------------------------------------------
+# BEHAVE-Ext: the 30 fps version as StackFLOW lays it out (docs/datasets.md §1.12, §3)
+
+BEHAVE_EXT_FRAMES: dict[str, tuple[str, ...]] = {  # raw_images/<sequence>/<frame>: the extracted video frames
+    "Date03_Sub03_chairwood_sit": ("t0003.000", "t0003.033", "t0003.067"),
+    "Date03_Sub04_boxtiny": ("t0003.000", "t0004.000"),  # with its second part's frames
+    "Date06_Sub07_backpack_back": ("t0003.000", "t0003.033"),  # a female subject (Sub07), Date06's cameras
+}
+BEHAVE_EXT_OBJECTS = {"Date03_Sub03_chairwood_sit": "chairwood", "Date03_Sub04_boxtiny": "boxtiny",
+                      "Date06_Sub07_backpack_back": "backpack"}  # fmt: skip
+# behave-30fps-params-v1/<folder>: (the SMPL npz's frame_times, the object npz's)
+BEHAVE_EXT_PARAMS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "Date03_Sub03_chairwood_sit": (("t0003.000", "t0003.067"),) * 2,  # t0003.033: a frame without parameters
+    "Date03_Sub04_boxtiny": (("t0003.000",),) * 2,
+    "Date03_Sub04_boxtiny_part2": (("t0004.000",),) * 2,  # the second part, merged into its parent
+    # the SMPL file one row longer than the object file (as two v1 sequences are): joined on frame_times
+    "Date06_Sub07_backpack_back": (("t0003.000", "t0003.033", "t0003.067"), ("t0003.000", "t0003.033")),
+}
+BEHAVE_EXT_KEYFRAMES = (  # behave-split-30fps-keyframes.pkl['test']
+    "Date03_Sub03_chairwood_sit/t0003.000/k1.color.jpg",
+    "Date03_Sub03_chairwood_sit/t0003.033/k1.color.jpg",  # no parameters: listed with the reason
+    "Date03_Sub03_chairwood_sit/t0003.067/k0.color.jpg",  # no OpenPose files were made for it
+    "Date03_Sub04_boxtiny_part2/t0004.000/k1.color.jpg",  # a second part: read as Date03_Sub04_boxtiny
+    "Date06_Sub07_backpack_back/t0003.033/k2.color.jpg",
+    "Date06_Sub07_backpack_back/t0003.033/k3.color.jpg",  # the same frame on another Kinect: another sample
+    "Date06_Sub07_backpack_back/t0003.033/k3.color.jpg",  # an image listed twice: one sample
+)
+BEHAVE_EXT_NO_OPENPOSE = ("Date03_Sub03_chairwood_sit", "t0003.067")
+BEHAVE_EXT_FEMALE_BETAS = np.array([-0.62, 0.35, -0.21, 0.44, 0.18, -0.05, 0.27, -0.33, 0.09, 0.12])
+
+
+def behave_ext_fit(sequence: str, frame: str) -> dict[str, np.ndarray]:
+    """The world-frame parameters the fixture writes for a frame of a (merged) sequence: ``pose`` (156,)
+    float32, ``betas`` (10,) float32, ``trans`` (3,) float32 (SMPL-H), ``angle`` (3,), ``obj_trans`` (3,)
+    float64 (the centred template's pose). Real-like values (docs/datasets.md §5.1) moved a little per frame."""
+    step = round((float(frame[1:]) - 3.0) * 30)  # frames since the video's first, 3.0 s
+    pose = behave_smplh_pose("t0003.000").copy()
+    pose[3:6] += np.float32(0.02 * step)
+    pose[66] = np.float32(0.05 + 0.01 * step)
+    female = BEHAVE_EXT_OBJECTS[sequence] == "backpack"
+    angle, obj_trans = BEHAVE_OBJECT_FITS["t0003.000"]
+    return {
+        "pose": pose,
+        "betas": (BEHAVE_EXT_FEMALE_BETAS if female else BEHAVE_SMPLH_BETAS).astype(np.float32),
+        "trans": (BEHAVE_SMPLH_TRANS["t0003.000"] + [0.004 * step, 0.0, 0.002 * step]).astype(np.float32),
+        "angle": angle + 0.01 * step,
+        "obj_trans": obj_trans + np.array([0.003 * step, 0.0, -0.002 * step]),
+    }
+
+
+def _behave_ext_params(root: Path) -> None:
+    for folder, (smpl_frames, obj_frames) in BEHAVE_EXT_PARAMS.items():
+        parent = folder.removesuffix("_part2")
+        smpl = [behave_ext_fit(parent, f) for f in smpl_frames]
+        obj = [behave_ext_fit(parent, f) for f in obj_frames]
+        out = _mkdir(root / "behave-30fps-params-v1" / folder)
+        np.savez(
+            out / "smpl_fit_all.npz", poses=np.stack([f["pose"] for f in smpl]),
+            betas=np.stack([f["betas"] for f in smpl]), trans=np.stack([f["trans"] for f in smpl]),
+            frame_times=np.array(smpl_frames), save_name=np.array("fit03"),
+        )  # fmt: skip
+        np.savez(
+            out / "object_fit_all.npz", angles=np.stack([f["angle"] for f in obj]),
+            trans=np.stack([f["obj_trans"] for f in obj]), frame_times=np.array(obj_frames),
+            save_name=np.array("fit01-smooth"),
+        )  # fmt: skip
+
+
+def behave_ext_fitted(sequence: str) -> set[str]:
+    """The frames of a (merged) sequence that both npz files of one of its folders list."""
+    fitted = set()
+    for folder, (smpl_frames, obj_frames) in BEHAVE_EXT_PARAMS.items():
+        if folder.removesuffix("_part2") == sequence:
+            fitted |= set(smpl_frames) & set(obj_frames)
+    return fitted
+
+
+def _behave_ext_derived(root: Path, seq: str, frame: str, k: int, rng: np.random.Generator) -> None:
+    """StackFLOW's files for one (frame, Kinect): person mask, half-resolution un-occluded mask and coordinate
+    map, OpenPose JSON (unless :data:`BEHAVE_EXT_NO_OPENPOSE`) and EPro-PnP pickle."""
+    pbox, (x1, y1, x2, y2) = behave_person_box(k), behave_object_box(k)
+    rel = Path(seq, frame)
+    _write_image(root / "person_mask" / rel / f"k{k}.person_mask.jpg", _box_mask(BEHAVE_SIZE, pbox))
+    half = (x1 // 2, y1 // 2, x2 // 2, y2 // 2)
+    coor_dir = root / "object_coor_maps_extend" / rel
+    _write_image(coor_dir / f"k{k}.mask_full.jpg", _box_mask((1024, 768), half))
+    h, w = half[3] - half[1], half[2] - half[0]
+    coor = rng.uniform(-0.2, 0.2, (h, w, 3)).astype(np.float32)
+    _pickle(coor_dir / f"k{k}.obj_coor.pkl", {"u": half[1], "l": half[0], "h": h, "w": w, "coor": coor})
+    centre, side = ((x1 + x2 + 1) / 2, (y1 + y2 + 1) / 2), 1.5 * max(x2 - x1 + 1, y2 - y1 + 1)
+    _pickle(
+        root / "epro_pnp_extend" / rel / f"k{k}.obj_coor.pkl",
+        _epropnp_record(centre, side, rng, pose_opt=True),
+    )
+    if (seq, frame) != BEHAVE_EXT_NO_OPENPOSE:
+        keypoints = [v for j in range(25) for v in (900.0 + 10 * j + k, 500.0 + 30 * j, 0.25 + 0.025 * j)]
+        person = {"person_id": [-1], "pose_keypoints_2d": keypoints, "face_keypoints_2d": []}
+        _json(
+            root / "openpose_extend" / rel / f"k{k}.color_keypoints.json",
+            {"version": 1.3, "people": [person]},
+        )
+
+
+def write_behave_ext_fixture(root: Path) -> Path:
+    """Write a BEHAVE-Ext root at ``root`` and return it: calibration and templates as :func:`write_behave_fixture`,
+    the frames of :data:`BEHAVE_EXT_FRAMES` under ``raw_images/`` (each sequence with its ``info.json``; images
+    shaded per frame, so that network inputs differ), the npz pairs of :data:`BEHAVE_EXT_PARAMS`, the keyframe
+    pickle of :data:`BEHAVE_EXT_KEYFRAMES`, and StackFLOW's derived files for every fitted frame and Kinect.
+    Masks are the rectangles of :func:`behave_person_box` and :func:`behave_object_box` (the un-occluded one
+    at half resolution)."""
+    root = _mkdir(Path(root))
+    _json(root / "split.json", {"train": [], "test": list(BEHAVE_EXT_FRAMES)})
+    _behave_calibs(root)
+    _mkdir(root / "calibs" / "Date06" / "background")
+    _behave_objects(root)
+    _behave_ext_params(root)
+    _pickle(root / "behave-split-30fps-keyframes.pkl", {"train": [], "test": list(BEHAVE_EXT_KEYFRAMES)})
+    rng = np.random.default_rng(13)
+    shade = 0
+    for seq, frames in BEHAVE_EXT_FRAMES.items():
+        date, subject = int(seq[4:6]), int(seq[10:12])  # Date<DD>_Sub<SS>_…
+        seq_dir = root / "raw_images" / seq
+        gender = "female" if subject >= 6 else "male"  # Sub06–Sub08 are female (docs/datasets.md §1.2)
+        _behave_info(seq_dir, BEHAVE_EXT_OBJECTS[seq], kinects=True, date=date, gender=gender)
+        for frame in frames:
+            shade += 9
+            for k in range(4):
+                boxes = [behave_person_box(k), behave_object_box(k)]
+                _write_image(seq_dir / frame / f"k{k}.color.jpg", _colour(BEHAVE_SIZE, boxes, shade))
+                if frame in behave_ext_fitted(seq):
+                    _behave_ext_derived(root, seq, frame, k, rng)
     return root
 
 

@@ -167,29 +167,74 @@ def _real_setup(tmp_path, spec, root, models, body, meshes, object_name, *, gend
     space (k = 2) on the test frames and each with its object moved by 3 cm, and a tiny model."""
     from dataset_fixtures import write_ply
 
-    from hoi.anchors import AnchorConfig
-    from hoi.instance import HOIInstance, instance_from_annotation, pose_body
-    from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
+    from hoi.instance import instance_from_annotation, pose_body
     from train.data.sources import frame_instances
-    from train.fit.losses import LossConfig
-    from train.model.network import ModelConfig
-    from train.model.stackflow import StackFlow
 
     faces = body.faces.cpu().numpy()
     for ann, path in meshes:
         world = instance_from_annotation(ann, body, ann.frame, source=ann.dataset)
         write_ply(path, pose_body(body, world).vertices, faces)
     frames = frame_instances(spec, "test", body=body)
+    templates = frames.templates.subset([object_name])
+    latent, tiny, model = _tiny_model(
+        tmp_path, list(frames.instances.values()), templates, body, models, gender
+    )
+    return dict(root=root, models=models, body=body, frames=frames, latent=latent, tiny=tiny, model=model)
+
+
+def _tiny_model(tmp_path, insts, templates, body, models, gender):
+    """(latent file, model config, model): a latent space (k = 2) on the instances ``insts`` and each with its
+    object moved by 3 cm, and a tiny StackFLOW on it."""
+    from hoi.anchors import AnchorConfig
+    from hoi.instance import HOIInstance
+    from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
+    from train.fit.losses import LossConfig
+    from train.model.network import ModelConfig
+    from train.model.stackflow import StackFlow
+
     # the frames, and each with its object moved by 3 cm: k = 2 (the flows need two latent dimensions)
-    insts = list(frames.instances.values())
-    insts += [
+    insts = insts + [
         HOIInstance(**{**i.__dict__, "t_rel": i.t_rel + 0.03, "instance_id": i.instance_id + "b"})
         for i in insts
     ]
     build = LatentBuildConfig(k=2, anchors=AnchorConfig(body_per_part=2, object_count=8))
-    space, _ = build_latent_space(insts, body, frames.templates.subset([object_name]), build)
+    space, _ = build_latent_space(insts, body, templates, build)
     latent = save_latent(space, tmp_path / "latent.safetensors")
     torch.manual_seed(0)
     tiny = ModelConfig(backbone="resnet18", head_hidden=32, flow_hidden=16, flow_layers=2, flow_blocks=1)
     model = StackFlow.from_config(tiny, LossConfig(), latent, body.name, models, body_gender=gender).eval()
-    return dict(root=root, models=models, body=body, frames=frames, latent=latent, tiny=tiny, model=model)
+    return latent, tiny, model
+
+
+def behave_ext_setup(tmp_path: Path) -> dict:
+    """A BEHAVE-Ext root (``write_behave_ext_fixture``), the fake male and female SMPL-H of one seed (one
+    topology), a latent space on its keyframes posed with the male body (camera frame; each keyframe once) and
+    a tiny male SMPL-H model."""
+    from body_fixtures import write_fake_smplh, write_fake_smplh_female
+    from dataset_fixtures import write_behave_ext_fixture
+
+    from hoi.body import build_body_model
+    from hoi.datasets.behave_ext import BehaveExtDataset
+    from hoi.instance import instance_from_annotation
+    from hoi.templates import TemplateLibrary
+
+    root = write_behave_ext_fixture(tmp_path / "E")
+    models = tmp_path / "models"
+    write_fake_smplh(models, 0)
+    write_fake_smplh_female(models, 0)
+    body = build_body_model("smplh", model_dir=models, gender="male")
+    ds = BehaveExtDataset(root)
+    anns, _ = ds.keyframe_annotations(ds.keyframes())
+    first = {}
+    for ann in anns:  # one camera of each keyframe
+        first.setdefault((ann.sequence, ann.frame), ann)
+    insts = [
+        instance_from_annotation(a, body, a.img_id, source=a.dataset).in_frame(a.R_wc, a.t_wc)
+        for a in first.values()
+    ]
+    library = TemplateLibrary(procedural_fallback=False)
+    for ann in first.values():
+        library.add_mesh(ann.object_name, ann.object_template)
+    templates = library.subset(sorted({a.object_name for a in first.values()}))
+    latent, tiny, model = _tiny_model(tmp_path, insts, templates, body, models, "male")
+    return dict(root=root, models=models, body=body, latent=latent, tiny=tiny, model=model)

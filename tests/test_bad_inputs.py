@@ -675,6 +675,47 @@ def _intercap(work: Path, split: dict | None = None) -> Path:
     return root
 
 
+EXT_SEQ = "Date03_Sub03_chairwood_sit"
+
+
+def _keyframes(*entries: str) -> bytes:
+    """A keyframe pickle listing ``entries`` as its test split."""
+    return pickle.dumps({"train": [], "test": list(entries)})
+
+
+def _behave_ext(
+    work: Path, keyframes: bytes | None = b"", *, derived: bool = True, full: bool = True
+) -> Path:
+    """A BEHAVE-Ext root: the whole fixture (``full``; without StackFLOW's files unless ``derived``), or only its
+    two top folders; with ``keyframes`` as its keyframe pickle (None: none; empty: the fixture's)."""
+    from dataset_fixtures import write_behave_ext_fixture
+
+    root = work / "E"
+    if full:
+        write_behave_ext_fixture(root)
+    else:
+        for name in ("raw_images", "behave-30fps-params-v1"):
+            (root / name).mkdir(parents=True)
+    if not derived:
+        for name in ("person_mask", "object_coor_maps_extend", "openpose_extend", "epro_pnp_extend"):
+            shutil.rmtree(root / name)
+    path = root / "behave-split-30fps-keyframes.pkl"
+    if keyframes is None:
+        path.unlink(missing_ok=True)
+    elif keyframes:
+        path.write_bytes(keyframes)
+    return root
+
+
+def _import_garbage(work: Path):
+    """``import-official`` of a checkpoint file that is not a torch file."""
+    (work / "latest_checkpoint.pth").write_bytes(b"not a checkpoint")
+    root = write_behave_fixture(work / "B")
+    call = _task(tasks.import_official_task, checkpoint=str(work / "latest_checkpoint.pth"),
+                 pca=str(work / "p.pkl"), data=f"behave:{root}", out=str(work / "out" / "x.pt"))  # fmt: skip
+    return call, "latest_checkpoint.pth: not a readable torch file"
+
+
 def reconstruct_case(names: str, *, image=None, **flags) -> Case:
     """``invoke reconstruct`` of the run's first test image (or ``image(work)``'s) with ``flags``."""
 
@@ -1186,6 +1227,43 @@ CASES: dict[str, Case] = {
         "none of the 12 test samples has every file it needs (first: 01_01_0_1_00000: no person mask",
         data=lambda w, run: f"intercap:{_intercap(w, split={'train': [], 'test': ['01_01_0']})}",
     ),
+    "import-official-data-suite": Case(
+        lambda w: (
+            _task(
+                tasks.import_official_task,
+                checkpoint=str(w / "c.pth"),
+                pca=str(w / "p.pkl"),
+                data=f"suite:{w}",
+                out=str(w / "out" / "x.pt"),
+            ),
+            "the release weights are BEHAVE's or InterCap's; give behave:ROOT or intercap:ROOT",
+        )
+    ),
+    "import-official-out-suffix": Case(
+        lambda w: (
+            _task(
+                tasks.import_official_task,
+                checkpoint=str(w / "c.pth"),
+                pca=str(w / "p.pkl"),
+                data=f"behave:{w}",
+                out=str(w / "out" / "x.ckpt"),
+            ),
+            "x.ckpt does not end in .pt",
+        )
+    ),
+    "import-official-no-checkpoint": Case(
+        lambda w: (
+            _task(
+                tasks.import_official_task,
+                checkpoint=str(w / "latest_checkpoint.pth"),
+                pca=str(w / "p.pkl"),
+                data=f"behave:{write_behave_fixture(w / 'B')}",
+                out=str(w / "out" / "x.pt"),
+            ),
+            "latest_checkpoint.pth does not exist",
+        )
+    ),
+    "import-official-not-a-torch-file": Case(lambda w: _import_garbage(w)),
     "prepare-data-suite": Case(
         lambda w: (_task(tasks.prepare_task, data=f"suite:{w}"), "prepare reads behave:ROOT or intercap:ROOT")
     ),
@@ -1220,6 +1298,40 @@ CASES: dict[str, Case] = {
         "no rendered ground truth to simulate from",
         data=lambda w, run: f"behave:{w}",
         observations="simulated",
+    ),
+    "evaluate-behave-ext-root-is-a-suite-set": evaluate_case(
+        "has no 'raw_images' folder", data=lambda w, run: f"behave-ext:{run['data']}"
+    ),
+    "evaluate-behave-ext-no-keyframes": evaluate_case(
+        "no keyframe split {work}/E/behave-split-30fps-keyframes.pkl",
+        data=lambda w, run: f"behave-ext:{_behave_ext(w, None, full=False)}",
+    ),
+    "evaluate-behave-ext-keyframes-code": evaluate_case(
+        "{work}/E/behave-split-30fps-keyframes.pkl",
+        data=lambda w, run: f"behave-ext:{_behave_ext(w, _pickle_bytes('os_system', w), full=False)}",
+    ),
+    "evaluate-behave-ext-keyframes-not-a-list": evaluate_case(
+        "behave-split-30fps-keyframes.pkl: field 'test' is a int",
+        data=lambda w, run: f"behave-ext:{_behave_ext(w, pickle.dumps({'test': 3}), full=False)}",
+    ),
+    "evaluate-behave-ext-keyframe-malformed": evaluate_case(
+        "behave-split-30fps-keyframes.pkl: field 'test' entry 0 'Date03_Sub03_chairwood_sit/k1.color.jpg' is not",
+        data=lambda w, run: f"behave-ext:{_behave_ext(w, _keyframes(f'{EXT_SEQ}/k1.color.jpg'), full=False)}",
+    ),
+    "evaluate-behave-ext-no-derived-files": evaluate_case(
+        "none of the 2 test samples has every file it needs (first: 3_3_chairwood_sit_003.000_0: no person mask",
+        data=lambda w, run: (
+            f"behave-ext:{_behave_ext(w, _keyframes(*(f'{EXT_SEQ}/t0003.000/k{k}.color.jpg' for k in (1, 0))), derived=False)}"
+        ),
+    ),
+    "evaluate-behave-ext-no-smplh": evaluate_case(  # the shared run's body is anny: no SMPL-H folder to use
+        "posed by the 30 fps parameters; give --body-model-dir DIR",
+        data=lambda w, run: f"behave-ext:{_behave_ext(w)}",
+    ),
+    "evaluate-body-model-dir-for-behave": evaluate_case(
+        "--body-model-dir: behave: test sets take their ground truth from their own files",
+        data=lambda w, run: f"behave:{w}",
+        body_model_dir="{work}/models",
     ),
     "ablate-data-wds": evaluate_case("ablate reads suite:DIR", tasks.ablate, data=lambda w, run: f"wds:{w}"),
     "pca-data-wds": Case(lambda w: (_task(tasks.pca, data=f"wds:{w}/x.tar"), "give suite:DIR")),

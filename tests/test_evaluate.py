@@ -544,3 +544,94 @@ def test_real_ground_truth_scores_at_the_sampling_floor_and_a_shift_as_brute_for
     d = cdist(a, g)
     assert got == pytest.approx(100 * (d.min(axis=1).mean() + d.min(axis=0).mean()), rel=1e-9)
     assert 4.0 < got < 11.0  # a 5 cm shift: between one and two shifts' worth of directional means
+
+
+@needs_mediapipe
+def test_predicted_observations_are_the_detector_the_network_files_and_noisy_masks(setup, tmp_path):
+    """`--observations predicted` on a rendered set: the keypoints are the detector's, the correspondences the
+    k<view>_epropnp.pkl files `invoke correspondences` writes beside each view (written here: the GT coordinate
+    map read on the grid, moved 1 cm), the masks the simulated ones (boundary noise), as the simulation draws
+    them without its own grid. Files missing are named with the command that writes them; the detector is part
+    of what predicted means, and real test sets are refused."""
+    import shutil
+
+    from hoi.datasets.epropnp import epropnp_grid, read_at_cells, write_epropnp
+    from hoi.datasets.suite import SuiteDataset
+    from render.exr import read_exr
+    from train.eval.evaluate import _observations_for
+
+    data = tmp_path / "data"
+    shutil.copytree(setup["data"], data)
+    ds, body, names = SuiteDataset(data), setup["model"].body, setup["model"].object_names
+    pcfg = replace(postopt_config("paper"), stages=1, steps=2)
+    cfg = EvalConfig(recipe="paper", postopt=pcfg, observations="predicted", keypoints="detect", **FAST)
+    with pytest.raises(FileNotFoundError, match=r"k00_epropnp.pkl: no such file.*invoke correspondences"):
+        evaluate(setup["model"], data, cfg, out=tmp_path / "none")
+    written = {}
+    for key in ds.instance_ids():
+        for view in ds.views(key):
+            ann = ds.view(key, view)
+            x2d = epropnp_grid(ann.object_box)
+            on, _ = read_at_cells(read_mask(ds.view_path(key, view, "object_mask")), x2d)
+            x3d = read_at_cells(read_exr(ds.view_path(key, view, "object_coords"))[..., :3], x2d)[0] + 0.01
+            w2d = 0.02 * on[:, None].repeat(2, axis=1)
+            write_epropnp(
+                ds.view_path(key, view, "params").parent / f"k{view:02d}_epropnp.pkl", x3d, x2d, w2d
+            )
+            written[f"{key}/k{view:02d}"] = (x3d, x2d, w2d)
+    predicted = {s.sample_id: s for s in suite_samples(ds, body, names, cfg)}
+    no_grid = replace(cfg, observations="simulated", simulation=SimulationConfig(grid=False))
+    simulated = {s.sample_id: s for s in suite_samples(ds, body, names, no_grid)}
+    assert predicted.keys() == written.keys()
+    for sid, s in predicted.items():
+        obs, other = s.observations, simulated[sid].observations
+        for got, want in zip((obs.x3d, obs.x2d, obs.w2d), written[sid]):
+            np.testing.assert_allclose(got[0].numpy(), want, atol=1e-6)
+        for name in ("keypoints", "person_mask", "object_mask"):  # the detector's; the simulated masks
+            torch.testing.assert_close(getattr(obs, name), getattr(other, name), rtol=0, atol=0)
+        key, view = sid.rsplit("/k", 1)
+        rendered = read_mask(ds.view_path(key, int(view), "object_mask"))
+        flipped = obs.object_mask[0].numpy().astype(bool) != rendered
+        assert flipped.any() and flipped.sum() < 0.5 * rendered.sum()  # boundary noise, not another mask
+    summary = evaluate(setup["model"], data, cfg, out=tmp_path / "pred")
+    assert summary["observations"] == "predicted" and summary["keypoint_detector"]["samples"] == 4
+    assert summary["postopt_terms"][:3] == ["offset", "keypoints", "coor"]
+    from train.eval.report import write_eval_report
+
+    pages = [p.read_text() for p in write_eval_report(tmp_path / "pred")]  # the detector's table on the page
+    median = f"{summary['keypoint_detector']['median_px']:.2f}"
+    assert all("Keypoint detector" in page and median in page for page in pages)
+    with pytest.raises(ValueError, match="predicted takes the detector's keypoints"):
+        replace(cfg, keypoints="files")
+    with pytest.raises(ValueError, match="--observations predicted: for suite: test sets"):
+        _observations_for("behave", "predicted", None)
+
+
+def test_the_simulated_observations_are_set_from_the_command_line(setup, tmp_path):
+    """`--set observations.KEY=VALUE` reaches the simulation (recorded in eval_config.json; with no noise and no
+    dropout the keypoints are the GT BODY_25 projections), the other keys the recipe; a wrong key is named."""
+    from hoi.config import ConfigError
+    from train.eval.evaluate import simulation_config
+
+    sim, rest = simulation_config(
+        ["observations.keypoint_noise_px=0", "steps=2", "observations.keypoint_dropout=0"]
+    )
+    assert (sim.keypoint_noise_px, sim.keypoint_dropout, rest) == (0.0, 0.0, ("steps=2",))
+    ds, body, names = setup["dataset"], setup["model"].body, setup["model"].object_names
+    cfg = EvalConfig(recipe="paper", simulation=sim, **FAST)
+    for s in suite_samples(ds, body, names, cfg):
+        key, view = s.sample_id.rsplit("/k", 1)
+        gt = ds.view(key, int(view)).body25_2d
+        seen = np.isfinite(gt).all(axis=1)
+        np.testing.assert_allclose(s.observations.keypoints[0, seen, :2].numpy(), gt[seen], atol=1e-4)
+    ckpt = save_run_checkpoint(
+        tmp_path / "run" / "checkpoints" / "last.pt", setup["model"], tiny_run_config(setup)
+    )
+    evaluate_main(ckpt, f"suite:{setup['data']}", recipe="paper", limit=1,
+                  overrides=["observations.keypoint_noise_px=0", "stages=1", "steps=1"], out=tmp_path / "ev")  # fmt: skip
+    recorded = json.loads((tmp_path / "ev" / "eval_config.json").read_text())
+    assert recorded["simulation"]["keypoint_noise_px"] == 0.0 and recorded["postopt"]["steps"] == 1
+    with pytest.raises(ConfigError, match=r"--set observations.keypoint_nois: unknown key"):
+        evaluate_main(ckpt, f"suite:{setup['data']}", recipe="paper", overrides=["observations.keypoint_nois=0"],
+                      out=tmp_path / "bad")  # fmt: skip
+    assert not (tmp_path / "bad").exists()

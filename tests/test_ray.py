@@ -253,21 +253,22 @@ def test_evaluate_on_ray_equals_local_names_a_failed_batch_and_resumes(cluster, 
     )
 
 
-@pytest.mark.parametrize("kind", ["behave", "intercap"])
+@pytest.mark.parametrize("kind", ["behave", "intercap", "behave-ext"])
 def test_real_test_split_on_ray_equals_local_and_lists_the_same_missing(cluster, tmp_path, kind):
-    """`invoke evaluate --data behave:ROOT|intercap:ROOT --executor ray`: the actors open the test split
-    themselves (InterCap's from a split file outside the root, which they are told of); the rows equal a local
-    run's, and the summary lists the same samples as missing."""
+    """`invoke evaluate --data behave:ROOT|intercap:ROOT|behave-ext:ROOT --executor ray`: the actors open the
+    test split themselves (InterCap's from a split file outside the root, which they are told of; BEHAVE-Ext's
+    with the ground-truth SMPL-H of the run's model folder); the rows equal a local run's, and the summary lists
+    the same samples as missing."""
     from dataclasses import replace
 
     import torch
-    from eval_fixtures import behave_setup, intercap_setup, save_run_checkpoint
+    from eval_fixtures import behave_ext_setup, behave_setup, intercap_setup, save_run_checkpoint
 
     from train.eval.evaluate import evaluate_main
     from train.fit.run import TrainRunConfig
 
-    b = (behave_setup if kind == "behave" else intercap_setup)(tmp_path)
-    body = {"behave": "smplh", "intercap": "smplx"}[kind]
+    b = {"behave": behave_setup, "intercap": intercap_setup, "behave-ext": behave_ext_setup}[kind](tmp_path)
+    body = {"behave": "smplh", "intercap": "smplx", "behave-ext": "smplh"}[kind]
     cfg = TrainRunConfig(model=b["tiny"], latent=b["latent"], body=body, body_model_dir=b["models"])
     cfg = replace(cfg, data=replace(cfg.data, crop=replace(cfg.data.crop, size=64)))
     ckpt = save_run_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt", b["model"], cfg)
@@ -282,7 +283,7 @@ def test_real_test_split_on_ray_equals_local_and_lists_the_same_missing(cluster,
         torch.set_num_threads(threads)
     ray = evaluate_main(ckpt, f"{kind}:{b['root']}", out=tmp_path / "ray", executor="ray", **kw)
     want, got = _rows(tmp_path / "local"), _rows(tmp_path / "ray")
-    n, n_missing = {"behave": (4, 4), "intercap": (1, 11)}[kind]
+    n, n_missing = {"behave": (4, 4), "intercap": (1, 11), "behave-ext": (4, 2)}[kind]
     assert local["samples"] == ray["samples"] == n and sorted(got) == sorted(want)
     for sid in want:
         _same_row(want[sid], got[sid])

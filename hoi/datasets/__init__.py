@@ -1,4 +1,4 @@
-"""Readers for BEHAVE, BEHAVE-30fps and InterCap, and for the files StackFLOW derives from them.
+"""Readers for BEHAVE, BEHAVE-30fps (BEHAVE-Ext) and InterCap, and for the files StackFLOW derives from them.
 
 Outputs are numpy arrays and frozen dataclasses; every path is an argument. See
 docs/datasets.md for the layouts these follow.
@@ -16,6 +16,7 @@ from hoi.datasets.behave import (
     parse_behave_image_id,
     read_30fps_params,
 )
+from hoi.datasets.behave_ext import BehaveExtDataset, read_keyframes
 from hoi.datasets.camera import (
     Intrinsics,
     behave_world_to_camera,
@@ -38,6 +39,7 @@ __all__ = [
     "BEHAVE_OBJECTS",
     "INTERCAP_OBJECTS",
     "BehaveDataset",
+    "BehaveExtDataset",
     "EProPnP",
     "Fit30fps",
     "HOIAnnotation",
@@ -57,6 +59,7 @@ __all__ = [
     "parse_intercap_image_id",
     "read_30fps_params",
     "read_epropnp",
+    "read_keyframes",
     "read_mask",
     "read_object_coor_map",
     "read_openpose",

@@ -553,13 +553,20 @@ class BehaveDataset:
     Raises FileNotFoundError if ``root`` or ``root/sequences`` does not exist.
     """
 
+    frames_folder = "sequences"
+    """The folder of one sub-folder per sequence holding its frame folders (BEHAVE-Ext: ``raw_images``)."""
+
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
+        self._check_layout()
+        self._info_cache: dict[str, SequenceInfo] = {}
+        self._camera_cache: dict[tuple[str, int], tuple[Intrinsics, np.ndarray, np.ndarray]] = {}
+
+    def _check_layout(self) -> None:
         if not self.root.is_dir():
             raise FileNotFoundError(f"BEHAVE root {self.root} does not exist")
         if not (self.root / "sequences").is_dir():
             raise FileNotFoundError(f"BEHAVE root {self.root} has no 'sequences' folder")
-        self._info_cache: dict[str, SequenceInfo] = {}
 
     # --- listing ------------------------------------------------------------------------------------
 
@@ -578,11 +585,11 @@ class BehaveDataset:
         return out
 
     def sequence_dir(self, sequence: str) -> Path:
-        return self.root / "sequences" / sequence
+        return self.root / self.frames_folder / sequence
 
     def sequences(self) -> list[str]:
-        """Sorted sequence folders under ``sequences/``."""
-        return sorted(p.name for p in (self.root / "sequences").iterdir() if p.is_dir())
+        """Sorted sequence folders under ``sequences/`` (:attr:`frames_folder`)."""
+        return sorted(p.name for p in (self.root / self.frames_folder).iterdir() if p.is_dir())
 
     def frames(self, sequence: str) -> list[str]:
         """Sorted frame folders (``t0003.000`` …) of a sequence; ``info.json`` and other files are ignored."""
@@ -809,35 +816,58 @@ class BehaveDataset:
                         f"{self.root / 'sequences'}; pass on_missing='skip' for a partial download"
                     )
                 continue
-            info = self.sequence_info(sequence)
-            if camera not in info.kinects:
+            if camera not in self.sequence_info(sequence).kinects:
                 continue
-            intr, R_wc, t_wc = self.camera(sequence, camera)
-            template = self.object_template_path(info.object_name)
             for frame in self.frames(sequence):
                 body = self.read_smplh_fit(sequence, frame, fit_name=smplh_fit)
                 obj = self.read_object_fit(sequence, frame, fit_name=object_fit)
                 if body is None or obj is None:
                     continue
-                yield HOIAnnotation(
-                    img_id=behave_image_id(sequence, frame, camera),
-                    dataset="behave",
-                    sequence=sequence,
-                    frame=frame,
-                    camera=camera,
-                    gender=info.gender,
-                    body_model="smplh",
-                    betas=body["betas"],
-                    pose=body["pose"].reshape(52, 3),
-                    transl=body["trans"],
-                    object_name=info.object_name,
-                    object_template=template,
-                    object_R=axis_angle_to_matrix_np(obj["angle"]),
-                    object_t=obj["trans"],
-                    K=intr.K,
-                    R_wc=R_wc,
-                    t_wc=t_wc,
-                    image_size=(intr.width, intr.height),
-                    image_path=self.image_path(sequence, frame, camera),
-                    source=f"{self.smplh_fit_path(sequence, frame, fit_name=smplh_fit)}",
-                )
+                source = self.smplh_fit_path(sequence, frame, fit_name=smplh_fit)
+                yield self.fit_annotation(sequence, frame, camera, body, obj, source=str(source))
+
+    def fit_annotation(
+        self,
+        sequence: str,
+        frame: str,
+        camera: int,
+        body: dict[str, np.ndarray],
+        obj: dict[str, np.ndarray],
+        *,
+        source: str,
+        dataset: Literal["behave", "behave_30fps"] = "behave",
+    ) -> HOIAnnotation:
+        """The :class:`HOIAnnotation` of one frame's fits seen by Kinect ``camera``: ``body`` = {pose (156,),
+        betas (10,), trans (3,)} and ``obj`` = {angle (3,), trans (3,)}, world frame (a 1 fps pickle pair or
+        a 30 fps npz row, which mean the same). 30 fps frames get the millisecond image id."""
+        info = self.sequence_info(sequence)
+        intr, R_wc, t_wc = self._cached_camera(sequence, camera)
+        return HOIAnnotation(
+            img_id=behave_image_id(sequence, frame, camera, millis=dataset == "behave_30fps"),
+            dataset=dataset,
+            sequence=sequence,
+            frame=frame,
+            camera=camera,
+            gender=info.gender,
+            body_model="smplh",
+            betas=body["betas"],
+            pose=np.asarray(body["pose"]).reshape(52, 3),
+            transl=body["trans"],
+            object_name=info.object_name,
+            object_template=self.object_template_path(info.object_name),
+            object_R=axis_angle_to_matrix_np(obj["angle"]),
+            object_t=obj["trans"],
+            K=intr.K,
+            R_wc=R_wc,
+            t_wc=t_wc,
+            image_size=(intr.width, intr.height),
+            image_path=self.image_path(sequence, frame, camera),
+            source=source,
+        )
+
+    def _cached_camera(self, sequence: str, k: int) -> tuple[Intrinsics, np.ndarray, np.ndarray]:
+        # A sequence's thousands of frames share its four cameras: read each calibration once.
+        key = (sequence, k)
+        if key not in self._camera_cache:
+            self._camera_cache[key] = self.camera(sequence, k)
+        return self._camera_cache[key]

@@ -31,6 +31,7 @@ __all__ = [
     "PICKLE_LIMITS",
     "FileLimitError",
     "Limits",
+    "check_file_size",
     "check_tree",
     "loads_json",
     "read_bounded",
@@ -143,10 +144,9 @@ def _leaf_bytes(node: Any, limits: Limits, source: str) -> int:
     return node.nbytes
 
 
-def read_bounded(path: str | Path, limits: Limits, *, what: str) -> bytes:
-    """The bytes of ``path``, refused before reading when missing (FileNotFoundError) or larger than
+def check_file_size(path: Path, limits: Limits, *, what: str) -> None:
+    """Refuse ``path`` before reading it when missing (FileNotFoundError) or larger than
     ``limits.max_file_bytes`` (:class:`FileLimitError`); ``what`` names the format in the messages."""
-    path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} {path} does not exist")
     size = path.stat().st_size
@@ -154,6 +154,12 @@ def read_bounded(path: str | Path, limits: Limits, *, what: str) -> bytes:
         raise FileLimitError(
             f"{path}: {_gib(size)} exceeds the {_gib(limits.max_file_bytes)} limit for {what}"
         )
+
+
+def read_bounded(path: str | Path, limits: Limits, *, what: str) -> bytes:
+    """The bytes of ``path``, refused before reading as :func:`check_file_size` says."""
+    path = Path(path)
+    check_file_size(path, limits, what=what)
     return path.read_bytes()
 
 

@@ -23,11 +23,11 @@ import io
 import pickle
 import struct
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
-from hoi.io.bounds import PICKLE_LIMITS, FileLimitError, Limits, check_tree, read_bounded
+from hoi.io.bounds import PICKLE_LIMITS, FileLimitError, Limits, check_file_size, check_tree
 
 __all__ = [
     "ALLOWED_GLOBALS",
@@ -220,20 +220,25 @@ _CORRUPT = (
 )
 
 
-def _load(data: bytes, source: str, encoding: str, limits: Limits) -> Any:
-    obj = SafeUnpickler(io.BytesIO(data), source=source, encoding=encoding, limits=limits).load()
+def _load(stream: BinaryIO, source: str, encoding: str, limits: Limits) -> Any:
+    obj = SafeUnpickler(stream, source=source, encoding=encoding, limits=limits).load()
     check_tree(obj, limits, source=source)
     return _plain(obj, {})
 
 
 def safe_loads_pickle(data: bytes, *, source: str = "<bytes>", limits: Limits = PICKLE_LIMITS) -> Any:
     """Unpickle ``data`` with the allowlist and ``limits``; see :func:`safe_load_pickle` for the errors."""
+    return _load_stream(io.BytesIO(data), source, limits)
+
+
+def _load_stream(stream: BinaryIO, source: str, limits: Limits) -> Any:
     try:
         try:
-            return _load(data, source, "ASCII", limits)
+            return _load(stream, source, "ASCII", limits)
         except UnicodeDecodeError:
             # Python-2 pickle: its ``str`` holds raw bytes (numpy buffers); latin1 maps them 1:1.
-            return _load(data, source, "latin1", limits)
+            stream.seek(0)
+            return _load(stream, source, "latin1", limits)
     except (UnsafePickleError, FileLimitError):
         raise
     except RecursionError:
@@ -252,4 +257,8 @@ def safe_load_pickle(path: str | Path, *, limits: Limits = PICKLE_LIMITS) -> Any
     ValueError) naming the file for one beyond ``limits`` (size, depth, elements, array bytes), and
     ValueError naming the file for a truncated or corrupt stream.
     """
-    return safe_loads_pickle(read_bounded(path, limits, what="pickle"), source=str(path), limits=limits)
+    path = Path(path)
+    check_file_size(path, limits, what="pickle")
+    # Unpickled from the file, not from its bytes read first: a 350 MB PCA pickle is held once, as arrays.
+    with open(path, "rb") as stream:
+        return _load_stream(stream, str(path), limits)

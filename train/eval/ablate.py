@@ -33,6 +33,7 @@ from train.eval.evaluate import (
     check_observation_files,
     evaluate,
     postopt_config,
+    simulation_config,
     suite_root,
     suite_sample_ids,
 )
@@ -137,10 +138,15 @@ class AblateTask:
     data: str  # the test set: suite:DIR (a dataset written by `invoke render`)
     limit: PositiveInt | None = None  # evaluate at most this many samples per row
     out: Path | None = None  # output folder (default RUN_DIR/eval/ablation)
-    observations: Literal["simulated", "real"] = "simulated"
+    # simulated | real (files beside each view) | predicted (the detector's keypoints, the coordinate network's
+    # correspondence files, simulated masks): as invoke evaluate's
+    observations: Literal["simulated", "real", "predicted"] = "simulated"
     without: tuple[ObservationTerm, ...] = ()  # an observation to do without: keypoints | correspondences
+    # keypoints: files (OpenPose JSON, or simulated) | detect (the offline detector, inside the GT box)
+    keypoints: Literal["files", "detect"] = "files"
     device: str = "cpu"  # cpu | cuda
-    overrides: tuple[str, ...] = ()  # key=value override applied to every row's post-optimisation YAML
+    # key=value override applied to every row's post-optimisation YAML; observations.KEY=VALUE sets the simulation
+    overrides: tuple[str, ...] = ()
 
 
 def ablate_main(
@@ -154,17 +160,22 @@ def ablate_main(
     overrides=(),
     rows=tuple(ROWS),
     device: str = "cpu",
+    keypoints: str = "files",
 ) -> dict[str, dict]:
     """``invoke ablate``: load the checkpoint and run :func:`ablate` on a suite dataset (``suite:PATH`` or
     PATH); ``out`` defaults to ``<run>/eval/ablation``. Prints the table."""
 
     path = suite_root(data, "ablate")
+    simulation, overrides = simulation_config(overrides)
     row_configs(EvalConfig(), overrides, rows)  # the overrides, before the model is loaded
+    if observations == "predicted":  # as invoke evaluate: the detector's keypoints are part of it
+        keypoints = "detect"
     model, run_cfg = load_model(checkpoint, device)
     crop = run_cfg.data.crop
     cfg = EvalConfig(
         recipe="none", observations=observations, without=tuple(without), limit=limit, crop_size=crop.size,
         crop_padding=crop.padding, release_normalisation=crop.release_normalisation, device=device,
+        keypoints=keypoints, simulation=simulation,
     )  # fmt: skip
     if out is None:
         out = Path(checkpoint).resolve().parent.parent / "eval" / "ablation"

@@ -92,10 +92,21 @@ def load_model(checkpoint: str | Path, device: str = "cpu"):
         raise ValueError(f"{checkpoint}: field 'model' (the state dict) is missing")
     cfg = run_config(checkpoint, state)
     model = StackFlow.from_config(
-        cfg.model, cfg.losses, cfg.latent, cfg.body, cfg.body_model_dir, body_gender=default_gender(cfg.body)
-    )
+        cfg.model, cfg.losses, latent_file(checkpoint, cfg.latent), cfg.body, cfg.body_model_dir,
+        body_gender=default_gender(cfg.body),
+    )  # fmt: skip
     load_weights(model, state["model"], source=str(checkpoint))
     return model.to(device).eval(), cfg
+
+
+def latent_file(checkpoint: Path, latent: Path | None) -> Path | None:
+    """The run config's latent file, or the file of that name beside the checkpoint when the stored path is gone
+    (a checkpoint moved with its latent file, as ``invoke import-official`` writes them). The weights carry the
+    latent space anyway; the file gives the model its shapes before they load."""
+    if latent is None or Path(latent).is_file():
+        return latent
+    beside = checkpoint.parent / Path(latent).name
+    return beside if beside.is_file() else latent
 
 
 def model_only(checkpoint: str, device: str):

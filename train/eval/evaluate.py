@@ -47,11 +47,17 @@ from hoi.jobs.failures import InstanceFailures
 from hoi.jobs.ray_pool import PoolActor, map_on_actors
 from hoi.metrics import hoi_chamfer
 from train.data.sample import KINDS
+from train.eval.behave_ext_test import behave_ext_test_set
 from train.eval.behave_test import behave_test_set
 from train.eval.checkpoint import check_device, load_model, model_only, run_config
 from train.eval.intercap_test import intercap_test_set
 from train.eval.keypoints import LazyBody25Detector, detector_record
-from train.eval.observations import Observations, real_observations, simulated_observations
+from train.eval.observations import (
+    Observations,
+    SimulationConfig,
+    real_observations,
+    simulated_observations,
+)
 from train.eval.postopt import TERMS, PostOptConfig, postoptimise
 from train.eval.real_test import RealTestSet
 from train.eval.report import write_eval_report
@@ -96,7 +102,7 @@ __all__ = [
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "eval"
 CONFIG_FILE = "eval_config.json"
 # The real datasets' official test splits, by data kind (the README's quick starts list their layouts).
-REAL_TEST_SETS = {"behave": behave_test_set, "intercap": intercap_test_set}
+REAL_TEST_SETS = {"behave": behave_test_set, "intercap": intercap_test_set, "behave-ext": behave_ext_test_set}
 
 
 def suite_root(data: str | Path, task: str) -> Path:
@@ -110,7 +116,7 @@ def eval_set_spec(data: str | Path, task: str, kinds=("suite", *REAL_TEST_SETS))
     not read is refused, naming those it reads."""
     text = str(data)
     kind, sep, rest = text.partition(":")
-    if not (sep and kind in KINDS):
+    if not (sep and kind in (*KINDS, *REAL_TEST_SETS)):
         kind, rest = "suite", text
     if kind not in kinds:
         reads = " or ".join(f"{k}:DIR" for k in kinds)
@@ -133,6 +139,20 @@ def postopt_config(recipe: str, silhouette: bool = False, overrides=()) -> PostO
         if str(err).startswith(f"{path}:") or not getattr(err, "key", ""):
             raise
         raise ConfigError(f"--set {err}") from err
+
+
+def simulation_config(overrides=()) -> tuple[SimulationConfig, tuple[str, ...]]:
+    """(the simulated observations' settings from the ``observations.KEY=VALUE`` overrides, the other overrides):
+    ``--set observations.keypoint_noise_px=4`` reaches :class:`SimulationConfig`, the rest the recipe's YAML."""
+    prefix = "observations."
+    own = [o[len(prefix) :] for o in overrides if o.startswith(prefix)]
+    try:
+        return load_config(SimulationConfig, None, own), tuple(
+            o for o in overrides if not o.startswith(prefix)
+        )
+    except (ConfigError, ValueError) as err:  # name the flag's key, as the user wrote it
+        text = str(err).removeprefix("defaults: ")
+        raise ConfigError(f"--set {text if text.startswith(prefix) else prefix + text}") from err
 
 
 def suite_sample_ids(dataset, limit: int | None = None) -> list[tuple[str, int]]:
@@ -164,7 +184,7 @@ def suite_samples(dataset, body, object_names, cfg: EvalConfig, *, skip=frozense
 def _detected_keypoints(ann, image: np.ndarray, cfg: EvalConfig, detector) -> np.ndarray | None:
     """BODY_25 (25, 3) pixels of ``detector`` on the RGB image (H, W, 3) inside the GT HOI box (known, as
     the protocol assumes), where ``keypoints: detect`` and the keypoint term runs; else None."""
-    used = "keypoints" in used_terms(cfg) and (cfg.observations == "real" or cfg.simulation.keypoints)
+    used = "keypoints" in used_terms(cfg) and (cfg.observations != "simulated" or cfg.simulation.keypoints)
     if cfg.keypoints != "detect" or not used:
         return None
     return detector(image[:, :, ::-1], box=ann.hoi_box)
@@ -186,12 +206,18 @@ def _suite_sample(
     inputs["object_label"] = torch.tensor(list(object_names).index(inst.object_name))
     use = {term: term not in cfg.without for term in OBSERVATION_FILES}
     detected = _detected_keypoints(ann, image, cfg, detector)
-    if cfg.observations == "simulated":
+    if cfg.observations in ("simulated", "predicted"):
+        predicted = cfg.observations == "predicted"
         sim = replace(
             cfg.simulation, keypoints=cfg.simulation.keypoints and use["keypoints"],
-            grid=cfg.simulation.grid and use["correspondences"],
+            grid=cfg.simulation.grid and use["correspondences"] and not predicted,
         )  # fmt: skip
         obs = simulated_observations(dataset, key, view, sim, tpl.vertices, keypoints=detected)
+        if predicted and use["correspondences"]:  # the coordinate network's, read as a real file is
+            grid = real_observations(
+                ann.K, correspondences=_observation_file(dataset, key, view, "correspondences")
+            )
+            obs = replace(obs, x2d=grid.x2d, x3d=grid.x3d, w2d=grid.w2d)
     else:
         files = {t: _observation_file(dataset, key, view, t) if use[t] else None for t in OBSERVATION_FILES}
         obs = real_observations(
@@ -229,7 +255,7 @@ def check_observation_files(dataset, ids: list[tuple[str, int]], cfg: EvalConfig
     ``cfg.without`` (detected keypoints need none): a term dropped for some samples only, or for all, would
     change what the table means without a word. Raises FileNotFoundError naming the first missing file and
     the count."""
-    if cfg.observations != "real":
+    if cfg.observations not in ("real", "predicted"):
         return
     for term in OBSERVATION_FILES:  # not file_terms(cfg): ablate checks with its network-mode row's config
         if term in cfg.without or (term == "keypoints" and cfg.keypoints == "detect"):
@@ -238,8 +264,13 @@ def check_observation_files(dataset, ids: list[tuple[str, int]], cfg: EvalConfig
         if missing:
             raise FileNotFoundError(
                 f"{missing[0]}: no such file, and {len(missing)} of the {len(ids)} samples lack their {term} "
-                f"file ({OBSERVATION_FILES[term].replace('{view:02d}', '<view>')} beside each view); add "
-                f"them, or evaluate without that term: --without {term}"
+                f"file ({OBSERVATION_FILES[term].replace('{view:02d}', '<view>')} beside each view); "
+                + (
+                    "write them (invoke correspondences --checkpoint COORDS_RUN --data suite:DIR)"
+                    if cfg.observations == "predicted"
+                    else "add them"
+                )
+                + f", or evaluate without that term: --without {term}"
             )
 
 
@@ -273,8 +304,7 @@ def _key_view(sid: str) -> tuple[str, int]:
 
 def open_test_set(data, cfg: EvalConfig):
     """The test set ``data`` names: a test set as it is, a :class:`SuiteDataset`, ``behave:ROOT``,
-    ``intercap:ROOT``, or a suite
-    folder (``suite:DIR`` or ``DIR``)."""
+    ``intercap:ROOT``, ``behave-ext:ROOT``, or a suite folder (``suite:DIR`` or ``DIR``)."""
     if isinstance(data, (SuiteTestSet, RealTestSet)):
         return data
     if isinstance(data, SuiteDataset):
@@ -569,15 +599,18 @@ class EvaluateTask:
     (:func:`evaluate_main` takes the same names)."""
 
     checkpoint: Path  # a training checkpoint (RUN_DIR/checkpoints/best.pt or last.pt)
-    # the test set: suite:DIR (a dataset written by `invoke render`), behave:ROOT (its split.json test split) or
-    # intercap:ROOT (the test sequences of StackFLOW's intercap_split.json)
+    # the test set: suite:DIR (a dataset written by `invoke render`), behave:ROOT (its split.json test split),
+    # intercap:ROOT (the test sequences of StackFLOW's intercap_split.json) or behave-ext:ROOT (the 30 fps test
+    # keyframes of behave-split-30fps-keyframes.pkl)
     data: str
     # post-optimisation: paper (docs/method.md §7.2) | release (docs/method.md §7.1) | none (network mode only)
     recipe: Literal["paper", "release", "none"] = "paper"
     silhouette: bool = False  # add the Mitsuba silhouette term in the late stage
     # simulated (from the rendered ground truth, seeded) | real (files beside the images; StackFLOW's OpenPose
-    # and EPro-PnP files for behave: and intercap:) | auto (simulated for suite:, real for behave: and intercap:)
-    observations: Literal["auto", "simulated", "real"] = "auto"
+    # and EPro-PnP files for behave: and intercap:) | predicted (suite: sets: the detector's keypoints, the
+    # correspondences `invoke correspondences` wrote beside each view, simulated masks) | auto (simulated for
+    # suite:, real for the others)
+    observations: Literal["auto", "simulated", "real", "predicted"] = "auto"
     # an observation to do without: keypoints | correspondences (with real observations, the files of the
     # others must be beside every view)
     without: tuple[ObservationTerm, ...] = ()
@@ -592,28 +625,54 @@ class EvaluateTask:
     executor: Literal["local", "ray"] = "local"
     # with --executor ray: none starts a local cluster; auto joins this node's; or HOST:PORT
     address: str | None = None
-    # key=value override of the recipe's post-optimisation YAML (configs/eval/)
+    # key=value override of the recipe's post-optimisation YAML (configs/eval/); observations.KEY=VALUE sets the
+    # simulated observations' noise (train.eval.observations.SimulationConfig)
     overrides: tuple[str, ...] = ()
     # intercap: the split file (default ROOT/intercap_split.json, StackFLOW's)
+    # behave-ext: the keyframe pickle (default ROOT/behave-split-30fps-keyframes.pkl, VisTracker's)
     split_file: Path | None = None
+    # behave-ext: the folder of smplh/SMPLH_MALE.npz and SMPLH_FEMALE.npz its ground truth is posed with
+    # default: the run's body_model_dir
+    body_model_dir: Path | None = None
 
 
-def _observations_for(kind: str, observations: str, split_file) -> str:
+def _observations_for(kind: str, observations: str, split_file, body_model_dir=None) -> str:
     """The observations a test set of ``kind`` is evaluated with (``auto``: simulated for a suite set, from its
     rendered ground truth; real for a real set, from its files); the flags only some kinds take are refused
     for the others."""
-    if split_file is not None and kind != "intercap":
+    if split_file is not None and kind not in ("intercap", "behave-ext"):
         raise ValueError(
-            f"--split-file: {kind}: test sets have their own split; it names InterCap's split file"
+            f"--split-file: {kind}: test sets have their own split; it names InterCap's split file or "
+            "BEHAVE-Ext's keyframe pickle"
+        )
+    if body_model_dir is not None and kind != "behave-ext":
+        raise ValueError(
+            f"--body-model-dir: {kind}: test sets take their ground truth from their own files; it names the "
+            "SMPL-H files of BEHAVE-Ext's ground truth"
         )
     if observations == "auto":
         return "real" if kind in REAL_TEST_SETS else "simulated"
+    if kind in REAL_TEST_SETS and observations == "predicted":
+        raise ValueError(
+            f"--observations predicted: for suite: test sets (the detector's keypoints, the coordinate network's "
+            f"correspondences beside each view); a {kind}: set is evaluated with --observations real, and "
+            "--keypoints detect runs the detector there"
+        )
     if kind in REAL_TEST_SETS and observations != "real":
         raise ValueError(
             f"--observations simulated: a {kind}: test set has no rendered ground truth to simulate from; "
             "its observations are StackFLOW's OpenPose and EPro-PnP files (--observations real)"
         )
     return observations
+
+
+def _test_set_files(kind: str, split_file, body_model_dir, run_cfg) -> dict[str, str | None]:
+    """The absolute split file and ground-truth body folder of a real test set; BEHAVE-Ext's body folder
+    defaults to the run's SMPL-family folder (None where it has none: the test set says what to give)."""
+    if kind == "behave-ext" and body_model_dir is None:
+        body_model_dir = run_cfg.body_model_dir
+    absolute = lambda p: None if p is None else str(Path(p).resolve())  # noqa: E731
+    return {"split_file": absolute(split_file), "body_model_dir": absolute(body_model_dir)}
 
 
 def evaluate_main(
@@ -633,10 +692,13 @@ def evaluate_main(
     address: str | None = None,
     split_file: str | Path | None = None,
     keypoints: str = "files",
+    body_model_dir: str | Path | None = None,
     progress: bool = True,
 ) -> dict:
-    """``invoke evaluate``: load the checkpoint, evaluate on a suite dataset (``suite:PATH`` or PATH), write
-    ``OUT/samples.jsonl`` and ``OUT/summary.json`` (default ``<run>/eval/<recipe>``). ``overrides`` are
+    """``invoke evaluate``: load the checkpoint, evaluate on a suite dataset (``suite:PATH`` or PATH) or a real
+    test set (``behave:``, ``intercap:``, ``behave-ext:ROOT``), write ``OUT/samples.jsonl`` and
+    ``OUT/summary.json`` (default ``<run>/eval/<recipe>``). ``body_model_dir`` (BEHAVE-Ext's ground-truth SMPL-H
+    files) defaults to the run's ``body_model_dir``. ``overrides`` are
     ``key=value`` settings of the recipe's post-optimisation YAML. ``executor="ray"``: batches on Ray actors
     (:func:`evaluate_on_ray`; ``address`` None a local cluster, ``auto`` this node's, or ``HOST:PORT``);
     the checkpoint, the data and OUT must then be paths every node reaches."""
@@ -644,8 +706,11 @@ def evaluate_main(
         raise ValueError(f"--executor must be local or ray, got {executor!r}")
     check_device(device, here=executor == "local")  # on Ray, the actors' nodes have the devices
     kind, path = eval_set_spec(data, "evaluate")
-    observations = _observations_for(kind, observations, split_file)
+    observations = _observations_for(kind, observations, split_file, body_model_dir)
     checkpoint = Path(checkpoint).resolve()
+    simulation, overrides = simulation_config(overrides)
+    if observations == "predicted":  # the detector's keypoints are part of what predicted means
+        keypoints = "detect"
     pcfg = postopt_config(recipe, silhouette, overrides) if recipe != "none" else None
     if executor == "ray":  # the actors load the model; the driver only needs the run's settings
         model, run_cfg = None, run_config(checkpoint)
@@ -655,8 +720,8 @@ def evaluate_main(
     cfg = EvalConfig(
         recipe=recipe, silhouette=silhouette, observations=observations, without=tuple(without), postopt=pcfg,
         limit=limit, crop_size=crop.size, crop_padding=crop.padding, release_normalisation=crop.release_normalisation,
-        device=device, batch_size=batch_size, keypoints=keypoints,
-        split_file=None if split_file is None else str(Path(split_file).resolve()),
+        device=device, batch_size=batch_size, keypoints=keypoints, simulation=simulation,
+        **_test_set_files(kind, split_file, body_model_dir, run_cfg),
     )  # fmt: skip
     if out is None:
         out = checkpoint.parent.parent / "eval" / (recipe + ("_sil" if silhouette else ""))

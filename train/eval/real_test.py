@@ -1,16 +1,18 @@
-"""A real dataset's official test split as evaluation samples: what BEHAVE's and InterCap's test sets share
-(docs/method.md §8).
+"""A real dataset's official test split as evaluation samples: what the BEHAVE, InterCap and BEHAVE-Ext test sets
+share (docs/method.md §8).
 
 Each (frame, camera) of the split is an :class:`RealEntry`, the files it reads:
 
 * the **ground truth** is the dataset's fitted meshes (world frame), brought into the camera frame,
-  ``x_cam = R_wc x + t_wc``;
+  ``x_cam = R_wc x + t_wc``; where a dataset ships parameters only (BEHAVE-Ext), the body its test set
+  poses from them (``body_gt``) and the template under the object's pose;
 * the **network input** is the crop of the union of the person mask and the un-occluded object mask (the GT
   box, as the official protocol assumes it known), from the colour image;
 * the **observations** are StackFLOW's OpenPose JSON and EPro-PnP pickle, with the person mask and the visible
-  object mask: the dataset's own, or, where it ships none (InterCap), the un-occluded mask less the person;
+  object mask: the dataset's own, or, where it ships none (InterCap, BEHAVE-Ext), the un-occluded mask less
+  the person;
 * the **visible ratio** is ``|visible object| / |un-occluded object|`` at full resolution, which for the
-  derived visible mask is InterCap's ``1 − |amodal ∩ person| / |amodal|``.
+  derived visible mask is InterCap's and BEHAVE-Ext's ``1 − |amodal ∩ person| / |amodal|``.
 
 A (frame, camera) without one of the files it needs is not evaluated and not silently dropped:
 :func:`real_test_set` lists it with the reason (``missing``), and the summary counts and lists it. The
@@ -49,14 +51,15 @@ class RealEntry:
     visible: Path | None  # the dataset's visible object mask; None: the un-occluded mask less the person
     keypoints: Path | None  # OpenPose JSON (None: the term is not used)
     correspondences: Path | None  # EPro-PnP pickle (None: the term is not used)
-    person_mesh: Path  # the fitted body mesh, world frame
-    object_mesh: Path  # the fitted object mesh, world frame
+    person_mesh: Path | None  # the fitted body mesh, world frame (None: the test set's body_gt)
+    object_mesh: Path | None  # the fitted object mesh, world frame (None: the template under the GT pose)
 
 
 @dataclass(frozen=True)
 class RealTestSet:
     """The evaluable samples (id → what to read) and the ones that are not (id → why), in split order;
-    ``kind`` is the data kind (``behave``, ``intercap``)."""
+    ``kind`` is the data kind (``behave``, ``intercap``, ``behave-ext``). ``body_gt``: the ground-truth body
+    of an annotation (camera-frame vertices (V, 3) metres, faces (F, 3)) where the dataset ships no fit mesh."""
 
     kind: str
     root: Path
@@ -65,6 +68,7 @@ class RealTestSet:
     templates: TemplateLibrary
     # the keypoint detector of ``keypoints: detect`` (BGR image, box → BODY_25 (25, 3) pixels), started on first use
     detector: LazyBody25Detector = field(default_factory=LazyBody25Detector, repr=False, compare=False)
+    body_gt: Callable[[HOIAnnotation], tuple[np.ndarray, np.ndarray]] | None = field(default=None, repr=False)
 
     @property
     def name(self) -> str:
@@ -85,7 +89,8 @@ class RealTestSet:
                 yield self.sample(sid, None, object_names, cfg)
 
     def sample(self, sid: str, body, object_names, cfg: EvalConfig) -> EvalSample:
-        """One sample; ``body`` is unused (the ground truth is the fit meshes): the interface test sets share."""
+        """One sample; ``body`` (the model's) is unused, the ground truth being the dataset's: the interface
+        test sets share."""
         e = self.entries[sid]
         ann = e.ann
         if ann.object_name not in object_names:
@@ -111,14 +116,31 @@ class RealTestSet:
             allow_no_person=True,
         )  # fmt: skip
         tpl = self.templates.get(ann.object_name)
-        gt_h, gt_hf = _camera_mesh(e.person_mesh, ann)
-        gt_o, gt_of = _camera_mesh(e.object_mesh, ann)
+        gt_h, gt_hf, gt_o, gt_of = self._ground_truth(e, tpl)
         return EvalSample(
             sample_id=sid, object_name=ann.object_name, inputs=inputs, observations=obs, gt_human=gt_h,
             gt_object=gt_o, object_vertices=tpl.vertices, object_faces=tpl.faces,
             visible_ratio=visible_ratio(visible, amodal), image_path=str(ann.image_path), gt_human_faces=gt_hf,
             gt_object_faces=gt_of,
         )  # fmt: skip
+
+    def _ground_truth(
+        self, e: RealEntry, tpl
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """(body vertices (V, 3), faces (F, 3), object vertices (Vo, 3), faces or None for the template's),
+        camera frame, metres."""
+        if e.person_mesh is not None:
+            gt_h, gt_hf = _camera_mesh(e.person_mesh, e.ann)
+        elif self.body_gt is not None:
+            gt_h, gt_hf = self.body_gt(e.ann)
+        else:
+            raise ValueError(f"{self.root}: {e.ann.img_id}: no person fit mesh and no body to pose its fit")
+        if e.object_mesh is not None:
+            gt_o, gt_of = _camera_mesh(e.object_mesh, e.ann)
+        else:  # the centred template under the GT pose, with its own faces
+            R, t = e.ann.object_in_camera()
+            gt_o, gt_of = tpl.vertices @ R.T + t, None
+        return gt_h, gt_hf, gt_o, gt_of
 
 
 Entry = Callable[[HOIAnnotation], tuple[RealEntry | None, str]]
@@ -130,11 +152,12 @@ def real_test_set(
     annotations: Iterable[HOIAnnotation],
     entry: Entry,
     absent: dict[str, str] | None = None,
+    body_gt: Callable[[HOIAnnotation], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> RealTestSet:
     """The test set of ``annotations`` (in the order given), each made a :class:`RealEntry` by ``entry`` or
-    listed as missing with its reason; ``absent``: what of the split is not on disk at all (listed first). A
-    split with no sample, or none with every file it needs, is an error that names the first and why (before
-    any output is written)."""
+    listed as missing with its reason; ``absent``: what of the split is not on disk at all (listed first);
+    ``body_gt``: see :class:`RealTestSet`. A split with no sample, or none with every file it needs, is an
+    error that names the first and why (before any output is written)."""
     entries: dict[str, RealEntry] = {}
     missing: dict[str, str] = dict(absent or {})
     templates = TemplateLibrary(procedural_fallback=False)
@@ -151,12 +174,16 @@ def real_test_set(
         sid, why = next(iter(missing.items()))
         raise FileNotFoundError(
             f"{kind} root {root}: none of the {len(missing)} test samples has every file it needs (first: "
-            f"{sid}: {why}); the README's {_README_SECTION.get(kind, kind)} section lists the layout"
+            f"{sid}: {why}); {_LAYOUT_DOC.get(kind, kind)} lists the layout"
         )
-    return RealTestSet(kind, root, entries, missing, templates)
+    return RealTestSet(kind, root, entries, missing, templates, body_gt=body_gt)
 
 
-_README_SECTION = {"behave": "BEHAVE", "intercap": "InterCap"}
+_LAYOUT_DOC = {
+    "behave": "the README's BEHAVE section",
+    "intercap": "the README's InterCap section",
+    "behave-ext": "docs/evaluation.md's BEHAVE-Ext paragraph",
+}
 
 
 def needed_files(

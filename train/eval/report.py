@@ -25,6 +25,7 @@ import numpy as np
 
 from hoi.datasets.masks import read_image
 from hoi.io.bounds import read_json
+from train.eval.keypoints import VISIBLE_BINS
 from train.eval.results import MESH_DIR, SAMPLES_FILE, SUMMARY_FILE, mesh_file, read_rows
 from train.report.page import (
     ReportTable,
@@ -35,7 +36,7 @@ from train.report.page import (
     write_report,
 )
 
-__all__ = ["eval_tables", "overlays_and_meshes", "report_samples", "write_eval_report"]
+__all__ = ["detector_table", "eval_tables", "overlays_and_meshes", "report_samples", "write_eval_report"]
 
 HUMAN_RGB = (0.55, 0.7, 0.95)
 OBJECT_RGB = (0.95, 0.6, 0.3)
@@ -121,6 +122,25 @@ def overlays_and_meshes(eval_dir: Path, picks, max_side: int = 768) -> tuple[lis
     return overlays, meshes
 
 
+def detector_table(report: dict) -> ReportTable:
+    """The detected keypoints' error against the GT BODY_25 (``summary.json``'s ``keypoint_detector``): all
+    images, then by the object's visible ratio; pixels, and relative to the person box's long side."""
+
+    def row(name: str, stats: dict) -> list:
+        def pct(v):
+            return None if v is None else 100 * v
+
+        return [name, stats["samples"], stats["joints"], stats.get("median_px"), stats.get("p90_px"),
+                pct(stats.get("median_rel")), pct(stats.get("p90_rel")), pct(stats.get("miss_rate"))]  # fmt: skip
+
+    bins = report.get("by_visible_ratio", {})
+    rows = [row("all", report)] + [row(f"visible {n}", bins[n]) for n in VISIBLE_BINS if n in bins]
+    columns = ["images", "count", "joints", ("px", "median"), ("px", "p90"), ("% of person box", "median"),
+               ("% of person box", "p90"), "missed %"]  # fmt: skip
+    caption = "The offline detector (--keypoints detect) inside the GT box, against the annotated BODY_25."
+    return ReportTable("Keypoint detector", columns, rows, caption)
+
+
 def write_eval_report(eval_dir: str | Path, *, run_dir: str | Path | None = None) -> tuple[Path, Path]:
     """Write ``eval_dir/report.html`` and ``report.md`` (module docstring); returns their paths."""
 
@@ -148,10 +168,13 @@ def write_eval_report(eval_dir: str | Path, *, run_dir: str | Path | None = None
     ]
     if picks:
         notes.append("Best / median / worst by the HOI-aligned object Chamfer distance.")
+    tables = [eval_tables(rows, model=model_name, threshold=threshold)]
+    if "keypoint_detector" in summary:
+        tables.append(detector_table(summary["keypoint_detector"]))
     return write_report(
         eval_dir,
         title=f"Evaluation: {eval_dir.name}",
-        tables=[eval_tables(rows, model=model_name, threshold=threshold)],
+        tables=tables,
         samples=samples,
         curves=curves,
         overlays=overlays,

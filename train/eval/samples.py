@@ -37,7 +37,9 @@ class EvalConfig:
 
     recipe: Literal["paper", "release", "none"] = "paper"
     silhouette: bool = False
-    observations: Literal["simulated", "real"] = "simulated"
+    # simulated (from the rendered GT) | real (files) | predicted (suite sets: the detector's keypoints, the
+    # coordinate network's correspondences beside each view, simulated masks)
+    observations: Literal["simulated", "real", "predicted"] = "simulated"
     without: tuple[ObservationTerm, ...] = ()  # observations not used (simulated or real)
     # keypoints: files (OpenPose; simulated ones for simulated observations), or the offline detector's
     keypoints: Literal["files", "detect"] = "files"
@@ -53,15 +55,23 @@ class EvalConfig:
     visible_threshold: float = 0.3
     device: str = "cpu"
     save_meshes: bool = True  # OUT/meshes/<sample>.npz for the report's overlays (~0.16 MB each with anny)
-    split_file: str | None = None  # a real test set's split file where the dataset has no default (InterCap)
+    # a real test set's split file: InterCap's (it has no default), BEHAVE-Ext's keyframe pickle
+    split_file: str | None = None
+    body_model_dir: str | None = None  # BEHAVE-Ext: the SMPL-H files its ground truth is posed with
 
     def __post_init__(self) -> None:
         if self.recipe not in ("paper", "release", "none"):
             raise ValueError(f"eval.recipe must be paper, release or none, got {self.recipe!r}")
-        if self.observations not in ("simulated", "real"):
-            raise ValueError(f"eval.observations must be simulated or real, got {self.observations!r}")
+        if self.observations not in ("simulated", "real", "predicted"):
+            raise ValueError(
+                f"eval.observations must be simulated, real or predicted, got {self.observations!r}"
+            )
         if self.keypoints not in ("files", "detect"):
             raise ValueError(f"eval.keypoints must be files or detect, got {self.keypoints!r}")
+        if self.observations == "predicted" and self.keypoints != "detect":
+            raise ValueError(
+                "eval.observations predicted takes the detector's keypoints: eval.keypoints detect"
+            )
         unknown = sorted(set(self.without) - set(OBSERVATION_FILES))
         if unknown:
             raise ValueError(f"eval.without: unknown {unknown}; choose from {list(OBSERVATION_FILES)}")
