@@ -31,6 +31,7 @@ from train.coords.run import CoordsTrainTask, train_coords_main
 from train.demo.config import DEMO_FLAGS, DemoTask, demo_config
 from train.demo.run import run_demo
 from train.eval.ablate import AblateTask, ablate_main
+from train.eval.calibrate import CalibrateTask, calibrate_observations, format_calibration
 from train.eval.evaluate import EvaluateTask, evaluate_main
 from train.eval.import_official import ImportOfficialTask, format_import, import_official
 from train.eval.keypoints import KeypointsTask, detect_folder
@@ -216,6 +217,14 @@ def ablate(c, opts: AblateTask):
 def import_official_task(c, opts: ImportOfficialTask):
     """The released StackFLOW checkpoint and PCA pickle as one suite checkpoint (evaluate, reconstruct, ablate)."""
     print(format_import(import_official(opts)))
+
+
+@config_task(option_flags(CalibrateTask), name="calibrate-observations")
+def calibrate_observations_task(c, opts: CalibrateTask):
+    """Fit the simulated observations' noise to the detector's keypoints and the coordinate network's
+    correspondences on a rendered validation set; writes a SimulationConfig YAML for evaluate --simulation."""
+    _, report = calibrate_observations(opts)
+    print(format_calibration(report, opts.out))
 
 
 @config_task(option_flags(KeypointsTask))

@@ -91,7 +91,7 @@ def test_every_task_but_the_plain_ones_has_derived_flags():
     assert set(DERIVED) == {
         "test", "bench", "render", "merge", "convert", "latent", "pca", "train",
         "evaluate", "reconstruct", "ablate", "keypoints", "demo", "prepare", "train-coords", "correspondences",
-        "import-official",
+        "import-official", "calibrate-observations",
     }  # fmt: skip
     for name in PLAIN:
         assert not hasattr(COLLECTION[name], "flags"), name
@@ -242,7 +242,7 @@ def test_evaluate_flags_reach_evaluate_main(monkeypatch, capsys):
         checkpoint=Path("run/checkpoints/last.pt"), data="suite:test", recipe="paper", silhouette=True,
         observations="auto", without=("keypoints",), limit=3, out=None, device="cpu", batch_size=16,
         executor="ray", address="auto", overrides=("steps=5", "lr=0.1", "w_offset=[1,2]"),
-        split_file=Path("splits/intercap.json"), keypoints="detect", body_model_dir=None,
+        split_file=Path("splits/intercap.json"), keypoints="detect", body_model_dir=None, simulation=None,
     )  # fmt: skip
     with pytest.raises(invoke.Exit, match="--without"):
         tasks.evaluate(invoke.Context(), "run/checkpoints/last.pt", "suite:test", without=["masks"])

@@ -67,6 +67,13 @@ BODY25_NAMES: tuple[str, ...] = (
 )
 """OpenPose BODY_25 keypoint order (docs/method.md §9.1)."""
 
+BODY25_LR_PAIRS: tuple[tuple[int, int], ...] = tuple(
+    (i, BODY25_NAMES.index("left_" + name[len("right_") :]))
+    for i, name in enumerate(BODY25_NAMES)
+    if name.startswith("right_")
+)
+"""(right, left) BODY_25 index pairs: shoulders, elbows, wrists, hips, knees, ankles, eyes, ears, feet (11)."""
+
 BODY25_FROM_SMPL: dict[int, int] = {
     1: SMPL_JOINT_NAMES.index("neck"),
     2: SMPL_JOINT_NAMES.index("right_shoulder"),

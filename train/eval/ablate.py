@@ -147,6 +147,8 @@ class AblateTask:
     device: str = "cpu"  # cpu | cuda
     # key=value override applied to every row's post-optimisation YAML; observations.KEY=VALUE sets the simulation
     overrides: tuple[str, ...] = ()
+    # the simulated observations' settings (a SimulationConfig YAML, e.g. from `invoke calibrate-observations`)
+    simulation: Path | None = None
 
 
 def ablate_main(
@@ -161,12 +163,13 @@ def ablate_main(
     rows=tuple(ROWS),
     device: str = "cpu",
     keypoints: str = "files",
+    simulation: str | Path | None = None,
 ) -> dict[str, dict]:
     """``invoke ablate``: load the checkpoint and run :func:`ablate` on a suite dataset (``suite:PATH`` or
     PATH); ``out`` defaults to ``<run>/eval/ablation``. Prints the table."""
 
     path = suite_root(data, "ablate")
-    simulation, overrides = simulation_config(overrides)
+    simulation, overrides = simulation_config(overrides, simulation)
     row_configs(EvalConfig(), overrides, rows)  # the overrides, before the model is loaded
     if observations == "predicted":  # as invoke evaluate: the detector's keypoints are part of it
         keypoints = "detect"

@@ -141,17 +141,25 @@ def postopt_config(recipe: str, silhouette: bool = False, overrides=()) -> PostO
         raise ConfigError(f"--set {err}") from err
 
 
-def simulation_config(overrides=()) -> tuple[SimulationConfig, tuple[str, ...]]:
-    """(the simulated observations' settings from the ``observations.KEY=VALUE`` overrides, the other overrides):
-    ``--set observations.keypoint_noise_px=4`` reaches :class:`SimulationConfig`, the rest the recipe's YAML."""
+def simulation_config(
+    overrides=(), path: str | Path | None = None
+) -> tuple[SimulationConfig, tuple[str, ...]]:
+    """(the simulated observations' settings: the YAML ``path`` (e.g. from ``invoke calibrate-observations``)
+    then the ``observations.KEY=VALUE`` overrides; the other overrides): ``--set observations.keypoint_noise_px=4``
+    reaches :class:`SimulationConfig`, the rest the recipe's YAML."""
     prefix = "observations."
     own = [o[len(prefix) :] for o in overrides if o.startswith(prefix)]
-    try:
-        return load_config(SimulationConfig, None, own), tuple(
-            o for o in overrides if not o.startswith(prefix)
+    rest = tuple(o for o in overrides if not o.startswith(prefix))
+    if path is not None and not Path(path).is_file():
+        raise FileNotFoundError(
+            f"--simulation {path} does not exist (invoke calibrate-observations writes one)"
         )
+    try:
+        return load_config(SimulationConfig, path, own), rest
     except (ConfigError, ValueError) as err:  # name the flag's key, as the user wrote it
         text = str(err).removeprefix("defaults: ")
+        if path is not None and text.startswith(f"{path}:"):
+            raise
         raise ConfigError(f"--set {text if text.startswith(prefix) else prefix + text}") from err
 
 
@@ -628,6 +636,8 @@ class EvaluateTask:
     # key=value override of the recipe's post-optimisation YAML (configs/eval/); observations.KEY=VALUE sets the
     # simulated observations' noise (train.eval.observations.SimulationConfig)
     overrides: tuple[str, ...] = ()
+    # the simulated observations' settings (a SimulationConfig YAML, e.g. from `invoke calibrate-observations`)
+    simulation: Path | None = None
     # intercap: the split file (default ROOT/intercap_split.json, StackFLOW's)
     # behave-ext: the keyframe pickle (default ROOT/behave-split-30fps-keyframes.pkl, VisTracker's)
     split_file: Path | None = None
@@ -693,6 +703,7 @@ def evaluate_main(
     split_file: str | Path | None = None,
     keypoints: str = "files",
     body_model_dir: str | Path | None = None,
+    simulation: str | Path | None = None,
     progress: bool = True,
 ) -> dict:
     """``invoke evaluate``: load the checkpoint, evaluate on a suite dataset (``suite:PATH`` or PATH) or a real
@@ -708,7 +719,7 @@ def evaluate_main(
     kind, path = eval_set_spec(data, "evaluate")
     observations = _observations_for(kind, observations, split_file, body_model_dir)
     checkpoint = Path(checkpoint).resolve()
-    simulation, overrides = simulation_config(overrides)
+    simulation, overrides = simulation_config(overrides, simulation)
     if observations == "predicted":  # the detector's keypoints are part of what predicted means
         keypoints = "detect"
     pcfg = postopt_config(recipe, silhouette, overrides) if recipe != "none" else None

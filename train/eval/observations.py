@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from hoi.body.skeleton import BODY25_LR_PAIRS
 from hoi.datasets.epropnp import GRID_SIZE, epropnp_grid, read_at_cells, read_epropnp
 from hoi.datasets.masks import read_image, read_mask
 from hoi.datasets.openpose import read_openpose
@@ -218,7 +219,8 @@ class SimulationConfig:
     """Simulated observations for rendered test sets; each part has a switch (``observations:`` in YAML).
 
     Keypoints: GT BODY_25 + N(0, keypoint_noise_px²) per axis; each joint dropped (confidence 0) with
-    ``keypoint_dropout``; kept ones get a confidence U(confidence_range) (OpenPose's demo range).
+    ``keypoint_dropout``; kept ones get a confidence U(confidence_range) (OpenPose's demo range); each right/left
+    pair swapped with ``keypoint_swap``.
     Grid: 64 × 64 grid over the square crop of side 1.5 · max side of the amodal object box (docs/method.md §9.3);
     x3d = the rendered object-coordinate map at the nearest pixel + N(0, coord_noise_m²); a fraction
     ``outlier_fraction`` of the on-object cells gets a uniform point of the template's box instead, and
@@ -231,6 +233,8 @@ class SimulationConfig:
     keypoints: bool = True
     keypoint_noise_px: float = 2.0
     keypoint_dropout: float = 0.1
+    # P(a right/left joint pair is given swapped), a detector's left/right confusion (0: no draw is made)
+    keypoint_swap: float = 0.0
     confidence_range: tuple[float, float] = (0.25, 0.95)
     grid: bool = True
     coord_noise_m: float = 0.005
@@ -246,7 +250,7 @@ class SimulationConfig:
     mask_flip: float = 0.3
 
     def __post_init__(self) -> None:
-        for key in ("keypoint_dropout", "outlier_fraction", "mask_flip"):
+        for key in ("keypoint_dropout", "keypoint_swap", "outlier_fraction", "mask_flip"):
             if not _prob(getattr(self, key)):
                 raise ValueError(f"observations.{key} must be in [0, 1], got {getattr(self, key)}")
         if not self.coord_smooth_cells > 0:
@@ -265,6 +269,11 @@ def simulate_keypoints(body25_2d: np.ndarray, cfg: SimulationConfig, rng: np.ran
     xy = np.asarray(body25_2d, dtype=np.float64) + rng.normal(0.0, cfg.keypoint_noise_px, (25, 2))
     conf = rng.uniform(*cfg.confidence_range, 25)
     conf[rng.random(25) < cfg.keypoint_dropout] = 0.0
+    if cfg.keypoint_swap > 0:  # drawn only when on: a config without swaps draws what it always drew
+        right, left = np.array(BODY25_LR_PAIRS).T
+        known = np.isfinite(xy).all(axis=1)
+        swap = (rng.random(len(right)) < cfg.keypoint_swap) & known[right] & known[left]
+        xy[right[swap]], xy[left[swap]] = xy[left[swap]], xy[right[swap]].copy()
     bad = ~np.isfinite(xy).all(axis=1)
     conf[bad] = 0.0
     xy[bad] = 0.0
