@@ -238,3 +238,17 @@ def behave_ext_setup(tmp_path: Path) -> dict:
     templates = library.subset(sorted({a.object_name for a in first.values()}))
     latent, tiny, model = _tiny_model(tmp_path, insts, templates, body, models, "male")
     return dict(root=root, models=models, body=body, latent=latent, tiny=tiny, model=model)
+
+
+def assert_at_sampling_floor(rows: list[dict], samples, faces, cfg) -> None:
+    """Each evaluated row (``samples.jsonl``) scores its sample's sampling floor (to 0.1 mm): the Chamfer of
+    its GT meshes against themselves, HOI-aligned and not, for the human and the object."""
+    import pytest
+
+    from train.eval.evaluate import _chamfer
+
+    for r, s in zip(rows, samples, strict=True):
+        floor = _chamfer(s.gt_human, s.gt_object, s, faces, cfg)
+        for align in ("hoi", "none"):
+            for part in ("human", "object"):
+                assert r["init"][align][part] == pytest.approx(floor[align][part], abs=0.01), (r, floor)

@@ -707,13 +707,19 @@ def _behave_ext(
     return root
 
 
-def _import_garbage(work: Path):
-    """``import-official`` of a checkpoint file that is not a torch file."""
-    (work / "latest_checkpoint.pth").write_bytes(b"not a checkpoint")
-    root = write_behave_fixture(work / "B")
-    call = _task(tasks.import_official_task, checkpoint=str(work / "latest_checkpoint.pth"),
-                 pca=str(work / "p.pkl"), data=f"behave:{root}", out=str(work / "out" / "x.pt"))  # fmt: skip
-    return call, "latest_checkpoint.pth: not a readable torch file"
+def import_case(names: str, *, data=None, out: str = "x.pt", checkpoint: bytes | None = None) -> Case:
+    """``import-official`` with ``data(work)`` (default a BEHAVE root) and, when given, a checkpoint file of
+    ``checkpoint``'s bytes (else none at all)."""
+
+    def make(work: Path):
+        if checkpoint is not None:
+            (work / "latest_checkpoint.pth").write_bytes(checkpoint)
+        spec = data(work) if data is not None else f"behave:{write_behave_fixture(work / 'B')}"
+        call = _task(tasks.import_official_task, checkpoint=str(work / "latest_checkpoint.pth"),
+                     pca=str(work / "p.pkl"), data=spec, out=str(work / "out" / out))  # fmt: skip
+        return call, names
+
+    return Case(make)
 
 
 def reconstruct_case(names: str, *, image=None, **flags) -> Case:
@@ -1227,43 +1233,17 @@ CASES: dict[str, Case] = {
         "none of the 12 test samples has every file it needs (first: 01_01_0_1_00000: no person mask",
         data=lambda w, run: f"intercap:{_intercap(w, split={'train': [], 'test': ['01_01_0']})}",
     ),
-    "import-official-data-suite": Case(
-        lambda w: (
-            _task(
-                tasks.import_official_task,
-                checkpoint=str(w / "c.pth"),
-                pca=str(w / "p.pkl"),
-                data=f"suite:{w}",
-                out=str(w / "out" / "x.pt"),
-            ),
-            "the release weights are BEHAVE's or InterCap's; give behave:ROOT or intercap:ROOT",
-        )
+    "import-official-data-suite": import_case(
+        "the release weights are BEHAVE's or InterCap's; give behave:ROOT or intercap:ROOT",
+        data=lambda w: f"suite:{w}",
     ),
-    "import-official-out-suffix": Case(
-        lambda w: (
-            _task(
-                tasks.import_official_task,
-                checkpoint=str(w / "c.pth"),
-                pca=str(w / "p.pkl"),
-                data=f"behave:{w}",
-                out=str(w / "out" / "x.ckpt"),
-            ),
-            "x.ckpt does not end in .pt",
-        )
+    "import-official-out-suffix": import_case(
+        "x.ckpt does not end in .pt", data=lambda w: f"behave:{w}", out="x.ckpt"
     ),
-    "import-official-no-checkpoint": Case(
-        lambda w: (
-            _task(
-                tasks.import_official_task,
-                checkpoint=str(w / "latest_checkpoint.pth"),
-                pca=str(w / "p.pkl"),
-                data=f"behave:{write_behave_fixture(w / 'B')}",
-                out=str(w / "out" / "x.pt"),
-            ),
-            "latest_checkpoint.pth does not exist",
-        )
+    "import-official-no-checkpoint": import_case("latest_checkpoint.pth does not exist"),
+    "import-official-not-a-torch-file": import_case(
+        "latest_checkpoint.pth: not a readable torch file", checkpoint=b"not a checkpoint"
     ),
-    "import-official-not-a-torch-file": Case(lambda w: _import_garbage(w)),
     "prepare-data-suite": Case(
         lambda w: (_task(tasks.prepare_task, data=f"suite:{w}"), "prepare reads behave:ROOT or intercap:ROOT")
     ),

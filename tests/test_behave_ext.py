@@ -23,7 +23,7 @@ from dataset_fixtures import (
     behave_extrinsics,
     behave_intrinsics,
 )
-from eval_fixtures import behave_ext_setup, save_run_checkpoint
+from eval_fixtures import assert_at_sampling_floor, behave_ext_setup, save_run_checkpoint
 from scipy.spatial.distance import cdist
 from scipy.spatial.transform import Rotation
 
@@ -212,11 +212,7 @@ def test_the_gt_as_prediction_is_at_the_sampling_floor_and_a_5cm_shift_scores_th
     rows = [json.loads(x) for x in (tmp_path / "gt" / SAMPLES_FILE).read_text().splitlines()]
     assert summary["samples"] == 5 and [r["sample_id"] for r in rows] == EVALUABLE
     faces = ext["body"].faces.numpy()
-    for r, s in zip(rows, samples, strict=True):
-        floor = _chamfer(s.gt_human, s.gt_object, s, faces, cfg)
-        for align in ("hoi", "none"):
-            for part in ("human", "object"):
-                assert r["init"][align][part] == pytest.approx(floor[align][part], abs=0.01), (r, floor)
+    assert_at_sampling_floor(rows, samples, faces, cfg)
     s = next(x for x in samples if x.sample_id.startswith(BACKPACK))
     human, _, R, t = _independent_gt(ext, s.sample_id, bodies)
     moved = s.object_vertices @ R.T + t + np.array([0.05, 0.0, 0.0])

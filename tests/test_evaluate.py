@@ -12,7 +12,14 @@ import numpy as np
 import pytest
 import torch
 from conftest import needs_reference_demo
-from eval_fixtures import behave_setup, intercap_setup, make_tiny_setup, save_run_checkpoint, tiny_run_config
+from eval_fixtures import (
+    assert_at_sampling_floor,
+    behave_setup,
+    intercap_setup,
+    make_tiny_setup,
+    save_run_checkpoint,
+    tiny_run_config,
+)
 from scipy.spatial.distance import cdist
 
 from hoi.datasets.masks import read_mask
@@ -526,11 +533,7 @@ def test_real_ground_truth_scores_at_the_sampling_floor_and_a_shift_as_brute_for
 
     faces = b["body"].faces.numpy()
     # identical meshes up to float32: the sampling floor of each (to 0.1 mm), no more
-    for r, s in zip(rows, samples, strict=True):
-        floor = _chamfer(s.gt_human, s.gt_object, s, faces, cfg)
-        for align in ("hoi", "none"):
-            for part in ("human", "object"):
-                assert r["init"][align][part] == pytest.approx(floor[align][part], abs=0.01), (r, floor)
+    assert_at_sampling_floor(rows, samples, faces, cfg)
 
     s = samples[0]
     verts, R, t = shifted[s.sample_id]

@@ -554,6 +554,7 @@ class BehaveDataset:
     """
 
     frames_folder = "sequences"
+    derived_suffix = ""  # StackFLOW's derived folders: openpose/, epro_pnp/, object_coor_maps/
     """The folder of one sub-folder per sequence holding its frame folders (BEHAVE-Ext: ``raw_images``)."""
 
     def __init__(self, root: str | Path) -> None:
@@ -766,18 +767,23 @@ class BehaveDataset:
         """Un-occluded object mask (test sequences, separate download), without extension."""
         return self.frame_dir(sequence, frame) / f"k{k}.obj_rend_full"
 
+    def _derived(self, folder: str, sequence: str, frame: str, name: str) -> Path:
+        """A file of StackFLOW's derived folders (``openpose``, ``epro_pnp``, ``object_coor_maps``), whose names
+        carry :attr:`derived_suffix` (``_extend`` for the 30 fps version)."""
+        return self.root / f"{folder}{self.derived_suffix}" / sequence / frame / name
+
     def openpose_path(self, sequence: str, frame: str, k: int) -> Path:
-        return self.root / "openpose" / sequence / frame / f"k{k}.color_keypoints.json"
+        return self._derived("openpose", sequence, frame, f"k{k}.color_keypoints.json")
 
     def epropnp_path(self, sequence: str, frame: str, k: int) -> Path:
-        return self.root / "epro_pnp" / sequence / frame / f"k{k}.obj_coor.pkl"
+        return self._derived("epro_pnp", sequence, frame, f"k{k}.obj_coor.pkl")
 
     def coor_map_path(self, sequence: str, frame: str, k: int) -> Path:
-        return self.root / "object_coor_maps" / sequence / frame / f"k{k}.obj_coor.pkl"
+        return self._derived("object_coor_maps", sequence, frame, f"k{k}.obj_coor.pkl")
 
     def full_mask_half_path(self, sequence: str, frame: str, k: int) -> Path:
         """StackFLOW's half-resolution un-occluded mask ``object_coor_maps/…/k<k>.mask_full.jpg``."""
-        return self.root / "object_coor_maps" / sequence / frame / f"k{k}.mask_full.jpg"
+        return self._derived("object_coor_maps", sequence, frame, f"k{k}.mask_full.jpg")
 
     # --- annotations -----------------------------------------------------------------------------------
 

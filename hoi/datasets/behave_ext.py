@@ -127,6 +127,7 @@ class BehaveExtDataset(BehaveDataset):
     """
 
     frames_folder = "raw_images"
+    derived_suffix = "_extend"  # openpose_extend/, epro_pnp_extend/, object_coor_maps_extend/
 
     def __init__(self, root: str | Path) -> None:
         super().__init__(root)
@@ -223,16 +224,3 @@ class BehaveExtDataset(BehaveDataset):
         derived = self.root / "person_mask" / sequence / frame / f"k{k}.person_mask"
         shipped = self.frame_dir(sequence, frame) / f"k{k}.person_mask"
         return shipped if find_mask(derived) is None and find_mask(shipped) is not None else derived
-
-    def openpose_path(self, sequence: str, frame: str, k: int) -> Path:
-        return self.root / "openpose_extend" / sequence / frame / f"k{k}.color_keypoints.json"
-
-    def epropnp_path(self, sequence: str, frame: str, k: int) -> Path:
-        return self.root / "epro_pnp_extend" / sequence / frame / f"k{k}.obj_coor.pkl"
-
-    def coor_map_path(self, sequence: str, frame: str, k: int) -> Path:
-        return self.root / "object_coor_maps_extend" / sequence / frame / f"k{k}.obj_coor.pkl"
-
-    def full_mask_half_path(self, sequence: str, frame: str, k: int) -> Path:
-        """StackFLOW's half-resolution un-occluded mask ``object_coor_maps_extend/…/k<k>.mask_full.jpg``."""
-        return self.root / "object_coor_maps_extend" / sequence / frame / f"k{k}.mask_full.jpg"
