@@ -1,5 +1,6 @@
 """The object-coordinate network: its crop and grid against EPro-PnP's layout, its loss against hand values, the
-PnP against known poses, and a few training steps on one instance against chance (docs/correspondences.md)."""
+symmetries of templates against brute force, the PnP and its measurement against known poses, and a few
+training steps on one instance against chance (docs/correspondences.md)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from conftest import REFERENCE_DEMO, REFERENCE_EPROPNP, needs_reference_demo
 
 from hoi.datasets.epropnp import GRID_SIZE, epropnp_grid, grid_square, read_epropnp, write_epropnp
 from hoi.io.safe_pickle import safe_load_pickle
-from train.coords.data import grid_crop, grid_targets, half_extent, jittered_box
+from train.coords.data import grid_crop, grid_targets, half_extent, held_out, jittered_box
 from train.coords.network import (
     CoordsLossConfig,
     CoordsModelConfig,
@@ -22,6 +23,14 @@ from train.coords.network import (
     reprojection_cells,
 )
 from train.coords.pnp import pose_error, solve_pnp
+from train.coords.symmetry import (
+    IDENTITY,
+    Symmetry,
+    padded_rotations,
+    resolve_symmetry,
+    symmetric_rotation_error,
+    template_symmetry,
+)
 
 K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
 
@@ -92,6 +101,22 @@ def test_jitter_moves_and_scales_within_bounds_and_is_seeded():
     assert a == jittered_box(box, np.random.default_rng(5), 0.1, 0.2)
 
 
+def test_held_out_takes_a_share_of_each_object_by_the_ids_coin():
+    from hoi.instance import sample_seed
+
+    objects = {f"{i:06d}": ("chair" if i % 4 == 0 else "ball") for i in range(40)}  # 10 chairs, 30 balls
+    held = held_out(objects, 0.1, seed=3)
+    chairs = sorted(k for k, n in objects.items() if n == "chair")
+    by_coin = sorted(chairs, key=lambda k: sample_seed(3, "coords-val", k))
+    assert sorted(k for k in held if objects[k] == "chair") == sorted(by_coin[:1])  # round(0.1 · 10)
+    assert sum(objects[k] == "ball" for k in held) == 3
+    assert (
+        held_out(dict(reversed(list(objects.items()))), 0.1, seed=3) == held
+    )  # the ids decide, not the order
+    assert held_out({"a": "x"}, 0.5, seed=0) == set()  # an object keeps one instance to train on
+    assert held_out(objects, 0.0, seed=0) == set()
+
+
 def test_half_extent():
     v = np.array([[-0.1, -0.2, 0.0], [0.3, 0.2, 0.0]])
     np.testing.assert_allclose(half_extent(v), [0.2, 0.2, 1e-3])
@@ -100,10 +125,10 @@ def test_half_extent():
 # --- the loss --------------------------------------------------------------------------------------------------
 
 
-def _batch_from_pose(R, t, side=90.0, box=(40, 30, 100, 70), shift_px=0.0):
+def _batch_from_pose(R, t, side=90.0, box=(40, 30, 100, 70), shift_px=0.0, extent=(0.2, 0.1, 0.15)):
     """Cells whose x3d project exactly onto their own pixel (+ shift_px in x): noc = x3d / extent."""
     x2d = epropnp_grid(box)
-    extent = np.array([0.2, 0.1, 0.15])
+    extent = np.asarray(extent)
     # back-project each cell's pixel to depth 2 m: a point on the object that lands there
     z = 2.0
     ray = np.linalg.inv(K) @ np.concatenate([x2d - [shift_px, 0], np.ones((len(x2d), 1))], axis=1).T
@@ -158,6 +183,33 @@ def test_loss_terms_match_a_hand_computation():
     assert term(best) < min(term(2 * best), term(best / 2))
 
 
+def test_the_nll_trains_the_weights_and_leaves_the_coordinates_to_the_l1():
+    """The gradient reaching the coordinates is the L1's, by hand: sign(noc − target) / (3 · visible cells);
+    the weights get the NLL's, (|r| − 1/w) / (2 · visible cells). With the NLL's pull on the coordinates
+    switched back on, it outweighs the L1's many times over on a crop of this size (why it is off)."""
+    R, t = _rot([0.2, 1, 0], 30), np.array([0.0, 0.0, 2.0])
+    batch = _batch_from_pose(R, t, shift_px=4.0)
+    on = np.zeros((GRID_SIZE, GRID_SIZE))
+    on[10:50, 5:40] = 1
+    batch["on"] = torch.as_tensor(on, dtype=torch.float32)[None]
+    noc = (batch["noc"] + torch.randn_like(batch["noc"]) * 0.2).requires_grad_(True)
+    w = torch.full((1, 2, GRID_SIZE, GRID_SIZE), 0.7, requires_grad=True)
+    cfg = CoordsLossConfig()
+    terms = coords_terms(noc, w, batch, cfg)
+    g_noc, g_w = torch.autograd.grad(terms["coord"] + terms["reprojection"] + terms["off_object"], [noc, w])
+    n_on = on.sum()
+    want = np.sign((noc - batch["noc"]).detach().numpy()) * on / (3 * n_on)
+    np.testing.assert_allclose(g_noc.numpy(), want, atol=1e-9)
+    r = reprojection_cells(noc.detach(), batch).abs().clamp(max=cfg.max_residual)[0].numpy()  # (4096, 2)
+    want_w = np.where(on.reshape(-1, 1) > 0, (r - 1 / 0.7) / (2 * n_on), 1 / (2 * (on.size - n_on)))
+    np.testing.assert_allclose(g_w[0].permute(1, 2, 0).reshape(-1, 2).numpy(), want_w, rtol=1e-4, atol=1e-9)
+    full = CoordsLossConfig(reprojection_coord_grad=1.0)
+    nll = coords_terms(noc, w, batch, full)["reprojection"]
+    assert float(nll.detach()) == pytest.approx(float(terms["reprojection"].detach()), rel=1e-6)  # same value
+    (g_nll,) = torch.autograd.grad(nll, noc)
+    assert float(g_nll.norm()) > 5 * float(np.linalg.norm(want))
+
+
 def test_pixel_weights_convert_cells_to_pixels():
     w = torch.ones(2, 10, 2)
     out = pixel_weights(w, torch.tensor([64.0, 128.0]))
@@ -175,6 +227,115 @@ def test_network_output_shapes_and_label_selects_channels():
     assert not torch.allclose(noc[0], noc_b[0])  # object a's channels differ from b's
     with pytest.raises(ValueError, match="power of 2"):
         CoordsNet(CoordsModelConfig(), CoordsLossConfig(), ["a"], 96)
+
+
+# --- symmetries --------------------------------------------------------------------------------------------------
+
+
+def _signed_permutations() -> list[np.ndarray]:
+    import itertools
+
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            M = np.zeros((3, 3))
+            M[range(3), perm] = signs
+            out.append(M)
+    return out
+
+
+def _as_set(rotations) -> set:
+    return {tuple(np.round(R, 6).ravel() + 0.0) for R in rotations}
+
+
+@pytest.mark.parametrize("size", [(0.25, 0.22, 0.25), (0.45, 0.03, 0.15), (0.3, 0.3, 0.3)])
+def test_box_symmetries_are_the_rotations_that_keep_its_corners(size):
+    """Brute force: of the 48 signed permutations, the proper ones that map the corner set onto itself."""
+    import itertools
+
+    import trimesh
+
+    box = trimesh.creation.box(extents=size)
+    corners = np.array(list(itertools.product(*[(-s / 2, s / 2) for s in size])))
+    want = [
+        M
+        for M in _signed_permutations()
+        if np.linalg.det(M) > 0 and _as_set(corners @ M.T) == _as_set(corners)
+    ]
+    got = template_symmetry(box.vertices, box.faces)
+    assert not got.sphere and got.order == len(want) and _as_set(got.rotations) == _as_set(want)
+    np.testing.assert_allclose(got.rotations[0], np.eye(3))
+    assert len(want) == {1: 24, 2: 8, 3: 4}[len(set(size))]  # distinct sides: a cube's 24 down to 4
+
+
+def test_template_symmetry_of_a_sphere_a_three_legged_stool_and_the_chair():
+    import trimesh
+
+    from hoi.objects import DEFAULT_OBJECTS
+
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.12)
+    assert template_symmetry(ball.vertices, ball.faces).sphere
+    cap = ball.submesh([np.nonzero(ball.triangles_center[:, 2] > 0)[0]], append=True)
+    assert not template_symmetry(cap.vertices, cap.faces).sphere  # all points at one radius, not a sphere
+    stool = DEFAULT_OBJECTS["stool"]()
+    v = stool.vertices - stool.vertices.mean(axis=0)
+    got = template_symmetry(v, stool.faces)  # three legs 120° apart about y
+    want = [_rot([0, 1, 0], a) for a in (0, 120, 240)]
+    assert got.order == 3 and _as_set(np.round(got.rotations, 5)) == _as_set(np.round(want, 5))
+    chair = DEFAULT_OBJECTS["chair"]()
+    got = template_symmetry(chair.vertices - chair.vertices.mean(axis=0), chair.faces)
+    assert got.order == 1 and not got.sphere  # its back tells front from back
+
+
+def _with_symmetry(batch, symmetry: Symmetry, order: int):
+    return {
+        **batch,
+        "symmetry": torch.as_tensor(padded_rotations(symmetry, order))[None],
+        "sphere": torch.tensor([float(symmetry.sphere)]),
+    }
+
+
+def test_a_symmetric_equivalent_prediction_costs_nothing():
+    """Known transform: the coordinates of the same pixels under an equivalent pose (R S, t) are Sᵀ x; with the
+    object's group the loss resolves them to zero coordinate error and zero residual, without it they are
+    far off. A sphere's camera-aligned coordinates R x likewise, with pose I."""
+    R, t = _rot([0.3, 1, 0.2], 50), np.array([0.05, -0.02, 2.0])
+    batch = _batch_from_pose(R, t, extent=(0.2, 0.1, 0.2))  # square in x, z: the 8 rotations of a box
+    corners = np.array([[x, y, z] for x in (-0.2, 0.2) for y in (-0.1, 0.1) for z in (-0.2, 0.2)])
+    group = Symmetry(np.stack([M for M in _signed_permutations() if np.linalg.det(M) > 0 and _as_set(corners @ M.T) == _as_set(corners)]))  # fmt: skip
+    S = _rot([0, 1, 0], 90) @ _rot([1, 0, 0], 180)
+    assert any(np.allclose(S, G) for G in group.rotations)
+    e = batch["half_extent"][0].numpy()
+    x = batch["noc"][0].numpy().transpose(1, 2, 0) * e
+    equivalent = torch.as_tensor((x @ S / e).transpose(2, 0, 1), dtype=torch.float32)[None]  # Sᵀ x per cell
+    w = torch.ones(1, 2, GRID_SIZE, GRID_SIZE)
+    plain = coords_terms(equivalent, w, batch, CoordsLossConfig())
+    assert float(plain["coord"]) > 0.3
+    for sym, pred in ((group, equivalent), (Symmetry(np.eye(3)[None], sphere=True), None)):
+        if pred is None:  # the sphere: camera-aligned coordinates
+            pred = torch.as_tensor((x @ R.T / e).transpose(2, 0, 1), dtype=torch.float32)[None]
+        b = _with_symmetry(batch, sym, 8)
+        terms = coords_terms(pred, w, b, CoordsLossConfig())
+        assert float(terms["coord"]) < 1e-5
+        assert float(terms["reprojection"]) < 1e-2  # w·|r| − log w at w = 1: the residual alone
+        target, R_res = resolve_symmetry(pred, b)
+        torch.testing.assert_close(target, pred, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(R_res[0].numpy(), np.eye(3), atol=1e-6)
+    b = _with_symmetry(batch, IDENTITY, 8)  # padded with the identity: the plain loss
+    assert float(coords_terms(equivalent, w, b, CoordsLossConfig())["coord"]) == pytest.approx(
+        float(plain["coord"])
+    )
+
+
+def test_rotation_error_modulo_the_symmetry():
+    R_gt = _rot([1, 2, 0.5], 70)
+    group = Symmetry(np.stack([_rot([0, 1, 0], a) for a in (0, 90, 180, 270)]))
+    R = R_gt @ _rot([0, 1, 0], 90)  # an equivalent pose: 90° plain, 0° modulo the symmetry
+    assert pose_error(R, np.zeros(3), R_gt, np.zeros(3))[0] == pytest.approx(90.0)
+    assert symmetric_rotation_error(R, R_gt, group) == pytest.approx(0.0, abs=1e-5)
+    assert symmetric_rotation_error(R @ _rot([1, 0, 0], 10), R_gt, group) == pytest.approx(10.0, abs=1e-5)
+    assert symmetric_rotation_error(R, R_gt, IDENTITY) == pytest.approx(90.0)
+    assert symmetric_rotation_error(R, R_gt, Symmetry(np.eye(3)[None], sphere=True)) is None
 
 
 # --- the file and the PnP -----------------------------------------------------------------------------------------
@@ -280,6 +441,55 @@ def _quat(q):
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
     ])  # fmt: skip
+
+
+def _gt_files(ds, out, rotate=None):
+    """EPro-PnP files from the rendered coordinate maps (``rotate`` · x per cell), weight 1 on the visible
+    object: what a perfect network would write (or one off by a known rotation)."""
+    from hoi.datasets.epropnp import read_at_cells
+    from hoi.datasets.masks import read_mask
+    from render.exr import read_exr
+
+    rotate = np.eye(3) if rotate is None else rotate
+    for key in ds.instance_ids():
+        for view in ds.views(key):
+            ann = ds.view(key, view)
+            x2d = epropnp_grid(ann.object_box)
+            on, _ = read_at_cells(read_mask(ds.view_path(key, view, "object_mask")).astype(bool), x2d)
+            x3d, _ = read_at_cells(read_exr(ds.view_path(key, view, "object_coords")), x2d)
+            w2d = np.repeat(on[:, None].astype(np.float64), 2, axis=1)
+            (out / key).mkdir(parents=True, exist_ok=True)
+            write_epropnp(out / key / f"k{view:02d}_epropnp.pkl", x3d @ rotate.T, x2d, w2d)
+
+
+def test_measure_recovers_the_truth_and_a_known_rotation(rendered, tmp_path):
+    """GT correspondences give the GT pose; the same points turned by 30° about the template origin give a
+    pose 30° off at the same translation, and a coordinate error of the turn's mean chord (the backpack has
+    no rotational symmetry to absorb it)."""
+    from hoi.datasets.suite import SuiteDataset
+    from train.coords.measure import MeasureTask, measure_main
+
+    ds = SuiteDataset(rendered)
+    _gt_files(ds, tmp_path / "gt")
+    out = tmp_path / "errors.json"
+    report = measure_main(MeasureTask(data=f"suite:{rendered}", correspondences=tmp_path / "gt", out=out))
+    s = report["objects"]["backpack"]
+    assert s["views"] == len(ds.views(ds.instance_ids()[0])) and s["failed"] == 0
+    # the coordinates are read at the nearest pixel of a cell, up to half a pixel away: not quite exact
+    assert s["rotation_deg"] < 2 and s["rotation_sym_deg"] < 2 and s["translation_cm"] < 2
+    assert s["coord_error_mm"] < 0.01 and s["chance_rotation_sym_deg"] > 60
+    assert json.loads(out.read_text())["all"]["views"] == s["views"]
+    Q = _rot([0, 1, 0], 30)
+    _gt_files(ds, tmp_path / "turned", rotate=Q)
+    turned = measure_main(MeasureTask(data=f"suite:{rendered}", correspondences=tmp_path / "turned"))
+    s = turned["objects"]["backpack"]
+    assert s["rotation_deg"] == pytest.approx(30.0, abs=2) and s["translation_cm"] < 2
+    chords = []
+    for path in sorted((tmp_path / "gt").glob("*/k*_epropnp.pkl")):
+        e = read_epropnp(path)
+        x = e.x3d[e.w2d[:, 0] > 0]
+        chords.append(np.linalg.norm(x @ Q.T - x, axis=1).mean())
+    assert s["coord_error_mm"] == pytest.approx(1000 * np.median(chords), rel=1e-3)
 
 
 def test_resume_continues_and_refuses_changed_settings(rendered, tmp_path):

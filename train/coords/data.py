@@ -11,7 +11,9 @@ the targets on the 64 × 64 grid over it, at the nearest pixel, as the simulated
 * ``on`` (64, 64) float32 1 where the cell's pixel is on the visible object;
 * ``x2d`` (4096, 2) float32 full-resolution pixels of the cells (row-major, y outer);
 * ``K`` (3, 3), ``R`` (3, 3), ``t`` (3,) the camera and the object pose (template → camera, metres);
-* ``half_extent`` (3,) metres, ``label`` the object's index in ``object_names``, ``side`` the crop side (px).
+* ``half_extent`` (3,) metres, ``label`` the object's index in ``object_names``, ``side`` the crop side (px);
+* ``symmetry`` (G, 3, 3) the object's rotational symmetries (the identity first, padded with it to the
+  largest group of the set) and ``sphere`` (1.0 for a sphere), :mod:`train.coords.symmetry`.
 
 Training draws a box jitter (centre shift and scale, CDPN's dynamic zoom-in) from (seed, epoch, sample id),
 so an epoch's samples do not depend on the worker or the order they are read in.
@@ -33,10 +35,19 @@ from hoi.datasets.masks import read_image, read_mask
 from hoi.datasets.suite import SuiteDataset, ViewAnnotation
 from hoi.instance import sample_seed
 from render.exr import read_exr
+from train.coords.symmetry import IDENTITY, Symmetry, padded_rotations, template_symmetry
 from train.data.crop import crop_affine, normalise, warp_image
 from train.data.sample import parse_source, suite_split
 
-__all__ = ["CoordsDataConfig", "CoordsDataset", "grid_crop", "grid_targets", "half_extent", "jittered_box"]
+__all__ = [
+    "CoordsDataConfig",
+    "CoordsDataset",
+    "grid_crop",
+    "grid_targets",
+    "half_extent",
+    "held_out",
+    "jittered_box",
+]
 
 
 @dataclass(frozen=True)
@@ -47,12 +58,19 @@ class CoordsDataConfig:
     sources: tuple[str, ...] = ()
     # held-out instances of a source without split.json (the validation set)
     test_fraction: Annotated[float, Range(0.0, 1.0, open_hi=True)] = 0.1
+    # the share of each object's instances in the sources' training splits held out for validation as well,
+    # chosen by a seeded coin per instance id over all the sources together (held_out)
+    val_fraction: Annotated[float, Range(0.0, 1.0, open_hi=True)] = 0.0
     # crop side in pixels fed to the backbone (EPro-PnP: 256); a multiple of 32, the backbone's stride
     input_size: Annotated[int, Check(lambda s: s >= 64 and s % 32 == 0, "a multiple of 32, ≥ 64")] = 128
     min_visible_ratio: Fraction = 0.1  # views whose object is less visible than this are skipped
     shift: Fraction = 0.1  # training jitter: the box centre moves by U(−shift, shift) · box side per axis
     scale: Annotated[float, Range(0.0, 1.0, open_hi=True)] = 0.15  # training jitter: side × U(1 ∓ scale)
     seed: Seed = 0  # the jitter's and the split's seed
+    # auto: each object's rotational symmetries from its template, resolved in the loss (train/coords/symmetry.py);
+    # none: every object is taken as asymmetric
+    symmetry: Literal["auto", "none"] = "auto"
+    asymmetric: tuple[str, ...] = ()  # objects taken as asymmetric whatever their shape (a telling texture)
     num_workers: NonNegativeInt = 0
 
 
@@ -103,6 +121,27 @@ def grid_targets(
     }
 
 
+def held_out(objects: dict[str, str], fraction: float, seed: int) -> set[str]:
+    """The validation instances among ``objects`` (instance id → object name): per object, the
+    ``round(fraction · n)`` of its n instances (one at least, while it keeps one to train on) whose seeded
+    coin is smallest. Per object, so a rare object is not left with a third of its few instances gone;
+    the dataset draws it over the union of its sources, so the augmented renders of a held-out captured
+    instance (the same id) are held out with it."""
+    if fraction <= 0:
+        return set()
+    by_object: dict[str, list[str]] = {}
+    for key, name in objects.items():
+        by_object.setdefault(name, []).append(key)
+    held: set[str] = set()
+    for keys in by_object.values():
+        n = min(max(round(fraction * len(keys)), 1), len(keys) - 1)
+        held.update(sorted(keys, key=lambda k: sample_seed(seed, "coords-val", k))[:n])
+    return held
+
+
+_SYMMETRY_CACHE: dict[tuple, Symmetry] = {}
+
+
 class CoordsDataset(Dataset):
     """Every view of the ``split`` instances of the suite sources, whose object is visible enough.
 
@@ -119,24 +158,34 @@ class CoordsDataset(Dataset):
         # (source index, instance id, view, its annotation): read once here, not again every epoch
         self.items: list[tuple[int, str, int, ViewAnnotation]] = []
         self.extents: dict[str, np.ndarray] = {}
-        for spec in cfg.sources:
-            self._add_source(spec)
+        self.symmetries: dict[str, Symmetry] = {}
+        sets = [self._open(spec) for spec in cfg.sources]
+        # held out over the union of the sources: an instance id held out of one is held out of all
+        trained = {k: ds.instance(k).object_name for ds, train, _ in sets for k in train}
+        self._held = held_out(trained, cfg.val_fraction, cfg.seed)
+        for spec, (ds, train, test) in zip(cfg.sources, sets, strict=True):
+            self._add_source(spec, ds, train - self._held if self.train else test | (train & self._held))
         if not self.items:
             raise ValueError(
                 f"coords data ({split}): no views in {list(cfg.sources)} after the split and the visible-ratio "
                 f"filter (data.min_visible_ratio {cfg.min_visible_ratio})"
             )
+        order = max(s.order for s in self.symmetries.values())
+        self._symmetry = {n: padded_rotations(s, order) for n, s in self.symmetries.items()}
 
-    def _add_source(self, spec: str) -> None:
+    def _open(self, spec: str) -> tuple[SuiteDataset, set[str], set[str]]:
+        """(the source, its training instance ids, its test ids): its split.json, else the seeded split."""
         kind, path = parse_source(spec)
         if kind != "suite":
             raise ValueError(
                 f"data.sources: {spec!r}: the coordinate network learns from suite: renders only"
             )
-        ds = SuiteDataset(path)
-        chosen, _ = suite_split(
-            Path(path), ds.instance_ids(), self.split, self.cfg.seed, self.cfg.test_fraction
-        )
+        ds, cfg = SuiteDataset(path), self.cfg
+        train, _ = suite_split(Path(path), ds.instance_ids(), "train", cfg.seed, cfg.test_fraction)
+        test, _ = suite_split(Path(path), ds.instance_ids(), "test", cfg.seed, cfg.test_fraction)
+        return ds, train, test
+
+    def _add_source(self, spec: str, ds: SuiteDataset, chosen: set[str]) -> None:
         templates = ds.templates()
         index = len(self._sets)
         self._sets.append(ds)
@@ -148,11 +197,22 @@ class CoordsDataset(Dataset):
                 raise ValueError(
                     f"{spec}: {key}: object {name!r} is not in the network's {self.object_names}"
                 )
-            self.extents.setdefault(name, half_extent(templates.get(name).vertices))
+            if name not in self.extents:
+                template = templates.get(name)
+                self.extents[name] = half_extent(template.vertices)
+                self.symmetries[name] = self._template_symmetry(name, template)
             for view in ds.views(key):
                 ann = ds.view(key, view)
                 if ann.object_box is not None and ann.visible_ratio >= self.cfg.min_visible_ratio:
                     self.items.append((index, key, view, ann))
+
+    def _template_symmetry(self, name: str, template) -> Symmetry:
+        if self.cfg.symmetry == "none" or name in self.cfg.asymmetric:
+            return IDENTITY
+        key = (name, template.vertices.tobytes(), np.asarray(template.faces).tobytes())
+        if key not in _SYMMETRY_CACHE:  # the train and validation sets read the same templates
+            _SYMMETRY_CACHE[key] = template_symmetry(template.vertices, template.faces)
+        return _SYMMETRY_CACHE[key]
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -180,6 +240,7 @@ class CoordsDataset(Dataset):
         arrays.update(grid_targets(visible, coords, arrays["x2d"], self.extents[name]))
         R, t = ann.instance.object_pose()
         arrays.update(K=ann.K, R=R, t=t, half_extent=self.extents[name])
+        arrays.update(symmetry=self._symmetry[name], sphere=float(self.symmetries[name].sphere))
         out = {k: torch.as_tensor(np.asarray(v, dtype=np.float32)) for k, v in arrays.items()}
         out["label"] = torch.tensor(self.object_names.index(name))
         return out

@@ -12,9 +12,11 @@ Per cell:
 
 The loss (:meth:`CoordsNet.training_losses`) on the visible object's cells: L1 on the coordinates, plus the
 Laplace negative log-likelihood ``w·|r| − log w`` of the residual ``r`` of ``x3d`` reprojected with the GT pose
-(in cells), which makes the weights mean confidence and trains the coordinates along the image axes as a PnP
-reads them. Off the object there is nothing to reproject: the weights there pay ``λ_off · w`` alone, which
-drives them to 0, as EPro-PnP's weights are off the object.
+(in cells), which makes the weights mean confidence; by default its gradient stops at the coordinates
+(``losses.reprojection_coord_grad``), which the L1 alone trains. Off the object there is nothing to
+reproject: the weights there pay ``λ_off · w`` alone, which drives them to 0, as EPro-PnP's weights are off
+the object. A symmetric object's targets (and the pose they reproject with) are first resolved over its
+symmetry group (:mod:`train.coords.symmetry`).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from torch import Tensor, nn
 
 from hoi.config import NonNegativeFloat, PositiveInt, Range
 from hoi.datasets.epropnp import GRID_SIZE
+from train.coords.symmetry import resolve_symmetry
 from train.model.network import FEATURE_DIMS, Backbone, build_backbone
 
 __all__ = ["CoordsLossConfig", "CoordsModelConfig", "CoordsNet", "pixel_weights", "reprojection_cells"]
@@ -52,6 +55,10 @@ class CoordsLossConfig:
     off_object: NonNegativeFloat = 1.0  # λ_off: the cost per unit weight of a cell off the visible object
     # a residual is clamped to this many cells in the NLL, so a wild early prediction does not dominate
     max_residual: Annotated[float, Range(1.0)] = 64.0
+    # the share of the NLL's gradient that reaches the coordinates (0: it trains the weights alone). A point
+    # moves 8–20 cells per NOC unit on the demo's crops, so at 1 the NLL's pull on the coordinates is 11–23 ×
+    # the L1's; it drowns the L1 (which alone holds the depth) and the coordinates stall near the mean
+    reprojection_coord_grad: Annotated[float, Range(0.0, 1.0)] = 0.0
 
 
 def _up(channels: int) -> nn.Sequential:
@@ -147,13 +154,18 @@ class CoordsNet(nn.Module):
 
     @torch.no_grad()
     def validation_metrics(self, batch: dict) -> dict[str, Tensor]:
-        """The mean coordinate error (mm) on the visible cells and the share of them within 1 cm."""
+        """On the visible cells, against the symmetry-resolved targets: the mean coordinate error (mm), the
+        share within 1 cm, and the mean L1 of the normalised coordinates (the training term's unit)."""
         noc, _ = self(batch["image"], batch["label"])
+        target, _ = resolve_symmetry(noc, batch)
         on = batch["on"] > 0.5
-        err = ((noc - batch["noc"]).permute(0, 2, 3, 1) * batch["half_extent"][:, None, None]).norm(dim=-1)[
-            on
-        ]
-        return {"coord_error_mm": 1000 * err.mean(), "within_1cm": (err < 0.01).float().mean()}
+        diff = (noc - target).permute(0, 2, 3, 1)  # (B, 64, 64, 3) normalised
+        err = (diff * batch["half_extent"][:, None, None]).norm(dim=-1)[on]  # metres
+        return {
+            "coord_error_mm": 1000 * err.mean(),
+            "within_1cm": (err < 0.01).float().mean(),
+            "coord_l1": diff[on].abs().mean(),
+        }
 
 
 def reprojection_cells(noc: Tensor, batch: dict) -> Tensor:
@@ -168,13 +180,18 @@ def reprojection_cells(noc: Tensor, batch: dict) -> Tensor:
 
 
 def coords_terms(noc: Tensor, w: Tensor, batch: dict, cfg: CoordsLossConfig) -> dict[str, Tensor]:
-    """The unweighted terms (scalars): ``coord``, ``reprojection`` (Laplace NLL, per visible cell and axis) and
-    ``off_object`` (mean weight of the other cells × 1)."""
+    """The unweighted terms (scalars) of ``noc`` (B, 3, 64, 64) and ``w`` (B, 2, 64, 64): ``coord``,
+    ``reprojection`` (Laplace NLL, per visible cell and axis) and ``off_object`` (mean weight of the other
+    cells × 1). A symmetric object's targets and pose are resolved first (:func:`resolve_symmetry`)."""
     B = noc.shape[0]
+    target, R = resolve_symmetry(noc, batch)
     on = batch["on"].reshape(B, -1) > 0.5
     n_on = on.sum().clamp_min(1)
-    coord = ((noc - batch["noc"]).abs().sum(dim=1).reshape(B, -1) * on).sum() / (3 * n_on)
-    r = reprojection_cells(noc, batch).abs().clamp(max=cfg.max_residual)
+    coord = ((noc - target).abs().sum(dim=1).reshape(B, -1) * on).sum() / (3 * n_on)
+    share = cfg.reprojection_coord_grad
+    # the NLL's value is the same whatever the share; only its gradient into the coordinates is scaled
+    seen = noc.detach() + share * (noc - noc.detach()) if share < 1 else noc
+    r = reprojection_cells(seen, {**batch, "R": R}).abs().clamp(max=cfg.max_residual)
     w_cells = w.permute(0, 2, 3, 1).reshape(B, -1, 2)
     nll = (w_cells * r - torch.log(w_cells.clamp_min(1e-6))).sum(dim=-1)
     reprojection = (nll * on).sum() / (2 * n_on)
