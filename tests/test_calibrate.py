@@ -125,3 +125,17 @@ def test_calibrate_observations_measures_a_set_and_evaluate_reads_the_fit(setup,
     assert recorded["coord_smooth_m"] == pytest.approx(cfg.coord_smooth_m)
     with pytest.raises(FileNotFoundError, match="--simulation .*missing.yaml does not exist"):
         evaluate_main(ckpt, f"suite:{setup['data']}", recipe="none", simulation=tmp_path / "missing.yaml")
+
+
+def test_the_committed_demo_calibration_is_a_simulation_config_with_its_report():
+    """configs/eval/observations/demo.yaml (what `evaluate --simulation` takes) loads, and its report holds the
+    measured figures and those of the fit, whose keypoint noise and outliers are the fitted values."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "configs" / "eval" / "observations"
+    cfg = load_config(SimulationConfig, root / "demo.yaml")
+    report = json.loads((root / "demo.json").read_text())
+    assert report["fitted"]["keypoint_noise_px"] == pytest.approx(cfg.keypoint_noise_px)
+    assert report["fitted"]["outlier_fraction"] == pytest.approx(cfg.outlier_fraction)
+    assert report["measured"]["correspondences"]["outlier_fraction"] == pytest.approx(cfg.outlier_fraction)
+    assert set(report["simulated_with_fit"]) == {"keypoints", "correspondences"}

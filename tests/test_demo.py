@@ -228,6 +228,14 @@ def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path, capsys):
         assert (out / "stages" / f"{name}.json").is_file(), name
     html = (out / "report.html").read_text()
     assert "<canvas" in html or "<img" in html
+    # Predicted observations (quick.yaml): the coordinate network trained beside the models, its files beside
+    # the test views and their PnP error, the detector's error; both in results.json and on the page.
+    obs = on_disk["observations"]
+    assert obs["kind"] == "predicted" and obs["correspondences"]["all"]["views"] == 8
+    assert obs["keypoint_detector"]["samples"] == 2
+    assert (out / "coords" / "checkpoints" / "last.pt").is_file() and (out / "coords_errors.json").is_file()
+    assert len(list((out / "data" / "captured_test").glob("*/k0*_epropnp.pkl"))) == 8
+    assert "Coordinate network" in html and "Keypoint detector" in html
     # The evaluator's report inside: best / median / worst overlays with their meshes, and both models'
     # training curves read from their real log.jsonl (loss terms, not bookkeeping).
     for label in ("best", "median", "worst"):
@@ -276,3 +284,18 @@ def test_paired_difference_is_the_mean_and_standard_error_of_per_view_difference
     assert paired_difference(base, ours, "object")["n"] == 39
     one = paired_difference({"v1": base["v1"]}, ours, "object")
     assert one["n"] == 1 and one["se"] is None and one["mean"] == pytest.approx(want[1])
+
+
+def test_simulated_observations_skip_the_coordinate_network(demo_data):
+    """With observations: simulated the demo neither trains the coordinate network nor predicts correspondences,
+    and no stage waits for their files."""
+    from dataclasses import replace
+
+    from train.demo.config import stage_outputs
+    from train.demo.stages import stage_correspondences
+
+    cfg = replace(demo_data, observations="simulated")
+    assert stage_correspondences(cfg) == {"skipped": "observations: simulated"}
+    assert stage_outputs(cfg, "correspondences") == []
+    assert not any("coords" in str(p) for p in stage_outputs(cfg, "train"))
+    assert any("coords" in str(p) for p in stage_outputs(demo_data, "train"))

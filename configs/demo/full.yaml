@@ -1,4 +1,4 @@
-# invoke demo: sized for ≤ 30 min wall and ≤ 8 GB on a 2-core CPU (train/demo/run.py, DemoConfig).
+# invoke demo: sized for about 35 min wall and ≤ 8 GB on a 2-core CPU (train/demo/run.py, DemoConfig).
 # OUT/stages/*.json record wall and CPU seconds per stage. On a quiet machine: path tracing ~1 s per view at
 # 512×384, 16 spp; a train step (ResNet-18, 128 px, batch 16) ~0.5-0.8 s with loading.
 out: runs/demo
@@ -31,3 +31,7 @@ eval_batch: 64               # the whole test set in one post-optimisation batch
 postopt_steps: 150           # per stage (2 stages)
 postopt_overrides: [lr=0.05, w_offset=100, w_keypoints=3, w_silhouette=100]
 chamfer_samples: 5000
+# What the post-optimisation fits: predicted = the offline detector's keypoints and the correspondences of an
+# object-coordinate network trained beside the two models (configs/coords/demo.yaml, about 20 min on the third
+# thread), with simulated masks; simulated = from the rendered GT, close to an oracle (README "The demo").
+observations: predicted

@@ -21,3 +21,5 @@ postopt_steps: 3
 postopt_overrides: [stages=1, silhouette_steps=2, silhouette_resolution=32, silhouette_spp=2]
 chamfer_samples: 500
 objects: [boxsmall]
+observations: predicted      # the detector's keypoints and the coordinate network's correspondences
+coords_overrides: [trainer.max_epochs=1, trainer.batch_size=4, trainer.val_batches=1, model.head_channels=8, data.input_size=64]

@@ -41,7 +41,14 @@ from train.coords.predict import SUITE_FILE
 from train.coords.symmetry import Symmetry, symmetric_rotation_error, template_symmetry
 from train.data.sample import parse_source
 
-__all__ = ["MEASURE_FLAGS", "MeasureTask", "coordinate_error", "measure_main", "measure_pose_errors"]
+__all__ = [
+    "MEASURE_FLAGS",
+    "MeasureTask",
+    "coordinate_error",
+    "equivalent_gt",
+    "measure_main",
+    "measure_pose_errors",
+]
 
 METRICS = ("rotation_deg", "rotation_sym_deg", "translation_cm", "coord_error_mm", "chance_rotation_sym_deg")
 
@@ -61,16 +68,23 @@ class MeasureTask:
 MEASURE_FLAGS = option_flags(MeasureTask)
 
 
-def coordinate_error(x3d: np.ndarray, x_gt: np.ndarray, symmetry: Symmetry) -> float:
-    """Mean distance (m) between predicted ``x3d`` (N, 3) and GT ``x_gt`` (N, 3) template points, after the
-    best of the GT's equivalents ``Sᵀ x_gt`` (a sphere's: the best rotation, by a Kabsch fit)."""
+def equivalent_gt(x3d: np.ndarray, x_gt: np.ndarray, symmetry: Symmetry) -> np.ndarray:
+    """The GT template points ``x_gt`` (N, 3) as the equivalent ``Sᵀ x_gt`` nearest (in mean distance) to the
+    predicted ``x3d`` (N, 3): a symmetric object's prediction may be in any of its equivalent frames (a sphere's:
+    the best rotation, by a Kabsch fit)."""
     if symmetry.sphere:
         U, _, Vt = np.linalg.svd(x_gt.T @ x3d)  # Q = argmin Σ ‖x3d − Q x_gt‖² over rotations
         D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
         candidates = (x_gt @ (U @ D @ Vt))[None]
     else:
         candidates = np.einsum("gji,nj->gni", symmetry.rotations, x_gt)
-    return float(np.linalg.norm(candidates - x3d[None], axis=-1).mean(axis=1).min())
+    return candidates[np.linalg.norm(candidates - x3d[None], axis=-1).mean(axis=1).argmin()]
+
+
+def coordinate_error(x3d: np.ndarray, x_gt: np.ndarray, symmetry: Symmetry) -> float:
+    """Mean distance (m) between predicted ``x3d`` (N, 3) and GT ``x_gt`` (N, 3) template points, after the
+    best of the GT's equivalents (:func:`equivalent_gt`)."""
+    return float(np.linalg.norm(equivalent_gt(x3d, x_gt, symmetry) - x3d, axis=-1).mean())
 
 
 def _view_errors(ds: SuiteDataset, key: str, view: int, path: Path, symmetry: Symmetry, task, rng) -> dict:

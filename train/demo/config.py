@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from hoi.cli import option_flags
 from hoi.config import (
@@ -25,6 +25,7 @@ from hoi.io.bounds import read_json
 
 __all__ = [
     "CONFIG_DIR",
+    "COORDS_CONFIG",
     "DEMO_FLAGS",
     "MODELS",
     "MODEL_RECIPES",
@@ -39,6 +40,9 @@ __all__ = [
 ]
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "demo"
+COORDS_CONFIG = (
+    CONFIG_DIR.parent / "coords" / "demo.yaml"
+)  # the object-coordinate network on the demo's renders
 
 
 # name -> (evaluator recipe, silhouette, post-optimisation overrides). Keypoints (L_J) stay on in every
@@ -67,6 +71,7 @@ STAGES = (
     "render_augmented",
     "latent",
     "train",
+    "correspondences",
     "evaluate",
     "report",
 )
@@ -112,6 +117,11 @@ class DemoConfig:
     # chosen on a validation set (setup_note; configs/demo/full.yaml)
     postopt_overrides: tuple[str, ...] = ("lr=0.05", "w_offset=100", "w_keypoints=3", "w_silhouette=100")
     chamfer_samples: PositiveInt = 5000
+    # what the post-optimisation fits: predicted (the detector's keypoints and the coordinate network's
+    # correspondences, its network trained beside the two models, with simulated masks) | simulated (rendered GT)
+    observations: Literal["predicted", "simulated"] = "predicted"
+    coords_config: Path = COORDS_CONFIG  # train-coords config of the coordinate network
+    coords_overrides: tuple[str, ...] = ()  # key=value on top of it
     progress: bool = True
 
 
@@ -133,6 +143,8 @@ def demo_paths(cfg: DemoConfig) -> dict[str, Path]:
         "latent": out / "latent.safetensors",
         "latent_record": out / "latent.json",
         "runs": out / "train",
+        "coords": out / "coords",  # the coordinate network's run folder
+        "coords_errors": out / "coords_errors.json",  # its pose error on the captured test set
         "eval": out / "eval",
         "report": out / "report.html",
         "results": out / "results.json",
@@ -153,7 +165,9 @@ def stage_outputs(cfg: DemoConfig, name: str) -> list[Path]:
         "render_test": [p["captured_test"] / "manifest.jsonl"],
         "render_augmented": [p["augmented"] / "manifest.jsonl"],
         "latent": [p["latent"], p["latent_record"]],
-        "train": [p["runs"] / model / "checkpoints" / "last.pt" for model in MODELS],
+        "train": [p["runs"] / model / "checkpoints" / "last.pt" for model in MODELS]
+        + ([p["coords"] / "checkpoints" / "last.pt"] if cfg.observations == "predicted" else []),
+        "correspondences": [p["coords_errors"]] if cfg.observations == "predicted" else [],
         "evaluate": [
             eval_folder(cfg, m, r) / "summary.json" for m, recipes in MODEL_RECIPES.items() for r in recipes
         ],

@@ -17,10 +17,14 @@ inside (the renderer skips finished instances, the trainer resumes from ``last.p
 1. ``render_train``, ``render_test``, ``render_augmented``;
 2. ``latent``: the latent spaces from the captured train instances (ids recorded in ``OUT/latent.json``);
 3. ``train``: two models, same steps, captured only vs captured + augmented (the release's per-sample
-   replacement, ``aug_ratio``), side by side on one thread each (:mod:`hoi.jobs.processes`: bit-reproducible);
-4. ``evaluate``: both models on the captured test set with simulated observations, per recipe
-   (:data:`RECIPES`), the runs again on single-threaded workers;
-5. ``report``: ``OUT/report.html`` (the evaluator's report, summary on top) and ``OUT/results.json``.
+   replacement, ``aug_ratio``), side by side on one thread each (:mod:`hoi.jobs.processes`: bit-reproducible),
+   and with predicted observations the object-coordinate network beside them (``OUT/coords``);
+4. ``correspondences``: with predicted observations, the network's correspondences beside each captured test
+   view and their PnP pose error (``OUT/coords_errors.json``);
+5. ``evaluate``: both models on the captured test set, per recipe (:data:`RECIPES`), with the observations
+   ``observations`` names (predicted: the detector's keypoints, the network's correspondences, simulated
+   masks; or simulated from the rendered GT), the runs again on single-threaded workers;
+6. ``report``: ``OUT/report.html`` (the evaluator's report, summary on top) and ``OUT/results.json``.
 
 ``OUT/demo_config.json`` records the settings; a re-run with other settings stops, naming the keys.
 """
@@ -48,6 +52,7 @@ from train.demo.config import (
 from train.demo.findings import paired_cell
 from train.demo.stages import (
     say,
+    stage_correspondences,
     stage_evaluate,
     stage_latent,
     stage_render_augmented,
@@ -83,6 +88,7 @@ STAGE_FUNCTIONS: dict[str, Callable[[DemoConfig], dict]] = {
     "render_augmented": stage_render_augmented,
     "latent": stage_latent,
     "train": stage_train,
+    "correspondences": stage_correspondences,
     "evaluate": stage_evaluate,
 }
 
@@ -139,6 +145,7 @@ def run_demo(cfg: DemoConfig, *, stages: tuple[str, ...] = STAGES) -> dict:
         return {"stages": records, "stage_seconds": timings}
     results = {
         "comparisons": records["report"]["comparisons"],
+        "observations": records["report"].get("observations"),
         "wall_s": sum(timings.values()),  # every stage's own time, over resumed runs too
         "peak_rss_mb": max([_peak_rss_mb()] + [markers[n]["peak_rss_mb"] for n in timings]),
         "stage_seconds": timings,

@@ -1,5 +1,6 @@
 """The demo's stages, top to bottom: render the captured and augmented sets, fit the latent spaces, train
-both models, evaluate every recipe, write the report. Each takes the :class:`train.demo.config.DemoConfig`
+both models (and the object-coordinate network), predict the test set's correspondences, evaluate every
+recipe, write the report. Each takes the :class:`train.demo.config.DemoConfig`
 and returns the record of what it did (``OUT/stages/<name>.json``).
 """
 
@@ -26,11 +27,14 @@ from hoi.jobs.processes import run_jobs
 from hoi.latent_build import LatentBuildConfig, build_latent_space, save_latent
 from render.config import RenderConfig
 from render.pipeline import render_dataset
+from train.coords.measure import MeasureTask, measure_pose_errors
+from train.coords.predict import CorrespondencesTask, correspondences_main
+from train.coords.run import train_coords_main
 from train.demo.config import MODEL_RECIPES, MODELS, RECIPES, DemoConfig, demo_paths, eval_folder
 from train.demo.findings import comparisons, finding_lines, paired_cell, setup_note, with_paired_differences
 from train.eval.checkpoint import load_model
 from train.eval.evaluate import EvalConfig, evaluate, postopt_config
-from train.eval.report import eval_tables, overlays_and_meshes, report_samples
+from train.eval.report import detector_table, eval_tables, overlays_and_meshes, report_samples
 from train.eval.results import SAMPLES_FILE, read_rows
 from train.fit.run import train_main
 from train.fit.run_dir import RunDir
@@ -41,6 +45,7 @@ __all__ = [
     "evaluate_one",
     "recipe_postopt_config",
     "say",
+    "stage_correspondences",
     "stage_evaluate",
     "stage_latent",
     "stage_render_augmented",
@@ -48,6 +53,7 @@ __all__ = [
     "stage_render_train",
     "stage_report",
     "stage_train",
+    "train_coords_one",
     "train_data_specs",
     "train_instance_ids",
     "train_one",
@@ -199,13 +205,15 @@ def _logged_step(log: Path) -> int:
     return 0
 
 
-def _run_with_bar(jobs: dict, cfg: DemoConfig, total: int, unit: str, desc: str, done: Callable) -> dict:
+def _run_with_bar(
+    jobs: dict, cfg: DemoConfig, total: int, unit: str, desc: str, done: Callable, *, workers: int = 2
+) -> dict:
     """:func:`hoi.jobs.processes.run_jobs` under one progress bar of ``total`` ``unit``; ``done(finished_names)``
     says how many are done so far (the workers show no bars of their own)."""
 
     bar = tqdm(total=total, unit=unit, desc=desc, dynamic_ncols=True, leave=False, disable=not cfg.progress)
     try:
-        return run_jobs(jobs, poll=lambda finished: bar.update(done(finished) - bar.n))
+        return run_jobs(jobs, workers=workers, poll=lambda finished: bar.update(done(finished) - bar.n))
     finally:
         bar.close()
 
@@ -216,14 +224,34 @@ def _job_records(jobs: dict) -> dict:
             for k, v in jobs.items()}  # fmt: skip
 
 
+def train_coords_one(cfg: DemoConfig) -> dict:
+    """Train (or resume) the object-coordinate network on the captured train set and the augmented set (the
+    predicted observations' correspondences); run in a single-threaded worker beside the two models."""
+
+    p = demo_paths(cfg)
+    run = p["coords"]
+    data = [f"suite:{p['captured_train']}", f"suite:{p['augmented']}"]
+    resume = RunDir(run).last_checkpoint.is_file()
+    if not resume and run.exists():  # killed before its first checkpoint
+        shutil.rmtree(run)
+    overrides = ["trainer.progress=false", *cfg.coords_overrides]
+    result = train_coords_main(cfg.coords_config, data=data, out=run, resume=resume, overrides=overrides)
+    return {"run": str(run), "steps": result.global_step, "epochs": result.epoch, "data": data,
+            "last_losses": result.last_losses}  # fmt: skip
+
+
 def stage_train(cfg: DemoConfig) -> dict:
     """Both models side by side, each on one core with one thread (:mod:`hoi.jobs.processes`: same bytes every
-    run, and more steps per second than one process with two threads); one progress bar for both."""
+    run, and more steps per second than one process with two threads), and with predicted observations the
+    coordinate network as a third job; one progress bar for the two models."""
 
     logs = [RunDir(demo_paths(cfg)["runs"] / name).log for name in MODELS]
+    jobs = {name: (train_one, (cfg, name)) for name in MODELS}
+    if cfg.observations == "predicted":
+        jobs["coords"] = (train_coords_one, (cfg,))
     jobs = _run_with_bar(
-        {name: (train_one, (cfg, name)) for name in MODELS}, cfg, len(MODELS) * cfg.train_steps, "step",
-        "train both models", lambda _finished: sum(_logged_step(log) for log in logs),
+        jobs, cfg, len(MODELS) * cfg.train_steps, "step", "train both models",
+        lambda _finished: sum(_logged_step(log) for log in logs), workers=len(jobs),
     )  # fmt: skip
     for name, job in jobs.items():
         say(
@@ -232,7 +260,36 @@ def stage_train(cfg: DemoConfig) -> dict:
     return _job_records(jobs)
 
 
-# --- stage 4: evaluation --------------------------------------------------------------------------------
+# --- stage 4: the predicted correspondences -----------------------------------------------------------------
+
+
+def stage_correspondences(cfg: DemoConfig) -> dict:
+    """With predicted observations: the coordinate network's correspondences beside every captured test view
+    (where the evaluator reads them), and their PnP pose error against the GT (``OUT/coords_errors.json``)."""
+    if cfg.observations != "predicted":
+        return {"skipped": "observations: simulated"}
+    p = demo_paths(cfg)
+    written = correspondences_main(
+        CorrespondencesTask(checkpoint=p["coords"], data=f"suite:{p['captured_test']}")
+    )
+    errors = measure_pose_errors(MeasureTask(data=f"suite:{p['captured_test']}"))
+    atomic_write_json(p["coords_errors"], errors)
+    say(f"correspondences: {len(written)} test views; PnP on them, medians: {pose_error_line(errors['all'])}")
+    return {"views": len(written), "objects": errors["objects"], "all": errors["all"]}
+
+
+def pose_error_line(summary: dict) -> str:
+    """A measure summary (:func:`train.coords.measure.measure_pose_errors`) in one line."""
+
+    def deg(v):
+        return "–" if v is None else f"{v:.1f}°"
+
+    return (f"rotation {deg(summary.get('rotation_sym_deg'))} modulo symmetry (chance "
+            f"{deg(summary.get('chance_rotation_sym_deg'))}), translation {summary['translation_cm']:.1f} cm, "
+            f"coordinates {summary['coord_error_mm']:.1f} mm")  # fmt: skip
+
+
+# --- stage 5: evaluation --------------------------------------------------------------------------------
 
 
 def _metric(summary: dict, part: str) -> float | None:
@@ -269,8 +326,10 @@ def evaluate_one(cfg: DemoConfig, name: str, recipe_name: str) -> dict:
         )
     crop = run_cfg.data.crop
     recipe, silhouette, _ = RECIPES[recipe_name]
+    predicted = cfg.observations == "predicted"
     ecfg = EvalConfig(
-        recipe=recipe, silhouette=silhouette, observations="simulated", postopt=recipe_postopt_config(cfg, recipe_name),
+        recipe=recipe, silhouette=silhouette, observations=cfg.observations,
+        keypoints="detect" if predicted else "files", postopt=recipe_postopt_config(cfg, recipe_name),
         batch_size=cfg.eval_batch, limit=cfg.eval_limit, crop_size=crop.size, crop_padding=crop.padding,
         release_normalisation=crop.release_normalisation, chamfer_samples=cfg.chamfer_samples,
     )  # fmt: skip
@@ -279,6 +338,7 @@ def evaluate_one(cfg: DemoConfig, name: str, recipe_name: str) -> dict:
         "samples": summary["samples"],
         "human_cm": _metric(summary, "human"),
         "object_cm": _metric(summary, "object"),
+        **({"keypoint_detector": summary["keypoint_detector"]} if "keypoint_detector" in summary else {}),
     }
 
 
@@ -295,8 +355,9 @@ RECIPE_COST = {
 
 
 def stage_evaluate(cfg: DemoConfig) -> dict:
-    """Each model on the captured test set, simulated observations, one folder per (model, recipe): the
-    runs on single-threaded processes (:mod:`hoi.jobs.processes`), two at a time, longest first."""
+    """Each model on the captured test set, with the observations ``cfg.observations`` names, one folder per
+    (model, recipe): the runs on single-threaded processes (:mod:`hoi.jobs.processes`), two at a time, longest
+    first."""
     runs = sorted(
         ((n, r) for n in MODELS for r in MODEL_RECIPES[n]), key=lambda nr: -RECIPE_COST.get(nr[1], 1.0)
     )
@@ -310,7 +371,38 @@ def stage_evaluate(cfg: DemoConfig) -> dict:
             for n in MODELS for r in MODEL_RECIPES[n]}  # fmt: skip
 
 
-# --- stage 5: report ------------------------------------------------------------------------------------
+# --- stage 6: report ------------------------------------------------------------------------------------
+
+
+def observation_errors(records: dict) -> dict:
+    """What the predicted observations' errors were: the detector's (one evaluation's, ours with the paper
+    recipe: every run detects the same images) and the coordinate network's PnP pose error; {} when simulated."""
+    out = {}
+    detector = records.get("evaluate", {}).get("augmented/paper", {}).get("keypoint_detector")
+    if detector:
+        out["keypoint_detector"] = detector
+    corr = records.get("correspondences", {})
+    if "all" in corr:
+        out["correspondences"] = {"objects": corr["objects"], "all": corr["all"]}
+    return out
+
+
+def observation_tables(records: dict) -> list[ReportTable]:
+    """The predicted observations' errors on the captured test set, as report tables (none when simulated)."""
+    errors, tables = observation_errors(records), []
+    if "keypoint_detector" in errors:
+        tables.append(detector_table(errors["keypoint_detector"]))
+    if "correspondences" in errors:
+        c = errors["correspondences"]
+        rows = [(name, s["views"], s.get("rotation_sym_deg"), s.get("chance_rotation_sym_deg"), s["translation_cm"],
+                 s["coord_error_mm"]) for name, s in [*c["objects"].items(), ("all", c["all"])]]  # fmt: skip
+        tables.append(ReportTable(
+            title="Coordinate network: PnP on its correspondences against the GT pose (medians)",
+            columns=("object", "views", "rotation ° (modulo symmetry)", "chance °", "translation cm",
+                     "coordinates mm"), rows=rows,
+            caption="A sphere's rotation is any (–); chance: a uniformly random rotation.",
+        ))  # fmt: skip
+    return tables
 
 
 def stage_report(cfg: DemoConfig, records: dict) -> dict:
@@ -350,7 +442,13 @@ def stage_report(cfg: DemoConfig, records: dict) -> dict:
     samples = report_samples(rows)
     picks = pick_best_median_worst(samples) if samples else []
     overlays, meshes = overlays_and_meshes(ours, picks)
-    tables = [table, recipes, *([eval_tables(rows, model="augmented / paper")] if rows else [])]
+    tables = [
+        table,
+        recipes,
+        *observation_tables(records),
+        *([eval_tables(rows, model="augmented / paper")] if rows else []),
+    ]
     html, md = write_report(p["out"], title="StackFLOW demo", tables=tables, samples=samples, curves=curves,
                             overlays=overlays, meshes=meshes or None, notes=notes)  # fmt: skip
-    return {"report": str(html), "report_md": str(md), "comparisons": comp}
+    return {"report": str(html), "report_md": str(md), "comparisons": comp,
+            "observations": {"kind": cfg.observations, **observation_errors(records)}}  # fmt: skip

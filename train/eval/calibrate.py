@@ -38,6 +38,8 @@ from hoi.datasets.suite import SuiteDataset
 from hoi.instance import sample_seed
 from hoi.io.atomic import atomic_write_json
 from render.exr import read_exr
+from train.coords.measure import equivalent_gt
+from train.coords.symmetry import Symmetry, template_symmetry
 from train.eval.keypoints import DETECTED_JOINTS, LazyBody25Detector, keypoint_errors
 from train.eval.observations import SimulationConfig, simulate_grid, simulate_keypoints
 
@@ -177,11 +179,15 @@ class CalibrateTask:
     seed: Seed = 0  # the simulation seed the YAML carries
 
 
-def _grid_errors(x3d: np.ndarray, x2d: np.ndarray, valid: np.ndarray, coords: np.ndarray) -> np.ndarray:
-    """(64, 64, 3) predicted − GT coordinates (metres) on the grid, NaN off ``valid`` (N,) cells."""
+def _grid_errors(
+    x3d: np.ndarray, x2d: np.ndarray, valid: np.ndarray, coords: np.ndarray, symmetry: Symmetry
+) -> np.ndarray:
+    """(64, 64, 3) predicted − GT coordinates (metres) on the grid, NaN off ``valid`` (N,) cells; the GT taken in
+    the equivalent frame of the object's symmetries nearest the prediction (the network may answer in any)."""
     gt, _ = read_at_cells(coords, x2d)
     err = np.full((len(x2d), 3), np.nan)
-    err[valid] = x3d[valid] - gt[valid]
+    if valid.any():
+        err[valid] = x3d[valid] - equivalent_gt(x3d[valid], gt[valid], symmetry)
     return err.reshape(GRID_SIZE, GRID_SIZE, 3)
 
 
@@ -191,7 +197,7 @@ def _view_truth(ds: SuiteDataset, key: str, view: int) -> tuple:
     return ds.view(key, view), coords, read_mask(ds.view_path(key, view, "object_mask"))
 
 
-def _measure_view(ds: SuiteDataset, key: str, view: int, detector) -> dict:
+def _measure_view(ds: SuiteDataset, key: str, view: int, detector, symmetry: Symmetry) -> dict:
     """What the detector and the network give on one view: keypoints (25, 3), grid errors (64, 64, 3)."""
     ann, coords, visible = _view_truth(ds, key, view)
     path = ds.view_path(key, view, "params").parent / f"k{view:02d}_epropnp.pkl"
@@ -206,20 +212,23 @@ def _measure_view(ds: SuiteDataset, key: str, view: int, detector) -> dict:
     return {
         "gt": ann.body25_2d,
         "keypoints": detector(read_image(ds.view_path(key, view, "color"))[:, :, ::-1], box=ann.hoi_box),
-        "errors": _grid_errors(pred.x3d, pred.x2d, valid, coords),
+        "errors": _grid_errors(pred.x3d, pred.x2d, valid, coords, symmetry),
         "weights": pred.w2d[valid].reshape(-1),
     }
 
 
-def _simulate_view(ds: SuiteDataset, key: str, view: int, tpl, cfg: SimulationConfig) -> dict:
+def _simulate_view(
+    ds: SuiteDataset, key: str, view: int, tpl, symmetry: Symmetry, cfg: SimulationConfig
+) -> dict:
     """What the simulation with ``cfg`` gives on the same view, in the same form as :func:`_measure_view`."""
     ann, coords, visible = _view_truth(ds, key, view)
-    rng = np.random.default_rng(sample_seed(cfg.seed, "calibration", key, view))
-    x2d, x3d, w2d = simulate_grid(coords, visible, ann.object_box, tpl.vertices, cfg, rng)
+    seeds = np.random.SeedSequence(sample_seed(cfg.seed, "calibration", key, view)).spawn(2)
+    rk, rg = (np.random.default_rng(s) for s in seeds)  # one stream each: a grid setting moves no keypoint
+    x2d, x3d, w2d = simulate_grid(coords, visible, ann.object_box, tpl.vertices, cfg, rg)
     return {
         "gt": ann.body25_2d,
-        "keypoints": simulate_keypoints(ann.body25_2d, cfg, rng),
-        "errors": _grid_errors(x3d, x2d, w2d.sum(axis=1) > 0, coords),
+        "keypoints": simulate_keypoints(ann.body25_2d, cfg, rk),
+        "errors": _grid_errors(x3d, x2d, w2d.sum(axis=1) > 0, coords, symmetry),
     }
 
 
@@ -251,10 +260,14 @@ def calibrate_observations(task: CalibrateTask, *, progress=print) -> tuple[Simu
         raise ValueError(f"--data {task.data}: calibrate-observations measures on a rendered set, suite:DIR")
     ds = SuiteDataset(root)
     ids = [(k, v) for k in ds.instance_ids() for v in ds.views(k)][: task.limit]
-    templates, detector = ds.templates(), LazyBody25Detector()
+    templates, detector, symmetries = ds.templates(), LazyBody25Detector(), {}
+    for name in {ds.view(k, v).instance.object_name for k, v in ids}:
+        tpl = templates.get(name)
+        symmetries[name] = template_symmetry(tpl.vertices, tpl.faces)
+    name_of = {(k, v): ds.view(k, v).instance.object_name for k, v in ids}
     views = []
     for i, (key, view) in enumerate(ids):
-        views.append(_measure_view(ds, key, view, detector))
+        views.append(_measure_view(ds, key, view, detector, symmetries[name_of[key, view]]))
         if progress and (i + 1) % 16 == 0:
             progress(f"  measured {i + 1} / {len(ids)} views")
     stack = lambda name: np.stack([v[name] for v in views])  # noqa: E731
@@ -264,8 +277,7 @@ def calibrate_observations(task: CalibrateTask, *, progress=print) -> tuple[Simu
     )
     cfg = replace(SimulationConfig(seed=task.seed), **fitted)
     simulated = [
-        _simulate_view(ds, key, view, templates.get(ds.view(key, view).instance.object_name), cfg)
-        for key, view in ids
+        _simulate_view(ds, k, v, templates.get(name_of[k, v]), symmetries[name_of[k, v]], cfg) for k, v in ids
     ]
     report = {
         "data": str(Path(root).resolve()), "views": len(ids), "fitted": config_to_dict(cfg),
