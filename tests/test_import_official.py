@@ -254,7 +254,7 @@ def test_imported_latent_space_decodes_and_encodes_as_the_dense_pca(release):
     """decode(γ) = μ + Cᵀγ and encode(x) = C (x − μ) of the release's dense rows, per object; the anchors are
     the pickle's indices into the centred templates, in the dataset's label order."""
     model, _ = load_model(release["task"].out)
-    space = model.latent.__class__(**{**vars(model.latent)})
+    space = model.latent
     assert space.object_names == BEHAVE_OBJECTS and (space.m, space.n, space.k) == (M, N_OBJ, K)
     gamma = torch.randn(4, K, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
     for label in (0, 9, 19):
