@@ -239,6 +239,8 @@ def keypoints(c, opts: KeypointsTask):
 
 @config_task(DEMO_FLAGS)
 def demo(c, opts: DemoTask):
-    """The main job, end to end on the embedded world: render captured (rig, path-traced) and augmented sets,
-    fit the latent space, train two models, evaluate every recipe, write runs/demo/report.html (resumable)."""
+    """The main job, end to end on the embedded world: render captured (rig, path-traced), augmented and
+    validation sets, fit the latent space, train two models (--seeds N: N seeds each), tune the
+    post-optimisation on the validation set, render the test set, evaluate every (seed, model, recipe), write
+    runs/demo/report.html and results.json with 95 % intervals (resumable)."""
     run_demo(demo_config(opts))

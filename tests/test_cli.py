@@ -260,6 +260,9 @@ def test_demo_task_and_module_build_the_same_config(monkeypatch, tmp_path):
     assert configs[0] == configs[1] == configs[2]
     quick = train.demo.config.load_demo_config(quick=True, overrides=["train_steps=3"])
     assert configs[0] == dataclasses.replace(quick, out=out) and quick.train_steps == 3
+    tasks.demo(invoke.Context(), quick=True, seeds="3")
+    assert train.demo.run.main(["--quick", "--seeds", "3"]) == 0
+    assert configs[3] == configs[4] and configs[3].seeds == 3 and quick.seeds == 1
 
 
 # --- errors name the flag ------------------------------------------------------------------------------------

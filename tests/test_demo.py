@@ -69,7 +69,7 @@ def demo_data(tmp_path_factory):
         out=out, train_instances=2, test_instances=2, test_first_instance=500_000, objects=("boxsmall",),
         resolution=(W, H), pathtrace_spp=2, aug_views=2, render_workers=1, latent_k=1, progress=False,
     )  # fmt: skip
-    run_demo(cfg, stages=("render_train", "render_test", "render_augmented", "latent"))
+    run_demo(cfg, stages=("render_train", "render_augmented", "render_validation", "render_test", "latent"))
     return cfg
 
 
@@ -91,14 +91,18 @@ def test_demo_sets_are_disjoint_and_the_latent_space_saw_train_only(demo_data):
     p = demo_paths(demo_data)
     train, train_views = _views(p["captured_train"])
     test, test_views = _views(p["captured_test"])
+    val, val_views = _views(p["validation"])
     aug, aug_views = _views(p["augmented"])
     train_ids, test_ids, aug_ids = train.instance_ids(), test.instance_ids(), aug.instance_ids()
-    assert len(train_ids) == 2 and len(test_ids) == 2
-    # Instances: ids and per-instance seeds of the test set appear nowhere else.
-    assert not set(test_ids) & (set(train_ids) | set(aug_ids))
+    val_ids = val.instance_ids()
+    assert len(train_ids) == 2 and len(test_ids) == 2 and len(val_ids) == demo_data.val_instances
+    # Instances: ids and per-instance seeds of the test set, and of the validation set, appear nowhere else.
+    assert not set(test_ids) & (set(train_ids) | set(aug_ids) | set(val_ids))
+    assert not set(val_ids) & (set(train_ids) | set(aug_ids))
     assert aug_ids == train_ids
     seeds = lambda ds: {ds.instance(k).seed for k in ds.instance_ids()}  # noqa: E731
-    assert not seeds(test) & (seeds(train) | seeds(aug))
+    assert not seeds(test) & (seeds(train) | seeds(aug) | seeds(val))
+    assert not seeds(val) & (seeds(train) | seeds(aug))
     assert seeds(aug) == seeds(train)
     # The augmented set re-renders the train instances (same bodies and object poses), from its own views.
     for k in aug_ids:
@@ -106,7 +110,8 @@ def test_demo_sets_are_disjoint_and_the_latent_space_saw_train_only(demo_data):
         np.testing.assert_allclose(a.pose, b.pose)
         np.testing.assert_allclose(a.t_rel, b.t_rel)
     view_seeds = lambda views: {a.seed for a in views.values()}  # noqa: E731
-    assert not view_seeds(test_views) & (view_seeds(train_views) | view_seeds(aug_views))
+    assert not view_seeds(test_views) & (view_seeds(train_views) | view_seeds(aug_views) | view_seeds(val_views))
+    assert not view_seeds(val_views) & (view_seeds(train_views) | view_seeds(aug_views))
     # The trainer's sources and split files: no test folder, every train instance in 'train'.
     for name in ("captured", "augmented"):
         assert not any(str(p["captured_test"]) in spec for spec in train_data_specs(demo_data, name))
@@ -173,16 +178,17 @@ def test_demo_refuses_a_folder_with_other_settings(demo_data):
 
 
 def test_recipes_keep_their_switches_over_the_demo_weights():
-    """Each ablation's switch wins over the demo's post-optimisation overrides (the full config raises
-    w_offset well above the YAML's 1)."""
+    """Each ablation's switch wins over the demo's post-optimisation overrides and the tune stage's choice
+    (which raises w_offset well above the YAML's 1)."""
     from train.demo.config import RECIPES, load_demo_config
     from train.demo.stages import recipe_postopt_config
     from train.eval.evaluate import postopt_config
 
     cfg = load_demo_config()
-    w_off = float(next(o for o in cfg.postopt_overrides if o.startswith("w_offset=")).split("=")[1])
-    assert w_off > 1
-    got = {name: recipe_postopt_config(cfg, name) for name in RECIPES}
+    w_off = 100.0
+    tuned = (f"w_offset={w_off}", "w_coor=0.3", "w_silhouette=30")
+    got = {name: recipe_postopt_config(cfg, name, tuned) for name in RECIPES}
+    assert got["paper"].w_coor == 0.3 and got["paper_silhouette"].w_silhouette == 30
     assert got["none"] is None
     assert got["offset_only"].w_coor == 0 and got["offset_only"].w_offset == w_off
     assert got["2d3d_only"].w_offset == 0 and got["2d3d_only"].w_coor > 0
@@ -204,7 +210,8 @@ def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path, capsys):
     from train.demo.run import run_demo
 
     out = tmp_path / "demo"
-    results = run_demo(load_demo_config(quick=True, overrides=[f"out={out}"]))
+    overrides = [f"out={out}", "seeds=2"]
+    results = run_demo(load_demo_config(quick=True, overrides=overrides))
     names = {
         "postopt_vs_none_smpl",
         "postopt_vs_none_object",
@@ -213,14 +220,59 @@ def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path, capsys):
         "augmented_vs_real_only_smpl",
         "augmented_vs_real_only_object",
         "silhouette_vs_paper_object",
+        "silhouette_vs_paper_object_low_visibility",
+        "silhouette_vs_paper_object_mid_visibility",
+        "silhouette_vs_paper_object_high_visibility",
         "augmented_vs_real_only_smpl_mode",
         "augmented_vs_real_only_object_mode",
     }
     assert {c["name"] for c in results["comparisons"]} == names
     for c in results["comparisons"]:
-        assert set(c) >= {"name", "metric", "baseline", "ours", "holds"}
+        assert set(c) >= {"name", "metric", "baseline", "ours", "holds", "status", "ci95", "n_instances", "n_seeds"}
+        assert c["holds"] == (c["status"] == "holds")
+        if c["n_views"] == 0:  # a visibility bin the two quick test views miss
+            assert c["status"] == "not measured" and "visibility" in c["name"], c
+            continue
         assert np.isfinite(c["baseline"]) and np.isfinite(c["ours"]), c
-        assert c["holds"] == (c["ours"] < c["baseline"])
+        assert c["n_seeds"] == 2 and c["n_instances"] >= 1 and c["ci95"][0] <= c["mean_difference"] <= c["ci95"][1]
+        assert c["status"] in ("holds", "not established", "reversed")
+    assert results["seeds"] == 2 and results["cpu_s"] > 0 and "cores" in results["cpu"]
+    # Two seeds: two trainer runs per model from different seeds, each evaluated with every recipe.
+    from train.demo.config import MODEL_RECIPES, eval_folder, run_folder
+
+    import torch
+    import yaml
+
+    cfg = load_demo_config(quick=True, overrides=overrides)
+    trainer = [yaml.safe_load((run_folder(cfg, "augmented", k) / "config.yaml").read_text())["trainer"]
+               for k in (0, 1)]  # fmt: skip
+    assert trainer[0]["seed"] != trainer[1]["seed"]
+    assert trainer[0]["drop_lr_at_step"] == round(cfg.lr_drop_at * cfg.train_steps)
+    a, b = (torch.load(run_folder(cfg, "augmented", k) / "checkpoints" / "last.pt", weights_only=True)["model"]
+            for k in (0, 1))  # fmt: skip
+    assert any(not torch.equal(a[n], b[n]) for n in a), "the two seeds trained the same model"
+    for k in (0, 1):
+        for model, recipes in MODEL_RECIPES.items():
+            for recipe in recipes:
+                assert (eval_folder(cfg, model, recipe, k) / "summary.json").is_file(), (k, model, recipe)
+    # The tune stage: its record, its evaluations on validation views only, and no test view among them
+    # (the test set is rendered after it).
+    tune = json.loads((out / "tune.json").read_text())
+    val_ids = set(tune["validation"]["instance_ids"])
+    from hoi.datasets.suite import SuiteDataset
+
+    test_ids = set(SuiteDataset(out / "data" / "captured_test").instance_ids())
+    assert val_ids and not val_ids & test_ids
+    tuned_ids = {json.loads(line)["sample_id"].rsplit("/", 1)[0] for f in (out / "tune").glob("**/samples.jsonl")
+                 for line in f.read_text().splitlines() if line.strip()}  # fmt: skip
+    assert tuned_ids and tuned_ids <= val_ids
+    assert len(tune["points"]) == 2 and tune["chosen"] in [pt["overrides"] for pt in tune["points"]]
+    assert tune["chosen"] == min(tune["points"], key=lambda pt: pt["score"])["overrides"]
+    # The evaluate stage ran the chosen weights.
+    used = json.loads((eval_folder(cfg, "captured", "paper", 1) / "eval_config.json").read_text())["postopt"]
+    for item in (*tune["chosen"], *tune["silhouette"]["chosen"]):
+        key, value = item.split("=")
+        assert float(used[key]) == float(value), item
     on_disk = json.loads((out / "results.json").read_text())
     assert on_disk["comparisons"] == results["comparisons"]
     assert on_disk["wall_s"] > 0 and on_disk["peak_rss_mb"] > 0
@@ -244,46 +296,65 @@ def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path, capsys):
     from train.report.page import curves_from_jsonl
 
     for name in ("captured", "augmented"):
-        curves = curves_from_jsonl(out / "train" / name / "log.jsonl")
+        curves = curves_from_jsonl(run_folder(cfg, name, 0) / "log.jsonl")
         assert "total" in curves and "loss_offset" in curves and "epoch" not in curves, sorted(curves)
     assert not any(s in html for s in ('src="http', "src='http", 'href="http'))
     # A second run resumes: every stage is skipped and the results are the same.
-    again = run_demo(load_demo_config(quick=True, overrides=[f"out={out}"]))
+    again = run_demo(load_demo_config(quick=True, overrides=overrides))
     assert again["comparisons"] == results["comparisons"]
     # A stage marked done whose output was deleted runs again (here the report), and writes it again.
     (out / "report.html").unlink()
     marker = (out / "stages" / "report.json").stat().st_mtime_ns
     capsys.readouterr()
-    rerun = run_demo(load_demo_config(quick=True, overrides=[f"out={out}"]))
+    rerun = run_demo(load_demo_config(quick=True, overrides=overrides))
     assert "report: marked done, but" in capsys.readouterr().out
     assert (out / "report.html").is_file() and (out / "stages" / "report.json").stat().st_mtime_ns != marker
     assert rerun["comparisons"] == results["comparisons"]
 
 
-def test_paired_difference_is_the_mean_and_standard_error_of_per_view_differences():
-    """Against numpy on made-up rows: only views both runs hold, the stage after post-optimisation where a
-    row has one (else the network mode), ours − baseline."""
-    from train.demo.findings import paired_difference
+def test_comparison_pools_seeds_and_bins_by_visibility(tmp_path):
+    """A comparison over two seeds' made-up samples.jsonl: only views both runs hold, the optimised stage
+    where a row has one (else the network mode), ours − baseline pooled over seeds, instances as clusters;
+    a visibility bin keeps only its views."""
+    from train.demo.config import DemoConfig, eval_folder
+    from train.demo.findings import COMPARISONS, comparison_record
 
+    cfg = DemoConfig(out=tmp_path, seeds=2, bootstrap_samples=500)
     rng = np.random.default_rng(0)
-    base, ours, want = {}, {}, []
-    for i in range(40):
-        a, b = rng.uniform(2, 20, 2)
-        base[f"v{i}"] = {"init": {"hoi": {"object": 99.0}}, "post": {"hoi": {"object": a}}}
-        ours[f"v{i}"] = {"init": {"hoi": {"object": b}}}  # the network mode only (recipe none)
-        want.append(b - a)
-    base["only_base"] = {"init": {"hoi": {"object": 1.0}}}
-    got = paired_difference(base, ours, "object")
-    want = np.array(want)
-    assert got["n"] == 40
-    assert got["mean"] == pytest.approx(want.mean())
-    assert got["se"] == pytest.approx(want.std(ddof=1) / np.sqrt(40))
-    assert got["ours_better"] == pytest.approx((want < 0).mean())
-    assert paired_difference({}, ours, "object") is None
-    base["v0"]["post"]["hoi"]["object"] = float("nan")  # a view without a finite value is left out
-    assert paired_difference(base, ours, "object")["n"] == 39
-    one = paired_difference({"v1": base["v1"]}, ours, "object")
-    assert one["n"] == 1 and one["se"] is None and one["mean"] == pytest.approx(want[1])
+    want, low_vis = [], []
+    for k in range(2):
+        base, ours = [], []
+        for i in range(6):
+            for v in range(2):
+                a, b, vis = *rng.uniform(2, 20, 2), (0.3 if i < 2 else 0.9)
+                sid = f"{500000 + i}/k{v:02d}"
+                base.append({"sample_id": sid, "visible_ratio": vis, "init": {"hoi": {"object": 99.0}},
+                             "post": {"hoi": {"object": a}}})  # fmt: skip
+                ours.append({"sample_id": sid, "visible_ratio": vis, "post": {"hoi": {"object": b}},
+                             "init": {"hoi": {"object": 98.0}}})  # fmt: skip
+                want.append(b - a)
+                if vis < 0.5:
+                    low_vis.append(b - a)
+        base.append({"sample_id": "999/k00", "visible_ratio": 1.0, "post": {"hoi": {"object": 1.0}}})
+        for (model, recipe), rows in ((("augmented", "paper"), base), (("augmented", "paper_silhouette"), ours)):
+            folder = eval_folder(cfg, model, recipe, k)
+            folder.mkdir(parents=True)
+            (folder / "samples.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    got = comparison_record("silhouette_vs_paper_object", COMPARISONS["silhouette_vs_paper_object"], cfg)
+    assert got["n_views"] == 24 and got["n_seeds"] == 2 and got["n_instances"] == 6
+    assert got["mean_difference"] == pytest.approx(np.mean(want))
+    assert got["ours"] - got["baseline"] == pytest.approx(np.mean(want))
+    lo, hi = got["ci95"]
+    assert lo < np.mean(want) < hi and got["holds"] == (got["status"] == "holds")
+    low = comparison_record(
+        "silhouette_vs_paper_object_low_visibility", COMPARISONS["silhouette_vs_paper_object_low_visibility"], cfg
+    )
+    assert low["n_views"] == 8 and low["n_instances"] == 2
+    assert low["mean_difference"] == pytest.approx(np.mean(low_vis))
+    mid = comparison_record(
+        "silhouette_vs_paper_object_mid_visibility", COMPARISONS["silhouette_vs_paper_object_mid_visibility"], cfg
+    )
+    assert mid["status"] == "not measured" and mid["baseline"] is None and not mid["holds"]
 
 
 def test_simulated_observations_skip_the_coordinate_network(demo_data):

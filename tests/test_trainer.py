@@ -171,6 +171,24 @@ def test_tiny_run_lowers_the_loss_and_fills_the_run_folder(tmp_path):
         make_trainer(run, tiny_config()).fit()
 
 
+def test_step_lr_drop_lands_mid_epoch_and_survives_a_resume(tmp_path):
+    """drop_lr_at_step=10 with 6 steps per epoch: steps 1-10 at the base rate, 11 on at a tenth, inside
+    epoch 1; a run stopped at step 8 and resumed logs the same rates and losses as one straight run."""
+    cfg = tiny_config(max_epochs=3, drop_lr_at=None, drop_lr_at_step=10)
+    straight = tmp_path / "straight"
+    make_trainer(straight, cfg).fit()
+    lrs = {r["step"]: r["lr"] for r in read_log(straight) if r["kind"] == "train"}
+    assert all(lrs[s] == pytest.approx(3e-2) for s in range(1, 11))
+    assert all(lrs[s] == pytest.approx(3e-3) for s in range(11, 19))
+    broken = tmp_path / "broken"
+    make_trainer(broken, tiny_config(max_epochs=3, drop_lr_at=None, drop_lr_at_step=10, max_steps=8)).fit()
+    make_trainer(broken, cfg).fit(resume=True)
+    assert {r["step"]: r["lr"] for r in read_log(broken) if r["kind"] == "train"} == lrs
+    assert train_losses(broken) == train_losses(straight)
+    with pytest.raises(ValueError, match="drop_lr_at_step"):
+        TrainerConfig(drop_lr_at_step=-1)
+
+
 def test_resume_mid_epoch_continues_exactly_and_overrides_a_wrong_lr(tmp_path):
     cfg = tiny_config(max_epochs=3)
     straight = tmp_path / "straight"

@@ -6,6 +6,9 @@ test_instances: 2
 train_seed: 1
 test_seed: 2
 test_first_instance: 500000
+val_instances: 2
+val_seed: 4
+val_first_instance: 400000
 resolution: [256, 192]
 pathtrace_spp: 4
 aug_views: 3
@@ -19,6 +22,9 @@ eval_limit: 2
 eval_batch: 2
 postopt_steps: 3
 postopt_overrides: [stages=1, silhouette_steps=2, silhouette_resolution=32, silhouette_spp=2]
+tune_grid: ["w_offset=30,100"]
+tune_silhouette_grid: ["w_silhouette=100"]
+bootstrap_samples: 200
 chamfer_samples: 500
 objects: [boxsmall]
 observations: predicted      # the detector's keypoints and the coordinate network's correspondences

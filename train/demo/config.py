@@ -36,7 +36,12 @@ __all__ = [
     "check_settings",
     "demo_config",
     "demo_paths",
+    "eval_folder",
+    "evaluation_runs",
     "load_demo_config",
+    "parse_grid",
+    "run_folder",
+    "seed_name",
 ]
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs" / "demo"
@@ -65,12 +70,16 @@ MODELS = ("captured", "augmented")  # captured only (baseline) vs captured + aug
 MODEL_RECIPES = {"captured": ("none", "paper"), "augmented": tuple(RECIPES)}
 
 
+# The test set is rendered only after the tuning stage has chosen the post-optimisation weights on the
+# validation set: while tuning there is no test set to look at.
 STAGES = (
     "render_train",
-    "render_test",
     "render_augmented",
+    "render_validation",
     "latent",
     "train",
+    "tune",
+    "render_test",
     "correspondences",
     "evaluate",
     "report",
@@ -89,10 +98,14 @@ class DemoConfig:
     body: str = "anny"
     # captured sets: the fixed rig, path-traced
     train_instances: PositiveInt = 40
-    test_instances: PositiveInt = 16
+    test_instances: PositiveInt = 24
     train_seed: Seed = 1
     test_seed: Seed = 2
     test_first_instance: NonNegativeInt = 500_000  # test ids start here; train ids are 0 … n_train-1
+    # the validation set the tune stage chooses the post-optimisation weights on: own seed, own ids
+    val_instances: PositiveInt = 16
+    val_seed: Seed = 4
+    val_first_instance: NonNegativeInt = 400_000
     # objects of both captured sets (render.synthetic); few, so each gets enough train instances
     objects: tuple[str, ...] = ("boxsmall", "basketball", "chair")
     # every (interaction, object) pair equally often in each captured set (render.synthetic ``balanced``):
@@ -108,14 +121,26 @@ class DemoConfig:
     # training: the same steps for both models (the base run config, then these, then train_overrides)
     train_config: Path = CONFIG_DIR / "train.yaml"
     train_steps: PositiveInt = 900
+    # the learning rate × lr_drop_factor (configs/demo/train.yaml) from this fraction of train_steps on
+    lr_drop_at: Annotated[float, Check(lambda x: 0.0 < x <= 1.0, "in (0, 1]")] = 0.8
     aug_ratio: float = 0.5
+    # training seeds per model: seed k (0 … seeds-1) sets the trainer's and the data order's seed to
+    # sample_seed(model_seed, k); every seed of both models is evaluated with every recipe
+    seeds: PositiveInt = 1
+    model_seed: Seed = 7
     train_overrides: tuple[str, ...] = ()
     # evaluation on the captured test set
     eval_limit: PositiveInt | None = None  # test views per recipe; None = all
     eval_batch: PositiveInt = 64
     postopt_steps: PositiveInt = 150  # per stage, every optimised recipe
-    # chosen on a validation set (setup_note; configs/demo/full.yaml)
-    postopt_overrides: tuple[str, ...] = ("lr=0.05", "w_offset=100", "w_keypoints=3", "w_silhouette=100")
+    # the fixed part of the paper recipe's weights, under the tune stage's choice (configs/demo/full.yaml)
+    postopt_overrides: tuple[str, ...] = ("lr=0.05", "w_keypoints=3")
+    # the tune stage's grids, "key=v1,v2,…" each: every combination of tune_grid with the paper recipe, on both
+    # models (seed 0) on the validation set; then tune_silhouette_grid with the silhouette recipe on ours
+    tune_grid: tuple[str, ...] = ("w_coor=0.1,0.3,1", "w_offset=30,100")
+    tune_silhouette_grid: tuple[str, ...] = ("w_silhouette=30,100,300",)
+    # the findings' bootstrap (train.eval.intervals): resamples of test instances and seeds
+    bootstrap_samples: PositiveInt = 10_000
     chamfer_samples: PositiveInt = 5000
     # what the post-optimisation fits: predicted (the detector's keypoints and the coordinate network's
     # correspondences, its network trained beside the two models, with simulated masks) | simulated (rendered GT)
@@ -142,7 +167,10 @@ def demo_paths(cfg: DemoConfig) -> dict[str, Path]:
         "augmented": out / "data" / "augmented",
         "latent": out / "latent.safetensors",
         "latent_record": out / "latent.json",
+        "validation": out / "data" / "validation",
         "runs": out / "train",
+        "tune": out / "tune",  # one evaluation folder per grid point
+        "tune_record": out / "tune.json",  # the grid, the validation set, the scores and the chosen weights
         "coords": out / "coords",  # the coordinate network's run folder
         "coords_errors": out / "coords_errors.json",  # its pose error on the captured test set
         "eval": out / "eval",
@@ -151,9 +179,35 @@ def demo_paths(cfg: DemoConfig) -> dict[str, Path]:
     }
 
 
-def eval_folder(cfg: DemoConfig, model: str, recipe: str) -> Path:
-    """``OUT/eval/<model>/<recipe>``: one (model, recipe) evaluation."""
-    return demo_paths(cfg)["eval"] / model / recipe
+def seed_name(k: int) -> str:
+    """The folder of training seed ``k`` (0-based) under ``OUT/train`` and ``OUT/eval``."""
+    return f"seed{k}"
+
+
+def run_folder(cfg: DemoConfig, model: str, seed: int = 0) -> Path:
+    """``OUT/train/seed<k>/<model>``: one trainer run."""
+    return demo_paths(cfg)["runs"] / seed_name(seed) / model
+
+
+def eval_folder(cfg: DemoConfig, model: str, recipe: str, seed: int = 0) -> Path:
+    """``OUT/eval/seed<k>/<model>/<recipe>``: one (seed, model, recipe) evaluation."""
+    return demo_paths(cfg)["eval"] / seed_name(seed) / model / recipe
+
+
+def evaluation_runs(cfg: DemoConfig) -> list[tuple[int, str, str]]:
+    """Every (seed, model, recipe) the evaluate stage runs."""
+    return [(k, m, r) for k in range(cfg.seeds) for m in MODELS for r in MODEL_RECIPES[m]]
+
+
+def parse_grid(grid: tuple[str, ...]) -> list[tuple[str, ...]]:
+    """``("a=1,2", "b=3")`` → ``[("a=1", "b=3"), ("a=2", "b=3")]``: every combination, first key slowest."""
+    points: list[tuple[str, ...]] = [()]
+    for item in grid:
+        key, sep, values = item.partition("=")
+        if not sep or not key or not values:
+            raise ConfigError(f"tune grid: {item!r} is not key=v1,v2,…")
+        points = [(*pt, f"{key}={v.strip()}") for pt in points for v in values.split(",")]
+    return points
 
 
 def stage_outputs(cfg: DemoConfig, name: str) -> list[Path]:
@@ -165,12 +219,12 @@ def stage_outputs(cfg: DemoConfig, name: str) -> list[Path]:
         "render_test": [p["captured_test"] / "manifest.jsonl"],
         "render_augmented": [p["augmented"] / "manifest.jsonl"],
         "latent": [p["latent"], p["latent_record"]],
-        "train": [p["runs"] / model / "checkpoints" / "last.pt" for model in MODELS]
+        "render_validation": [p["validation"] / "manifest.jsonl"],
+        "train": [run_folder(cfg, m, k) / "checkpoints" / "last.pt" for k in range(cfg.seeds) for m in MODELS]
         + ([p["coords"] / "checkpoints" / "last.pt"] if cfg.observations == "predicted" else []),
+        "tune": [p["tune_record"]],
         "correspondences": [p["coords_errors"]] if cfg.observations == "predicted" else [],
-        "evaluate": [
-            eval_folder(cfg, m, r) / "summary.json" for m, recipes in MODEL_RECIPES.items() for r in recipes
-        ],
+        "evaluate": [eval_folder(cfg, m, r, k) / "summary.json" for k, m, r in evaluation_runs(cfg)],
         "report": [p["report"], p["results"]],
     }[name]
 
@@ -200,6 +254,8 @@ class DemoTask:
     # the smoke-test sizes (configs/demo/quick.yaml, about a minute): every stage runs, every file is written
     quick: bool = False
     out: Path | None = None  # output folder (default runs/demo, or runs/demo-quick with --quick)
+    # training seeds per model (default: the sizes file's, 1); the findings' intervals resample them
+    seeds: int | None = None
     overrides: tuple[str, ...] = ()  # key=value override of any DemoConfig field (configs/demo/full.yaml)
 
 
@@ -208,5 +264,5 @@ DEMO_FLAGS = option_flags(DemoTask, set_target="overrides")
 
 def demo_config(task: DemoTask) -> DemoConfig:
     """The sizes file, then the overrides, then ``--out``."""
-    out = flag_overrides(DemoConfig, {"out": task.out}) if task.out is not None else []
-    return load_demo_config(task.quick, [*task.overrides, *out])
+    flags = {k: v for k, v in (("out", task.out), ("seeds", task.seeds)) if v is not None}
+    return load_demo_config(task.quick, [*task.overrides, *flag_overrides(DemoConfig, flags)])

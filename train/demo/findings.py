@@ -1,112 +1,171 @@
-"""The demo's findings: each comparison of :data:`COMPARISONS` (ours against its baseline, expected lower),
-its paired per-view difference, and the lines the report states.
+"""The demo's findings: each comparison of :data:`COMPARISONS` (ours against its baseline, expected lower)
+as the mean paired difference over every (training seed, test view), with a 95 % bootstrap interval that
+resamples test instances and seeds (:mod:`train.eval.intervals`), its status, and the lines the report states.
 """
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
+from dataclasses import dataclass
 
-from train.demo.config import DemoConfig
+from hoi.instance import sample_seed
+from train.demo.config import DemoConfig, eval_folder
+from train.eval.intervals import cluster_bootstrap, verdict
 from train.eval.results import SAMPLES_FILE, read_rows
 
 __all__ = [
     "COMPARISONS",
+    "VISIBILITY_BINS",
+    "Comparison",
     "comparisons",
     "finding_lines",
-    "paired_cell",
-    "paired_difference",
+    "interval_cell",
+    "paired_views",
     "setup_note",
-    "with_paired_differences",
 ]
 
-# name -> (metric part, (baseline model, recipe), (ours model, recipe)); lower is better.
-COMPARISONS: dict[str, tuple[str, tuple[str, str], tuple[str, str]]] = {
-    "postopt_vs_none_smpl": ("human", ("augmented", "none"), ("augmented", "paper")),
-    "postopt_vs_none_object": ("object", ("augmented", "none"), ("augmented", "paper")),
-    "both_vs_offset_only": ("object", ("augmented", "offset_only"), ("augmented", "paper")),
-    "both_vs_2d3d_only": ("object", ("augmented", "2d3d_only"), ("augmented", "paper")),
-    "augmented_vs_real_only_smpl": ("human", ("captured", "paper"), ("augmented", "paper")),
-    "augmented_vs_real_only_object": ("object", ("captured", "paper"), ("augmented", "paper")),
-    "silhouette_vs_paper_object": ("object", ("augmented", "paper"), ("augmented", "paper_silhouette")),
-    # Beyond the issue's list: Table 5 at the network mode, before the post-optimisation pulls both models
-    # towards what the observations say.
-    "augmented_vs_real_only_smpl_mode": ("human", ("captured", "none"), ("augmented", "none")),
-    "augmented_vs_real_only_object_mode": ("object", ("captured", "none"), ("augmented", "none")),
+# Visible-ratio bins of the silhouette's comparison: (suffix, low, high), low ≤ ratio < high; the top bin
+# takes 1.0 too.
+VISIBILITY_BINS = (("low_visibility", 0.0, 0.5), ("mid_visibility", 0.5, 0.8), ("high_visibility", 0.8, 1.0))
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Ours against a baseline on one metric part (``human`` | ``object``); lower is better. ``visible``:
+    only the test views whose object's visible ratio lies in [low, high) (the top bin includes 1)."""
+
+    part: str
+    baseline: tuple[str, str]  # (model, recipe)
+    ours: tuple[str, str]
+    visible: tuple[float, float] | None = None
+
+
+def _silhouette_bins() -> dict[str, Comparison]:
+    base, ours = ("augmented", "paper"), ("augmented", "paper_silhouette")
+    return {f"silhouette_vs_paper_object_{name}": Comparison("object", base, ours, (lo, hi))
+            for name, lo, hi in VISIBILITY_BINS}  # fmt: skip
+
+
+COMPARISONS: dict[str, Comparison] = {
+    "postopt_vs_none_smpl": Comparison("human", ("augmented", "none"), ("augmented", "paper")),
+    "postopt_vs_none_object": Comparison("object", ("augmented", "none"), ("augmented", "paper")),
+    "both_vs_offset_only": Comparison("object", ("augmented", "offset_only"), ("augmented", "paper")),
+    "both_vs_2d3d_only": Comparison("object", ("augmented", "2d3d_only"), ("augmented", "paper")),
+    "augmented_vs_real_only_smpl": Comparison("human", ("captured", "paper"), ("augmented", "paper")),
+    "augmented_vs_real_only_object": Comparison("object", ("captured", "paper"), ("augmented", "paper")),
+    "silhouette_vs_paper_object": Comparison(
+        "object", ("augmented", "paper"), ("augmented", "paper_silhouette")
+    ),
+    **_silhouette_bins(),
+    # Table 5 at the network mode, before the post-optimisation pulls both models towards what the
+    # observations say.
+    "augmented_vs_real_only_smpl_mode": Comparison("human", ("captured", "none"), ("augmented", "none")),
+    "augmented_vs_real_only_object_mode": Comparison("object", ("captured", "none"), ("augmented", "none")),
 }
 
 
-def comparisons(evaluations: dict) -> list[dict]:
-    """The issue's comparisons from the ``evaluate`` stage's record; ``holds`` = ours < baseline."""
-    rows = []
-    for name, (part, base, ours) in COMPARISONS.items():
-        b = evaluations.get("/".join(base), {}).get(f"{part}_cm")
-        o = evaluations.get("/".join(ours), {}).get(f"{part}_cm")
-        holds = b is not None and o is not None and o < b
-        rows.append({"name": name, "metric": f"{part} Chamfer, HOI aligned, cm ({'/'.join(ours)} vs "
-                     f"{'/'.join(base)})", "baseline": b, "ours": o, "holds": bool(holds)})  # fmt: skip
-    return rows
+def _value(row: dict, part: str) -> float:
+    """A view's HOI-aligned ``part`` Chamfer (cm) at its run's reported stage: optimised, else the mode."""
+    return float((row.get("post") or row["init"])["hoi"][part])
 
 
-def paired_difference(base_rows: dict, ours_rows: dict, part: str) -> dict | None:
-    """Per test view, ours − baseline of the HOI-aligned ``part`` Chamfer (cm) at each run's reported stage
-    (after post-optimisation, else the network mode): ``{"mean", "se", "n", "ours_better"}`` over the views
-    both runs hold with finite values (``se`` None for one view), or None without any. The means of a
-    comparison can differ by less than the views' spread; this says by how many standard errors."""
-
-    def value(row: dict) -> float:
-        return float((row.get("post") or row["init"])["hoi"][part])
-
-    keys = sorted(set(base_rows) & set(ours_rows))
-    d = [x for x in (value(ours_rows[k]) - value(base_rows[k]) for k in keys) if math.isfinite(x)]
-    if not d:
-        return None
-    mean = sum(d) / len(d)
-    se = math.sqrt(sum((x - mean) ** 2 for x in d) / (len(d) - 1) / len(d)) if len(d) > 1 else None
-    return {"mean": mean, "se": se, "n": len(d), "ours_better": sum(x < 0 for x in d) / len(d)}
+def _instance(sample_id: str) -> str:
+    return sample_id.rsplit("/", 1)[0]  # "<instance>/kVV": every view of an instance is one cluster
 
 
-def with_paired_differences(comp: list[dict], eval_dir: Path) -> list[dict]:
-    """Each comparison with its ``paired`` difference (:func:`paired_difference`) from the runs' rows."""
-
+def paired_views(base_rows: dict, ours_rows: dict, comp: Comparison) -> list[tuple[str, float, float]]:
+    """``(instance, baseline, ours)`` per test view both runs hold with finite values (in ``comp.visible``'s
+    bin, by the baseline row's ``visible_ratio``), in sample-id order."""
     out = []
-    for c in comp:
-        part, base, ours = COMPARISONS[c["name"]]
-        rows = [read_rows(eval_dir / model / recipe / SAMPLES_FILE) for model, recipe in (base, ours)]
-        out.append({**c, "paired": paired_difference(*rows, part)})
+    for key in sorted(set(base_rows) & set(ours_rows)):
+        if comp.visible is not None:
+            lo, hi = comp.visible
+            ratio = float(base_rows[key].get("visible_ratio", math.nan))
+            if not (lo <= ratio < hi or (hi >= 1.0 and ratio == hi)):
+                continue
+        b, o = _value(base_rows[key], comp.part), _value(ours_rows[key], comp.part)
+        if math.isfinite(b) and math.isfinite(o):
+            out.append((_instance(key), b, o))
     return out
 
 
-def setup_note(cfg: DemoConfig) -> str:
+def _metric_text(comp: Comparison) -> str:
+    bin_text = f", views with visible ratio in [{comp.visible[0]}, {comp.visible[1]})" if comp.visible else ""
+    return (f"{comp.part} Chamfer, HOI aligned, cm ({'/'.join(comp.ours)} vs {'/'.join(comp.baseline)}"
+            f"{bin_text})")  # fmt: skip
+
+
+def comparison_record(name: str, comp: Comparison, cfg: DemoConfig) -> dict:
+    """One finding over every training seed: the means, the paired difference's 95 % interval (instances
+    and seeds resampled) and its status; ``holds`` is ``status == "holds"``."""
+    values, clusters, seeds, base_sum, ours_sum = [], [], [], 0.0, 0.0
+    for k in range(cfg.seeds):
+        rows = [read_rows(eval_folder(cfg, model, recipe, k) / SAMPLES_FILE) for model, recipe in
+                (comp.baseline, comp.ours)]  # fmt: skip
+        for instance, b, o in paired_views(*rows, comp):
+            values.append(o - b)
+            clusters.append(instance)
+            seeds.append(k)
+            base_sum, ours_sum = base_sum + b, ours_sum + o
+    record = {"name": name, "metric": _metric_text(comp), "n_views": len(values)}
+    if not values:
+        return record | {"baseline": None, "ours": None, "holds": False, "status": "not measured",
+                         "mean_difference": None, "ci95": None, "n_instances": 0, "n_seeds": 0}  # fmt: skip
+    iv = cluster_bootstrap(values, clusters, seeds, samples=cfg.bootstrap_samples,
+                           rng_seed=sample_seed(0, "demo-findings", name))  # fmt: skip
+    status = verdict(iv)
+    return record | {
+        "baseline": base_sum / len(values),
+        "ours": ours_sum / len(values),
+        "holds": status == "holds",
+        "status": status,
+        "mean_difference": iv.mean,
+        "ci95": iv.ci95,
+        "n_instances": iv.n_clusters,
+        "n_seeds": iv.n_seeds,
+        "ours_better": sum(d < 0 for d in values) / len(values),
+    }
+
+
+def comparisons(cfg: DemoConfig) -> list[dict]:
+    """Every comparison of :data:`COMPARISONS` from the evaluate stage's ``samples.jsonl`` files."""
+    return [comparison_record(name, comp, cfg) for name, comp in COMPARISONS.items()]
+
+
+def interval_cell(c: dict) -> str:
+    """``+0.12 [−0.30, +0.55]``: the mean difference and its interval (– when not measured)."""
+    if c.get("ci95") is None:
+        return "–"
+    lo, hi = c["ci95"]
+    return f"{c['mean_difference']:+.2f} [{lo:+.2f}, {hi:+.2f}]"
+
+
+def setup_note(cfg: DemoConfig, tune: dict | None) -> str:
     """How the evaluation settings were chosen (README "The demo")."""
+    chosen = ", ".join(tune["chosen"]) if tune else "the defaults"
     return (
         f"Post-optimisation: configs/eval/<recipe>.yaml (the paper's weights) with steps={cfg.postopt_steps} per "
-        f"stage and {', '.join(cfg.postopt_overrides) or 'nothing'} on top, for every optimised recipe (the "
-        "ablations switch terms off from the same weights; the release recipe keeps its own). The paper runs "
-        "2 × 300 steps at lr 0.01 with λ_HO-offset 1 and λ_J 0.1; the demo's schedule, learning rate and the "
-        "offset, keypoint and silhouette weights were chosen on a balanced validation set rendered with its own "
-        "seed and ids (seed 4, ids from 400000) with the demo's two models, never on this test set."
+        f"stage, {', '.join(cfg.postopt_overrides) or 'nothing'} and the tune stage's choice ({chosen}) on top, "
+        "for every optimised recipe (the ablations switch terms off from the same weights; the release recipe "
+        f"keeps its own). The tune stage chose them on a validation set ({cfg.val_instances} instances × 4 "
+        f"views, seed {cfg.val_seed}, ids from {cfg.val_first_instance}; OUT/tune.json) before the test set "
+        "was rendered."
     )
 
 
 def finding_lines(comp: list[dict]) -> list[str]:
-    """One sentence per comparison: the two means, the change in per cent, and whether it holds."""
+    """One sentence per comparison: the two means, the paired difference, its interval and status."""
     out = []
     for c in comp:
-        b, o = c["baseline"], c["ours"]
-        if b is None or o is None:
+        if c["baseline"] is None:
             out.append(f"{c['name']}: not measured ({c['metric']}).")
             continue
+        b, o = c["baseline"], c["ours"]
         change = 100.0 * (o - b) / b if b else float("nan")
-        verdict = "holds" if c["holds"] else "does NOT hold"
-        pd = c.get("paired")
-        paired = (f"; per view {paired_cell(pd)} cm (mean ± standard error over {pd['n']} views, "
-                  f"ours lower in {100 * pd['ours_better']:.0f} %)") if pd else ""  # fmt: skip
-        out.append(f"{c['name']} {verdict}: {b:.2f} → {o:.2f} cm ({change:+.1f} %{paired}), {c['metric']}.")
+        out.append(
+            f"{c['name']} {c['status']}: {b:.2f} → {o:.2f} cm ({change:+.1f} %); ours − baseline "
+            f"{interval_cell(c)} cm (mean, 95 % interval resampling {c['n_instances']} test instances and "
+            f"{c['n_seeds']} seed{'s' if c['n_seeds'] > 1 else ''}; {c['n_views']} (seed, view) pairs, ours "
+            f"lower in {100 * c['ours_better']:.0f} %), {c['metric']}."
+        )
     return out
-
-
-def paired_cell(pd: dict | None) -> str:
-    if not pd:
-        return "–"
-    return f"{pd['mean']:+.2f} ± {pd['se']:.2f}" if pd["se"] is not None else f"{pd['mean']:+.2f}"

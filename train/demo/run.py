@@ -5,8 +5,9 @@ instances. The demo rebuilds that structure from synthetic instances only:
 
 * **captured** sets: the fixed 4-camera rig (:mod:`render.rig`), path-traced, so these images look unlike
   the raster augmentation, as real photos do. Train instances have ids ``0 … n_train-1`` and seed
-  ``train_seed``; test instances ids from ``test_first_instance`` on and seed ``test_seed`` (no id, no
-  per-instance seed and no camera draw in common);
+  ``train_seed``; the validation set ids from ``val_first_instance`` and seed ``val_seed``; test instances ids
+  from ``test_first_instance`` and seed ``test_seed`` (no id, no per-instance seed and no camera draw in
+  common);
 * **augmented** set: free-viewport raster renders (``--source dataset``) of the captured TRAIN folder only.
 
 Stages (:data:`STAGES`), each skipped when its marker ``OUT/stages/<name>.json`` exists and its outputs are
@@ -14,17 +15,20 @@ there (:func:`train.demo.config.stage_outputs`; a stage whose output was deleted
 inside (the renderer skips finished instances, the trainer resumes from ``last.pt``, the evaluator from
 ``samples.jsonl``), so a re-run after a kill continues where it stopped:
 
-1. ``render_train``, ``render_test``, ``render_augmented``;
+1. ``render_train``, ``render_augmented``, ``render_validation``;
 2. ``latent``: the latent spaces from the captured train instances (ids recorded in ``OUT/latent.json``);
-3. ``train``: two models, same steps, captured only vs captured + augmented (the release's per-sample
-   replacement, ``aug_ratio``), side by side on one thread each (:mod:`hoi.jobs.processes`: bit-reproducible),
-   and with predicted observations the object-coordinate network beside them (``OUT/coords``);
-4. ``correspondences``: with predicted observations, the network's correspondences beside each captured test
+3. ``train``: two models per training seed (``seeds``), same steps, captured only vs captured + augmented (the
+   release's per-sample replacement, ``aug_ratio``), on single-threaded processes (:mod:`hoi.jobs.processes`:
+   bit-reproducible), and with predicted observations the object-coordinate network beside them (``OUT/coords``);
+4. ``tune``: the post-optimisation weights chosen on the validation set (``OUT/tune.json``);
+5. ``render_test``: only now, so that nothing before it can look at the test set;
+6. ``correspondences``: with predicted observations, the network's correspondences beside each captured test
    view and their PnP pose error (``OUT/coords_errors.json``);
-5. ``evaluate``: both models on the captured test set, per recipe (:data:`RECIPES`), with the observations
+7. ``evaluate``: every (seed, model, recipe) on the captured test set (:data:`RECIPES`), with the observations
    ``observations`` names (predicted: the detector's keypoints, the network's correspondences, simulated
-   masks; or simulated from the rendered GT), the runs again on single-threaded workers;
-6. ``report``: ``OUT/report.html`` (the evaluator's report, summary on top) and ``OUT/results.json``.
+   masks; or simulated from the rendered GT) and the tuned weights, again on single-threaded workers;
+8. ``report``: ``OUT/report.html`` (the evaluator's report, findings on top, each with its 95 % interval over
+   test instances and seeds: :mod:`train.demo.findings`) and ``OUT/results.json``.
 
 ``OUT/demo_config.json`` records the settings; a re-run with other settings stops, naming the keys.
 """
@@ -49,7 +53,7 @@ from train.demo.config import (
     demo_paths,
     stage_outputs,
 )
-from train.demo.findings import paired_cell
+from train.demo.findings import interval_cell
 from train.demo.stages import (
     say,
     stage_correspondences,
@@ -58,9 +62,12 @@ from train.demo.stages import (
     stage_render_augmented,
     stage_render_test,
     stage_render_train,
+    stage_render_validation,
     stage_report,
     stage_train,
+    stage_tune,
 )
+from train.fit.run_dir import cpu_model
 
 __all__ = [
     "STAGE_FUNCTIONS",
@@ -84,10 +91,12 @@ def _cpu_s() -> float:
 
 STAGE_FUNCTIONS: dict[str, Callable[[DemoConfig], dict]] = {
     "render_train": stage_render_train,
-    "render_test": stage_render_test,
     "render_augmented": stage_render_augmented,
+    "render_validation": stage_render_validation,
     "latent": stage_latent,
     "train": stage_train,
+    "tune": stage_tune,
+    "render_test": stage_render_test,
     "correspondences": stage_correspondences,
     "evaluate": stage_evaluate,
 }
@@ -146,7 +155,10 @@ def run_demo(cfg: DemoConfig, *, stages: tuple[str, ...] = STAGES) -> dict:
     results = {
         "comparisons": records["report"]["comparisons"],
         "observations": records["report"].get("observations"),
+        "seeds": cfg.seeds,
+        "cpu": cpu_model(),
         "wall_s": sum(timings.values()),  # every stage's own time, over resumed runs too
+        "cpu_s": sum(markers[n].get("cpu_s") or 0.0 for n in timings),
         "peak_rss_mb": max([_peak_rss_mb()] + [markers[n]["peak_rss_mb"] for n in timings]),
         "stage_seconds": timings,
         "stage_cpu_s": {n: markers[n].get("cpu_s") for n in timings},
@@ -158,14 +170,20 @@ def run_demo(cfg: DemoConfig, *, stages: tuple[str, ...] = STAGES) -> dict:
 
 
 def _print_table(results: dict) -> None:
-    print(f"{'comparison':34s} {'baseline':>9s} {'ours':>9s}  holds  ours − baseline per view (± s.e.)")
+    print(
+        f"{'comparison':44s} {'baseline':>8s} {'ours':>8s}  {'status':15s}  ours − baseline [95 % interval]"
+    )
     for c in results["comparisons"]:
-        fmt = lambda x: "–" if x is None else f"{x:9.2f}"  # noqa: E731
+        fmt = lambda x: "–" if x is None else f"{x:8.2f}"  # noqa: E731
         print(
-            f"{c['name']:34s} {fmt(c['baseline']):>9s} {fmt(c['ours']):>9s}  {'yes' if c['holds'] else 'NO ':5s}"
-            f"  {paired_cell(c.get('paired'))}"
+            f"{c['name']:44s} {fmt(c['baseline']):>8s} {fmt(c['ours']):>8s}  {c['status']:15s}  "
+            f"{interval_cell(c)}"
         )
-    print(f"wall {results['wall_s']:.0f} s, peak RSS {results['peak_rss_mb']:.0f} MB")
+    held = sum(c["holds"] for c in results["comparisons"])
+    print(
+        f"{held} of {len(results['comparisons'])} hold; {results['seeds']} seed(s); wall {results['wall_s']:.0f} s, "
+        f"CPU {results['cpu_s']:.0f} s, peak RSS {results['peak_rss_mb']:.0f} MB"
+    )
 
 
 def main(argv=None) -> int:

@@ -20,7 +20,7 @@ from hoi.config import (
     load_config,
 )
 from hoi.datasets.suite import SuiteDataset
-from hoi.instance import default_gender
+from hoi.instance import default_gender, sample_seed
 from hoi.io.atomic import atomic_write_json
 from hoi.io.bounds import read_json
 from hoi.jobs.processes import run_jobs
@@ -30,8 +30,18 @@ from render.pipeline import render_dataset
 from train.coords.measure import MeasureTask, measure_pose_errors
 from train.coords.predict import CorrespondencesTask, correspondences_main
 from train.coords.run import train_coords_main
-from train.demo.config import MODEL_RECIPES, MODELS, RECIPES, DemoConfig, demo_paths, eval_folder
-from train.demo.findings import comparisons, finding_lines, paired_cell, setup_note, with_paired_differences
+from train.demo.config import (
+    MODELS,
+    RECIPES,
+    DemoConfig,
+    demo_paths,
+    eval_folder,
+    evaluation_runs,
+    parse_grid,
+    run_folder,
+    seed_name,
+)
+from train.demo.findings import comparisons, finding_lines, interval_cell, setup_note
 from train.eval.checkpoint import load_model
 from train.eval.evaluate import EvalConfig, evaluate, postopt_config
 from train.eval.report import detector_table, eval_tables, overlays_and_meshes, report_samples
@@ -51,8 +61,10 @@ __all__ = [
     "stage_render_augmented",
     "stage_render_test",
     "stage_render_train",
+    "stage_render_validation",
     "stage_report",
     "stage_train",
+    "stage_tune",
     "train_coords_one",
     "train_data_specs",
     "train_instance_ids",
@@ -68,7 +80,7 @@ def say(msg: str) -> None:
 
 
 def render_config(cfg: DemoConfig, which: str):
-    """The RenderConfig of ``which`` = captured_train | captured_test | augmented."""
+    """The RenderConfig of ``which`` = captured_train | validation | captured_test | augmented."""
 
     p = demo_paths(cfg)
     common = [
@@ -82,11 +94,13 @@ def render_config(cfg: DemoConfig, which: str):
         over = ["source=dataset", f"root={p['captured_train']}", "renderer=raster", f"views={cfg.aug_views}",
                 f"seed={cfg.aug_seed}", "cameras.mode=free", f"instances={cfg.train_instances}"]  # fmt: skip
     else:
-        test = which == "captured_test"
+        seed, instances, first = {
+            "captured_train": (cfg.train_seed, cfg.train_instances, 0),
+            "validation": (cfg.val_seed, cfg.val_instances, cfg.val_first_instance),
+            "captured_test": (cfg.test_seed, cfg.test_instances, cfg.test_first_instance),
+        }[which]
         over = ["source=synthetic", "renderer=pathtrace", f"pathtrace_spp={cfg.pathtrace_spp}", "views=4",
-                "cameras.mode=rig", f"seed={cfg.test_seed if test else cfg.train_seed}",
-                f"instances={cfg.test_instances if test else cfg.train_instances}",
-                f"first_instance={cfg.test_first_instance if test else 0}",
+                "cameras.mode=rig", f"seed={seed}", f"instances={instances}", f"first_instance={first}",
                 f"synthetic.objects={list(cfg.objects)}", f"synthetic.balanced={str(cfg.balanced).lower()}"]  # fmt: skip
     return load_config(RenderConfig, None, [*common, *over])
 
@@ -116,6 +130,10 @@ def stage_render_test(cfg: DemoConfig) -> dict:
 
 def stage_render_augmented(cfg: DemoConfig) -> dict:
     return _render(cfg, "augmented", "train")
+
+
+def stage_render_validation(cfg: DemoConfig) -> dict:
+    return _render(cfg, "validation", "test")
 
 
 # --- stage 2: latent spaces -----------------------------------------------------------------------------
@@ -158,17 +176,26 @@ def train_data_specs(cfg: DemoConfig, name: str) -> list[str]:
     return data
 
 
-def train_one(cfg: DemoConfig, name: str) -> dict:
-    """Train (or resume) model ``name``; run in a single-threaded worker by :func:`stage_train`."""
+def model_seed(cfg: DemoConfig, k: int) -> int:
+    """Training seed ``k``'s trainer and data-order seed."""
+    return sample_seed(cfg.model_seed, "demo-train", k) % 2**32  # the trainer takes 32-bit seeds
+
+
+def train_one(cfg: DemoConfig, name: str, seed: int = 0) -> dict:
+    """Train (or resume) model ``name`` with training seed ``seed`` (0-based); run in a single-threaded
+    worker by :func:`stage_train`."""
 
     p = demo_paths(cfg)
-    run = p["runs"] / name
+    run = run_folder(cfg, name, seed)
     data = train_data_specs(cfg, name)
     overrides = [
         f"latent={p['latent']}",
         f"body={cfg.body}",
         f"trainer.max_steps={cfg.train_steps}",
         "trainer.max_epochs=100000",  # the step count decides, equal for both models
+        f"trainer.drop_lr_at_step={round(cfg.lr_drop_at * cfg.train_steps)}",
+        f"trainer.seed={model_seed(cfg, seed)}",
+        f"data.seed={model_seed(cfg, seed)}",
         f"data.aug_ratio={cfg.aug_ratio}",
         "trainer.progress=false",  # two trainers side by side: the stage shows one bar for both
         *cfg.train_overrides,
@@ -181,6 +208,7 @@ def train_one(cfg: DemoConfig, name: str) -> dict:
     result = train_main(cfg.train_config, data=data, out=run, resume=resume, overrides=overrides)
     return {
         "run": str(run),
+        "seed": model_seed(cfg, seed),
         "steps": result.global_step,
         "epochs": result.epoch,
         "stopped_by": result.stopped_by,
@@ -245,13 +273,17 @@ def stage_train(cfg: DemoConfig) -> dict:
     run, and more steps per second than one process with two threads), and with predicted observations the
     coordinate network as a third job; one progress bar for the two models."""
 
-    logs = [RunDir(demo_paths(cfg)["runs"] / name).log for name in MODELS]
-    jobs = {name: (train_one, (cfg, name)) for name in MODELS}
-    if cfg.observations == "predicted":
+    runs = [(k, name) for k in range(cfg.seeds) for name in MODELS]
+    logs = [RunDir(run_folder(cfg, name, k)).log for k, name in runs]
+    jobs = {}
+    if cfg.observations == "predicted":  # the longest job first
         jobs["coords"] = (train_coords_one, (cfg,))
+    jobs |= {f"{seed_name(k)}/{name}": (train_one, (cfg, name, k)) for k, name in runs}
+    # One more process than cores: the third job of the one-seed demo shares them rather than waiting.
+    workers = min(len(jobs), (os.cpu_count() or 2) + 1)
     jobs = _run_with_bar(
-        jobs, cfg, len(MODELS) * cfg.train_steps, "step", "train both models",
-        lambda _finished: sum(_logged_step(log) for log in logs), workers=len(jobs),
+        jobs, cfg, len(runs) * cfg.train_steps, "step", f"train {len(runs)} models",
+        lambda _finished: sum(_logged_step(log) for log in logs), workers=workers,
     )  # fmt: skip
     for name, job in jobs.items():
         say(
@@ -260,7 +292,78 @@ def stage_train(cfg: DemoConfig) -> dict:
     return _job_records(jobs)
 
 
-# --- stage 4: the predicted correspondences -----------------------------------------------------------------
+# --- stage 4: tuning on the validation set -------------------------------------------------------------
+
+
+TUNE_CRITERION = "mean over both models (seed 0) of the validation views' mean human + object Chamfer, cm"
+
+
+def _tune_jobs(
+    cfg: DemoConfig, tag: str, points: list[tuple[str, ...]], models, recipe: str, base=()
+) -> dict:
+    """Evaluation jobs of each grid point (on top of ``base``) on the validation set, into
+    ``OUT/tune/<tag><i>/<model>/<recipe>``."""
+    p = demo_paths(cfg)
+    return {f"{tag}{i}/{m}": (evaluate_one, (cfg, m, recipe, 0, p["validation"], p["tune"] / f"{tag}{i}" / m /
+                                             recipe, (*base, *pt)))
+            for i, pt in enumerate(points) for m in models}  # fmt: skip
+
+
+def _scored(jobs: dict, tag: str, points, models, score) -> list[dict]:
+    """Each grid point's per-model means and its ``score`` (lower is better)."""
+    out = []
+    for i, pt in enumerate(points):
+        per = {m: {k: jobs[f"{tag}{i}/{m}"]["result"][k] for k in ("human_cm", "object_cm")} for m in models}
+        out.append({"overrides": list(pt), "models": per, "score": score(per)})
+    return out
+
+
+def stage_tune(cfg: DemoConfig) -> dict:
+    """Choose the paper recipe's weights on the validation set (``OUT/tune.json``): every point of
+    ``tune_grid`` with the paper recipe on both models of seed 0, scored by :data:`TUNE_CRITERION`; then, on
+    top of the winner, every point of ``tune_silhouette_grid`` with the silhouette recipe on ours, scored by
+    its object error. The test set is not rendered yet (:data:`STAGES`): nothing here can look at it."""
+    p = demo_paths(cfg)
+    val = p["validation"]
+    if cfg.observations == "predicted":  # the network's correspondences beside the validation views
+        correspondences_main(CorrespondencesTask(checkpoint=p["coords"], data=f"suite:{val}"))
+    points, sil_points = parse_grid(cfg.tune_grid), parse_grid(cfg.tune_silhouette_grid)
+    jobs = _tune_jobs(cfg, "p", points, MODELS, "paper")
+    jobs = _run_with_bar(jobs, cfg, len(jobs), "run", "tune: paper recipe", len)
+    scored = _scored(jobs, "p", points, MODELS,
+                     lambda per: sum(v["human_cm"] + v["object_cm"] for v in per.values()) / len(per))  # fmt: skip
+    chosen = min(scored, key=lambda s: s["score"])["overrides"]
+    say(
+        f"tune: {', '.join(chosen)} (score {min(s['score'] for s in scored):.2f} cm over {len(points)} points)"
+    )
+    sil_jobs = _tune_jobs(cfg, "s", sil_points, ("augmented",), "paper_silhouette", chosen)
+    sil_jobs = _run_with_bar(sil_jobs, cfg, len(sil_jobs), "run", "tune: silhouette", len)
+    sil_scored = _scored(sil_jobs, "s", sil_points, ("augmented",), lambda per: per["augmented"]["object_cm"])
+    sil_chosen = min(sil_scored, key=lambda s: s["score"])["overrides"]
+    ids = SuiteDataset(val).instance_ids()
+    record = {
+        "validation": {"root": str(val), "seed": cfg.val_seed, "first_instance": cfg.val_first_instance,
+                       "instance_ids": ids, "views": jobs[f"p0/{MODELS[0]}"]["result"]["samples"]},
+        "model_seed": model_seed(cfg, 0),
+        "base": list(cfg.postopt_overrides),
+        "criterion": TUNE_CRITERION,
+        "grid": list(cfg.tune_grid),
+        "points": scored,
+        "chosen": chosen,
+        "silhouette": {"grid": list(cfg.tune_silhouette_grid), "criterion": "ours' validation object Chamfer, cm",
+                       "points": sil_scored, "chosen": sil_chosen},
+    }  # fmt: skip
+    atomic_write_json(p["tune_record"], record)
+    return {"chosen": chosen, "silhouette_chosen": sil_chosen, "validation_instances": len(ids)}
+
+
+def tuned_overrides(cfg: DemoConfig) -> tuple[str, ...]:
+    """The tune stage's choice (``OUT/tune.json``): the paper recipe's weights, then the silhouette's."""
+    record = read_json(demo_paths(cfg)["tune_record"])
+    return (*record["chosen"], *record["silhouette"]["chosen"])
+
+
+# --- stage 5: the predicted correspondences -------------------------------------------------------------
 
 
 def stage_correspondences(cfg: DemoConfig) -> dict:
@@ -289,7 +392,7 @@ def pose_error_line(summary: dict) -> str:
             f"coordinates {summary['coord_error_mm']:.1f} mm")  # fmt: skip
 
 
-# --- stage 5: evaluation --------------------------------------------------------------------------------
+# --- stage 6: evaluation --------------------------------------------------------------------------------
 
 
 def _metric(summary: dict, part: str) -> float | None:
@@ -299,41 +402,55 @@ def _metric(summary: dict, part: str) -> float | None:
     return stage["hoi"][part]["mean"]
 
 
-def recipe_postopt_config(cfg: DemoConfig, recipe_name: str):
+def recipe_postopt_config(cfg: DemoConfig, recipe_name: str, tuned: tuple[str, ...] = ()):
     """The :class:`train.eval.postopt.PostOptConfig` of one of :data:`RECIPES` (None for ``none``): the recipe's
-    YAML, then the demo's steps and (for the paper recipe and its ablations) ``postopt_overrides``, then the
-    recipe's own switches, so that an ablation's ``w_offset=0`` survives the demo's weights. The release
-    recipe keeps its own weights: the demo's were chosen for the paper recipe's terms."""
+    YAML, then the demo's steps and (for the paper recipe and its ablations) ``postopt_overrides`` and the
+    tune stage's ``tuned`` weights, then the recipe's own switches, so that an ablation's ``w_offset=0``
+    survives the demo's weights. The release recipe keeps its own weights: the demo's were chosen for the
+    paper recipe's terms."""
 
     recipe, silhouette, extra = RECIPES[recipe_name]
     if recipe == "none":
         return None
-    tuned = cfg.postopt_overrides if recipe == "paper" else ()
-    return postopt_config(recipe, silhouette, [f"steps={cfg.postopt_steps}", *tuned, *extra])
+    chosen = (*cfg.postopt_overrides, *tuned) if recipe == "paper" else ()
+    return postopt_config(recipe, silhouette, [f"steps={cfg.postopt_steps}", *chosen, *extra])
 
 
-def evaluate_one(cfg: DemoConfig, name: str, recipe_name: str) -> dict:
-    """Model ``name`` on the captured test set with one recipe, into ``OUT/eval/<name>/<recipe>`` (resumable
-    from its ``samples.jsonl``); run in a single-threaded worker by :func:`stage_evaluate`."""
+def evaluate_one(
+    cfg: DemoConfig,
+    name: str,
+    recipe_name: str,
+    seed: int = 0,
+    data: Path | None = None,
+    out: Path | None = None,
+    tuned: tuple[str, ...] | None = None,
+) -> dict:
+    """Model ``name`` of training seed ``seed`` with one recipe on ``data`` (the captured test set), into
+    ``out`` (``OUT/eval/seed<k>/<name>/<recipe>``; resumable from its ``samples.jsonl``), with the ``tuned``
+    weights (the tune stage's choice); run in a single-threaded worker by :func:`stage_evaluate` and
+    :func:`stage_tune`."""
 
     p = demo_paths(cfg)
-    model, run_cfg = load_model(p["runs"] / name / "checkpoints" / "last.pt")
-    test_objects = {e.get("object") for e in SuiteDataset(p["captured_test"]).entries.values()}
+    data = p["captured_test"] if data is None else Path(data)
+    out = eval_folder(cfg, name, recipe_name, seed) if out is None else out
+    tuned = tuned_overrides(cfg) if tuned is None else tuned
+    model, run_cfg = load_model(run_folder(cfg, name, seed) / "checkpoints" / "last.pt")
+    test_objects = {e.get("object") for e in SuiteDataset(data).entries.values()}
     if test_objects - set(model.object_names):
         raise ValueError(
-            f"{p['captured_test']}: test objects {sorted(test_objects - set(model.object_names))} have no "
-            f"training instance (the latent space has {list(model.object_names)}); raise train_instances"
+            f"{data}: objects {sorted(test_objects - set(model.object_names))} have no training instance "
+            f"(the latent space has {list(model.object_names)}); raise train_instances"
         )
     crop = run_cfg.data.crop
     recipe, silhouette, _ = RECIPES[recipe_name]
     predicted = cfg.observations == "predicted"
     ecfg = EvalConfig(
         recipe=recipe, silhouette=silhouette, observations=cfg.observations,
-        keypoints="detect" if predicted else "files", postopt=recipe_postopt_config(cfg, recipe_name),
+        keypoints="detect" if predicted else "files", postopt=recipe_postopt_config(cfg, recipe_name, tuned),
         batch_size=cfg.eval_batch, limit=cfg.eval_limit, crop_size=crop.size, crop_padding=crop.padding,
         release_normalisation=crop.release_normalisation, chamfer_samples=cfg.chamfer_samples,
     )  # fmt: skip
-    summary = evaluate(model, p["captured_test"], ecfg, out=eval_folder(cfg, name, recipe_name))
+    summary = evaluate(model, data, ecfg, out=out)
     return {
         "samples": summary["samples"],
         "human_cm": _metric(summary, "human"),
@@ -354,31 +471,35 @@ RECIPE_COST = {
 }
 
 
+def _run_key(seed: int, model: str, recipe: str) -> str:
+    return f"{seed_name(seed)}/{model}/{recipe}"
+
+
 def stage_evaluate(cfg: DemoConfig) -> dict:
-    """Each model on the captured test set, with the observations ``cfg.observations`` names, one folder per
-    (model, recipe): the runs on single-threaded processes (:mod:`hoi.jobs.processes`), two at a time, longest
-    first."""
-    runs = sorted(
-        ((n, r) for n in MODELS for r in MODEL_RECIPES[n]), key=lambda nr: -RECIPE_COST.get(nr[1], 1.0)
-    )
+    """Every (seed, model, recipe) on the captured test set, with the observations ``cfg.observations``
+    names and the tune stage's weights, one folder each: the runs on single-threaded processes
+    (:mod:`hoi.jobs.processes`), two at a time, longest first."""
+    runs = evaluation_runs(cfg)
+    order = sorted(runs, key=lambda r: -RECIPE_COST.get(r[2], 1.0))
     jobs = _run_with_bar(
-        {f"{n}/{r}": (evaluate_one, (cfg, n, r)) for n, r in runs}, cfg, len(runs), "run", "evaluate", len
-    )
+        {_run_key(*r): (evaluate_one, (cfg, r[1], r[2], r[0])) for r in order}, cfg, len(runs), "run",
+        "evaluate", len,
+    )  # fmt: skip
     for key, job in jobs.items():
         say(f"evaluate {key}: {job['result']['samples']} views in {job['seconds']:.0f} s")
-    records = _job_records(jobs)  # model-major again, as the report's table lists them
-    return {f"{n}/{r}": {**records[f"{n}/{r}"], "seconds": records[f"{n}/{r}"]["worker"]["seconds"]}
-            for n in MODELS for r in MODEL_RECIPES[n]}  # fmt: skip
+    records = _job_records(jobs)
+    return {_run_key(*r): {**records[_run_key(*r)], "seconds": records[_run_key(*r)]["worker"]["seconds"]}
+            for r in runs}  # fmt: skip
 
 
-# --- stage 6: report ------------------------------------------------------------------------------------
+# --- stage 7: report ------------------------------------------------------------------------------------
 
 
 def observation_errors(records: dict) -> dict:
     """What the predicted observations' errors were: the detector's (one evaluation's, ours with the paper
     recipe: every run detects the same images) and the coordinate network's PnP pose error; {} when simulated."""
     out = {}
-    detector = records.get("evaluate", {}).get("augmented/paper", {}).get("keypoint_detector")
+    detector = records.get("evaluate", {}).get(_run_key(0, "augmented", "paper"), {}).get("keypoint_detector")
     if detector:
         out["keypoint_detector"] = detector
     corr = records.get("correspondences", {})
@@ -405,48 +526,74 @@ def observation_tables(records: dict) -> list[ReportTable]:
     return tables
 
 
+def tune_table(tune: dict) -> ReportTable:
+    """The tune stage's grid on the validation set, the chosen point marked."""
+    rows = []
+    for group, points, chosen in (("paper", tune["points"], tune["chosen"]),
+                                  ("silhouette", tune["silhouette"]["points"], tune["silhouette"]["chosen"])):  # fmt: skip
+        for pt in points:
+            per = " · ".join(f"{m} {v['human_cm']:.2f}/{v['object_cm']:.2f}" for m, v in pt["models"].items())
+            rows.append((group, ", ".join(pt["overrides"]), per, pt["score"], pt["overrides"] == chosen))
+    return ReportTable(
+        title=f"Tune stage: {tune['validation']['views']} validation views (seed {tune['validation']['seed']})",
+        columns=("grid", "point", "SMPL/object cm per model", "score", "chosen"),
+        rows=rows,
+        caption=f"Paper points: {tune['criterion']}. Silhouette points: {tune['silhouette']['criterion']}.",
+    )
+
+
+def findings_table(comp: list[dict]) -> ReportTable:
+    return ReportTable(
+        title="Findings (mean HOI-aligned Chamfer on the captured test set, cm; lower is better)",
+        columns=("comparison", "baseline", "ours", "ours − baseline [95 % interval]", "status",
+                 "instances × seeds"),
+        rows=[(c["name"], c["baseline"], c["ours"], interval_cell(c), c["status"],
+               f"{c['n_instances']} × {c['n_seeds']}") for c in comp],
+        caption="The interval resamples test instances (all views of one together) and training seeds; a "
+                "finding holds when it lies below 0, is reversed when it lies above, else is not established.",
+    )  # fmt: skip
+
+
 def stage_report(cfg: DemoConfig, records: dict) -> dict:
 
     p = demo_paths(cfg)
     evaluations = records.get("evaluate", {})
-    comp = with_paired_differences(comparisons(evaluations), p["eval"])
-    table = ReportTable(
-        title="Findings (mean HOI-aligned Chamfer on the captured test set, cm; lower is better)",
-        columns=("comparison", "baseline", "ours", "holds", "ours − baseline per view (± s.e.)"),
-        rows=[(c["name"], c["baseline"], c["ours"], c["holds"], paired_cell(c.get("paired"))) for c in comp],
-    )
+    comp = comparisons(cfg)
+    tune = read_json(p["tune_record"]) if p["tune_record"].is_file() else None
     recipes = ReportTable(
-        title="Every (model, recipe)",
-        columns=("model", "recipe", "views", "SMPL", "Object", "s"),
-        rows=[
-            (*k.split("/"), v["samples"], v["human_cm"], v["object_cm"], v["seconds"])
-            for k, v in evaluations.items()
-        ],
-    )
+        title="Every (seed, model, recipe)",
+        columns=("seed", "model", "recipe", "views", "SMPL", "Object", "s"),
+        rows=[(*k.split("/"), v["samples"], v["human_cm"], v["object_cm"], v["seconds"])
+              for k, v in evaluations.items()],
+    )  # fmt: skip
     held = sum(c["holds"] for c in comp)
     notes = [
         f"{held} of {len(comp)} comparisons hold. Captured train: {records['render_train']['instances']} "
         f"instances × 4 rig views (path-traced); test: {records['render_test']['instances']} unseen instances "
         f"(seed {cfg.test_seed}, ids from {cfg.test_first_instance}); augmented: "
         f"{records['render_augmented']['views']} raster views of the train instances. Both models trained "
-        f"{cfg.train_steps} steps.",
+        f"{cfg.train_steps} steps (learning rate × 0.1 from step {round(cfg.lr_drop_at * cfg.train_steps)}), "
+        f"{cfg.seeds} seed{'s' if cfg.seeds > 1 else ''} each.",
         *finding_lines(comp),
-        setup_note(cfg),
+        setup_note(cfg, tune),
     ]
-    logs = {name: p["runs"] / name / "log.jsonl" for name in MODELS}
+    logs = {
+        f"{m} {seed_name(k)}": run_folder(cfg, m, k) / "log.jsonl" for k in range(cfg.seeds) for m in MODELS
+    }
     curves = {name: curves_from_jsonl(log) for name, log in logs.items() if log.is_file()} or None
-    # The histograms, per-object table and overlays: our model with the paper recipe, as the evaluator's
-    # own report shows them (best / median / worst by the HOI-aligned object error).
-    ours = eval_folder(cfg, "augmented", "paper")
+    # The histograms, per-object table and overlays: our model (seed 0) with the paper recipe, as the
+    # evaluator's own report shows them (best / median / worst by the HOI-aligned object error).
+    ours = eval_folder(cfg, "augmented", "paper", 0)
     rows = list(read_rows(ours / SAMPLES_FILE).values()) if (ours / SAMPLES_FILE).is_file() else []
     samples = report_samples(rows)
     picks = pick_best_median_worst(samples) if samples else []
     overlays, meshes = overlays_and_meshes(ours, picks)
     tables = [
-        table,
+        findings_table(comp),
         recipes,
+        *([tune_table(tune)] if tune else []),
         *observation_tables(records),
-        *([eval_tables(rows, model="augmented / paper")] if rows else []),
+        *([eval_tables(rows, model="augmented / paper, seed 0")] if rows else []),
     ]
     html, md = write_report(p["out"], title="StackFLOW demo", tables=tables, samples=samples, curves=curves,
                             overlays=overlays, meshes=meshes or None, notes=notes)  # fmt: skip

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
+import os
 import platform
 import shlex
 import subprocess
@@ -76,6 +77,24 @@ def _git_dirty(folder: Path) -> bool | None:
     return bool(out.stdout.strip())
 
 
+def cpu_model() -> str:
+    """The CPU as Linux names it, its logical cores and its widest vector extension (``AMD EPYC, 2 cores,
+    AVX2``): the machines this suite runs on differ in rounding by that last part."""
+    info: dict[str, str] = {}
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:  # the first processor's block is enough
+                key, _, value = line.partition(":")
+                info.setdefault(key.strip(), value.strip())
+                if not line.strip():
+                    break
+    except OSError:
+        pass
+    name, flags = info.get("model name") or platform.machine(), set(info.get("flags", "").split())
+    isa = next((label for flag, label in (("avx512f", "AVX-512"), ("avx2", "AVX2")) if flag in flags), None)
+    return ", ".join(x for x in (name, f"{os.cpu_count()} cores", isa) if x)
+
+
 def environment() -> dict[str, Any]:
     """Python, platform, installed versions of :data:`PACKAGES`, git commit and the visible devices."""
     versions = {}
@@ -87,6 +106,7 @@ def environment() -> dict[str, Any]:
     env: dict[str, Any] = {
         "python": sys.version.split()[0],
         "platform": platform.platform(),
+        "cpu": cpu_model(),
         "packages": versions,
         "git_commit": git_commit(),
         "git_dirty": _git_dirty(Path(__file__).resolve().parent),

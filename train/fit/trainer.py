@@ -91,6 +91,8 @@ class TrainerConfig:
     drop_last: bool = True
     max_epochs: int = 200
     drop_lr_at: int | None = 180  # lr × lr_drop_factor from this (0-based) epoch on, once; null = never
+    # the same drop from this (0-based) global step on, mid-epoch too; for runs sized in steps (max_steps)
+    drop_lr_at_step: int | None = None
     lr_drop_factor: float = 0.1
     seed: int = (
         7  # the base seed: model init, data order, per-rank RNGs and the loss generator derive from it
@@ -122,15 +124,19 @@ class TrainerConfig:
                 raise ValueError(f"{key} must be ≥ 0, got {getattr(self, key)}")
         if self.max_steps is not None and self.max_steps <= 0:
             raise ValueError(f"max_steps must be > 0 or null, got {self.max_steps}")
-        if self.drop_lr_at is not None and self.drop_lr_at < 0:
-            raise ValueError(f"drop_lr_at must be ≥ 0 or null, got {self.drop_lr_at}")
+        for key in ("drop_lr_at", "drop_lr_at_step"):
+            if getattr(self, key) is not None and getattr(self, key) < 0:
+                raise ValueError(f"{key} must be ≥ 0 or null, got {getattr(self, key)}")
         if not 0.0 < self.lr_drop_factor <= 1.0:
             raise ValueError(f"lr_drop_factor must be in (0, 1], got {self.lr_drop_factor}")
 
-    def lr_at(self, epoch: int, base_lr: float | None = None) -> float:
-        """The learning rate of a (0-based) epoch: base, then × lr_drop_factor from ``drop_lr_at`` on."""
+    def lr_at(self, epoch: int, base_lr: float | None = None, step: int = 0) -> float:
+        """The learning rate of a (0-based) epoch and global step: base, then × lr_drop_factor once either
+        ``drop_lr_at`` (epochs) or ``drop_lr_at_step`` (steps) is reached."""
         base = self.lr if base_lr is None else base_lr
-        dropped = self.drop_lr_at is not None and epoch >= self.drop_lr_at
+        dropped = (self.drop_lr_at is not None and epoch >= self.drop_lr_at) or (
+            self.drop_lr_at_step is not None and step >= self.drop_lr_at_step
+        )
         return base * (self.lr_drop_factor if dropped else 1.0)
 
     def total_steps(self, batches_per_epoch: int) -> int:
@@ -555,8 +561,7 @@ class Trainer:
         while self.epoch < cfg.max_epochs:
             if cfg.max_steps is not None and self.global_step >= cfg.max_steps:
                 return "max_steps"
-            for group in self.optimizer.param_groups:
-                group["lr"] = cfg.lr_at(self.epoch, self.base_lr)
+            self._set_lr()
             self.model.train()
             finished = self._train_epoch()
             if not finished:  # max_steps reached mid-epoch
@@ -593,9 +598,15 @@ class Trainer:
                 bar.close()
         return True
 
+    def _set_lr(self) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.config.lr_at(self.epoch, self.base_lr, self.global_step)
+
     def _train_step(self, batch: Any, bar: tqdm | None) -> None:
         """One step and its bookkeeping (counters, images/s and ETA, the log line):
         what a loop iteration costs once the batch is loaded (``bench.train`` times this)."""
+        if self.config.drop_lr_at_step is not None:
+            self._set_lr()
         losses = self._step(batch)
         self.global_step += 1
         self.batch_in_epoch += 1
