@@ -110,7 +110,9 @@ def test_demo_sets_are_disjoint_and_the_latent_space_saw_train_only(demo_data):
         np.testing.assert_allclose(a.pose, b.pose)
         np.testing.assert_allclose(a.t_rel, b.t_rel)
     view_seeds = lambda views: {a.seed for a in views.values()}  # noqa: E731
-    assert not view_seeds(test_views) & (view_seeds(train_views) | view_seeds(aug_views) | view_seeds(val_views))
+    assert not view_seeds(test_views) & (
+        view_seeds(train_views) | view_seeds(aug_views) | view_seeds(val_views)
+    )
     assert not view_seeds(val_views) & (view_seeds(train_views) | view_seeds(aug_views))
     # The trainer's sources and split files: no test folder, every train instance in 'train'.
     for name in ("captured", "augmented"):
@@ -228,20 +230,34 @@ def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path, capsys):
     }
     assert {c["name"] for c in results["comparisons"]} == names
     for c in results["comparisons"]:
-        assert set(c) >= {"name", "metric", "baseline", "ours", "holds", "status", "ci95", "n_instances", "n_seeds"}
+        assert set(c) >= {
+            "name",
+            "metric",
+            "baseline",
+            "ours",
+            "holds",
+            "status",
+            "ci95",
+            "n_instances",
+            "n_seeds",
+        }
         assert c["holds"] == (c["status"] == "holds")
         if c["n_views"] == 0:  # a visibility bin the two quick test views miss
             assert c["status"] == "not measured" and "visibility" in c["name"], c
             continue
         assert np.isfinite(c["baseline"]) and np.isfinite(c["ours"]), c
-        assert c["n_seeds"] == 2 and c["n_instances"] >= 1 and c["ci95"][0] <= c["mean_difference"] <= c["ci95"][1]
+        assert (
+            c["n_seeds"] == 2
+            and c["n_instances"] >= 1
+            and c["ci95"][0] <= c["mean_difference"] <= c["ci95"][1]
+        )
         assert c["status"] in ("holds", "not established", "reversed")
     assert results["seeds"] == 2 and results["cpu_s"] > 0 and "cores" in results["cpu"]
     # Two seeds: two trainer runs per model from different seeds, each evaluated with every recipe.
-    from train.demo.config import MODEL_RECIPES, eval_folder, run_folder
-
     import torch
     import yaml
+
+    from train.demo.config import MODEL_RECIPES, eval_folder, run_folder
 
     cfg = load_demo_config(quick=True, overrides=overrides)
     trainer = [yaml.safe_load((run_folder(cfg, "augmented", k) / "config.yaml").read_text())["trainer"]
@@ -336,7 +352,10 @@ def test_comparison_pools_seeds_and_bins_by_visibility(tmp_path):
                 if vis < 0.5:
                     low_vis.append(b - a)
         base.append({"sample_id": "999/k00", "visible_ratio": 1.0, "post": {"hoi": {"object": 1.0}}})
-        for (model, recipe), rows in ((("augmented", "paper"), base), (("augmented", "paper_silhouette"), ours)):
+        for (model, recipe), rows in (
+            (("augmented", "paper"), base),
+            (("augmented", "paper_silhouette"), ours),
+        ):
             folder = eval_folder(cfg, model, recipe, k)
             folder.mkdir(parents=True)
             (folder / "samples.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
@@ -347,12 +366,16 @@ def test_comparison_pools_seeds_and_bins_by_visibility(tmp_path):
     lo, hi = got["ci95"]
     assert lo < np.mean(want) < hi and got["holds"] == (got["status"] == "holds")
     low = comparison_record(
-        "silhouette_vs_paper_object_low_visibility", COMPARISONS["silhouette_vs_paper_object_low_visibility"], cfg
+        "silhouette_vs_paper_object_low_visibility",
+        COMPARISONS["silhouette_vs_paper_object_low_visibility"],
+        cfg,
     )
     assert low["n_views"] == 8 and low["n_instances"] == 2
     assert low["mean_difference"] == pytest.approx(np.mean(low_vis))
     mid = comparison_record(
-        "silhouette_vs_paper_object_mid_visibility", COMPARISONS["silhouette_vs_paper_object_mid_visibility"], cfg
+        "silhouette_vs_paper_object_mid_visibility",
+        COMPARISONS["silhouette_vs_paper_object_mid_visibility"],
+        cfg,
     )
     assert mid["status"] == "not measured" and mid["baseline"] is None and not mid["holds"]
 
