@@ -225,6 +225,7 @@ def test_quick_demo_runs_every_stage_and_writes_every_file(tmp_path, capsys):
         "silhouette_vs_paper_object_low_visibility",
         "silhouette_vs_paper_object_mid_visibility",
         "silhouette_vs_paper_object_high_visibility",
+        "silhouette_vs_offset_only_object",
         "augmented_vs_real_only_smpl_mode",
         "augmented_vs_real_only_object_mode",
     }
@@ -363,6 +364,7 @@ def test_comparison_pools_seeds_and_bins_by_visibility(tmp_path):
     assert got["n_views"] == 24 and got["n_seeds"] == 2 and got["n_instances"] == 6
     assert got["mean_difference"] == pytest.approx(np.mean(want))
     assert got["ours"] - got["baseline"] == pytest.approx(np.mean(want))
+    assert got["per_seed"] == pytest.approx([np.mean(want[:12]), np.mean(want[12:])])
     lo, hi = got["ci95"]
     assert lo < np.mean(want) < hi and got["holds"] == (got["status"] == "holds")
     low = comparison_record(

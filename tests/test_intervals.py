@@ -84,7 +84,15 @@ def test_the_same_seed_gives_the_same_interval():
 
 @pytest.mark.parametrize(
     ("low", "high", "status"),
-    [(-2.0, -0.1, "holds"), (-1.0, 1.0, "not established"), (0.0, 1.0, "not established"), (0.2, 3.0, "reversed")],
+    [
+        (-2.0, -0.1, "holds"),
+        (-1.0, 1.0, "not established"),
+        (0.0, 1.0, "not established"),
+        (0.2, 3.0, "reversed"),
+    ],
 )
 def test_verdict(low, high, status):
-    assert verdict(Interval(mean=(low + high) / 2, low=low, high=high, n_values=4, n_clusters=2, n_seeds=1)) == status
+    assert (
+        verdict(Interval(mean=(low + high) / 2, low=low, high=high, n_values=4, n_clusters=2, n_seeds=1))
+        == status
+    )

@@ -58,6 +58,8 @@ RECIPES: dict[str, tuple[str, bool, tuple[str, ...]]] = {
     "2d3d_only": ("paper", False, ("w_offset=0",)),
     "paper": ("paper", False, ()),
     "paper_silhouette": ("paper", True, ()),
+    # the regime a mask term is for: no 2D–3D correspondences, only keypoints, the offset prior and the mask
+    "offset_only_silhouette": ("paper", True, ("w_coor=0",)),
     "release": ("release", False, ()),
 }
 

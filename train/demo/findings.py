@@ -8,6 +8,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from hoi.instance import sample_seed
 from train.demo.config import DemoConfig, eval_folder
 from train.eval.intervals import cluster_bootstrap, verdict
@@ -57,6 +59,9 @@ COMPARISONS: dict[str, Comparison] = {
         "object", ("augmented", "paper"), ("augmented", "paper_silhouette")
     ),
     **_silhouette_bins(),
+    "silhouette_vs_offset_only_object": Comparison(
+        "object", ("augmented", "offset_only"), ("augmented", "offset_only_silhouette")
+    ),
     # Table 5 at the network mode, before the post-optimisation pulls both models towards what the
     # observations say.
     "augmented_vs_real_only_smpl_mode": Comparison("human", ("captured", "none"), ("augmented", "none")),
@@ -124,6 +129,10 @@ def comparison_record(name: str, comp: Comparison, cfg: DemoConfig) -> dict:
         "n_instances": iv.n_clusters,
         "n_seeds": iv.n_seeds,
         "ours_better": sum(d < 0 for d in values) / len(values),
+        # each seed's own mean difference: how far the seeds agree
+        "per_seed": [
+            float(np.mean([d for d, k in zip(values, seeds) if k == s])) for s in sorted(set(seeds))
+        ],
     }
 
 

@@ -463,6 +463,7 @@ def evaluate_one(
 # costs about 4× the paper recipe; the network mode almost nothing).
 RECIPE_COST = {
     "paper_silhouette": 4.0,
+    "offset_only_silhouette": 4.0,
     "release": 1.5,
     "paper": 1.0,
     "offset_only": 1.0,
