@@ -1,4 +1,5 @@
-"""Evaluation metrics (docs/method.md §8): Chamfer distance with and without HOI alignment.
+"""Evaluation metrics (docs/method.md §8): Chamfer distance with and without HOI alignment, per frame and
+over the forward windows of a sequence.
 
 Per mesh: 10,000 area-uniform surface samples (trimesh), the **sum** of the two directional mean
 nearest-neighbour distances (not squared), in metres; reported here in **cm**. "HOI aligned" fits one
@@ -9,7 +10,7 @@ Sampling is seeded per call, unlike the official code (docs/method.md §13).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -18,8 +19,9 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from hoi.procrustes import similarity_procrustes
+from hoi.sequence import forward_window_alignment
 
-__all__ = ["HOIChamfer", "chamfer_distance", "hoi_chamfer", "sample_surface"]
+__all__ = ["HOIChamfer", "chamfer_distance", "hoi_chamfer", "sample_surface", "sequence_hoi_chamfer"]
 
 Alignment = Literal["hoi", "none", "human"]
 
@@ -47,7 +49,7 @@ class HOIChamfer:
 
     human_cm: float
     object_cm: float
-    alignment: Alignment
+    alignment: str  # an Alignment, or "window W" for the sequence metric's forward windows
 
 
 def hoi_chamfer(
@@ -90,3 +92,29 @@ def hoi_chamfer(
         sample_surface(gt_object, gt_of, samples, seed + 3),
     )
     return HOIChamfer(human_cm=100.0 * ch, object_cm=100.0 * co, alignment=alignment)
+
+
+def sequence_hoi_chamfer(
+    rec_human: np.ndarray,
+    rec_object: np.ndarray,
+    gt_human: np.ndarray,
+    gt_object: np.ndarray,
+    human_faces: np.ndarray,
+    object_faces: np.ndarray,
+    *,
+    window: int,
+    samples: int = 10_000,
+    seed: int = 7,
+) -> list[HOIChamfer]:
+    """Per-frame human and object Chamfer (cm) of a sequence (T, V, 3) after the forward-window alignment of
+    :func:`hoi.sequence.forward_window_alignment` (``window`` 1: the frame metric; 10: the sequence metric)."""
+    aligned_h, aligned_o = forward_window_alignment(rec_human, rec_object, gt_human, gt_object, window)
+    return [
+        replace(
+            hoi_chamfer(
+                h, o, gh, go, human_faces, object_faces, alignment="none", samples=samples, seed=seed
+            ),
+            alignment=f"window {window}",
+        )
+        for h, o, gh, go in zip(aligned_h, aligned_o, gt_human, gt_object, strict=True)
+    ]

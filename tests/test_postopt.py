@@ -85,13 +85,13 @@ def test_offset_forms_agree_with_brute_force(setup):
     """The factored term is the RMS of the m·n offset differences, the dense one their mean |·| ([exp]),
     also when decoded as the official code does, through the dense 3·m·n × k PCA matrix (``reference``)."""
     from hoi.offsets import materialise_offsets
-    from train.eval.postopt import _Problem
+    from train.eval.postopt import Problem
 
     model, init = setup["model"], setup["start"]["init"]
     m = model.latent.m
     for form, reference in (("factored", False), ("dense_l1", False), ("dense_l1", True)):
         cfg = PostOptConfig(offset_form=form, reference=reference)
-        problem = _Problem(model, setup["batch"], init, setup["obs"], cfg)
+        problem = Problem(model, setup["batch"], init, setup["obs"], cfg)
         assert hasattr(problem, "dense_comps") == reference
         g = problem.geometry()
         value = problem.terms(g)["offset"]
@@ -106,7 +106,7 @@ def test_offset_forms_agree_with_brute_force(setup):
 
 
 def test_silhouette_lowers_mask_error_and_reaches_body_and_object(setup):
-    from train.eval.postopt import _Problem, _Silhouette
+    from train.eval.postopt import Problem, _Silhouette
 
     model, batch, obs = setup["model"], setup["batch"].copy(), setup["obs"]
     sub = [0]
@@ -118,7 +118,7 @@ def test_silhouette_lowers_mask_error_and_reaches_body_and_object(setup):
                         silhouette=True, w_silhouette=1.0, silhouette_steps=12, silhouette_resolution=48,
                         silhouette_spp=4, **NO_POSTERIOR)  # fmt: skip
     # One forward + backward by hand: the mask error's gradient reaches the object pose and the body.
-    problem = _Problem(model, batch, init, obs, cfg)
+    problem = Problem(model, batch, init, obs, cfg)
     sil = _Silhouette(model, obs, problem.labels, meshes, cfg)
     loss, img = sil(problem.geometry(), 0)
     loss.sum().backward()
@@ -303,14 +303,14 @@ def test_fast_forms_match_the_plain_ones(setup):
     """The post-optimisation's shortcuts against the plain computations they replace: the flows with their
     context part split off (train.model.frozen_flow.FrozenFlow) against ``from_noise`` with the full context,
     and the steps that skin only the anchors + BODY_25 vertices against the full mesh (same terms)."""
-    from train.eval.postopt import _Problem
+    from train.eval.postopt import Problem
 
     model = setup["model"]
     was_training = model.training
     model.eval()
     try:
         with torch.no_grad():
-            pr = _Problem(
+            pr = Problem(
                 model, setup["batch"], setup["start"]["init"], setup["obs"], postopt_config("paper")
             )
             assert pr.pose_flow.fast and pr.offset_flow.fast
@@ -351,14 +351,14 @@ def test_fast_flows_gradients_and_sparse_keypoints(setup):
     regressor's on the full mesh within 1 mm (hoi.body.body25.sparse_keypoint_weights)."""
     from hoi.body import body25
     from hoi.body.base import BodyOutput
-    from train.eval.postopt import _Problem
+    from train.eval.postopt import Problem
 
     model = setup["model"]
     was_training = model.training
     model.eval()
     try:
         cfg = replace(postopt_config("paper"), flow_grad_dtype="float32")  # bfloat16: the test below
-        pr = _Problem(model, setup["batch"], setup["start"]["init"], setup["obs"], cfg)
+        pr = Problem(model, setup["batch"], setup["start"]["init"], setup["obs"], cfg)
         g = torch.Generator().manual_seed(5)
         z_t = pr.vars["z_theta"].detach() + 0.5 * torch.randn(pr.vars["z_theta"].shape, generator=g)
         z_g = pr.vars["z_gamma"].detach() + 0.5 * torch.randn(pr.vars["z_gamma"].shape, generator=g)
@@ -396,7 +396,7 @@ def test_reference_computation_matches_the_fast_one(setup):
     baseline of ``bench.evaluate``: whole mesh every step, dense BODY_25 regressor, the flows' own
     from_noise) computes the same terms and gradients as the default fast path, up to float rounding and the
     sparse regressor's ≤ 1 mm, from the same perturbed start."""
-    from train.eval.postopt import _Problem, _weights
+    from train.eval.postopt import Problem, stage_weights
 
     model = setup["model"]
     was_training = model.training
@@ -406,10 +406,10 @@ def test_reference_computation_matches_the_fast_one(setup):
     try:
         for reference in (False, True):
             cfg = replace(postopt_config("paper"), reference=reference, flow_grad_dtype="float32")
-            pr = _Problem(model, setup["batch"], setup["start"]["init"], setup["obs"], cfg)
+            pr = Problem(model, setup["batch"], setup["start"]["init"], setup["obs"], cfg)
             g = pr.geometry(full=False)
             terms = pr.terms(g)
-            w = _weights(cfg, 0)
+            w = stage_weights(cfg, 0)
             sum(w[k] * v for k, v in terms.items()).mean().backward()
             out[reference] = (pr, {k: v.detach() for k, v in terms.items()},
                               {k: t.grad.clone() for k, t in pr.vars.items()})  # fmt: skip
@@ -430,7 +430,7 @@ def test_reference_computation_matches_the_fast_one(setup):
 def test_bfloat16_flow_gradients_agree_with_float32(setup):
     """``flow_grad_dtype: bfloat16`` (the flows' backward products in bf16, everything else float32) against
     float32: the same values, gradients within bf16 rounding, and a whole run that ends where float32's does."""
-    from train.eval.postopt import _Problem, flow_grad_dtype
+    from train.eval.postopt import Problem, flow_grad_dtype
 
     model = setup["model"]
     base = replace(postopt_config("paper"), **NO_POSTERIOR, stages=1, steps=40)
@@ -442,7 +442,7 @@ def test_bfloat16_flow_gradients_agree_with_float32(setup):
     out = {}
     try:
         for dtype in ("float32", "bfloat16"):
-            pr = _Problem(model, setup["batch"], setup["start"]["init"], setup["obs"],
+            pr = Problem(model, setup["batch"], setup["start"]["init"], setup["obs"],
                           replace(base, flow_grad_dtype=dtype))  # fmt: skip
             if not out:  # the same point and projections for both
                 z_t = pr.vars["z_theta"].detach() + 0.5 * torch.randn(pr.vars["z_theta"].shape, generator=g)

@@ -76,7 +76,7 @@ __all__ = [
 
 Recipe = Literal["paper", "release"]
 CoorWeighting = Literal["normalised", "exp_clamped", "exp", "raw"]
-VARIABLES = ("z_theta", "z_gamma", "pose6d", "t_hoi", "R_rel", "t_rel")
+VARIABLES = ("z_theta", "z_gamma", "pose6d", "t_hoi", "R_rel", "t_rel", "shape")
 
 
 @dataclass(frozen=True)
@@ -122,6 +122,9 @@ class PostOptConfig:
     # build, linear in the triangles, is the bulk of the term's cost. 0.85: anny's 27,420 faces → 4,112.
     silhouette_body_reduction: Annotated[float, Range(0.0, 1.0, open_hi=True)] = 0.85
     multi_object: bool = False
+    # β a variable too (the release's sequence version, docs/method.md §7.3; release recipe only): the body's
+    # shape part is then recomputed every step instead of once.
+    free_shape: bool = False
     # dtype of the flows' backward weight products (Wᵀ g of the 1024² residual layers); every forward value and
     # the loss stay float32. bfloat16 (float32 accumulation) is 3.5x faster per product on CPUs with native
     # bf16 matmul (AMX / AVX512-BF16) and moves a 150-step result by < 1 mm (tests/test_postopt.py); auto =
@@ -140,6 +143,10 @@ class PostOptConfig:
         bad = set(self.fixed) - set(VARIABLES)
         if bad:
             raise ValueError(f"postopt.fixed: unknown variables {sorted(bad)}; expected some of {VARIABLES}")
+        if self.free_shape and (self.recipe != "release" or self.multi_object):
+            raise ValueError(
+                "postopt.free_shape: the shape is a variable in the release recipe only, one human per sample"
+            )
 
 
 @dataclass
@@ -341,7 +348,7 @@ def _mask_targets(obs: Observations, cfg: PostOptConfig) -> tuple[Tensor, Tensor
 # --- the optimisation -------------------------------------------------------------------------------------
 
 
-class _Problem:
+class Problem:
     """The variables of one recipe and the forward pass from them to the geometry the terms need."""
 
     def __init__(self, model, batch: dict, init: dict, obs: Observations, cfg: PostOptConfig) -> None:
@@ -379,7 +386,7 @@ class _Problem:
         self.vertex_ids_silhouette: Tensor | None = None
         # β is fixed for the run: the body's shape part (blend shapes, rest skeleton) is computed once
         # (except with reference, which recomputes it every step as the official code does).
-        self.rest = model.body.rest_state(self.shape)
+        self.rest = None if cfg.free_shape else model.body.rest_state(self.shape)
         self.latent_mean, self.latent_comps = model.latent._gather(self.labels, torch.float32)
         if cfg.reference and cfg.offset_form == "dense_l1" and cfg.recipe == "paper" and cfg.w_offset > 0:
             # The official decoder: μ (B, 3mn) and C (B, k, 3mn) as dense arrays (docs/method.md §3).
@@ -420,10 +427,16 @@ class _Problem:
                 self.offset_flow.check(v["z_gamma"], ctx, self._expand(theta0[: self.n_body]))
             else:
                 v["pose6d"] = theta0[: self.n_body].clone()
+            if cfg.free_shape:
+                v["shape"] = self.shape.clone()
             v["t_hoi"] = init["t_hoi"].detach().float()[: self.n_body].clone()
             v["R_rel"] = matrix_to_rot6d(init["R_rel"].detach().float()).clone()
             v["t_rel"] = init["t_rel"].detach().float().clone()
         self.vars = {k: t.requires_grad_(k not in cfg.fixed) for k, t in v.items()}
+
+    def _shape_state(self) -> Tensor:
+        """What evaluate_body takes for the shape: the variable β, or the rest state computed once."""
+        return self.vars["shape"] if self.cfg.free_shape else self.rest
 
     def _offset_context_constant(self) -> Tensor:
         """(B, C) the θ-independent part of the offset flow's context, ``c + b_θ + E[obj] (+ W_β β)``."""
@@ -459,13 +472,13 @@ class _Problem:
         full = full or (silhouette and self.vertex_ids_silhouette is None)
         if full or self.cfg.reference:
             # reference: from β every step, as the official code calls its body model
-            shape = self.shape if self.cfg.reference else self.rest
+            shape = self.shape if self.cfg.reference and not self.cfg.free_shape else self._shape_state()
             ev = evaluate_body(model.body, theta, shape, model.latent_body_anchor_indices)
             body_anchors, vertices, kp_vertices = ev.anchors, ev.vertices + t_hoi[:, None], None
             silhouette_vertices = None
         else:
             ids = self.vertex_ids_silhouette if silhouette else self.vertex_ids
-            ev = evaluate_body(model.body, theta, self.rest, ids, mesh=False, pelvis_frame=True)
+            ev = evaluate_body(model.body, theta, self._shape_state(), ids, mesh=False, pelvis_frame=True)
             body_anchors, vertices = ev.anchors[:, : self.m], None
             # evaluate_body gives R0ᵀ (v − J0) (row form v @ R0); back to camera axes for the keypoints.
             skinned = ev.anchors[:, self.m :] @ ev.rotmats[:, 0].transpose(1, 2) + t_hoi[:, None]
@@ -613,11 +626,11 @@ class _Silhouette:
         return torch.stack(losses), torch.stack(images)
 
 
-# Every term of the recipes (the keys of _weights and of _Problem.terms, and "silhouette").
+# Every term of the recipes (the keys of stage_weights and of Problem.terms, and "silhouette").
 TERMS = ("offset", "keypoints", "coor", "theta_post", "gamma_post", "silhouette")
 
 
-def _weights(cfg: PostOptConfig, stage: int) -> dict[str, float]:
+def stage_weights(cfg: PostOptConfig, stage: int) -> dict[str, float]:
     f = 1.0 / (1.0 + cfg.decay * stage)
     return {
         "offset": cfg.w_offset * f,
@@ -667,7 +680,7 @@ def postoptimise(
     try:
         if init is None:
             init = model.predict(batch)
-        problem = _Problem(model, batch, init, obs, cfg)
+        problem = Problem(model, batch, init, obs, cfg)
         sil = None
         if cfg.silhouette:
             sil = _Silhouette(model, obs, problem.labels, object_meshes or {}, cfg, body_proxy)
@@ -694,14 +707,14 @@ def _silhouette_seconds(history: list[dict], sil: _Silhouette | None) -> float:
     return max(sil.seconds, sum(with_sil) - len(with_sil) * float(np.median(plain)))
 
 
-def _run(problem: _Problem, sil: _Silhouette | None, cfg: PostOptConfig) -> PostOptResult:
+def _run(problem: Problem, sil: _Silhouette | None, cfg: PostOptConfig) -> PostOptResult:
     params = problem.parameters()
     opt = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999)) if params else None
     history: list[dict[str, float]] = []
     ran: set[str] = set()
     total_steps = 0
     for stage in range(cfg.stages):
-        w = _weights(cfg, stage)
+        w = stage_weights(cfg, stage)
         last = stage == cfg.stages - 1
         sil_start = max(0, cfg.steps - cfg.silhouette_steps) if (sil is not None and last) else cfg.steps
         recent: list[float] = []
@@ -714,11 +727,7 @@ def _run(problem: _Problem, sil: _Silhouette | None, cfg: PostOptConfig) -> Post
                 terms["silhouette"], _ = sil(g, total_steps)
             total = sum(w[k] * v for k, v in terms.items()).mean()
             ran.update(k for k in terms if w[k] > 0)
-            if not torch.isfinite(total):
-                bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
-                raise FloatingPointError(
-                    f"postopt: non-finite loss at stage {stage} step {step} (terms {bad})"
-                )
+            check_finite(total, terms, f"postopt: stage {stage} step {step}")
             opt.zero_grad(set_to_none=True)
             total.backward()
             opt.step()
@@ -733,16 +742,28 @@ def _run(problem: _Problem, sil: _Silhouette | None, cfg: PostOptConfig) -> Post
                 if sil_start >= cfg.steps:
                     break
                 step, recent = sil_start, []  # skip to the silhouette window
+    terms = tuple(t for t in TERMS if t in ran)
+    return PostOptResult(params=final_params(problem), history=history, steps=total_steps, terms=terms)
+
+
+def check_finite(total: Tensor, terms: dict[str, Tensor], where: str) -> None:
+    """Raise, naming the terms, when the loss is not finite."""
+    if not torch.isfinite(total):
+        bad = [k for k, v in terms.items() if not torch.isfinite(v).all()]
+        raise FloatingPointError(f"{where}: non-finite loss (terms {bad})")
+
+
+def final_params(problem: Problem) -> dict[str, Tensor]:
+    """The optimised parameters with the keys of ``StackFlow.predict`` (detached), from the whole mesh."""
     with torch.no_grad():
         g = problem.geometry()
-    params_out = {
+    out = {
         k: v.detach()
         for k, v in g.items()
         if k not in ("anchors", "kp_vertices", "silhouette_vertices") and v is not None
     }
-    params_out["shape"] = problem.shape
-    terms = tuple(t for t in TERMS if t in ran)
-    return PostOptResult(params=params_out, history=history, steps=total_steps, terms=terms)
+    out["shape"] = problem.vars["shape"].detach() if problem.cfg.free_shape else problem.shape
+    return out
 
 
 def _converged(recent: list[float], cfg: PostOptConfig) -> bool:
