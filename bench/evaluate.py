@@ -19,7 +19,12 @@ optimisation (the GT with the object moved by 5 cm and turned by 10°). Every ca
   the official code does), batch 1, as ``baseline_s``; ``speedup`` =
   baseline_s / b32's s_per_image (target ≥ 20); ``speedup_float32_grad`` the same against float32 gradients;
 * ``postopt_paper_sil_b32``: the b32 run with the silhouette at 128² in the last 30 steps;
-  ``sil_ratio`` = its s_per_image / b32's (target ≤ 4).
+  ``sil_ratio`` = its s_per_image / b32's (target ≤ 4);
+* ``sequence_postopt``: the sequence version (:mod:`train.eval.sequence_postopt`: β free, the whole mesh
+  skinned for the smoothing of its vertices, windows of 128 / 64) on a sequence of ``batch`` frames (the
+  batch's first image repeated: only the timing matters), ``s_per_image`` per frame and step count as
+  above, against the frame-wise release recipe on the same frames and steps (``framewise_s``);
+  ``framewise_ratio`` = sequence / frame-wise (target ≤ 1.5).
 
 Protocol: every case runs in one fresh process with one torch thread (``torch.set_num_threads(1)``), after
 a 2-step warm-up of each; the cases are interleaved (floor, b32, b32 float32, b1, dense, sil, then again)
@@ -275,6 +280,37 @@ def _postopt_case(
     return run
 
 
+def _sequence_case(folder: str, quick, sequence: bool):
+    """run(steps) for the frame-wise release recipe or the sequence version on ``batch`` frames of one image."""
+    from dataclasses import fields, replace
+
+    from train.eval.evaluate import postopt_config
+    from train.eval.observations import Observations
+    from train.eval.postopt import postoptimise
+    from train.eval.sequence_postopt import SequencePostOptConfig, sequence_postoptimise
+
+    z = _sizes(quick)
+    model, inputs, obs, init, meshes = _load(folder, quick, z["batch"])
+    rep = [0] * z["batch"]
+    inputs, init = {k: v[rep] for k, v in inputs.items()}, {k: v[rep] for k, v in init.items()}
+    obs = Observations(
+        **{f.name: getattr(obs, f.name)[rep] for f in fields(obs) if getattr(obs, f.name) is not None}
+    )
+    with torch.no_grad():
+        init = {**init, "features": model.net.features(inputs["image"])}
+    seq_cfg = SequencePostOptConfig(stages=1, steps=z["steps"])
+    frame_cfg = replace(postopt_config("release", False), stages=1, steps=z["steps"], early_stop_rtol=0.0)
+
+    def run(steps: int | None = None):
+        n = z["steps"] if steps is None else steps
+        if sequence:
+            return sequence_postoptimise(model, inputs, obs, replace(seq_cfg, steps=n), object_meshes=meshes,
+                                         init=init)  # fmt: skip
+        return postoptimise(model, inputs, obs, replace(frame_cfg, steps=n), init=init)
+
+    return run
+
+
 def _floor_case(folder: str, quick):
     """``steps`` forward + backward passes of the body model alone (the mesh and the anchors) at the batch."""
     from hoi.body.evaluate import evaluate_body
@@ -306,6 +342,8 @@ def case_rounds(folder: str, quick, threads: int = 1) -> dict:
         "b1": _postopt_case(folder, quick, 1, "factored", False),
         "dense": _postopt_case(folder, quick, 1, "dense_l1", False, reference=True),
         "sil": _postopt_case(folder, quick, B, "factored", True),
+        "framewise": _sequence_case(folder, quick, sequence=False),
+        "sequence": _sequence_case(folder, quick, sequence=True),
     }
     for run in cases.values():  # warm-up: allocator, lazy imports, the renderer's first scene
         run(2)
@@ -317,7 +355,7 @@ def case_rounds(folder: str, quick, threads: int = 1) -> dict:
             cpu, wall = _timed(lambda: out.append(run()))  # noqa: B023
             best[name] = [min(best[name][0], cpu), min(best[name][1], wall)]
             last[name] = out[0]
-    batch = {"floor": B, "b32": B, "b32_f32": B, "b1": 1, "dense": 1, "sil": B}
+    batch = {"floor": B, "b32": B, "b32_f32": B, "b1": 1, "dense": 1, "sil": B, "framewise": B, "sequence": B}
     res = {}
     for name in cases:
         entry = {"s_per_image": best[name][0] / batch[name], "wall_s_per_image": best[name][1] / batch[name]}
@@ -399,6 +437,7 @@ def run_evaluate(quick: bool = False, mode: str | None = None) -> dict:
         views = run_isolated("bench.evaluate:case_prepare_per_frame", tmp, 8 if mode == "quick" else 48)
     load_after = machine_load()
     floor, b32, b32_f32, b1, dense, sil = (r[k] for k in ("floor", "b32", "b32_f32", "b1", "dense", "sil"))
+    framewise, sequence = r["framewise"], r["sequence"]
     from train.eval.postopt import PostOptConfig, flow_grad_dtype
 
     grad = str(flow_grad_dtype(PostOptConfig(), _device())).removeprefix("torch.")
@@ -429,6 +468,12 @@ def run_evaluate(quick: bool = False, mode: str | None = None) -> dict:
             **sil, "ours_s": sil["s_per_image"], "sil_ratio": sil["s_per_image"] / ours,
             "sil_ratio_wall": sil["wall_s_per_image"] / ours_w,
             "silhouette_res": z["sil_res"], "silhouette_steps": z["sil_steps"],
+        },
+        "sequence_postopt": {
+            **sequence, "ours_s": sequence["s_per_image"], "framewise_s": framewise["s_per_image"],
+            "framewise_ratio": sequence["s_per_image"] / framewise["s_per_image"],
+            "framewise_ratio_wall": sequence["wall_s_per_image"] / framewise["wall_s_per_image"],
+            "note": "the sequence version against the frame-wise release recipe, the same frames and steps",
         },
         "prepare_per_frame": {
             **views, "note": "invoke prepare, one (frame, camera) at 1024 × 768 with its two files, against one "

@@ -408,6 +408,34 @@ def trained(rendered, tmp_path_factory):
     return run
 
 
+def test_the_same_renders_in_another_folder_give_the_same_training_crops(rendered, tmp_path):
+    """The jitter's seed comes from (seed, epoch, source position, instance, view), not from the path."""
+    import shutil
+
+    from train.coords.data import CoordsDataConfig, CoordsDataset
+
+    copy = tmp_path / "elsewhere" / "renamed"
+    shutil.copytree(rendered, copy)
+
+    def items(path):
+        cfg = CoordsDataConfig(sources=(f"suite:{path}",), test_fraction=0.0, input_size=64, seed=5)
+        ds = CoordsDataset(cfg, ["backpack"], "train")
+        ds.epoch = 2
+        return [ds[i] for i in range(len(ds))]
+
+    a, b = items(rendered), items(copy)
+    assert len(a) == len(b) == 4
+    for x, y in zip(a, b, strict=True):
+        assert x.keys() == y.keys()
+        for key in x:
+            torch.testing.assert_close(x[key], y[key], rtol=0, atol=0)
+    # the jitter is on: another epoch draws other crops
+    cfg = CoordsDataConfig(sources=(f"suite:{copy}",), test_fraction=0.0, input_size=64, seed=5)
+    ds = CoordsDataset(cfg, ["backpack"], "train")
+    ds.epoch = 3
+    assert not torch.equal(ds[0]["image"], a[0]["image"])
+
+
 def test_a_few_steps_on_one_instance_place_it_better_than_chance(rendered, trained):
     from hoi.datasets.masks import read_image
     from hoi.datasets.suite import SuiteDataset

@@ -310,9 +310,7 @@ def test_fast_forms_match_the_plain_ones(setup):
     model.eval()
     try:
         with torch.no_grad():
-            pr = Problem(
-                model, setup["batch"], setup["start"]["init"], setup["obs"], postopt_config("paper")
-            )
+            pr = Problem(model, setup["batch"], setup["start"]["init"], setup["obs"], postopt_config("paper"))
             assert pr.pose_flow.fast and pr.offset_flow.fast
             g = torch.Generator().manual_seed(4)
             z_t = pr.vars["z_theta"] + 0.5 * torch.randn(pr.vars["z_theta"].shape, generator=g)

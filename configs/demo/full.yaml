@@ -1,9 +1,10 @@
-# invoke demo: sized for about 35 min wall and ≤ 8 GB on a 2-core CPU (train/demo/run.py, DemoConfig).
+# invoke demo: one seed in 31 min wall (three seeds, --seeds 3: 77 min) and ≤ 8 GB on a 2-core AVX-512 CPU;
+# a Zen 3 takes about 1.6x as long (train/demo/run.py, DemoConfig; docs/demo.md "Time and memory").
 # OUT/stages/*.json record wall and CPU seconds per stage. On a quiet machine: path tracing ~1 s per view at
 # 512×384, 16 spp; a train step (ResNet-18, 128 px, batch 16) ~0.5-0.8 s with loading.
 out: runs/demo
 train_instances: 40          # × 4 rig views, path-traced
-balanced: true               # 8 (interaction, object) pairs: 5 train and 2 test instances each
+balanced: true               # 8 (interaction, object) pairs: 5 train and 3 test instances each
 test_instances: 24           # × 4 rig views: 96 test views, ids from test_first_instance, seed test_seed
 train_seed: 1
 test_seed: 2

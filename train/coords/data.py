@@ -221,8 +221,10 @@ class CoordsDataset(Dataset):
         return len(self.items)
 
     def sample_id(self, i: int) -> str:
+        """``<source position>/<instance>/kVV``: the seed of a view's jitter does not depend on where the
+        source lies on disk, so the same renders in another folder train the same network."""
         index, key, view, _ = self.items[i]
-        return f"{self.cfg.sources[index]}/{key}/k{view:02d}"
+        return f"{index}/{key}/k{view:02d}"
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         index, key, view, ann = self.items[i]
