@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
@@ -673,11 +674,7 @@ def postoptimise(
     if len(obs) != batch["object_label"].shape[0]:
         raise ValueError(f"observations hold {len(obs)} samples, the batch {batch['object_label'].shape[0]}")
     t_start = time.perf_counter()
-    was_training = model.training
-    flags = [p.requires_grad for p in model.parameters()]
-    model.eval()
-    model.requires_grad_(False)
-    try:
+    with frozen_network(model):
         if init is None:
             init = model.predict(batch)
         problem = Problem(model, batch, init, obs, cfg)
@@ -686,13 +683,24 @@ def postoptimise(
             sil = _Silhouette(model, obs, problem.labels, object_meshes or {}, cfg, body_proxy)
             problem.set_silhouette_vertices(sil.vertex_ids)
         result = _run(problem, sil, cfg)
-    finally:
-        for p, f in zip(model.parameters(), flags):
-            p.requires_grad_(f)
-        model.train(was_training)
     result.seconds = time.perf_counter() - t_start
     result.seconds_silhouette = _silhouette_seconds(result.history, sil)
     return result
+
+
+@contextmanager
+def frozen_network(model):
+    """The network in eval mode with its parameters frozen for the duration; both restored afterwards."""
+    was_training = model.training
+    flags = [p.requires_grad for p in model.parameters()]
+    model.eval()
+    model.requires_grad_(False)
+    try:
+        yield model
+    finally:
+        for p, flag in zip(model.parameters(), flags):
+            p.requires_grad_(flag)
+        model.train(was_training)
 
 
 def _silhouette_seconds(history: list[dict], sil: _Silhouette | None) -> float:

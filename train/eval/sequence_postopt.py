@@ -30,6 +30,7 @@ from train.eval.postopt import (
     Problem,
     check_finite,
     final_params,
+    frozen_network,
     stage_weights,
 )
 
@@ -143,20 +144,12 @@ def sequence_postoptimise(
         raise KeyError(f"sequence_postopt: no mesh for object {name!r}; have {sorted(object_meshes)}")
     t_start = time.perf_counter()
     frame_cfg = cfg.frame_config()
-    was_training = model.training
-    flags = [p.requires_grad for p in model.parameters()]
-    model.eval()
-    model.requires_grad_(False)
-    try:
+    with frozen_network(model):
         if init is None:
             init = model.predict(batch)
         problem = Problem(model, batch, init, obs, frame_cfg)
         template = torch.as_tensor(np.asarray(object_meshes[name][0]), dtype=torch.float32)
         result = _run_sequence(problem, template.to(problem.c.device), cfg, frame_cfg)
-    finally:
-        for p, flag in zip(model.parameters(), flags):
-            p.requires_grad_(flag)
-        model.train(was_training)
     result.seconds = time.perf_counter() - t_start
     return result
 
